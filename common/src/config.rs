@@ -1,0 +1,468 @@
+//! Typed configuration: the one place every hyper-parameter lives.
+//!
+//! Defaults of the structs are the paper's values where it gives them (Setup paragraph:
+//! 84x84 frames, 3 conv layers of 32 filters, FC 600/400, replay 1e5, gamma 0.99, actor lr
+//! 1e-4, critic lr 1e-3, batch 32, M = 100, gamma_r = 0.1, T_w = 1000). `configs/paper.toml`
+//! spells them out; `configs/default.toml` (embedded in the binary) is the CPU-sized run.
+
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+/// The CPU-sized default run, embedded so `adrl train` works without any file.
+pub const DEFAULT_CONFIG_TOML: &str = include_str!("../../configs/default.toml");
+
+/// Largest number of views (cameras) a task offers; also the protocol's actor-id bound.
+pub const MAX_VIEWS: usize = 4;
+
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Config {
+    pub run: RunConfig,
+    pub env: EnvConfig,
+    pub net: NetConfig,
+    pub ddpg: DdpgConfig,
+    pub adrl: AdrlConfig,
+    pub runtime: RuntimeConfig,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Task {
+    HopperStairs,
+    WalkerWall,
+    AntMaze,
+}
+
+impl Task {
+    pub const ALL: [Task; 3] = [Task::HopperStairs, Task::WalkerWall, Task::AntMaze];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Task::HopperStairs => "hopper-stairs",
+            Task::WalkerWall => "walker-wall",
+            Task::AntMaze => "ant-maze",
+        }
+    }
+
+    pub fn parse(s: &str) -> Result<Task, String> {
+        Task::ALL
+            .into_iter()
+            .find(|t| t.name() == s)
+            .ok_or_else(|| format!("unknown task '{s}'; use one of hopper-stairs, walker-wall, ant-maze"))
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RunConfig {
+    /// Folder under which each run gets `<out_dir>/<run_id>/`.
+    pub out_dir: PathBuf,
+    pub seed: u64,
+    /// Number of actor processes = number of views N_w (at most the task's cameras).
+    pub actors: usize,
+    /// Environment steps (all views together count once per lockstep/independent tick).
+    pub total_steps: u64,
+    /// Print a progress line every this many ticks.
+    pub log_every: u64,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct EnvConfig {
+    pub task: Task,
+    /// Side of the square RGB frame fed to the networks (paper: 84).
+    pub frame_size: usize,
+    /// Render at `frame_size * render_scale` and average down (1 = render at frame size).
+    pub render_scale: usize,
+    pub frame_stack: usize,
+    pub action_repeat: usize,
+    /// Episode time limit in agent steps (each `action_repeat` physics steps).
+    pub max_episode_steps: usize,
+    /// sigma_E^2: variance of Gaussian noise added to every view (on [0,1] pixels).
+    pub env_noise_var: f64,
+    /// sigma_P^2: variance of the extra noise on the perturbed view (0 = none).
+    pub perturbed_view_var: f64,
+    /// Which camera is perturbed; absent = chosen from the run seed.
+    pub perturbed_view: Option<usize>,
+    /// How many cameras are turned away from the robot (irrelevant views), last first.
+    pub irrelevant_views: usize,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct NetConfig {
+    /// Conv layers of the view-dependent encoder: one stride per layer (paper: 3 layers).
+    pub conv_strides: Vec<i64>,
+    pub conv_filters: i64,
+    pub conv_kernel: i64,
+    /// Linear + LayerNorm + tanh bottleneck after the convs; 0 = paper (flatten feeds FC).
+    pub bottleneck: i64,
+    /// Task-dependent FC layers of every actor and critic (paper: 600, 400).
+    pub fc: Vec<i64>,
+    /// "cpu" or "cuda" (falls back to a clear error when CUDA is absent).
+    pub device: String,
+    /// Intra-op threads of libtorch in the learner (actors always use 1).
+    pub learner_threads: i32,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct DdpgConfig {
+    pub replay_capacity: usize,
+    pub gamma: f64,
+    pub actor_lr: f64,
+    pub critic_lr: f64,
+    pub batch_size: usize,
+    /// Soft target update rate.
+    pub tau: f64,
+    /// Transitions in a replay before its network starts training.
+    pub warmup: usize,
+    /// Gradient updates per network per environment tick.
+    pub updates_per_tick: f64,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct AdrlConfig {
+    /// M: iterations of (workers' stage, global stage).
+    pub iterations: usize,
+    /// M_w + M_c: episodes in one iteration.
+    pub episodes_per_iteration: usize,
+    /// M_w / M_c at the first iteration (paper: 10) ...
+    pub stage_ratio_first: f64,
+    /// ... and at the last (paper: 0.1); geometric in between.
+    pub stage_ratio_last: f64,
+    /// gamma_r of eq:r_c.
+    pub deviation_weight: f64,
+    /// T_w: window of delta^(w) averaged for eps^(w).
+    pub eps_window: usize,
+    /// eps^(w) = eps_scale * mean(delta^(w)), clamped to [eps_min, eps_max].
+    pub eps_scale: f64,
+    pub eps_min: f64,
+    pub eps_max: f64,
+    /// eps before any deviation has been measured.
+    pub eps_init: f64,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RuntimeConfig {
+    /// Publish worker parameters to the actors every K learner updates.
+    pub param_every_updates: u64,
+    /// An actor silent for this long is treated as dead (its view masked).
+    pub actor_deadline_ms: u64,
+    /// How long an actor waits for the learner before it gives up and exits.
+    pub learner_deadline_ms: u64,
+    /// Checkpoint every this many ticks (0 = only at the end).
+    pub checkpoint_every_ticks: u64,
+    /// Keep the replay memories in checkpoints (large at paper scale).
+    pub checkpoint_replay: bool,
+}
+
+impl Default for RunConfig {
+    fn default() -> Self {
+        RunConfig { out_dir: PathBuf::from("runs"), seed: 1, actors: 4, total_steps: 30_000_000, log_every: 1000 }
+    }
+}
+
+impl Default for EnvConfig {
+    fn default() -> Self {
+        EnvConfig {
+            task: Task::HopperStairs,
+            frame_size: 84,
+            render_scale: 1,
+            frame_stack: 3,
+            action_repeat: 4,
+            max_episode_steps: 1000,
+            env_noise_var: 0.0,
+            perturbed_view_var: 0.0,
+            perturbed_view: None,
+            irrelevant_views: 0,
+        }
+    }
+}
+
+impl Default for NetConfig {
+    fn default() -> Self {
+        NetConfig {
+            conv_strides: vec![2, 1, 1],
+            conv_filters: 32,
+            conv_kernel: 3,
+            bottleneck: 0,
+            fc: vec![600, 400],
+            device: "cpu".into(),
+            learner_threads: 1,
+        }
+    }
+}
+
+impl Default for DdpgConfig {
+    fn default() -> Self {
+        DdpgConfig {
+            replay_capacity: 100_000,
+            gamma: 0.99,
+            actor_lr: 1e-4,
+            critic_lr: 1e-3,
+            batch_size: 32,
+            tau: 0.001,
+            warmup: 1000,
+            updates_per_tick: 1.0,
+        }
+    }
+}
+
+impl Default for AdrlConfig {
+    fn default() -> Self {
+        AdrlConfig {
+            iterations: 100,
+            episodes_per_iteration: 22,
+            stage_ratio_first: 10.0,
+            stage_ratio_last: 0.1,
+            deviation_weight: 0.1,
+            eps_window: 1000,
+            eps_scale: 1.0,
+            eps_min: 0.05,
+            eps_max: 0.5,
+            eps_init: 0.3,
+        }
+    }
+}
+
+impl Default for RuntimeConfig {
+    fn default() -> Self {
+        RuntimeConfig {
+            param_every_updates: 100,
+            actor_deadline_ms: 3000,
+            learner_deadline_ms: 10_000,
+            checkpoint_every_ticks: 10_000,
+            checkpoint_replay: false,
+        }
+    }
+}
+
+/// A config error: one line naming the problem and the fix.
+#[derive(Debug, thiserror::Error)]
+#[error("{0}")]
+pub struct ConfigError(pub String);
+
+impl Config {
+    /// Parse TOML text (unknown keys and wrong types are errors), then validate ranges.
+    pub fn from_toml(text: &str, origin: &str) -> Result<Config, ConfigError> {
+        let cfg: Config = toml::from_str(text).map_err(|e| {
+            let msg = e.message().trim().to_string();
+            let at = e
+                .span()
+                .map(|s| {
+                    let line = text[..s.start.min(text.len())].matches('\n').count() + 1;
+                    format!(" at line {line}")
+                })
+                .unwrap_or_default();
+            ConfigError(format!("config {origin}{at}: {msg} (see configs/paper.toml for every key and its type)"))
+        })?;
+        cfg.validate().map_err(|e| ConfigError(format!("config {origin}: {e}")))?;
+        Ok(cfg)
+    }
+
+    /// Load `path` (or the embedded default) and apply `key.path=value` overrides.
+    pub fn load(path: Option<&Path>, overrides: &[String]) -> Result<Config, ConfigError> {
+        let (text, origin) = match path {
+            Some(p) => (
+                std::fs::read_to_string(p).map_err(|e| {
+                    ConfigError(format!(
+                        "cannot read config file {}: {e}; pass an existing file to --config",
+                        p.display()
+                    ))
+                })?,
+                p.display().to_string(),
+            ),
+            None => (DEFAULT_CONFIG_TOML.to_string(), "(embedded default)".to_string()),
+        };
+        if overrides.is_empty() {
+            return Config::from_toml(&text, &origin);
+        }
+        let mut doc: toml::Table = text
+            .parse()
+            .map_err(|e: toml::de::Error| ConfigError(format!("config {origin}: {}", e.message().trim())))?;
+        for ov in overrides {
+            apply_override(&mut doc, ov)?;
+        }
+        Config::from_toml(&toml::to_string(&doc).expect("a parsed table serialises"), &format!("{origin} with --set"))
+    }
+
+    pub fn to_toml(&self) -> String {
+        toml::to_string(self).expect("config serialises")
+    }
+
+    /// Range checks serde cannot express. Each message says which key and what is allowed.
+    pub fn validate(&self) -> Result<(), String> {
+        let e = &self.env;
+        let n = &self.net;
+        let d = &self.ddpg;
+        let a = &self.adrl;
+        let checks: [(bool, String); 22] = [
+            (self.run.actors >= 1, "run.actors must be at least 1".into()),
+            (
+                self.run.actors <= MAX_VIEWS,
+                format!(
+                    "run.actors = {} but a task has only {MAX_VIEWS} cameras; use 1 to {MAX_VIEWS}",
+                    self.run.actors
+                ),
+            ),
+            (self.run.log_every >= 1, "run.log_every must be at least 1".into()),
+            (e.frame_size >= 8 && e.frame_size <= 512, format!("env.frame_size = {} must be in 8..=512", e.frame_size)),
+            (e.render_scale >= 1 && e.render_scale <= 8, "env.render_scale must be in 1..=8".into()),
+            (e.frame_stack >= 1 && e.frame_stack <= 16, "env.frame_stack must be in 1..=16".into()),
+            (e.action_repeat >= 1, "env.action_repeat must be at least 1".into()),
+            (e.max_episode_steps >= 1, "env.max_episode_steps must be at least 1".into()),
+            (
+                e.env_noise_var >= 0.0 && e.perturbed_view_var >= 0.0,
+                "env.env_noise_var and env.perturbed_view_var are variances: use values >= 0".into(),
+            ),
+            (
+                e.perturbed_view.is_none_or(|v| v < MAX_VIEWS),
+                format!("env.perturbed_view must be a camera index 0..{MAX_VIEWS}"),
+            ),
+            (
+                e.irrelevant_views < MAX_VIEWS,
+                format!("env.irrelevant_views must leave one relevant camera: use 0..{}", MAX_VIEWS - 1),
+            ),
+            (
+                !n.conv_strides.is_empty() && n.conv_strides.iter().all(|&s| s >= 1),
+                "net.conv_strides needs >= 1 layer, each stride >= 1".into(),
+            ),
+            (n.conv_filters >= 1 && n.conv_kernel >= 1, "net.conv_filters and net.conv_kernel must be >= 1".into()),
+            (
+                n.bottleneck >= 0 && !n.fc.is_empty() && n.fc.iter().all(|&u| u >= 1),
+                "net.fc needs >= 1 layer of >= 1 unit; net.bottleneck >= 0".into(),
+            ),
+            (n.device == "cpu" || n.device == "cuda", format!("net.device = '{}': use \"cpu\" or \"cuda\"", n.device)),
+            (d.actor_lr > 0.0 && d.critic_lr > 0.0, "ddpg.actor_lr and ddpg.critic_lr must be > 0".into()),
+            (d.gamma > 0.0 && d.gamma <= 1.0, "ddpg.gamma must be in (0, 1]".into()),
+            (d.tau > 0.0 && d.tau <= 1.0, "ddpg.tau must be in (0, 1]".into()),
+            (
+                d.batch_size >= 1 && d.replay_capacity >= d.batch_size,
+                "ddpg.batch_size must be >= 1 and <= ddpg.replay_capacity".into(),
+            ),
+            (
+                a.iterations >= 1 && a.episodes_per_iteration >= 2,
+                "adrl.iterations >= 1 and adrl.episodes_per_iteration >= 2 (one per stage)".into(),
+            ),
+            (
+                a.stage_ratio_first > 0.0 && a.stage_ratio_last > 0.0 && a.eps_window >= 1,
+                "adrl.stage_ratio_first/last must be > 0 and adrl.eps_window >= 1".into(),
+            ),
+            (
+                a.eps_min >= 0.0 && a.eps_min <= a.eps_max && a.deviation_weight >= 0.0 && d.updates_per_tick >= 0.0,
+                "need 0 <= adrl.eps_min <= adrl.eps_max, adrl.deviation_weight >= 0, ddpg.updates_per_tick >= 0".into(),
+            ),
+        ];
+        for (ok, msg) in checks {
+            if !ok {
+                return Err(msg);
+            }
+        }
+        // The encoder must leave at least one pixel.
+        let mut side = e.frame_size as i64;
+        for &s in &n.conv_strides {
+            side = (side - n.conv_kernel) / s + 1;
+        }
+        if side < 1 {
+            return Err(format!(
+                "net.conv_strides {:?} with kernel {} shrink a {}x{} frame to nothing; use a larger env.frame_size or smaller strides",
+                n.conv_strides, n.conv_kernel, e.frame_size, e.frame_size
+            ));
+        }
+        Ok(())
+    }
+
+    /// Side of the encoder's output feature map.
+    pub fn conv_output_side(&self) -> i64 {
+        let mut side = self.env.frame_size as i64;
+        for &s in &self.net.conv_strides {
+            side = (side - self.net.conv_kernel) / s + 1;
+        }
+        side
+    }
+
+    /// The camera that gets sigma_P^2 noise, if any.
+    pub fn perturbed_camera(&self) -> Option<usize> {
+        if self.env.perturbed_view_var <= 0.0 {
+            return None;
+        }
+        Some(self.env.perturbed_view.unwrap_or((self.run.seed as usize * 7919) % self.run.actors.max(1)))
+    }
+}
+
+fn apply_override(doc: &mut toml::Table, ov: &str) -> Result<(), ConfigError> {
+    let (key, value) = ov.split_once('=').ok_or_else(|| {
+        ConfigError(format!("--set '{ov}': expected section.key=value, e.g. --set ddpg.batch_size=64"))
+    })?;
+    let value: toml::Value = match format!("v = {value}").parse::<toml::Table>() {
+        Ok(mut t) => t.remove("v").expect("just inserted"),
+        Err(_) => toml::Value::String(value.to_string()),
+    };
+    let parts: Vec<&str> = key.trim().split('.').collect();
+    let mut table = doc;
+    for p in &parts[..parts.len() - 1] {
+        table = table
+            .entry(p.to_string())
+            .or_insert_with(|| toml::Value::Table(toml::Table::new()))
+            .as_table_mut()
+            .ok_or_else(|| ConfigError(format!("--set '{ov}': '{p}' is not a section")))?;
+    }
+    table.insert(parts[parts.len() - 1].to_string(), value);
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn embedded_default_loads_and_paper_config_matches_struct_defaults() {
+        Config::load(None, &[]).unwrap();
+        let paper = Config::from_toml(include_str!("../../configs/paper.toml"), "paper.toml").unwrap();
+        let defaults = Config::default();
+        assert_eq!(paper.net, defaults.net);
+        assert_eq!(paper.ddpg, defaults.ddpg);
+        assert_eq!(paper.adrl, defaults.adrl);
+        assert_eq!(paper.env, defaults.env);
+    }
+
+    #[test]
+    fn unknown_key_is_named_with_its_line() {
+        let err = Config::from_toml("[ddpg]\nbatch_sise = 3\n", "x.toml").unwrap_err().to_string();
+        assert!(err.contains("batch_sise") && err.contains("line 2"), "{err}");
+    }
+
+    #[test]
+    fn wrong_type_and_out_of_range_are_rejected() {
+        let err = Config::from_toml("[ddpg]\nactor_lr = \"fast\"\n", "x").unwrap_err().to_string();
+        assert!(err.contains("actor_lr") || err.contains("invalid type"), "{err}");
+        for (text, key) in [
+            ("[ddpg]\nactor_lr = -1e-4\n", "actor_lr"),
+            ("[run]\nactors = 0\n", "run.actors"),
+            ("[run]\nactors = 5\n", "run.actors"),
+            ("[env]\nframe_size = 0\n", "env.frame_size"),
+            ("[env]\ntask = \"cartpole\"\n", "unknown variant"),
+        ] {
+            let err = Config::from_toml(text, "x").unwrap_err().to_string();
+            assert!(err.contains(key), "{text}: {err}");
+        }
+    }
+
+    #[test]
+    fn overrides_apply_and_bad_override_is_explained() {
+        let c = Config::load(None, &["ddpg.batch_size=7".into(), "env.task=walker-wall".into()]).unwrap();
+        assert_eq!(c.ddpg.batch_size, 7);
+        assert_eq!(c.env.task, Task::WalkerWall);
+        assert!(Config::load(None, &["nonsense".into()]).unwrap_err().to_string().contains("section.key=value"));
+    }
+
+    #[test]
+    fn encoder_that_shrinks_the_frame_to_nothing_is_rejected() {
+        let err = Config::from_toml("[env]\nframe_size = 8\n[net]\nconv_strides = [2, 2, 2]\n", "x").unwrap_err();
+        assert!(err.to_string().contains("shrink"), "{err}");
+    }
+}

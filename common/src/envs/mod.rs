@@ -1,0 +1,407 @@
+//! The multi-view MuJoCo tasks of the paper (Ant-Maze, Hopper-Stairs, Walker-Wall), each
+//! seen through four cameras, rendered headless through mujoco-rs (EGL, llvmpipe on CPU).
+//!
+//! One `MultiViewEnv` owns one MuJoCo instance. An actor renders only its own camera;
+//! `adrl render` and the tests render all four. Same seed and same actions give
+//! bit-identical states and frames in every process: the lockstep stage relies on it.
+
+pub mod frames;
+pub mod scene;
+
+use std::hash::Hasher;
+
+use anyhow::{Context, Result, bail};
+use mujoco_rs::prelude::*;
+use mujoco_rs::renderer::MjRenderer;
+use rand::{RngExt, SeedableRng, rngs::StdRng};
+use rand_distr::StandardNormal;
+
+use crate::config::{Config, EnvConfig, MAX_VIEWS, Task};
+use frames::{FrameStack, add_pixel_noise, downsample_rgb};
+pub use scene::{CAMERA_NAMES, Scene};
+
+/// What one agent step reports: the figures the paper's tables are made of included.
+#[derive(Debug, Clone, PartialEq)]
+pub struct StepOutcome {
+    pub reward: f64,
+    /// The robot fell (unhealthy) or reached the goal: no bootstrap past this step.
+    pub terminated: bool,
+    /// The time limit ended the episode: bootstrap as usual.
+    pub truncated: bool,
+    /// Simulated seconds since the reset.
+    pub time: f64,
+    /// Forward distance (metres) since the reset; for Ant-Maze the progress towards the goal.
+    pub distance: f64,
+}
+
+impl StepOutcome {
+    pub fn done(&self) -> bool {
+        self.terminated || self.truncated
+    }
+}
+
+pub struct MultiViewEnv {
+    cfg: EnvConfig,
+    scene: Scene,
+    data: MjData<Box<MjModel>>,
+    renderer: Option<MjRenderer>,
+    /// Cameras this instance renders, with the camera id and the noise variance of each.
+    views: Vec<RenderedView>,
+    torso: usize,
+    action_dim: usize,
+    steps: usize,
+    start_x: f64,
+    start_goal_dist: f64,
+    noise_rng: StdRng,
+}
+
+struct RenderedView {
+    view: usize,
+    camera_id: usize,
+    noise_var: f64,
+    stack: FrameStack,
+    last_frame: Vec<u8>,
+}
+
+/// The views of the run that are turned away from the robot: the last `irrelevant_views`.
+pub fn irrelevant_mask(cfg: &Config) -> [bool; MAX_VIEWS] {
+    let mut mask = [false; MAX_VIEWS];
+    let n = cfg.run.actors.max(1);
+    mask[n.saturating_sub(cfg.env.irrelevant_views)..n].fill(true);
+    mask
+}
+
+/// Noise variance of each camera: sigma_E^2 everywhere, plus sigma_P^2 on the perturbed one.
+pub fn noise_variances(cfg: &Config) -> [f64; MAX_VIEWS] {
+    let mut v = [cfg.env.env_noise_var; MAX_VIEWS];
+    if let Some(p) = cfg.perturbed_camera() {
+        v[p] += cfg.env.perturbed_view_var;
+    }
+    v
+}
+
+impl MultiViewEnv {
+    /// Build the task of `cfg` and a renderer for `views` (empty: physics only).
+    pub fn new(cfg: &Config, views: &[usize]) -> Result<MultiViewEnv> {
+        Self::with_cameras(cfg, views, irrelevant_mask(cfg), noise_variances(cfg))
+    }
+
+    pub fn with_cameras(
+        cfg: &Config,
+        views: &[usize],
+        irrelevant: [bool; MAX_VIEWS],
+        noise: [f64; MAX_VIEWS],
+    ) -> Result<MultiViewEnv> {
+        let ecfg = cfg.env.clone();
+        let scene = Scene::new(ecfg.task);
+        let render_side = ecfg.frame_size * ecfg.render_scale;
+        let xml = scene.mjcf(&irrelevant, render_side);
+        let model = MjModel::from_xml_string(&xml)
+            .map_err(|e| anyhow::anyhow!("MuJoCo rejected the {} model: {e:?}", ecfg.task.name()))?;
+        let torso = model.body("torso").context("model has no body 'torso'")?.id;
+        let action_dim = model.nu() as usize;
+        let mut camera_ids = Vec::new();
+        for &v in views {
+            if v >= MAX_VIEWS {
+                bail!("view {v} does not exist: a task has cameras 0..{MAX_VIEWS} (front, left, right, top)");
+            }
+            camera_ids.push(model.name_to_id(MjtObjBase::mjOBJ_CAMERA, CAMERA_NAMES[v]).context("camera missing")?);
+        }
+        let renderer = if views.is_empty() {
+            None
+        } else {
+            Some(
+                MjRenderer::builder()
+                    .width(render_side as u32)
+                    .height(render_side as u32)
+                    .camera(MjvCamera::new_fixed(camera_ids[0]))
+                    .build(&model)
+                    .map_err(|e| {
+                        anyhow::anyhow!(
+                            "cannot start the headless renderer ({e:?}); install Mesa's EGL (launch/setup.sh does: libegl1 libegl-mesa0 libgl1-mesa-dri)"
+                        )
+                    })?,
+            )
+        };
+        let views = views
+            .iter()
+            .zip(camera_ids)
+            .map(|(&view, camera_id)| RenderedView {
+                view,
+                camera_id,
+                noise_var: noise[view],
+                stack: FrameStack::new(ecfg.frame_stack),
+                last_frame: Vec::new(),
+            })
+            .collect();
+        let data = MjData::new(Box::new(model));
+        Ok(MultiViewEnv {
+            cfg: ecfg,
+            scene,
+            data,
+            renderer,
+            views,
+            torso,
+            action_dim,
+            steps: 0,
+            start_x: 0.0,
+            start_goal_dist: 0.0,
+            noise_rng: StdRng::seed_from_u64(0),
+        })
+    }
+
+    pub fn task(&self) -> Task {
+        self.cfg.task
+    }
+
+    pub fn action_dim(&self) -> usize {
+        self.action_dim
+    }
+
+    pub fn scene(&self) -> &Scene {
+        &self.scene
+    }
+
+    /// Seeded reset: small uniform noise on the joints, as in the gym versions of the robots.
+    pub fn reset(&mut self, seed: u64) -> Result<()> {
+        self.data.reset();
+        let mut rng = StdRng::seed_from_u64(seed);
+        let free_quat = if self.cfg.task == Task::AntMaze { 3..7 } else { 0..0 };
+        for (i, q) in self.data.qpos_mut().iter_mut().enumerate() {
+            if !free_quat.contains(&i) {
+                *q += rng.random_range(-0.005..0.005);
+            }
+        }
+        for v in self.data.qvel_mut() {
+            let n: f64 = rng.sample(StandardNormal);
+            *v += 0.005 * n;
+        }
+        self.data.forward();
+        self.steps = 0;
+        self.start_x = self.torso_pos()[0];
+        self.start_goal_dist = self.goal_distance();
+        // Pixel noise has its own stream so that physics never depends on which views render.
+        self.noise_rng = StdRng::seed_from_u64(seed ^ 0x05ee_d0f4_015e);
+        for i in 0..self.views.len() {
+            let f = self.render_index(i)?;
+            self.views[i].stack.reset(&f);
+            self.views[i].last_frame = f;
+        }
+        Ok(())
+    }
+
+    /// One agent step: the action held for `action_repeat` x `frame_skip` physics steps.
+    pub fn step(&mut self, action: &[f32]) -> Result<StepOutcome> {
+        if action.len() != self.action_dim {
+            bail!("action has {} dimensions, {} needs {}", action.len(), self.cfg.task.name(), self.action_dim);
+        }
+        for (c, &a) in self.data.ctrl_mut().iter_mut().zip(action) {
+            *c = (a as f64).clamp(-1.0, 1.0);
+        }
+        let ctrl_cost: f64 = action.iter().map(|&a| (a as f64).clamp(-1.0, 1.0).powi(2)).sum();
+        let mut reward = 0.0;
+        let mut terminated = false;
+        for _ in 0..self.cfg.action_repeat {
+            let before = self.torso_pos();
+            let dist_before = self.goal_distance();
+            for _ in 0..self.scene.frame_skip {
+                self.data.step();
+            }
+            let dt = self.scene.frame_skip as f64 * self.data.model_opt().timestep;
+            let (r, healthy, goal) = self.block_reward(before, dist_before, dt, ctrl_cost);
+            reward += r;
+            if !healthy || goal {
+                terminated = true;
+                break;
+            }
+        }
+        self.steps += 1;
+        let truncated = !terminated && self.steps >= self.cfg.max_episode_steps;
+        for i in 0..self.views.len() {
+            let f = self.render_index(i)?;
+            self.views[i].stack.push(&f);
+            self.views[i].last_frame = f;
+        }
+        Ok(StepOutcome { reward, terminated, truncated, time: self.data.time(), distance: self.distance() })
+    }
+
+    /// Reward of one frame-skip block, whether the robot is healthy, whether it reached the goal.
+    fn block_reward(&self, before: [f64; 3], dist_before: f64, dt: f64, ctrl_cost: f64) -> (f64, bool, bool) {
+        let p = self.torso_pos();
+        let vx = (p[0] - before[0]) / dt;
+        let qpos = self.data.qpos();
+        match self.cfg.task {
+            Task::HopperStairs => {
+                // Forward velocity, torso height above the stair under it, alive bonus.
+                let height = p[2] - self.scene.terrain_height(p[0], p[1]);
+                let angle = qpos[2];
+                let healthy = height > 0.7 && angle.abs() < 0.5 && qpos.iter().all(|q| q.is_finite());
+                let r = vx + 1.0 + 0.5 * (height - 1.2).clamp(-0.5, 0.3) - 1e-3 * ctrl_cost;
+                (r, healthy, false)
+            }
+            Task::WalkerWall => {
+                let height = p[2] - self.scene.terrain_height(p[0], p[1]);
+                let angle = qpos[2];
+                let healthy = height > 0.8 && height < 2.0 && angle.abs() < 1.0 && qpos.iter().all(|q| q.is_finite());
+                (vx + 1.0 - 1e-3 * ctrl_cost, healthy, false)
+            }
+            Task::AntMaze => {
+                // Progress towards the goal, forward velocity, distance from the walls.
+                let dist = self.goal_distance();
+                let progress = (dist_before - dist) / dt;
+                let wall = self.scene.wall_distance(p[0], p[1]);
+                let wall_penalty = ((0.6 - wall) / 0.6).max(0.0);
+                let healthy = p[2] >= 0.2 && p[2] <= 1.0 && qpos.iter().all(|q| q.is_finite());
+                let goal = dist < 0.5;
+                let r = progress + 0.5 * vx + 0.5 - wall_penalty - 5e-4 * ctrl_cost + if goal { 10.0 } else { 0.0 };
+                (r, healthy, goal)
+            }
+        }
+    }
+
+    pub fn torso_pos(&self) -> [f64; 3] {
+        self.data.xpos()[self.torso]
+    }
+
+    fn goal_distance(&self) -> f64 {
+        match self.scene.goal {
+            Some(g) => {
+                let p = self.torso_pos();
+                ((p[0] - g[0]).powi(2) + (p[1] - g[1]).powi(2)).sqrt()
+            }
+            None => 0.0,
+        }
+    }
+
+    fn distance(&self) -> f64 {
+        match self.scene.goal {
+            Some(_) => self.start_goal_dist - self.goal_distance(),
+            None => self.torso_pos()[0] - self.start_x,
+        }
+    }
+
+    fn render_index(&mut self, i: usize) -> Result<Vec<u8>> {
+        let renderer = self.renderer.as_mut().expect("views imply a renderer");
+        let v = &self.views[i];
+        renderer.set_camera(MjvCamera::new_fixed(v.camera_id));
+        renderer.sync_data(&mut self.data).map_err(|e| anyhow::anyhow!("render (scene update) failed: {e:?}"))?;
+        renderer.render().map_err(|e| anyhow::anyhow!("render failed: {e:?}"))?;
+        let rgb = renderer.rgb_flat().context("renderer has no RGB buffer")?;
+        let mut f = downsample_rgb(rgb, self.cfg.frame_size, self.cfg.render_scale);
+        add_pixel_noise(&mut f, v.noise_var, &mut self.noise_rng);
+        Ok(f)
+    }
+
+    /// The newest frame (HWC u8, noise applied) of the `i`-th rendered view.
+    pub fn frame(&self, i: usize) -> &[u8] {
+        &self.views[i].last_frame
+    }
+
+    /// The frame stack of the `i`-th rendered view as CHW floats in [0,1].
+    pub fn observation(&self, i: usize) -> Vec<f32> {
+        self.views[i].stack.to_chw(self.cfg.frame_size)
+    }
+
+    pub fn rendered_views(&self) -> Vec<usize> {
+        self.views.iter().map(|v| v.view).collect()
+    }
+
+    /// Hash of the physical state (time, qpos, qvel): equal across lockstep instances.
+    pub fn state_hash(&self) -> u64 {
+        let mut h = std::collections::hash_map::DefaultHasher::new();
+        h.write_u64(self.data.time().to_bits());
+        for x in self.data.qpos().iter().chain(self.data.qvel()) {
+            h.write_u64(x.to_bits());
+        }
+        h.finish()
+    }
+
+    /// Make every robot geom transparent (tests: what a camera sees without the robot).
+    pub fn hide_robot(&mut self) {
+        // SAFETY: only colours change; the layout the renderer and data rely on stays.
+        let model = unsafe { self.data.model_mut() };
+        let floor_and_scene = model.body_geomnum()[0] as usize;
+        for rgba in model.geom_rgba_mut().iter_mut().skip(floor_and_scene) {
+            rgba[3] = 0.0;
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn cfg(task: Task) -> Config {
+        let mut c = Config::default();
+        c.env.task = task;
+        c.env.frame_size = 32;
+        c.env.max_episode_steps = 50;
+        c
+    }
+
+    #[test]
+    fn every_task_builds_with_the_papers_action_dims() {
+        for (task, dim) in [(Task::AntMaze, 8), (Task::HopperStairs, 3), (Task::WalkerWall, 6)] {
+            let env = MultiViewEnv::new(&cfg(task), &[]).unwrap();
+            assert_eq!(env.action_dim(), dim, "{task:?}");
+        }
+    }
+
+    #[test]
+    fn same_seed_and_actions_give_identical_states_other_seed_differs() {
+        let run = |seed| {
+            let mut env = MultiViewEnv::new(&cfg(Task::WalkerWall), &[]).unwrap();
+            env.reset(seed).unwrap();
+            for k in 0..20 {
+                env.step(&[0.3 * (k as f32).sin(); 6]).unwrap();
+            }
+            env.state_hash()
+        };
+        assert_eq!(run(5), run(5));
+        assert_ne!(run(5), run(6));
+    }
+
+    #[test]
+    fn a_fallen_robot_terminates_and_time_limit_truncates() {
+        for task in [Task::HopperStairs, Task::WalkerWall] {
+            let mut env = MultiViewEnv::new(&cfg(task), &[]).unwrap();
+            env.reset(1).unwrap();
+            // Knock the torso over: a large pitch is unhealthy at once.
+            env.data.qpos_mut()[2] = 1.4;
+            env.data.forward();
+            let out = env.step(&vec![0.0; env.action_dim()]).unwrap();
+            assert!(out.terminated && !out.truncated, "{task:?}: {out:?}");
+        }
+        let mut c = cfg(Task::AntMaze);
+        c.env.max_episode_steps = 3;
+        let mut env = MultiViewEnv::new(&c, &[]).unwrap();
+        env.reset(1).unwrap();
+        let outs: Vec<_> = (0..3).map(|_| env.step(&[0.0; 8]).unwrap()).collect();
+        assert!(!outs[1].done() && outs[2].truncated && !outs[2].terminated, "{outs:?}");
+    }
+
+    #[test]
+    fn moving_forward_increases_distance_and_reward() {
+        let mut env = MultiViewEnv::new(&cfg(Task::HopperStairs), &[]).unwrap();
+        env.reset(1).unwrap();
+        let still = env.step(&[0.0; 3]).unwrap();
+        env.reset(1).unwrap();
+        // Scripted state: the same pose, pushed forward along x.
+        env.data.qvel_mut()[0] = 2.0;
+        let pushed = env.step(&[0.0; 3]).unwrap();
+        assert!(pushed.distance > still.distance + 0.05, "{pushed:?} vs {still:?}");
+        assert!(pushed.reward > still.reward + 0.5, "{pushed:?} vs {still:?}");
+        assert!(pushed.time > 0.0 && (pushed.time - still.time).abs() < 1e-12);
+    }
+
+    #[test]
+    fn terrain_matches_the_stairs() {
+        let s = Scene::new(Task::HopperStairs);
+        assert_eq!(s.terrain_height(0.0, 0.0), 0.0);
+        assert!((s.terrain_height(4.5, 0.0) - 0.3).abs() < 1e-9);
+        assert!((s.terrain_height(6.5, 0.0) - 0.1).abs() < 1e-9);
+        let a = Scene::new(Task::AntMaze);
+        assert_eq!(a.obstacles.len(), 5);
+        assert!(a.wall_distance(3.0, -1.0) == 0.0 && a.wall_distance(0.0, 0.0) > 1.0);
+    }
+}

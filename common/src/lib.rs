@@ -1,0 +1,6 @@
+//! What the ADRL actor and learner processes share.
+//!
+//! - `config`: typed hyper-parameters, the one source of truth (TOML under `configs/`).
+//! - `envs`: the multi-view MuJoCo tasks and frame processing.
+pub mod config;
+pub mod envs;
