@@ -4,3 +4,5 @@
 //! - `envs`: the multi-view MuJoCo tasks and frame processing.
 pub mod config;
 pub mod envs;
+pub mod nets;
+pub mod protocol;

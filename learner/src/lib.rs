@@ -1,1 +1,7 @@
-
+//! The ADRL learner: replay, DDPG for the workers and the global network, the attention
+//! (eq:pool) and deviation penalty (eq:r_c, eq:delta0), the two-stage schedule, and the
+//! runtime that drives the actors over iceoryx2.
+pub mod attention;
+pub mod replay;
+pub mod schedule;
+pub mod training;

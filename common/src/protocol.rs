@@ -1,0 +1,461 @@
+//! The actor <-> learner protocol over iceoryx2: every message layout and service name, in
+//! one module both sides import (iceoryx2 checks type names and settings at every open).
+//!
+//! Stepping is driven by the learner, one tick at a time:
+//! 1. learner -> all actors: `Control` (Step with per-worker eps, or the global action in
+//!    lockstep; Reset with a common seed; Shutdown), then a `control` event;
+//! 2. each actor -> learner: one `StepHeader` + payload [frame u8 | features f32 LE], then a
+//!    `steps` event. The reply carries the step just taken (applied action, reward, flags)
+//!    and the new state (frame, x^(w), a^(w) = mu^(w)(s), f_w = Q^(w)(s, a^(w)), eq:critic).
+//! 3. learner -> actor w: its worker's parameters on `params/w` (history 1, so an actor that
+//!    (re)starts gets the newest blob at once).
+
+use std::time::Duration;
+
+use anyhow::{Context, Result, anyhow};
+use iceoryx2::port::BackpressureAction;
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::prelude::*;
+
+use crate::config::MAX_VIEWS;
+
+/// Bumped whenever a layout below changes; both sides reject other versions.
+pub const PROTOCOL_VERSION: u32 = 1;
+/// Largest action dimension of any task (Ant-Maze: 8).
+pub const MAX_ACTION: usize = 8;
+/// Publishers on the steps service: every actor, a restarted actor whose dead predecessor
+/// is not cleaned up yet, and room for a stray (foreign) publisher we must survive.
+const MAX_STEP_PUBLISHERS: usize = 2 * MAX_VIEWS + 2;
+const MAX_SUBSCRIBERS: usize = 2 * MAX_VIEWS + 4;
+/// Per publisher-subscriber buffer. The tick protocol keeps at most two samples in flight
+/// per actor; the slack absorbs a burst without ever overwriting (safe overflow is off).
+const STEP_BUFFER: usize = 16;
+
+pub mod flags {
+    /// First observation of an episode (no action/reward before it).
+    pub const FIRST: u32 = 1;
+    pub const TERMINATED: u32 = 2;
+    pub const TRUNCATED: u32 = 4;
+    /// Sent once by a starting actor: "I exist, let me join at the next episode".
+    pub const HELLO: u32 = 8;
+    /// The actor is leaving (clean shutdown).
+    pub const BYE: u32 = 16;
+}
+
+#[derive(Debug, Default, Clone, Copy, PartialEq, Eq, ZeroCopySend)]
+#[repr(C)]
+pub enum ControlKind {
+    #[default]
+    Step = 1,
+    /// Everyone resets with `seed` (lockstep) or with its own seed (independent).
+    Reset = 2,
+    Shutdown = 3,
+}
+
+#[derive(Debug, Default, Clone, Copy, PartialEq, Eq, ZeroCopySend)]
+#[repr(C)]
+pub enum Stage {
+    /// Workers' stage: each actor runs its own episodes with its own policy.
+    #[default]
+    Independent = 0,
+    /// Global stage: all actors apply the learner's global action to identical worlds.
+    Lockstep = 1,
+}
+
+/// Learner -> actors, once per tick.
+#[derive(Debug, Default, Clone, Copy, ZeroCopySend)]
+#[repr(C)]
+#[type_name("adrl::Control")]
+pub struct Control {
+    pub version: u32,
+    pub kind: ControlKind,
+    pub stage: Stage,
+    /// Actors (bit w = actor w) that must answer this tick.
+    pub expect_mask: u32,
+    pub tick: u64,
+    /// Lockstep reset seed (independent resets derive their own from it).
+    pub seed: u64,
+    pub eps: [f32; MAX_VIEWS],
+    /// The global action a^c in lockstep.
+    pub action: [f32; MAX_ACTION],
+}
+
+/// Actor -> learner, once per tick; the payload is [frame u8 | features f32 LE].
+#[derive(Debug, Default, Clone, Copy, ZeroCopySend)]
+#[repr(C)]
+#[type_name("adrl::StepHeader")]
+pub struct StepHeader {
+    pub version: u32,
+    pub actor_id: u32,
+    /// Process id of the sender: a restarted actor is a new incarnation.
+    pub incarnation: u32,
+    pub flags: u32,
+    pub stage: Stage,
+    pub action_dim: u32,
+    pub frame_len: u32,
+    pub feature_len: u32,
+    pub tick: u64,
+    pub episode: u64,
+    pub step: u64,
+    /// Version of the worker parameters that produced the actions and values.
+    pub param_version: u64,
+    pub state_hash: u64,
+    pub reward: f64,
+    pub time: f64,
+    pub distance: f64,
+    /// The action applied in the step just taken (its own or the global one).
+    pub applied_action: [f32; MAX_ACTION],
+    /// a^(w) = mu^(w)(s^(w)) for the new state (no exploration noise).
+    pub worker_action: [f32; MAX_ACTION],
+    /// f_w = Q^(w)(s^(w), a^(w)), eq:critic.
+    pub q_value: f32,
+    pub _pad: u32,
+}
+
+/// Learner -> actor w: header of a parameter blob (f32 LE, sorted variable names).
+#[derive(Debug, Default, Clone, Copy, ZeroCopySend)]
+#[repr(C)]
+#[type_name("adrl::ParamHeader")]
+pub struct ParamHeader {
+    pub protocol_version: u32,
+    pub worker: u32,
+    pub version: u64,
+    pub num_floats: u64,
+}
+
+/// Why a received sample was not used; each is counted by the learner.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Rejected {
+    WrongVersion,
+    UnknownActor,
+    WrongSize,
+}
+
+impl StepHeader {
+    /// Checks a sample from the shared service before anything trusts it: a foreign or stale
+    /// process may publish there.
+    pub fn check(&self, payload_len: usize, actors: usize, frame_len: usize) -> Result<(), Rejected> {
+        if self.version != PROTOCOL_VERSION {
+            return Err(Rejected::WrongVersion);
+        }
+        if self.actor_id as usize >= actors {
+            return Err(Rejected::UnknownActor);
+        }
+        let hello_or_bye = self.flags & (flags::HELLO | flags::BYE) != 0;
+        let expected = self.frame_len as usize + 4 * self.feature_len as usize;
+        if payload_len != expected
+            || (!hello_or_bye && self.frame_len as usize != frame_len)
+            || self.action_dim as usize > MAX_ACTION
+        {
+            return Err(Rejected::WrongSize);
+        }
+        Ok(())
+    }
+}
+
+/// Names and iceoryx2 settings of one run. Service names carry the run id, and the
+/// iceoryx2 file prefix does too, so two runs never mix and a run's files can be found.
+#[derive(Debug, Clone)]
+pub struct RunChannels {
+    pub run_id: String,
+    config: Config,
+}
+
+/// Root folder of iceoryx2's non-shm files (sockets, node monitors) for all ADRL runs.
+pub const IOX_ROOT: &str = "/tmp/adrl-iox2/";
+
+/// Prefix of every iceoryx2 file of a run (in /dev/shm and under `IOX_ROOT`).
+pub fn iox_prefix(run_id: &str) -> String {
+    // FNV-1a: short and stable; the socket path limit (108 bytes) forbids long prefixes.
+    let mut h: u32 = 0x811c_9dc5;
+    for b in run_id.bytes() {
+        h = (h ^ b as u32).wrapping_mul(0x0100_0193);
+    }
+    format!("adrl_{h:08x}_")
+}
+
+pub type StepPublisher = Publisher<ipc::Service, [u8], StepHeader>;
+pub type StepSubscriber = Subscriber<ipc::Service, [u8], StepHeader>;
+pub type ControlPublisher = Publisher<ipc::Service, Control, ()>;
+pub type ControlSubscriber = Subscriber<ipc::Service, Control, ()>;
+pub type ParamPublisher = Publisher<ipc::Service, [u8], ParamHeader>;
+pub type ParamSubscriber = Subscriber<ipc::Service, [u8], ParamHeader>;
+
+fn ioerr<E: std::fmt::Debug>(what: &'static str) -> impl FnOnce(E) -> anyhow::Error {
+    move |e| anyhow!("iceoryx2: {what}: {e:?}")
+}
+
+impl RunChannels {
+    pub fn new(run_id: &str) -> Result<RunChannels> {
+        let mut config = Config::default();
+        config.global.prefix = FileName::new(iox_prefix(run_id).as_bytes()).map_err(ioerr("prefix"))?;
+        config.global.set_root_path(&Path::new(IOX_ROOT.as_bytes()).map_err(ioerr("root path"))?);
+        Ok(RunChannels { run_id: run_id.to_string(), config })
+    }
+
+    pub fn node(&self, name: &str) -> Result<Node<ipc::Service>> {
+        NodeBuilder::new()
+            .name(&NodeName::new(name).map_err(ioerr("node name"))?)
+            // Ctrl-C is ours (ctrlc): the loops check a flag and shut down in order.
+            .signal_handling_mode(SignalHandlingMode::Disabled)
+            .config(&self.config)
+            .create::<ipc::Service>()
+            .map_err(ioerr("create node"))
+    }
+
+    pub fn iox_config(&self) -> &Config {
+        &self.config
+    }
+
+    fn name(&self, what: &str) -> Result<ServiceName> {
+        ServiceName::new(&format!("adrl/{}/{what}", self.run_id)).map_err(ioerr("service name"))
+    }
+
+    pub fn steps_publisher(&self, node: &Node<ipc::Service>, frame_len: usize) -> Result<StepPublisher> {
+        let svc = self.steps_service(node)?;
+        svc.publisher_builder()
+            .initial_max_slice_len(frame_len.max(64))
+            .allocation_strategy(AllocationStrategy::PowerOfTwo)
+            .max_loaned_samples(2)
+            // Never freeze an actor on a dead learner: give up on a full buffer after 1 s;
+            // the learner sees the gap in the tick numbers and reports it.
+            .set_backpressure_handler(|info| {
+                if info.elapsed_time > Duration::from_secs(1) {
+                    BackpressureAction::DiscardDataAndFail
+                } else {
+                    BackpressureAction::Retry
+                }
+            })
+            .create()
+            .map_err(ioerr("steps publisher"))
+    }
+
+    pub fn steps_subscriber(&self, node: &Node<ipc::Service>) -> Result<StepSubscriber> {
+        self.steps_service(node)?
+            .subscriber_builder()
+            .buffer_size(STEP_BUFFER)
+            .create()
+            .map_err(ioerr("steps subscriber"))
+    }
+
+    fn steps_service(
+        &self,
+        node: &Node<ipc::Service>,
+    ) -> Result<iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, [u8], StepHeader>> {
+        node.service_builder(&self.name("steps")?)
+            .publish_subscribe::<[u8]>()
+            .user_header::<StepHeader>()
+            .max_publishers(MAX_STEP_PUBLISHERS)
+            .max_subscribers(MAX_SUBSCRIBERS)
+            .max_nodes(MAX_STEP_PUBLISHERS + MAX_SUBSCRIBERS)
+            .subscriber_max_buffer_size(STEP_BUFFER)
+            .subscriber_max_borrowed_samples(2)
+            .history_size(0)
+            .enable_safe_overflow(false)
+            .open_or_create()
+            .map_err(ioerr("steps service"))
+    }
+
+    pub fn control_publisher(&self, node: &Node<ipc::Service>) -> Result<ControlPublisher> {
+        self.control_service(node)?
+            .publisher_builder()
+            .set_backpressure_handler(|info| {
+                if info.elapsed_time > Duration::from_millis(200) {
+                    BackpressureAction::DiscardDataAndFail
+                } else {
+                    BackpressureAction::Retry
+                }
+            })
+            .create()
+            .map_err(ioerr("control publisher"))
+    }
+
+    pub fn control_subscriber(&self, node: &Node<ipc::Service>) -> Result<ControlSubscriber> {
+        self.control_service(node)?
+            .subscriber_builder()
+            .buffer_size(STEP_BUFFER)
+            .create()
+            .map_err(ioerr("control subscriber"))
+    }
+
+    fn control_service(
+        &self,
+        node: &Node<ipc::Service>,
+    ) -> Result<iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, Control, ()>> {
+        node.service_builder(&self.name("control")?)
+            .publish_subscribe::<Control>()
+            .max_publishers(2)
+            .max_subscribers(MAX_SUBSCRIBERS)
+            .max_nodes(MAX_STEP_PUBLISHERS + MAX_SUBSCRIBERS)
+            .subscriber_max_buffer_size(STEP_BUFFER)
+            .history_size(0)
+            .enable_safe_overflow(false)
+            .open_or_create()
+            .map_err(ioerr("control service"))
+    }
+
+    pub fn param_publisher(&self, node: &Node<ipc::Service>, worker: usize, floats: usize) -> Result<ParamPublisher> {
+        self.param_service(node, worker)?
+            .publisher_builder()
+            .initial_max_slice_len(4 * floats)
+            .allocation_strategy(AllocationStrategy::PowerOfTwo)
+            .create()
+            .map_err(ioerr("params publisher"))
+    }
+
+    pub fn param_subscriber(&self, node: &Node<ipc::Service>, worker: usize) -> Result<ParamSubscriber> {
+        self.param_service(node, worker)?
+            .subscriber_builder()
+            .history_request(1)
+            .create()
+            .map_err(ioerr("params subscriber"))
+    }
+
+    fn param_service(
+        &self,
+        node: &Node<ipc::Service>,
+        worker: usize,
+    ) -> Result<iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, [u8], ParamHeader>> {
+        // Only the newest blob matters: overflow replaces older ones; history 1 serves late joiners.
+        node.service_builder(&self.name(&format!("params/{worker}"))?)
+            .publish_subscribe::<[u8]>()
+            .user_header::<ParamHeader>()
+            .max_publishers(2)
+            .max_subscribers(4)
+            .max_nodes(8)
+            .subscriber_max_buffer_size(2)
+            .history_size(1)
+            .enable_safe_overflow(true)
+            .open_or_create()
+            .map_err(ioerr("params service"))
+    }
+
+    /// The event that wakes a waiter on `what` ("steps" or "control").
+    pub fn event(
+        &self,
+        node: &Node<ipc::Service>,
+        what: &str,
+    ) -> Result<iceoryx2::service::port_factory::event::PortFactory<ipc::Service>> {
+        node.service_builder(&self.name(what)?)
+            .event()
+            .max_notifiers(MAX_STEP_PUBLISHERS + 2)
+            .max_listeners(MAX_SUBSCRIBERS)
+            .max_nodes(MAX_STEP_PUBLISHERS + MAX_SUBSCRIBERS)
+            .open_or_create()
+            .map_err(ioerr("event service"))
+    }
+}
+
+/// Send a step message: header + frame bytes + features (f32 little endian).
+pub fn send_step(publisher: &StepPublisher, header: StepHeader, frame: &[u8], features: &[f32]) -> Result<usize> {
+    let len = frame.len() + 4 * features.len();
+    let mut sample = publisher.loan_slice_uninit(len).map_err(ioerr("loan step sample"))?;
+    *sample.user_header_mut() =
+        StepHeader { frame_len: frame.len() as u32, feature_len: features.len() as u32, ..header };
+    let sample = sample.write_from_fn(|i| {
+        if i < frame.len() { frame[i] } else { features[(i - frame.len()) / 4].to_le_bytes()[(i - frame.len()) % 4] }
+    });
+    sample.send().map_err(ioerr("send step"))
+}
+
+/// Split a step payload into the frame and the features.
+pub fn split_step_payload(header: &StepHeader, payload: &[u8]) -> (Vec<u8>, Vec<f32>) {
+    let f = header.frame_len as usize;
+    let frame = payload[..f].to_vec();
+    let features =
+        payload[f..].chunks_exact(4).map(|c| f32::from_le_bytes(c.try_into().expect("4 bytes"))).collect::<Vec<f32>>();
+    (frame, features)
+}
+
+/// Publish a parameter blob.
+pub fn send_params(publisher: &ParamPublisher, worker: usize, version: u64, params: &[f32]) -> Result<()> {
+    let bytes: &[u8] = bytemuck_cast(params);
+    let mut sample = publisher.loan_slice_uninit(bytes.len()).map_err(ioerr("loan params sample"))?;
+    *sample.user_header_mut() = ParamHeader {
+        protocol_version: PROTOCOL_VERSION,
+        worker: worker as u32,
+        version,
+        num_floats: params.len() as u64,
+    };
+    sample.write_from_slice(bytes).send().map_err(ioerr("send params"))?;
+    Ok(())
+}
+
+/// Receive the newest parameter blob, if one arrived: (version, floats).
+pub fn receive_params(subscriber: &ParamSubscriber) -> Result<Option<(u64, Vec<f32>)>> {
+    let mut newest = None;
+    while let Some(sample) = subscriber.receive().map_err(ioerr("receive params"))? {
+        let h = *sample.user_header();
+        if h.protocol_version != PROTOCOL_VERSION || sample.payload().len() != 4 * h.num_floats as usize {
+            continue;
+        }
+        let floats = sample.payload().chunks_exact(4).map(|c| f32::from_le_bytes(c.try_into().unwrap())).collect();
+        newest = Some((h.version, floats));
+    }
+    Ok(newest)
+}
+
+fn bytemuck_cast(v: &[f32]) -> &[u8] {
+    // SAFETY: f32 has no padding and u8 has alignment 1; the length is scaled by 4.
+    // The blob is read back with from_le_bytes, and every supported target is little endian.
+    unsafe { std::slice::from_raw_parts(v.as_ptr() as *const u8, std::mem::size_of_val(v)) }
+}
+
+/// Remove the iceoryx2 files of a run (after all its processes ended, or of a dead run).
+pub fn remove_run_files(run_id: &str) -> Result<usize> {
+    let prefix = iox_prefix(run_id);
+    let mut removed = 0;
+    for dir in ["/dev/shm".to_string(), IOX_ROOT.to_string(), format!("{IOX_ROOT}services"), format!("{IOX_ROOT}nodes")]
+    {
+        let Ok(entries) = std::fs::read_dir(&dir) else { continue };
+        for e in entries.flatten() {
+            let name = e.file_name().to_string_lossy().to_string();
+            if name.starts_with(&prefix) {
+                let p = e.path();
+                let r = if p.is_dir() { std::fs::remove_dir_all(&p) } else { std::fs::remove_file(&p) };
+                if r.is_ok() {
+                    removed += 1;
+                }
+            }
+        }
+    }
+    // Node detail folders are named by node id; drop those whose files all had our prefix.
+    if let Ok(entries) = std::fs::read_dir(format!("{IOX_ROOT}nodes")) {
+        for e in entries.flatten() {
+            let p = e.path();
+            if p.is_dir() {
+                let ours = std::fs::read_dir(&p)
+                    .map(|it| it.flatten().any(|f| f.file_name().to_string_lossy().starts_with(&prefix)))
+                    .unwrap_or(false);
+                if ours && std::fs::remove_dir_all(&p).is_ok() {
+                    removed += 1;
+                }
+            }
+        }
+    }
+    Ok(removed)
+}
+
+/// Files in /dev/shm that belong to the run.
+pub fn shm_files_of_run(run_id: &str) -> Vec<String> {
+    let prefix = iox_prefix(run_id);
+    std::fs::read_dir("/dev/shm")
+        .map(|it| {
+            it.flatten()
+                .map(|e| e.file_name().to_string_lossy().to_string())
+                .filter(|n| n.starts_with(&prefix))
+                .collect()
+        })
+        .unwrap_or_default()
+}
+
+/// Wait on a listener up to `timeout`; true if something arrived.
+pub fn wait_event(listener: &iceoryx2::port::listener::Listener<ipc::Service>, timeout: Duration) -> Result<bool> {
+    match listener.timed_wait(|_| {}, timeout) {
+        Ok(n) => Ok(n > 0),
+        Err(iceoryx2::port::listener::ListenerWaitError::InterruptSignal) => Ok(false),
+        Err(e) => Err(anyhow!("iceoryx2: wait: {e:?}")),
+    }
+    .context("waiting for an event")
+}

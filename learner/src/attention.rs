@@ -1,0 +1,205 @@
+//! The paper's equations, in one place: attention pooling (eq:pool) over the workers'
+//! critic values (eq:critic), the deviation of each worker's action from the others'
+//! (eq:delta0), the modified reward (eq:r_c), and the exploration levels derived from the
+//! deviation. Tensor versions train; the plain versions serve the acting path and tests.
+
+use tch::{Kind, Tensor};
+
+/// eq:pool — p^(w) = exp(g_w f_w) / sum_l exp(g_l f_l) over the live views only; dead or
+/// masked views get weight 0 and the softmax renormalises over the rest.
+/// `g`: [N], `f`: [B, N] (f_w = Q^(w)(s^(w), a^(w)), eq:critic), `live`: [B, N] bool.
+pub fn attention_weights(g: &Tensor, f: &Tensor, live: &Tensor) -> Tensor {
+    let logits = f * g.unsqueeze(0);
+    let masked = logits.masked_fill(&live.logical_not(), f64::NEG_INFINITY);
+    // A row with no live view would be NaN; give it zeros instead (nothing to attend to).
+    let p = masked.softmax(1, Kind::Float);
+    p.nan_to_num(0.0, 0.0, 0.0)
+}
+
+/// eq:pool — x_k = sum_w p^(w) x^(w). `p`: [B, N], `x`: [B, N, F] -> [B, F].
+pub fn pooled_state(p: &Tensor, x: &Tensor) -> Tensor {
+    (x * p.unsqueeze(-1)).sum_dim_intlist(1, false, Kind::Float)
+}
+
+/// eq:pool on plain numbers (the learner's acting path, one step).
+pub fn attention_weights_plain(g: &[f64], f: &[f64], live: &[bool]) -> Vec<f64> {
+    let max = (0..g.len()).filter(|&w| live[w]).map(|w| g[w] * f[w]).fold(f64::NEG_INFINITY, f64::max);
+    let e: Vec<f64> = (0..g.len()).map(|w| if live[w] { (g[w] * f[w] - max).exp() } else { 0.0 }).collect();
+    let z: f64 = e.iter().sum();
+    if z > 0.0 { e.iter().map(|v| v / z).collect() } else { vec![0.0; g.len()] }
+}
+
+/// eq:delta0 — delta^(w)(A_k) = || a^(w) - mean_{v != w, v live} a^(v) ||^2 for each live w
+/// (0 for dead views, and for a single live view, which has nobody to deviate from).
+pub fn deviations(actions: &[Vec<f32>], live: &[bool]) -> Vec<f64> {
+    let n_live = live.iter().filter(|&&l| l).count();
+    (0..actions.len())
+        .map(|w| {
+            if !live[w] || n_live < 2 {
+                return 0.0;
+            }
+            let dim = actions[w].len();
+            (0..dim)
+                .map(|d| {
+                    let others: f64 =
+                        (0..actions.len()).filter(|&v| v != w && live[v]).map(|v| actions[v][d] as f64).sum::<f64>()
+                            / (n_live - 1) as f64;
+                    (actions[w][d] as f64 - others).powi(2)
+                })
+                .sum()
+        })
+        .collect()
+}
+
+/// eq:r_c — r^c_k = r_k - gamma_r * (1/N_w) sum_w delta^(w)(A_k), averaged over live views.
+pub fn modified_reward(reward: f64, deviation_weight: f64, deltas: &[f64], live: &[bool]) -> f64 {
+    let n_live = live.iter().filter(|&&l| l).count();
+    if n_live == 0 {
+        return reward;
+    }
+    let mean: f64 = deltas.iter().zip(live).filter(|(_, l)| **l).map(|(d, _)| d).sum::<f64>() / n_live as f64;
+    reward - deviation_weight * mean
+}
+
+/// eps^(w), linearly proportional to the mean of delta^(w) over the last T_w instances;
+/// eps^c is the mean of the eps^(w) (Setup paragraph of the paper).
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
+pub struct ExplorationLevels {
+    window: usize,
+    scale: f64,
+    min: f64,
+    max: f64,
+    init: f64,
+    history: Vec<std::collections::VecDeque<f64>>,
+}
+
+impl ExplorationLevels {
+    pub fn new(workers: usize, cfg: &adrl_common::config::AdrlConfig) -> ExplorationLevels {
+        ExplorationLevels {
+            window: cfg.eps_window,
+            scale: cfg.eps_scale,
+            min: cfg.eps_min,
+            max: cfg.eps_max,
+            init: cfg.eps_init,
+            history: vec![Default::default(); workers],
+        }
+    }
+
+    pub fn record(&mut self, deltas: &[f64], live: &[bool]) {
+        for (w, h) in self.history.iter_mut().enumerate() {
+            if live[w] {
+                if h.len() == self.window {
+                    h.pop_front();
+                }
+                h.push_back(deltas[w]);
+            }
+        }
+    }
+
+    pub fn mean_deviation(&self, w: usize) -> Option<f64> {
+        let h = &self.history[w];
+        (!h.is_empty()).then(|| h.iter().sum::<f64>() / h.len() as f64)
+    }
+
+    pub fn eps(&self, w: usize) -> f64 {
+        match self.mean_deviation(w) {
+            Some(m) => (self.scale * m).clamp(self.min, self.max),
+            None => self.init,
+        }
+    }
+
+    pub fn eps_global(&self) -> f64 {
+        let n = self.history.len().max(1);
+        (0..self.history.len()).map(|w| self.eps(w)).sum::<f64>() / n as f64
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use tch::Device;
+
+    fn t(v: &[f32], shape: &[i64]) -> Tensor {
+        Tensor::from_slice(v).view(shape)
+    }
+
+    #[test]
+    fn eq_pool_matches_hand_computed_softmax() {
+        // g = [1, 2], f = [ln 2, 0] -> logits [ln 2, 0] -> p = [2/3, 1/3].
+        let g = t(&[1.0, 2.0], &[2]);
+        let f = t(&[std::f32::consts::LN_2, 0.0], &[1, 2]);
+        let live = Tensor::ones([1, 2], (Kind::Bool, Device::Cpu));
+        let p = attention_weights(&g, &f, &live);
+        let p: Vec<f32> = Vec::try_from(p.view(-1)).unwrap();
+        assert!((p[0] - 2.0 / 3.0).abs() < 1e-6 && (p[1] - 1.0 / 3.0).abs() < 1e-6, "{p:?}");
+        // x = 2/3 [3, 0] + 1/3 [0, 3] = [2, 1].
+        let x = t(&[3.0, 0.0, 0.0, 3.0], &[1, 2, 2]);
+        let pooled: Vec<f32> = Vec::try_from(pooled_state(&t(&p, &[1, 2]), &x).view(-1)).unwrap();
+        assert!((pooled[0] - 2.0).abs() < 1e-5 && (pooled[1] - 1.0).abs() < 1e-5, "{pooled:?}");
+        let plain = attention_weights_plain(&[1.0, 2.0], &[std::f64::consts::LN_2, 0.0], &[true, true]);
+        assert!((plain[0] - 2.0 / 3.0).abs() < 1e-12);
+    }
+
+    #[test]
+    fn masked_views_get_zero_weight_and_the_rest_renormalise() {
+        let g = t(&[1.0, 1.0, 1.0, 1.0], &[4]);
+        let f = t(&[0.0, 1.0, 5.0, 1.0], &[1, 4]);
+        let live = t(&[1.0, 1.0, 0.0, 1.0], &[1, 4]).to_kind(Kind::Bool);
+        let p: Vec<f32> = Vec::try_from(attention_weights(&g, &f, &live).view(-1)).unwrap();
+        let e = [1.0f32, std::f32::consts::E, 0.0, std::f32::consts::E];
+        let z: f32 = e.iter().sum();
+        for w in 0..4 {
+            assert!((p[w] - e[w] / z).abs() < 1e-6, "{p:?}");
+        }
+        let none = Tensor::zeros([1, 4], (Kind::Bool, Device::Cpu));
+        let p: Vec<f32> = Vec::try_from(attention_weights(&g, &f, &none).view(-1)).unwrap();
+        assert_eq!(p, vec![0.0; 4]);
+        assert_eq!(attention_weights_plain(&[1.0; 2], &[3.0, 1.0], &[false, true]), vec![0.0, 1.0]);
+    }
+
+    #[test]
+    fn eq_delta0_and_eq_r_c_by_hand() {
+        // N = 3, 2-d actions: a1 = (1,0), a2 = (0,0), a3 = (0,1).
+        let a = vec![vec![1.0, 0.0], vec![0.0, 0.0], vec![0.0, 1.0]];
+        let live = [true, true, true];
+        let d = deviations(&a, &live);
+        // delta1 = |(1,0) - (0,0.5)|^2 = 1.25; delta2 = |(0,0) - (0.5,0.5)|^2 = 0.5; delta3 = 1.25.
+        assert!((d[0] - 1.25).abs() < 1e-12 && (d[1] - 0.5).abs() < 1e-12 && (d[2] - 1.25).abs() < 1e-12);
+        // r^c = 2 - 0.1 * (1.25 + 0.5 + 1.25) / 3 = 1.9.
+        assert!((modified_reward(2.0, 0.1, &d, &live) - 1.9).abs() < 1e-12);
+    }
+
+    #[test]
+    fn deviation_with_two_views_and_with_a_masked_view() {
+        // N = 2: each worker's deviation is the squared distance to the other.
+        let a = vec![vec![0.5, -0.5], vec![-0.5, 0.5]];
+        assert_eq!(deviations(&a, &[true, true]), vec![2.0, 2.0]);
+        // Masking view 2 of three leaves the N = 2 case of views 0 and 1; view 2 counts 0.
+        let a3 = vec![vec![0.5, -0.5], vec![-0.5, 0.5], vec![9.0, 9.0]];
+        let d = deviations(&a3, &[true, true, false]);
+        assert_eq!(d, vec![2.0, 2.0, 0.0]);
+        assert!((modified_reward(1.0, 0.1, &d, &[true, true, false]) - 0.8).abs() < 1e-12);
+        // One live view: nobody to deviate from, so no penalty.
+        assert_eq!(deviations(&a3, &[false, true, false]), vec![0.0, 0.0, 0.0]);
+    }
+
+    #[test]
+    fn eps_follows_the_windowed_mean_deviation() {
+        let cfg = adrl_common::config::AdrlConfig {
+            eps_window: 2,
+            eps_scale: 0.5,
+            eps_min: 0.0,
+            eps_max: 1.0,
+            eps_init: 0.3,
+            ..Default::default()
+        };
+        let mut e = ExplorationLevels::new(2, &cfg);
+        assert_eq!(e.eps(0), 0.3);
+        e.record(&[0.2, 1.0], &[true, true]);
+        e.record(&[0.4, 1.0], &[true, true]);
+        e.record(&[0.6, 1.0], &[true, false]);
+        // Window 2: view 0 keeps [0.4, 0.6] -> mean 0.5 -> eps 0.25; view 1 keeps [1, 1] -> 0.5.
+        assert!((e.eps(0) - 0.25).abs() < 1e-12 && (e.eps(1) - 0.5).abs() < 1e-12);
+        assert!((e.eps_global() - 0.375).abs() < 1e-12);
+    }
+}

@@ -1,0 +1,273 @@
+//! Replay memory that stores each step's frames once, as u8, and rebuilds frame stacks by
+//! index. One arrival = the frames of the new state (one per view) plus what led to it
+//! (action, reward(s), flags). A transition is (stack ending at i-1, a_i, r_i, stack ending
+//! at i); stacks never reach past an episode's first arrival.
+
+use adrl_common::protocol::flags;
+use rand::RngExt;
+use serde::{Deserialize, Serialize};
+use tch::{Device, Kind, Tensor};
+
+#[derive(Serialize, Deserialize)]
+pub struct Replay {
+    pub views: usize,
+    pub frame_len: usize,
+    pub side: usize,
+    pub stack: usize,
+    pub action_dim: usize,
+    pub capacity: usize,
+    frames: Vec<u8>,
+    action: Vec<f32>,
+    reward: Vec<f32>,
+    /// The modified reward r^c (eq:r_c) in the global replay; equals `reward` elsewhere.
+    reward_c: Vec<f32>,
+    flag: Vec<u8>,
+    live: Vec<u8>,
+    next: usize,
+    len: usize,
+    /// Arrivals ever pushed (also counts those overwritten).
+    pub pushed: u64,
+}
+
+/// A sampled mini-batch, as tensors on the training device.
+pub struct Batch {
+    /// [B, V, 3*stack, H, W] in [0,1]
+    pub obs: Tensor,
+    pub next_obs: Tensor,
+    pub action: Tensor,
+    pub reward: Tensor,
+    pub reward_c: Tensor,
+    /// 1 where the episode terminated (no bootstrap); truncation bootstraps.
+    pub terminated: Tensor,
+    /// [B, V] bool: view alive in s and s'.
+    pub live: Tensor,
+    pub next_live: Tensor,
+}
+
+/// What arrives with one step, for `Replay::push`.
+pub struct Arrival<'a> {
+    /// Concatenated frames of all views (dead views: zeros).
+    pub frames: &'a [u8],
+    pub live_mask: u8,
+    pub flags: u32,
+    pub action: &'a [f32],
+    pub reward: f32,
+    pub reward_c: f32,
+}
+
+impl Replay {
+    pub fn new(views: usize, side: usize, stack: usize, action_dim: usize, capacity: usize) -> Replay {
+        let frame_len = side * side * 3;
+        Replay {
+            views,
+            frame_len,
+            side,
+            stack,
+            action_dim,
+            capacity,
+            frames: vec![0; capacity * views * frame_len],
+            action: vec![0.0; capacity * action_dim],
+            reward: vec![0.0; capacity],
+            reward_c: vec![0.0; capacity],
+            flag: vec![0; capacity],
+            live: vec![0; capacity],
+            next: 0,
+            len: 0,
+            pushed: 0,
+        }
+    }
+
+    /// Bytes held per arrival (frames of all views + metadata).
+    pub fn bytes_per_arrival(&self) -> usize {
+        self.views * self.frame_len + 4 * (self.action_dim + 2) + 2
+    }
+
+    pub fn len(&self) -> usize {
+        self.len
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len == 0
+    }
+
+    pub fn push(&mut self, a: Arrival) {
+        assert_eq!(a.frames.len(), self.views * self.frame_len, "arrival frames");
+        let i = self.next;
+        let fl = self.views * self.frame_len;
+        self.frames[i * fl..(i + 1) * fl].copy_from_slice(a.frames);
+        let ad = self.action_dim;
+        self.action[i * ad..(i + 1) * ad].fill(0.0);
+        self.action[i * ad..i * ad + a.action.len().min(ad)].copy_from_slice(&a.action[..a.action.len().min(ad)]);
+        self.reward[i] = a.reward;
+        self.reward_c[i] = a.reward_c;
+        self.flag[i] = a.flags as u8;
+        self.live[i] = a.live_mask;
+        self.next = (i + 1) % self.capacity;
+        self.len = (self.len + 1).min(self.capacity);
+        self.pushed += 1;
+    }
+
+    /// Ring position of the k-th oldest arrival.
+    fn slot(&self, k: usize) -> usize {
+        (self.next + self.capacity - self.len + k) % self.capacity
+    }
+
+    /// Transitions available: arrivals that are not the oldest and not an episode's first.
+    pub fn transitions(&self) -> usize {
+        (1..self.len).filter(|&k| self.flag[self.slot(k)] as u32 & flags::FIRST == 0).count()
+    }
+
+    /// Indices (age order) of the frames of the stack ending at age `k`, oldest first.
+    fn stack_ages(&self, k: usize) -> Vec<usize> {
+        let mut ages = vec![k; self.stack];
+        let mut cur = k;
+        for j in (0..self.stack - 1).rev() {
+            if self.flag[self.slot(cur)] as u32 & flags::FIRST == 0 && cur > 0 {
+                cur -= 1;
+            }
+            ages[j] = cur;
+        }
+        ages
+    }
+
+    /// Sample `n` transitions uniformly; with `view`, only those where that view was live in
+    /// both states, and only that view's frames. None if too few are available.
+    pub fn sample(&self, n: usize, view: Option<usize>, rng: &mut impl rand::Rng, device: Device) -> Option<Batch> {
+        if self.len < 2 {
+            return None;
+        }
+        let mut picked = Vec::with_capacity(n);
+        let mut tries = 0;
+        while picked.len() < n {
+            tries += 1;
+            if tries > 50 * n + 1000 {
+                return None;
+            }
+            let k = rng.random_range(1..self.len);
+            let (s, p) = (self.slot(k), self.slot(k - 1));
+            if self.flag[s] as u32 & flags::FIRST != 0 {
+                continue;
+            }
+            if let Some(v) = view
+                && (self.live[s] & (1 << v) == 0 || self.live[p] & (1 << v) == 0)
+            {
+                continue;
+            }
+            picked.push(k);
+        }
+        let views: Vec<usize> = match view {
+            Some(v) => vec![v],
+            None => (0..self.views).collect(),
+        };
+        let obs = self.gather(&picked.iter().map(|k| k - 1).collect::<Vec<_>>(), &views, device);
+        let next_obs = self.gather(&picked, &views, device);
+        let slots: Vec<usize> = picked.iter().map(|&k| self.slot(k)).collect();
+        let prev: Vec<usize> = picked.iter().map(|&k| self.slot(k - 1)).collect();
+        let ad = self.action_dim;
+        let action: Vec<f32> = slots.iter().flat_map(|&s| self.action[s * ad..(s + 1) * ad].iter().copied()).collect();
+        let col = |v: &Vec<f32>| Tensor::from_slice(&slots.iter().map(|&s| v[s]).collect::<Vec<_>>()).view([-1, 1]);
+        let term: Vec<f32> =
+            slots.iter().map(|&s| if self.flag[s] as u32 & flags::TERMINATED != 0 { 1.0 } else { 0.0 }).collect();
+        let live_of = |ss: &[usize]| {
+            let bits: Vec<u8> = ss.iter().flat_map(|&s| views.iter().map(move |&v| (self.live[s] >> v) & 1)).collect();
+            Tensor::from_slice(&bits).view([ss.len() as i64, views.len() as i64]).to_kind(Kind::Bool).to_device(device)
+        };
+        Some(Batch {
+            obs,
+            next_obs,
+            action: Tensor::from_slice(&action).view([n as i64, ad as i64]).to_device(device),
+            reward: col(&self.reward).to_device(device),
+            reward_c: col(&self.reward_c).to_device(device),
+            terminated: Tensor::from_slice(&term).view([-1, 1]).to_device(device),
+            live: live_of(&prev),
+            next_live: live_of(&slots),
+        })
+    }
+
+    /// Frame stacks ending at the given ages: [B, V, 3*stack, H, W] floats in [0,1].
+    fn gather(&self, ages: &[usize], views: &[usize], device: Device) -> Tensor {
+        let fl = self.frame_len;
+        let mut bytes = Vec::with_capacity(ages.len() * views.len() * self.stack * fl);
+        for &k in ages {
+            let stack = self.stack_ages(k);
+            for &v in views {
+                for &a in &stack {
+                    let s = self.slot(a);
+                    let off = (s * self.views + v) * fl;
+                    bytes.extend_from_slice(&self.frames[off..off + fl]);
+                }
+            }
+        }
+        let (b, nv, st, side) = (ages.len() as i64, views.len() as i64, self.stack as i64, self.side as i64);
+        // HWC frames -> [B, V, S, 3, H, W]: channel index = frame * 3 + colour, as the actor's FrameStack.
+        Tensor::from_slice(&bytes)
+            .to_device(device)
+            .view([b, nv, st, side, side, 3])
+            .permute([0, 1, 2, 5, 3, 4])
+            .reshape([b, nv, st * 3, side, side])
+            .to_kind(Kind::Float)
+            / 255.0
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::SeedableRng;
+
+    fn frame(v: u8) -> Vec<u8> {
+        vec![v; 3]
+    }
+
+    #[test]
+    fn stacks_stop_at_episode_start_and_transitions_never_cross_episodes() {
+        let mut r = Replay::new(1, 1, 3, 1, 16);
+        // Episode 1: frames 10, 11, 12; episode 2: frames 20, 21.
+        let push = |r: &mut Replay, v: u8, f: u32, a: f32| {
+            r.push(Arrival { frames: &frame(v), live_mask: 1, flags: f, action: &[a], reward: v as f32, reward_c: 0.0 })
+        };
+        push(&mut r, 10, flags::FIRST, 0.0);
+        push(&mut r, 11, 0, 0.1);
+        push(&mut r, 12, flags::TERMINATED, 0.2);
+        push(&mut r, 20, flags::FIRST, 0.0);
+        push(&mut r, 21, flags::TRUNCATED, 0.3);
+        assert_eq!(r.transitions(), 3);
+        assert_eq!(r.stack_ages(0), vec![0, 0, 0]);
+        assert_eq!(r.stack_ages(2), vec![0, 1, 2]);
+        assert_eq!(r.stack_ages(4), vec![3, 3, 4]);
+        let mut rng = rand::rngs::StdRng::seed_from_u64(1);
+        let b = r.sample(64, None, &mut rng, Device::Cpu).unwrap();
+        let rewards: Vec<f32> = Vec::try_from(b.reward.view(-1)).unwrap();
+        let term: Vec<f32> = Vec::try_from(b.terminated.view(-1)).unwrap();
+        let obs: Vec<f32> = Vec::try_from(b.obs.view(-1)).unwrap();
+        let next: Vec<f32> = Vec::try_from(b.next_obs.view(-1)).unwrap();
+        for i in 0..64 {
+            // Never the first arrival of an episode as the target.
+            assert!([11.0, 12.0, 21.0].contains(&rewards[i]));
+            assert_eq!(term[i] == 1.0, rewards[i] == 12.0, "only frame 12 terminated");
+            // Newest frame of s' is the reward's frame; s is the frame before it.
+            let newest_next = (next[i * 9 + 8] * 255.0).round();
+            let newest = (obs[i * 9 + 8] * 255.0).round();
+            assert_eq!(newest_next, rewards[i]);
+            assert_eq!(newest, rewards[i] - 1.0);
+        }
+    }
+
+    #[test]
+    fn ring_overwrites_oldest_and_view_sampling_respects_liveness() {
+        let mut r = Replay::new(2, 1, 1, 1, 4);
+        for k in 0..10u8 {
+            let f = [frame(k), frame(100 + k)].concat();
+            let live = if k % 2 == 0 { 0b11 } else { 0b01 };
+            r.push(Arrival { frames: &f, live_mask: live, flags: 0, action: &[0.0], reward: k as f32, reward_c: 0.0 });
+        }
+        assert_eq!((r.len(), r.pushed), (4, 10));
+        let mut rng = rand::rngs::StdRng::seed_from_u64(2);
+        // View 1 is never live in two consecutive arrivals: nothing to sample.
+        assert!(r.sample(4, Some(1), &mut rng, Device::Cpu).is_none());
+        let b = r.sample(8, Some(0), &mut rng, Device::Cpu).unwrap();
+        assert_eq!(b.obs.size(), vec![8, 1, 3, 1, 1]);
+        let rewards: Vec<f32> = Vec::try_from(b.reward.view(-1)).unwrap();
+        assert!(rewards.iter().all(|&x| (7.0..=9.0).contains(&x)), "{rewards:?}");
+    }
+}
