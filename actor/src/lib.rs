@@ -1,1 +1,218 @@
+//! An actor process: one camera view of its own MuJoCo instance.
+//!
+//! It waits for the learner's `Control` each tick, applies its own exploratory action
+//! (workers' stage) or the global action (lockstep), renders its camera, evaluates its copy
+//! of worker w's network for x^(w), a^(w) and f_w (eq:critic), and publishes one step message.
+//! New worker parameters are swapped in between steps.
 
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+use adrl_common::config::Config;
+use adrl_common::envs::MultiViewEnv;
+use adrl_common::nets::{NetSpec, WorkerNet};
+use adrl_common::protocol::{
+    self, Control, ControlKind, MAX_ACTION, PROTOCOL_VERSION, RunChannels, Stage, StepHeader, flags,
+};
+use anyhow::{Context, Result};
+use rand::{RngExt, SeedableRng, rngs::StdRng};
+use rand_distr::StandardNormal;
+use tch::Device;
+
+/// How an actor ended.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ActorExit {
+    /// The learner said so, or Ctrl-C.
+    Shutdown,
+    /// No control message within the learner deadline: the learner is gone.
+    LearnerSilent,
+}
+
+/// Independent-stage reset seed of actor `id`'s `episode`-th episode.
+pub fn independent_seed(base: u64, id: usize, episode: u64) -> u64 {
+    base.wrapping_mul(0x9e37_79b9_7f4a_7c15) ^ ((id as u64) << 48) ^ episode.wrapping_mul(0xbf58_476d_1ce4_e5b9)
+}
+
+struct Episode {
+    index: u64,
+    step: u64,
+    /// a^(w) = mu^(w)(s) for the current state, computed when the state arrived.
+    worker_action: Vec<f32>,
+}
+
+pub fn run(cfg: &Config, run_id: &str, id: usize, stop: Arc<AtomicBool>) -> Result<ActorExit> {
+    tch::set_num_threads(1);
+    let mut env = MultiViewEnv::new(cfg, &[id]).with_context(|| format!("actor {id}: building the environment"))?;
+    let dim = env.action_dim();
+    let mut net = WorkerNet::new(&NetSpec::new(cfg, dim), Device::Cpu);
+    let mut param_version = 0u64;
+
+    let chans = RunChannels::new(run_id)?;
+    let node = chans.node(&format!("actor-{id}"))?;
+    let frame_len = cfg.env.frame_size * cfg.env.frame_size * 3;
+    let feature_len = net.spec.feature_dim() as usize;
+    let publisher = chans.steps_publisher(&node, frame_len + 4 * feature_len)?;
+    let steps_event = chans.event(&node, "steps")?;
+    let notifier = steps_event.notifier_builder().create().map_err(|e| anyhow::anyhow!("iceoryx2: notifier: {e:?}"))?;
+    let control = chans.control_subscriber(&node)?;
+    let control_event = chans.event(&node, "control")?;
+    let listener =
+        control_event.listener_builder().create().map_err(|e| anyhow::anyhow!("iceoryx2: listener: {e:?}"))?;
+    let params = chans.param_subscriber(&node, id)?;
+
+    let incarnation = std::process::id();
+    let mut noise = StdRng::seed_from_u64(cfg.run.seed ^ (0xac70_0000 + id as u64) ^ incarnation as u64);
+    let mut episode: Option<Episode> = None;
+    let mut episodes_started = 0u64;
+    let base = StepHeader {
+        version: PROTOCOL_VERSION,
+        actor_id: id as u32,
+        incarnation,
+        action_dim: dim as u32,
+        ..Default::default()
+    };
+    let send = |h: StepHeader, frame: &[u8], features: &[f32]| -> Result<()> {
+        if let Err(e) = protocol::send_step(&publisher, h, frame, features) {
+            eprintln!("actor {id}: step {} not delivered: {e:#}", h.tick);
+        }
+        let _ = notifier.notify();
+        Ok(())
+    };
+    // (Field assignment rather than `..base`: struct-update syntax here trips a rustc 1.95 ICE.)
+    let marker = |kind: u32, param_version: u64| {
+        let mut h = base;
+        h.flags = kind;
+        h.param_version = param_version;
+        send(h, &[], &[])
+    };
+
+    let learner_deadline = Duration::from_millis(cfg.runtime.learner_deadline_ms);
+    let mut last_control = Instant::now();
+    let mut last_hello = Instant::now();
+    let mut joined = false;
+    marker(flags::HELLO, param_version)?;
+    eprintln!(
+        "actor {id}: up (pid {incarnation}, camera {}, {} params)",
+        adrl_common::envs::CAMERA_NAMES[id],
+        net.num_params()
+    );
+
+    loop {
+        if stop.load(Ordering::SeqCst) {
+            marker(flags::BYE, param_version)?;
+            return Ok(ActorExit::Shutdown);
+        }
+        if let Some((v, blob)) = protocol::receive_params(&params)? {
+            net.load_flat_params(&blob).with_context(|| format!("actor {id}: parameters version {v}"))?;
+            param_version = v;
+        }
+        // Until the learner addresses us, say hello now and then: subscribers connect
+        // lazily, so the first hello can be lost.
+        if !joined && last_hello.elapsed() > Duration::from_millis(300) {
+            marker(flags::HELLO, param_version)?;
+            last_hello = Instant::now();
+        }
+        protocol::wait_event(&listener, Duration::from_millis(100))?;
+        let mut got_any = false;
+        while let Some(sample) = control.receive().map_err(|e| anyhow::anyhow!("iceoryx2: receive control: {e:?}"))? {
+            let c: Control = *sample.payload();
+            drop(sample);
+            got_any = true;
+            if c.version != PROTOCOL_VERSION {
+                eprintln!(
+                    "actor {id}: control message of protocol version {} ignored (mine: {PROTOCOL_VERSION})",
+                    c.version
+                );
+                continue;
+            }
+            if c.kind == ControlKind::Shutdown {
+                marker(flags::BYE, param_version)?;
+                return Ok(ActorExit::Shutdown);
+            }
+            if c.expect_mask & (1 << id) == 0 {
+                // Not addressed: the learner counts us out (not joined yet, or masked).
+                if joined {
+                    joined = false;
+                    episode = None;
+                }
+                continue;
+            }
+            joined = true;
+            // Pick up parameters published just before this tick.
+            if let Some((v, blob)) = protocol::receive_params(&params)? {
+                net.load_flat_params(&blob)?;
+                param_version = v;
+            }
+            let reset_seed = match (c.kind, c.stage, &episode) {
+                (ControlKind::Reset, Stage::Lockstep, _) => Some(c.seed),
+                (ControlKind::Reset, Stage::Independent, _) | (ControlKind::Step, Stage::Independent, None) => {
+                    Some(independent_seed(c.seed, id, episodes_started))
+                }
+                (ControlKind::Step, Stage::Lockstep, None) => {
+                    eprintln!("actor {id}: lockstep step {} without an episode; waiting for the next reset", c.tick);
+                    continue;
+                }
+                _ => None,
+            };
+            let mut h = base;
+            h.tick = c.tick;
+            h.stage = c.stage;
+            h.param_version = param_version;
+            if let Some(seed) = reset_seed {
+                env.reset(seed)?;
+                episodes_started += 1;
+                h.flags = flags::FIRST;
+                let ep = Episode { index: episodes_started, step: 0, worker_action: Vec::new() };
+                episode = Some(ep);
+            } else {
+                let ep = episode.as_mut().expect("checked above");
+                let action: Vec<f32> = match c.stage {
+                    Stage::Lockstep => c.action[..dim].to_vec(),
+                    Stage::Independent => {
+                        let eps = c.eps[id];
+                        ep.worker_action
+                            .iter()
+                            .map(|&a| (a + eps * noise.sample::<f32, _>(StandardNormal)).clamp(-1.0, 1.0))
+                            .collect()
+                    }
+                };
+                let out = env.step(&action)?;
+                ep.step += 1;
+                h.reward = out.reward;
+                h.time = out.time;
+                h.distance = out.distance;
+                h.flags = if out.terminated { flags::TERMINATED } else { 0 }
+                    | if out.truncated { flags::TRUNCATED } else { 0 };
+                h.applied_action[..dim].copy_from_slice(&action);
+            }
+            let (x, a, f) = net.evaluate(&env.observation(0));
+            let ep = episode.as_mut().expect("episode");
+            h.episode = ep.index;
+            h.step = ep.step;
+            h.state_hash = env.state_hash();
+            h.worker_action[..dim.min(MAX_ACTION)].copy_from_slice(&a[..dim]);
+            h.q_value = f;
+            ep.worker_action = a;
+            let done = h.flags & (flags::TERMINATED | flags::TRUNCATED) != 0;
+            send(h, env.frame(0), &x)?;
+            if done {
+                episode = None;
+            }
+        }
+        if got_any {
+            last_control = Instant::now();
+        } else if last_control.elapsed() > learner_deadline {
+            eprintln!(
+                "actor {id}: no word from the learner for {:.1} s (runtime.learner_deadline_ms); exiting",
+                last_control.elapsed().as_secs_f64()
+            );
+            return Ok(ActorExit::LearnerSilent);
+        }
+    }
+}
+
+/// Random actions: the baseline policy of the learning test and the benchmark.
+pub fn random_action(dim: usize, rng: &mut impl rand::Rng) -> Vec<f32> {
+    (0..dim).map(|_| rng.random_range(-1.0..1.0)).collect()
+}

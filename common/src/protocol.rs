@@ -404,14 +404,18 @@ fn bytemuck_cast(v: &[f32]) -> &[u8] {
 
 /// Remove the iceoryx2 files of a run (after all its processes ended, or of a dead run).
 pub fn remove_run_files(run_id: &str) -> Result<usize> {
-    let prefix = iox_prefix(run_id);
+    remove_prefixed_files(&iox_prefix(run_id))
+}
+
+/// Remove every iceoryx2 file whose name starts with `prefix` (see `iox_prefix`).
+pub fn remove_prefixed_files(prefix: &str) -> Result<usize> {
     let mut removed = 0;
     for dir in ["/dev/shm".to_string(), IOX_ROOT.to_string(), format!("{IOX_ROOT}services"), format!("{IOX_ROOT}nodes")]
     {
         let Ok(entries) = std::fs::read_dir(&dir) else { continue };
         for e in entries.flatten() {
             let name = e.file_name().to_string_lossy().to_string();
-            if name.starts_with(&prefix) {
+            if name.starts_with(prefix) {
                 let p = e.path();
                 let r = if p.is_dir() { std::fs::remove_dir_all(&p) } else { std::fs::remove_file(&p) };
                 if r.is_ok() {
@@ -426,7 +430,7 @@ pub fn remove_run_files(run_id: &str) -> Result<usize> {
             let p = e.path();
             if p.is_dir() {
                 let ours = std::fs::read_dir(&p)
-                    .map(|it| it.flatten().any(|f| f.file_name().to_string_lossy().starts_with(&prefix)))
+                    .map(|it| it.flatten().any(|f| f.file_name().to_string_lossy().starts_with(prefix)))
                     .unwrap_or(false);
                 if ours && std::fs::remove_dir_all(&p).is_ok() {
                     removed += 1;

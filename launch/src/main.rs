@@ -1,7 +1,17 @@
 //! `adrl`: the command-line front door of the ADRL training system.
+//!
+//! `adrl train` is the supervisor (see `launch/run.sh`); `adrl learner` and `adrl actor` are
+//! the processes it starts; `adrl render` writes every camera of a task to PNG files.
 
 mod render;
+mod supervisor;
 
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+
+use adrl_common::config::Config;
+use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
 
 #[derive(Parser, Debug)]
@@ -13,17 +23,88 @@ struct Cli {
 
 #[derive(Subcommand, Debug)]
 enum Command {
+    /// Train: start the learner and one actor per camera view, supervise them.
+    Train(supervisor::TrainArgs),
+    /// The learner process (started by `train`).
+    #[command(hide = true)]
+    Learner {
+        #[arg(long)]
+        run_dir: PathBuf,
+        #[arg(long)]
+        resume: bool,
+    },
+    /// An actor process (started by `train`).
+    #[command(hide = true)]
+    Actor {
+        #[arg(long)]
+        run_dir: PathBuf,
+        #[arg(long)]
+        id: usize,
+    },
     /// Render every camera of a task to PNG files.
     Render(render::RenderArgs),
+    /// Print the resolved config (embedded default, or a file, with --set overrides).
+    Config {
+        #[arg(long)]
+        config: Option<PathBuf>,
+        #[arg(long = "set", value_name = "KEY=VALUE")]
+        overrides: Vec<String>,
+    },
+}
+
+/// Config and run id of a child process, from the run folder the supervisor prepared.
+fn run_folder(run_dir: &std::path::Path) -> Result<(Config, String)> {
+    let cfg = Config::load(Some(&run_dir.join("config.toml")), &[])?;
+    let id = run_dir.file_name().and_then(|n| n.to_str()).context("run folder has no name")?.to_string();
+    Ok((cfg, id))
+}
+
+fn stop_flag() -> Result<Arc<AtomicBool>> {
+    let stop = Arc::new(AtomicBool::new(false));
+    let s = stop.clone();
+    ctrlc::set_handler(move || s.store(true, Ordering::SeqCst)).context("cannot install the Ctrl-C handler")?;
+    Ok(stop)
+}
+
+fn run(cli: Cli) -> Result<i32> {
+    match cli.command {
+        Command::Train(a) => supervisor::train(a),
+        Command::Learner { run_dir, resume } => {
+            let (cfg, id) = run_folder(&run_dir)?;
+            let stop = stop_flag()?;
+            let mut learner = adrl_learner::runtime::Learner::new(&cfg, &id, &run_dir, resume)?;
+            learner.run(stop)?;
+            Ok(0)
+        }
+        Command::Actor { run_dir, id } => {
+            let (cfg, run_id) = run_folder(&run_dir)?;
+            anyhow::ensure!(
+                id < cfg.run.actors,
+                "actor id {id} is out of range: the run has {} actors",
+                cfg.run.actors
+            );
+            let stop = stop_flag()?;
+            Ok(match adrl_actor::run(&cfg, &run_id, id, stop)? {
+                adrl_actor::ActorExit::Shutdown => 0,
+                adrl_actor::ActorExit::LearnerSilent => supervisor::EXIT_LEARNER_SILENT,
+            })
+        }
+        Command::Render(a) => render::run(a).map(|_| 0),
+        Command::Config { config, overrides } => {
+            print!("{}", Config::load(config.as_deref(), &overrides)?.to_toml());
+            Ok(0)
+        }
+    }
 }
 
 fn main() {
     let cli = Cli::parse();
-    let result = match cli.command {
-        Command::Render(a) => render::run(a),
-    };
-    if let Err(e) = result {
-        eprintln!("adrl: error: {e:#}");
-        std::process::exit(1);
+    match run(cli) {
+        Ok(code) => std::process::exit(code),
+        Err(e) => {
+            // One line: what went wrong and, where we know it, how to fix it.
+            eprintln!("adrl: error: {e:#}");
+            std::process::exit(2);
+        }
     }
 }

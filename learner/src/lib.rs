@@ -2,6 +2,8 @@
 //! (eq:pool) and deviation penalty (eq:r_c, eq:delta0), the two-stage schedule, and the
 //! runtime that drives the actors over iceoryx2.
 pub mod attention;
+pub mod checkpoint;
 pub mod replay;
+pub mod runtime;
 pub mod schedule;
 pub mod training;

@@ -1,0 +1,156 @@
+//! Checkpoints: every network, target network and Adam state as one tensor file, plus the
+//! learner's position (tick, updates, schedule, exploration levels, counters) as JSON, and
+//! optionally the replay memories. Written to a temporary folder and renamed into place, so
+//! a crash mid-write never leaves a half checkpoint behind the name `checkpoint`.
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result, bail};
+use serde::{Deserialize, Serialize};
+use tch::Tensor;
+
+use crate::replay::Replay;
+use crate::training::{GlobalLearner, WorkerLearner};
+
+/// What must match between the run that wrote a checkpoint and the one that loads it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Compatibility {
+    pub task: String,
+    pub views: usize,
+    pub action_dim: usize,
+    pub frame_size: usize,
+    pub frame_stack: usize,
+    pub net: String,
+}
+
+pub fn checkpoint_dir(run_dir: &Path) -> PathBuf {
+    run_dir.join("checkpoint")
+}
+
+fn named_tensors(workers: &[WorkerLearner], global: &GlobalLearner) -> Vec<(String, Tensor)> {
+    let mut out = Vec::new();
+    for (w, l) in workers.iter().enumerate() {
+        for (n, t) in l.net.named_variables() {
+            out.push((format!("w{w}.net.{n}"), t));
+        }
+        for (n, t) in l.target.named_variables() {
+            out.push((format!("w{w}.target.{n}"), t));
+        }
+        out.extend(l.critic_opt.state(&format!("w{w}.critic_opt")));
+        out.extend(l.actor_opt.state(&format!("w{w}.actor_opt")));
+    }
+    for (tag, net) in [("g.net", &global.net), ("g.target", &global.target)] {
+        for (n, t) in adrl_common::nets::sorted_variables(&net.critic_vs, "critic/") {
+            out.push((format!("{tag}.{n}"), t));
+        }
+        for (n, t) in adrl_common::nets::sorted_variables(&net.actor_vs, "actor/") {
+            out.push((format!("{tag}.{n}"), t));
+        }
+    }
+    out.extend(global.critic_opt.state("g.critic_opt"));
+    out.extend(global.actor_opt.state("g.actor_opt"));
+    out
+}
+
+/// Save atomically under `run_dir/checkpoint`.
+pub fn save<S: Serialize>(
+    run_dir: &Path,
+    compat: &Compatibility,
+    state: &S,
+    workers: &[WorkerLearner],
+    global: &GlobalLearner,
+    replays: Option<(&[Replay], &Replay)>,
+) -> Result<()> {
+    let dir = checkpoint_dir(run_dir);
+    let tmp = run_dir.join("checkpoint.tmp");
+    let _ = std::fs::remove_dir_all(&tmp);
+    std::fs::create_dir_all(&tmp).with_context(|| format!("cannot create {}", tmp.display()))?;
+    let named = named_tensors(workers, global);
+    let refs: Vec<(&str, &Tensor)> = named.iter().map(|(n, t)| (n.as_str(), t)).collect();
+    Tensor::save_multi(&refs, tmp.join("tensors.ot")).context("writing checkpoint tensors")?;
+    std::fs::write(tmp.join("compat.json"), serde_json::to_vec_pretty(compat)?)?;
+    std::fs::write(tmp.join("state.json"), serde_json::to_vec_pretty(state)?)?;
+    if let Some((worker_replays, global_replay)) = replays {
+        let f = std::fs::File::create(tmp.join("replay.bin"))?;
+        let mut w = std::io::BufWriter::new(f);
+        bincode::serde::encode_into_std_write(&(worker_replays, global_replay), &mut w, bincode::config::standard())
+            .context("writing the replay memories")?;
+    }
+    // Marker written last: a folder without it is not a checkpoint.
+    std::fs::write(tmp.join("COMPLETE"), b"ok")?;
+    let old = run_dir.join("checkpoint.old");
+    let _ = std::fs::remove_dir_all(&old);
+    if dir.exists() {
+        std::fs::rename(&dir, &old)?;
+    }
+    std::fs::rename(&tmp, &dir)?;
+    let _ = std::fs::remove_dir_all(&old);
+    Ok(())
+}
+
+pub struct Loaded<S> {
+    pub state: S,
+    pub replays: Option<(Vec<Replay>, Replay)>,
+}
+
+/// Load into the given (freshly built) learners; every error says what to do.
+pub fn load<S: for<'de> Deserialize<'de>>(
+    run_dir: &Path,
+    compat: &Compatibility,
+    workers: &mut [WorkerLearner],
+    global: &mut GlobalLearner,
+) -> Result<Loaded<S>> {
+    let dir = checkpoint_dir(run_dir);
+    let fix = "delete the run folder's checkpoint/ to start over, or resume another run";
+    if !dir.join("COMPLETE").exists() {
+        bail!("no complete checkpoint in {} (nothing to resume); start without --resume", dir.display());
+    }
+    let saved: Compatibility = serde_json::from_slice(&std::fs::read(dir.join("compat.json"))?)
+        .map_err(|e| anyhow::anyhow!("checkpoint {} is corrupt (compat.json: {e}); {fix}", dir.display()))?;
+    if &saved != compat {
+        bail!(
+            "checkpoint {} comes from an incompatible config (saved {:?}, now {:?}); resume with the run's own config.toml",
+            dir.display(),
+            saved,
+            compat
+        );
+    }
+    let state: S = serde_json::from_slice(&std::fs::read(dir.join("state.json"))?)
+        .map_err(|e| anyhow::anyhow!("checkpoint {} is corrupt (state.json: {e}); {fix}", dir.display()))?;
+    let tensors: HashMap<String, Tensor> = Tensor::load_multi(dir.join("tensors.ot"))
+        .map_err(|e| anyhow::anyhow!("checkpoint {} is corrupt (tensors.ot: {e}); {fix}", dir.display()))?
+        .into_iter()
+        .collect();
+    let named = named_tensors(workers, global);
+    tch::no_grad(|| -> Result<()> {
+        for (n, mut t) in named {
+            if n.contains("_opt.") {
+                continue;
+            }
+            let src =
+                tensors.get(&n).ok_or_else(|| anyhow::anyhow!("checkpoint {} lacks '{n}'; {fix}", dir.display()))?;
+            if src.size() != t.size() {
+                bail!("checkpoint '{n}' has shape {:?}, the network {:?}; {fix}", src.size(), t.size());
+            }
+            t.copy_(src);
+        }
+        Ok(())
+    })?;
+    for (w, l) in workers.iter_mut().enumerate() {
+        l.critic_opt.load_state(&format!("w{w}.critic_opt"), &tensors)?;
+        l.actor_opt.load_state(&format!("w{w}.actor_opt"), &tensors)?;
+    }
+    global.critic_opt.load_state("g.critic_opt", &tensors)?;
+    global.actor_opt.load_state("g.actor_opt", &tensors)?;
+    let replays = if dir.join("replay.bin").exists() {
+        let f = std::fs::File::open(dir.join("replay.bin"))?;
+        let r: (Vec<Replay>, Replay) =
+            bincode::serde::decode_from_std_read(&mut std::io::BufReader::new(f), bincode::config::standard())
+                .map_err(|e| anyhow::anyhow!("checkpoint {} is corrupt (replay.bin: {e}); {fix}", dir.display()))?;
+        Some(r)
+    } else {
+        None
+    };
+    Ok(Loaded { state, replays })
+}
