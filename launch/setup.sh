@@ -2,7 +2,9 @@
 # One-time, idempotent set-up of everything the build and the run need, into
 # ignored folders of the repository (.deps/). Fast when already done.
 # Source it (`. launch/setup.sh`) to get the environment exported, or run it.
-_adrl_saved_opts="$(set +o)"   # restored at the end, so sourcing leaves the caller's shell as it was
+# Options are restored at the end, so sourcing leaves the caller's shell as it was.
+# ($(set +o) would not do: command substitution drops errexit.)
+_adrl_opts="$-"; _adrl_pipefail=0; shopt -qo pipefail && _adrl_pipefail=1
 set -euo pipefail
 
 ADRL_ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
@@ -72,4 +74,7 @@ export LD_LIBRARY_PATH="$LIBTORCH/lib:$MUJOCO_DYNAMIC_LINK_DIR${LD_LIBRARY_PATH:
 # Fewer malloc trims: measured ~30% faster large train steps with libtorch.
 export GLIBC_TUNABLES="${GLIBC_TUNABLES:-glibc.malloc.mmap_max=0:glibc.malloc.trim_threshold=17179869184}"
 export ADRL_ROOT
-eval "$_adrl_saved_opts"; unset _adrl_saved_opts
+[[ "$_adrl_opts" == *e* ]] || set +e
+[[ "$_adrl_opts" == *u* ]] || set +u
+[ "$_adrl_pipefail" = 1 ] || set +o pipefail
+unset _adrl_opts _adrl_pipefail

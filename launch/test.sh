@@ -11,4 +11,5 @@ cargo clippy --release --all-targets --quiet -- -D warnings
 echo "[test.sh] building the adrl binary the system tests start" >&2
 cargo build --release --quiet -p adrl
 echo "[test.sh] cargo test" >&2
-cargo test --release --workspace "$@"
+# One test at a time: the system tests start 2-5 processes each on a 2-core machine.
+cargo test --release --workspace "$@" -- --test-threads=1

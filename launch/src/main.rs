@@ -43,6 +43,19 @@ enum Command {
     },
     /// Render every camera of a task to PNG files.
     Render(render::RenderArgs),
+    /// Step a task with a scripted action sequence and print state and frame hashes
+    /// (the cross-process determinism check of the lockstep stage).
+    #[command(hide = true)]
+    Probe {
+        #[arg(long, default_value = "hopper-stairs")]
+        task: String,
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        #[arg(long, default_value_t = 30)]
+        steps: usize,
+        #[arg(long, default_value_t = 0)]
+        view: usize,
+    },
     /// Print the resolved config (embedded default, or a file, with --set overrides).
     Config {
         #[arg(long)]
@@ -90,6 +103,25 @@ fn run(cli: Cli) -> Result<i32> {
             })
         }
         Command::Render(a) => render::run(a).map(|_| 0),
+        Command::Probe { task, seed, steps, view } => {
+            let mut cfg = Config::default();
+            cfg.env.task = adrl_common::config::Task::parse(&task).map_err(anyhow::Error::msg)?;
+            cfg.env.frame_size = 32;
+            cfg.env.env_noise_var = 0.01;
+            let mut env = adrl_common::envs::MultiViewEnv::new(&cfg, &[view])?;
+            env.reset(seed)?;
+            let mut frames = std::collections::hash_map::DefaultHasher::new();
+            for k in 0..steps {
+                let a: Vec<f32> = (0..env.action_dim()).map(|i| ((k * 3 + i) as f32 * 0.7).sin()).collect();
+                let out = env.step(&a)?;
+                std::hash::Hash::hash(env.frame(0), &mut frames);
+                if out.done() {
+                    env.reset(seed + k as u64)?;
+                }
+            }
+            println!("state {:016x} frames {:016x}", env.state_hash(), std::hash::Hasher::finish(&frames));
+            Ok(0)
+        }
         Command::Config { config, overrides } => {
             print!("{}", Config::load(config.as_deref(), &overrides)?.to_toml());
             Ok(0)

@@ -46,6 +46,11 @@ pub fn prepare_run(args: &TrainArgs) -> Result<(Config, String, PathBuf)> {
             );
         }
         let cfg = Config::load(Some(&cfg_path), &args.overrides)?;
+        if !args.overrides.is_empty() {
+            // The processes read the run's config.toml: record the changed values there.
+            std::fs::write(&cfg_path, cfg.to_toml())?;
+            println!("[adrl] resuming with {} (written to {})", args.overrides.join(", "), cfg_path.display());
+        }
         let run_id = dir.file_name().and_then(|n| n.to_str()).context("run folder has no name")?.to_string();
         return Ok((cfg, run_id, dir.clone()));
     }

@@ -74,7 +74,7 @@ pub fn save<S: Serialize>(
     if let Some((worker_replays, global_replay)) = replays {
         let f = std::fs::File::create(tmp.join("replay.bin"))?;
         let mut w = std::io::BufWriter::new(f);
-        bincode::serde::encode_into_std_write(&(worker_replays, global_replay), &mut w, bincode::config::standard())
+        bincode::serde::encode_into_std_write((worker_replays, global_replay), &mut w, bincode::config::standard())
             .context("writing the replay memories")?;
     }
     // Marker written last: a folder without it is not a checkpoint.

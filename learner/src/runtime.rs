@@ -434,7 +434,6 @@ impl Learner {
                     self.slots[w].state = SlotState::Live;
                     self.state.actors[w].joins += 1;
                 }
-                self.state.actors[w].expected += 1;
             }
         }
         if c.kind == ControlKind::Reset {
@@ -555,6 +554,11 @@ impl Learner {
     /// Wait for one answer per addressed actor; mask those that miss the deadline.
     fn collect(&mut self, io: &mut Io, ctrl: &Control, deadline: Duration) -> Result<BTreeMap<usize, Reply>> {
         let mut replies = BTreeMap::new();
+        for w in 0..self.views {
+            if ctrl.expect_mask & (1 << w) != 0 {
+                self.state.actors[w].expected += 1;
+            }
+        }
         let t0 = Instant::now();
         let expected = |r: &BTreeMap<usize, Reply>, slots: &[Slot]| {
             (0..slots.len())
@@ -750,8 +754,11 @@ impl Learner {
         while self.state.update_budget >= 1.0 {
             self.state.update_budget -= 1.0;
             let mut did = false;
-            if self.state.position.lockstep && self.global_replay.len() >= warmup {
-                if let Some(batch) = self.global_replay.sample(b, None, &mut self.rng, self.device) {
+            if self.state.position.lockstep
+                && self.global_replay.len() >= warmup
+                && let Some(batch) = self.global_replay.sample(b, None, &mut self.rng, self.device)
+            {
+                {
                     let l = self.global.update(&mut self.workers, &batch, gamma, tau);
                     self.last_losses.insert("global_critic".into(), l.critic);
                     self.last_losses.insert("global_actor".into(), l.actor);

@@ -40,42 +40,31 @@ impl WorkerLearner {
     }
 
     /// Masked mean of squared TD errors: y = r + gamma (1 - terminated) Q'(s', mu'(s')).
-    fn critic_loss(
-        &self,
-        obs: &Tensor,
-        action: &Tensor,
-        reward: &Tensor,
-        b: &Batch,
-        next: &Tensor,
-        mask: &Tensor,
-        gamma: f64,
-    ) -> Tensor {
-        let q = self.net.q(&self.net.features(obs), action);
+    fn critic_loss(&self, v: &ViewBatch, gamma: f64) -> Tensor {
+        let q = self.net.q(&self.net.features(&v.obs), v.action);
         let y: Tensor = tch::no_grad(|| {
-            let xn = self.target.features(next);
+            let xn = self.target.features(&v.next_obs);
             let qn = self.target.q(&xn, &self.target.act(&xn));
-            reward + (1.0 - &b.terminated) * qn * gamma
+            v.reward + (1.0 - v.terminated) * qn * gamma
         });
-        masked_mean(&(q - y).square(), mask)
+        masked_mean(&(q - y).square(), &v.both_live)
     }
 
-    fn actor_loss(&self, obs: &Tensor, mask: &Tensor) -> Tensor {
-        let x = self.net.features(obs).detach();
+    fn actor_loss(&self, v: &ViewBatch) -> Tensor {
+        let x = self.net.features(&v.obs).detach();
         let q = self.net.q(&x, &self.net.act(&x));
-        -masked_mean(&q, mask)
+        -masked_mean(&q, &v.live)
     }
 
     /// One DDPG update on a batch of this worker's view (the batch's only view, index 0).
     pub fn update(&mut self, b: &Batch, gamma: f64, tau: f64) -> Losses {
-        let obs = b.obs.select(1, 0);
-        let next = b.next_obs.select(1, 0);
-        let mask = Tensor::ones([obs.size()[0], 1], (Kind::Float, obs.device()));
+        let v = ViewBatch::of(b, 0, &b.reward);
         self.critic_opt.zero_grad();
-        let lc = self.critic_loss(&obs, &b.action, &b.reward, b, &next, &mask, gamma);
+        let lc = self.critic_loss(&v, gamma);
         lc.backward();
         self.critic_opt.step();
         self.actor_opt.zero_grad();
-        let la = self.actor_loss(&obs, &mask);
+        let la = self.actor_loss(&v);
         la.backward();
         self.actor_opt.step();
         self.soft_update(tau);
@@ -85,6 +74,35 @@ impl WorkerLearner {
     pub fn soft_update(&mut self, tau: f64) {
         soft_update(&self.target.critic_vs, &self.net.critic_vs, tau);
         soft_update(&self.target.actor_vs, &self.net.actor_vs, tau);
+    }
+}
+
+/// One view's slice of a batch, with the masks of where that view was live.
+pub struct ViewBatch<'a> {
+    pub obs: Tensor,
+    pub next_obs: Tensor,
+    pub action: &'a Tensor,
+    pub reward: &'a Tensor,
+    pub terminated: &'a Tensor,
+    /// [B, 1]: view live in s (actor loss) and in both s and s' (critic loss).
+    pub live: Tensor,
+    pub both_live: Tensor,
+}
+
+impl<'a> ViewBatch<'a> {
+    pub fn of(b: &'a Batch, view: usize, reward: &'a Tensor) -> ViewBatch<'a> {
+        let v = view as i64;
+        let live = b.live.select(1, v).to_kind(Kind::Float).unsqueeze(1);
+        let both_live = &live * b.next_live.select(1, v).to_kind(Kind::Float).unsqueeze(1);
+        ViewBatch {
+            obs: b.obs.select(1, v),
+            next_obs: b.next_obs.select(1, v),
+            action: &b.action,
+            reward,
+            terminated: &b.terminated,
+            live,
+            both_live,
+        }
     }
 }
 
@@ -190,8 +208,7 @@ impl GlobalLearner {
     /// The joint update of the global stage on one batch of lockstep steps (all views).
     pub fn update(&mut self, workers: &mut [WorkerLearner], b: &Batch, gamma: f64, tau: f64) -> GlobalLosses {
         let views = workers.len();
-        let live_f = b.live.to_kind(Kind::Float);
-        let both_live = &live_f * b.next_live.to_kind(Kind::Float);
+        let per_view: Vec<ViewBatch> = (0..views).map(|v| ViewBatch::of(b, v, &b.reward)).collect();
         // Critics: workers on their own views + Q^c, one backward.
         for w in workers.iter_mut() {
             w.critic_opt.zero_grad();
@@ -199,19 +216,10 @@ impl GlobalLearner {
         self.critic_opt.zero_grad();
         let mut worker_critic = Vec::new();
         let mut total = Tensor::zeros([], (Kind::Float, b.obs.device()));
-        for (v, w) in workers.iter().enumerate() {
-            let mask = both_live.select(1, v as i64).unsqueeze(1);
-            let l = w.critic_loss(
-                &b.obs.select(1, v as i64),
-                &b.action,
-                &b.reward,
-                b,
-                &b.next_obs.select(1, v as i64),
-                &mask,
-                gamma,
-            );
+        for (w, vb) in workers.iter().zip(&per_view) {
+            let l = w.critic_loss(vb, gamma);
             worker_critic.push(l.double_value(&[]));
-            total = total + l;
+            total += l;
         }
         let online: Vec<&WorkerNet> = workers.iter().map(|w| &w.net).collect();
         let (x, p) = Self::pool(&online, &b.obs, &b.live, &self.net.g, true);
@@ -237,11 +245,10 @@ impl GlobalLearner {
         self.actor_opt.zero_grad();
         let mut worker_actor = Vec::new();
         let mut total = Tensor::zeros([], (Kind::Float, b.obs.device()));
-        for (v, w) in workers.iter().enumerate() {
-            let mask = live_f.select(1, v as i64).unsqueeze(1);
-            let l = w.actor_loss(&b.obs.select(1, v as i64), &mask);
+        for (w, vb) in workers.iter().zip(&per_view) {
+            let l = w.actor_loss(vb);
             worker_actor.push(l.double_value(&[]));
-            total = total + l;
+            total += l;
         }
         let xd = x.detach();
         let lga = -value(&self.net.critic, &xd, &policy(&self.net.actor, &xd)).mean(Kind::Float);
@@ -388,19 +395,8 @@ mod tests {
         }
         g1.update(&mut w1, &b, 0.99, 0.01);
         for (v, w) in w2.iter_mut().enumerate() {
-            let mask = b.live.select(1, v as i64).to_kind(Kind::Float).unsqueeze(1)
-                * b.next_live.select(1, v as i64).to_kind(Kind::Float).unsqueeze(1);
             w.critic_opt.zero_grad();
-            w.critic_loss(
-                &b.obs.select(1, v as i64),
-                &b.action,
-                &b.reward,
-                &b,
-                &b.next_obs.select(1, v as i64),
-                &mask,
-                0.99,
-            )
-            .backward();
+            w.critic_loss(&ViewBatch::of(&b, v, &b.reward), 0.99).backward();
             w.critic_opt.step();
         }
         for (a, b) in w1.iter().zip(&w2) {

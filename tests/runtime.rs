@@ -1,0 +1,98 @@
+//! The actor/learner runtime with real processes: learner + 4 actors over iceoryx2.
+
+use std::io::{BufRead, BufReader};
+
+use adrl_system_tests::*;
+
+#[test]
+fn four_actors_both_modes_every_step_received_lockstep_identical_params_everywhere() {
+    let out = scratch("runtime-4");
+    let run_id = "systest-runtime-4";
+    let o = run_to_end(train_command(4, run_id, &tiny_overrides(&out)));
+    assert!(o.status.success(), "training failed");
+    let run_dir = out.join(run_id);
+    let s = summary(&run_dir);
+    assert_eq!(s["finished"], true);
+    let actors = s["actors"].as_array().unwrap();
+    assert_eq!(actors.len(), 4);
+    for (w, a) in actors.iter().enumerate() {
+        let (exp, rec, stored) =
+            (a["expected"].as_u64().unwrap(), a["received"].as_u64().unwrap(), a["stored"].as_u64().unwrap());
+        assert!(exp > 50, "actor {w} was addressed only {exp} times");
+        assert_eq!(rec, exp, "actor {w}: received {rec} of {exp} steps");
+        assert_eq!(stored, rec, "actor {w}: stored {stored} of {rec} received");
+        assert_eq!(a["missed"], 0, "actor {w} missed ticks");
+        assert!(a["param_version_seen"].as_u64().unwrap() >= 2, "actor {w} never used broadcast parameters: {a}");
+    }
+    assert!(s["lockstep_steps"].as_u64().unwrap() > 20, "lockstep stage did not run: {s}");
+    assert_eq!(s["lockstep_divergences"], 0, "lockstep instances diverged");
+    assert!(s["lockstep_episodes"].as_u64().unwrap() >= 4, "{s}");
+    assert_eq!(s["position"]["iteration"], 2, "the schedule did not finish: {s}");
+    assert_eq!(s["rejected"]["wrong_size"], 0);
+    // Both stages wrote episodes; progress and losses were logged.
+    let episodes = std::fs::read_to_string(run_dir.join("metrics/episodes.jsonl")).unwrap();
+    assert!(episodes.contains("\"who\":\"global\"") && episodes.contains("\"who\":\"worker3\""));
+    let train = std::fs::read_to_string(run_dir.join("metrics/train.jsonl")).unwrap();
+    assert!(train.contains("global_critic"), "no global update logged");
+    assert!(run_dir.join("checkpoint/COMPLETE").exists());
+    assert!(shm_left(run_id).is_empty(), "shared memory left: {:?}", shm_left(run_id));
+}
+
+#[test]
+fn ctrl_c_mid_run_checkpoints_cleans_shared_memory_and_resumes() {
+    let out = scratch("ctrlc");
+    let run_id = "systest-ctrlc";
+    let mut ov = tiny_overrides(&out);
+    ov.push("run.log_every=10".into());
+    ov.push("adrl.iterations=20".into());
+    let mut child = spawn_piped(train_command(2, run_id, &ov));
+    let stdout = child.stdout.take().unwrap();
+    let mut lines = BufReader::new(stdout).lines().map_while(Result::ok);
+    let mut seen = Vec::new();
+    assert!(wait_for_line(&mut lines, "tick 30/", &mut seen), "no progress: {seen:#?}");
+    sigint(child.id());
+    let rest: Vec<String> = lines.collect();
+    let status = child.wait().unwrap();
+    assert!(status.success(), "Ctrl-C should stop cleanly: {status} {rest:#?}");
+    assert!(rest.iter().any(|l| l.contains("resume with")), "{rest:#?}");
+    let run_dir = out.join(run_id);
+    let s = summary(&run_dir);
+    assert_eq!(s["finished"], false);
+    let stopped_at = s["tick"].as_u64().unwrap();
+    assert!(stopped_at >= 30);
+    assert!(run_dir.join("checkpoint/COMPLETE").exists());
+    assert!(shm_left(run_id).is_empty(), "shared memory left: {:?}", shm_left(run_id));
+
+    // Resume: continues from the checkpoint's tick with the schedule position kept.
+    let mut c = std::process::Command::new(adrl_bin());
+    c.args(["train", "--resume", run_dir.to_str().unwrap(), "--set", &format!("run.total_steps={}", stopped_at + 100)]);
+    let o = run_to_end(c);
+    assert!(o.status.success());
+    let s2 = summary(&run_dir);
+    assert_eq!(s2["resumed_from_tick"].as_u64(), Some(stopped_at));
+    assert_eq!(s2["tick"].as_u64(), Some(stopped_at + 100));
+    // The replay is not checkpointed (runtime.checkpoint_replay = false): it refills past
+    // warm-up, then training continues from the restored update count.
+    assert!(s2["updates"].as_u64() > s["updates"].as_u64(), "{s2}");
+    for a in s2["actors"].as_array().unwrap() {
+        assert_eq!(a["received"], a["expected"], "a step was lost across the stop and resume: {a}");
+    }
+}
+
+#[test]
+fn a_second_run_with_the_same_id_is_refused() {
+    let out = scratch("same-id");
+    let run_id = "systest-same-id";
+    let mut first = spawn_piped(train_command(1, run_id, &tiny_overrides(&out)));
+    let stdout = first.stdout.take().unwrap();
+    let mut lines = BufReader::new(stdout).lines().map_while(Result::ok);
+    let mut seen = Vec::new();
+    assert!(wait_for_line(&mut lines, "up (pid", &mut seen), "{seen:#?}");
+    let second = train_command(1, run_id, &tiny_overrides(&out)).output().unwrap();
+    sigint(first.id());
+    let _ = lines.count();
+    let _ = first.wait();
+    assert!(!second.status.success());
+    let err = String::from_utf8_lossy(&second.stderr);
+    assert!(err.contains("already running") && err.lines().count() == 1, "{err}");
+}
