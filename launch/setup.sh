@@ -55,13 +55,13 @@ PY
   touch "$MUJOCO_DIR/.complete"
 fi
 
-# Headless rendering through Mesa's EGL (llvmpipe on CPU).
+# Headless rendering through Mesa's EGL (llvmpipe on CPU); fontconfig and a font for plots.
 missing=()
-for p in libegl1 libegl-mesa0 libgl1-mesa-dri; do
+for p in libegl1 libegl-mesa0 libgl1-mesa-dri libfontconfig1-dev fonts-dejavu-core pkg-config; do
   dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || missing+=("$p")
 done
 if [ ${#missing[@]} -gt 0 ]; then
-  say "installing ${missing[*]} with apt (headless EGL rendering)"
+  say "installing ${missing[*]} with apt (headless EGL rendering, plot fonts)"
   SUDO=""; [ "$(id -u)" -eq 0 ] || SUDO="sudo"
   $SUDO apt-get update -qq && DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq "${missing[@]}" >/dev/null \
     || fail "apt could not install ${missing[*]}; install them by hand and rerun"

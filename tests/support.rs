@@ -105,3 +105,91 @@ pub fn sigint(pid: u32) {
 pub fn sigkill(pid: u32) {
     let _ = Command::new("kill").args(["-KILL", &pid.to_string()]).status();
 }
+
+/// A running `adrl train` whose output lines are collected in the background.
+pub struct LiveRun {
+    pub child: Child,
+    lines: std::sync::Arc<std::sync::Mutex<Vec<String>>>,
+}
+
+impl LiveRun {
+    pub fn start(c: Command) -> LiveRun {
+        let mut child = spawn_piped(c);
+        let lines = std::sync::Arc::new(std::sync::Mutex::new(Vec::new()));
+        for stream in [
+            child.stdout.take().map(|s| Box::new(s) as Box<dyn std::io::Read + Send>),
+            child.stderr.take().map(|s| Box::new(s) as Box<dyn std::io::Read + Send>),
+        ]
+        .into_iter()
+        .flatten()
+        {
+            let lines = lines.clone();
+            std::thread::spawn(move || {
+                use std::io::BufRead;
+                for l in std::io::BufReader::new(stream).lines().map_while(Result::ok) {
+                    lines.lock().unwrap().push(l);
+                }
+            });
+        }
+        LiveRun { child, lines }
+    }
+
+    /// The first line (from line index `from` on) containing `needle`, waiting up to `timeout`.
+    pub fn wait_for(&self, needle: &str, from: usize, timeout: std::time::Duration) -> Option<(usize, String)> {
+        let t0 = std::time::Instant::now();
+        while t0.elapsed() < timeout {
+            {
+                let lines = self.lines.lock().unwrap();
+                if let Some((i, l)) = lines.iter().enumerate().skip(from).find(|(_, l)| l.contains(needle)) {
+                    return Some((i, l.clone()));
+                }
+            }
+            std::thread::sleep(std::time::Duration::from_millis(50));
+        }
+        None
+    }
+
+    /// Like `wait_for`, for the first line containing any of `needles`.
+    pub fn wait_for_any(&self, needles: &[&str], from: usize, timeout: std::time::Duration) -> Option<(usize, String)> {
+        let t0 = std::time::Instant::now();
+        while t0.elapsed() < timeout {
+            {
+                let lines = self.lines.lock().unwrap();
+                if let Some((i, l)) =
+                    lines.iter().enumerate().skip(from).find(|(_, l)| needles.iter().any(|n| l.contains(n)))
+                {
+                    return Some((i, l.clone()));
+                }
+            }
+            std::thread::sleep(std::time::Duration::from_millis(50));
+        }
+        None
+    }
+
+    pub fn len(&self) -> usize {
+        self.lines.lock().unwrap().len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    pub fn text(&self) -> String {
+        self.lines.lock().unwrap().join("\n")
+    }
+
+    /// Pid of actor `w`'s newest incarnation, from its "up (pid N" line.
+    pub fn actor_pid(&self, w: usize, from: usize, timeout: std::time::Duration) -> Option<(usize, u32)> {
+        let (i, l) = self.wait_for(&format!("actor {w}: up (pid "), from, timeout)?;
+        let pid = l.split("(pid ").nth(1)?.split(',').next()?.trim().parse().ok()?;
+        Some((i, pid))
+    }
+
+    /// Ctrl-C, then wait for the supervisor to exit.
+    pub fn stop(mut self) -> (std::process::ExitStatus, String) {
+        sigint(self.child.id());
+        let status = self.child.wait().unwrap();
+        std::thread::sleep(std::time::Duration::from_millis(100));
+        (status, self.text())
+    }
+}

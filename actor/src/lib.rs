@@ -108,8 +108,11 @@ pub fn run(cfg: &Config, run_id: &str, id: usize, stop: Arc<AtomicBool>) -> Resu
             param_version = v;
         }
         // Until the learner addresses us, say hello now and then: subscribers connect
-        // lazily, so the first hello can be lost.
-        if !joined && last_hello.elapsed() > Duration::from_millis(300) {
+        // lazily, so the first hello can be lost. A learner silent for a second may have been
+        // restarted and not know us: say hello again.
+        if (!joined || last_control.elapsed() > Duration::from_secs(1))
+            && last_hello.elapsed() > Duration::from_millis(300)
+        {
             marker(flags::HELLO, param_version)?;
             last_hello = Instant::now();
         }

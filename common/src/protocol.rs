@@ -258,17 +258,7 @@ impl RunChannels {
     }
 
     pub fn control_publisher(&self, node: &Node<ipc::Service>) -> Result<ControlPublisher> {
-        self.control_service(node)?
-            .publisher_builder()
-            .set_backpressure_handler(|info| {
-                if info.elapsed_time > Duration::from_millis(200) {
-                    BackpressureAction::DiscardDataAndFail
-                } else {
-                    BackpressureAction::Retry
-                }
-            })
-            .create()
-            .map_err(ioerr("control publisher"))
+        self.control_service(node)?.publisher_builder().create().map_err(ioerr("control publisher"))
     }
 
     pub fn control_subscriber(&self, node: &Node<ipc::Service>) -> Result<ControlSubscriber> {
@@ -283,6 +273,8 @@ impl RunChannels {
         &self,
         node: &Node<ipc::Service>,
     ) -> Result<iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, Control, ()>> {
+        // Safe overflow: a hung (SIGSTOPped) actor must never stall the learner's send. A live
+        // actor is at most one tick behind, far from the buffer's end, so it loses nothing.
         node.service_builder(&self.name("control")?)
             .publish_subscribe::<Control>()
             .max_publishers(2)
@@ -290,7 +282,7 @@ impl RunChannels {
             .max_nodes(MAX_STEP_PUBLISHERS + MAX_SUBSCRIBERS)
             .subscriber_max_buffer_size(STEP_BUFFER)
             .history_size(0)
-            .enable_safe_overflow(false)
+            .enable_safe_overflow(true)
             .open_or_create()
             .map_err(ioerr("control service"))
     }

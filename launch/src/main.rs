@@ -3,8 +3,10 @@
 //! `adrl train` is the supervisor (see `launch/run.sh`); `adrl learner` and `adrl actor` are
 //! the processes it starts; `adrl render` writes every camera of a task to PNG files.
 
+mod bench;
+mod plot;
 mod render;
-mod supervisor;
+pub mod supervisor;
 
 use std::path::PathBuf;
 use std::sync::Arc;
@@ -43,6 +45,10 @@ enum Command {
     },
     /// Render every camera of a task to PNG files.
     Render(render::RenderArgs),
+    /// Draw a run's learning curves and attention weights to PNG.
+    Plot(plot::PlotArgs),
+    /// Time the parts: physics, rendering, networks, and the resulting step-rate limit.
+    Bench(bench::BenchArgs),
     /// Step a task with a scripted action sequence and print state and frame hashes
     /// (the cross-process determinism check of the lockstep stage).
     #[command(hide = true)]
@@ -103,6 +109,8 @@ fn run(cli: Cli) -> Result<i32> {
             })
         }
         Command::Render(a) => render::run(a).map(|_| 0),
+        Command::Bench(a) => bench::run(a).map(|_| 0),
+        Command::Plot(a) => plot::run(a).map(|_| 0),
         Command::Probe { task, seed, steps, view } => {
             let mut cfg = Config::default();
             cfg.env.task = adrl_common::config::Task::parse(&task).map_err(anyhow::Error::msg)?;

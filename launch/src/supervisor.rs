@@ -15,6 +15,8 @@ use anyhow::{Context, Result, bail};
 
 /// Exit code of an actor that stopped because the learner went silent.
 pub const EXIT_LEARNER_SILENT: i32 = 3;
+/// A learner that keeps dying is a bug to report, not to hide behind restarts.
+const MAX_LEARNER_RESTARTS: u32 = 3;
 
 #[derive(clap::Args, Debug)]
 pub struct TrainArgs {
@@ -244,6 +246,7 @@ pub fn train(args: TrainArgs) -> Result<i32> {
     let mut backoff = vec![Duration::from_millis(500); cfg.run.actors];
     let mut restart_at: Vec<Option<Instant>> = vec![None; cfg.run.actors];
     let mut restarts = 0u64;
+    let mut learner_restarts = 0u32;
 
     let learner_status = loop {
         if stop.load(Ordering::SeqCst) {
@@ -252,7 +255,18 @@ pub fn train(args: TrainArgs) -> Result<i32> {
             break wait_for(&mut learner, Duration::from_secs(60));
         }
         if let Ok(Some(status)) = learner.child.try_wait() {
-            break Some(status);
+            let can_resume = run_dir.join("checkpoint/COMPLETE").exists();
+            if status.success() || !can_resume || learner_restarts >= MAX_LEARNER_RESTARTS {
+                break Some(status);
+            }
+            // The actors keep running and say hello to the new learner; it resumes from the
+            // last checkpoint (at most runtime.checkpoint_every_ticks of training lost).
+            learner_restarts += 1;
+            println!(
+                "[adrl] the learner died ({status}); restarting it from the last checkpoint ({learner_restarts}/{MAX_LEARNER_RESTARTS})"
+            );
+            let args = vec!["learner".to_string(), "--run-dir".into(), dir.clone(), "--resume".into()];
+            learner = spawn("learner", &args, &logs.join("learner.log"), out.clone())?;
         }
         for w in 0..actors.len() {
             if let Some(p) = &mut actors[w]
@@ -312,6 +326,12 @@ pub fn train(args: TrainArgs) -> Result<i32> {
         println!("[adrl] warning: shared-memory files left: {left:?}");
     }
     let code = learner_status.and_then(|s| s.code()).unwrap_or(1);
+    match crate::plot::plot_run(&run_dir, &run_dir.join("plots")) {
+        Ok(files) => {
+            println!("[adrl] plots: {}", files.iter().map(|f| f.display().to_string()).collect::<Vec<_>>().join(", "))
+        }
+        Err(e) => println!("[adrl] no plots ({e:#})"),
+    }
     let stopped = stop.load(Ordering::SeqCst);
     println!(
         "[adrl] {} (learner exit {code}, {restarts} actor restarts, {removed} iceoryx2 files cleaned); results in {}",

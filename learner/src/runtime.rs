@@ -55,7 +55,7 @@ pub struct ActorStats {
     pub episodes: u64,
     /// Seconds from the last answer to the moment the actor was declared dead (last death).
     pub last_detection_s: f64,
-    /// Seconds from its death to its next hello (last rejoin).
+    /// Seconds from the last answer before a death to the tick it took part in again.
     pub last_rejoin_s: f64,
 }
 
@@ -111,7 +111,8 @@ struct Slot {
     state: SlotState,
     incarnation: u32,
     last_seen: Instant,
-    died_at: Option<Instant>,
+    /// Last answer of an incarnation that died; cleared when the actor rejoins.
+    lost_at: Option<Instant>,
     ep_return: f64,
     ep_len: u64,
 }
@@ -152,6 +153,8 @@ pub struct Learner {
     state: LearnerState,
     slots: Vec<Slot>,
     lock: Option<LockEpisode>,
+    /// Views addressed on the previous tick (logged when it changes).
+    last_live_count: u32,
     rng: StdRng,
     compat: Compatibility,
     episodes_log: std::fs::File,
@@ -255,12 +258,13 @@ impl Learner {
                     state: SlotState::Absent,
                     incarnation: 0,
                     last_seen: now,
-                    died_at: None,
+                    lost_at: None,
                     ep_return: 0.0,
                     ep_len: 0,
                 })
                 .collect(),
             lock: None,
+            last_live_count: 0,
             compat,
             episodes_log: open_append(&metrics.join("episodes.jsonl"))?,
             train_log: open_append(&metrics.join("train.jsonl"))?,
@@ -433,8 +437,21 @@ impl Learner {
                 if self.slots[w].state == SlotState::Joining {
                     self.slots[w].state = SlotState::Live;
                     self.state.actors[w].joins += 1;
+                    if let Some(t) = self.slots[w].lost_at.take() {
+                        let st = &mut self.state.actors[w];
+                        st.last_rejoin_s = t.elapsed().as_secs_f64();
+                        eprintln!(
+                            "learner: actor {w} rejoined at tick {} ({:?} stage), {:.2} s after its last answer",
+                            c.tick, c.stage, st.last_rejoin_s
+                        );
+                    }
                 }
             }
+        }
+        let live = c.expect_mask.count_ones();
+        if live != self.last_live_count {
+            eprintln!("learner: {live}/{} views live from tick {}", self.views, c.tick);
+            self.last_live_count = live;
         }
         if c.kind == ControlKind::Reset {
             self.lock = Some(LockEpisode {
@@ -529,20 +546,18 @@ impl Learner {
             return; // a repeated hello
         }
         if slot.state != SlotState::Absent && slot.incarnation != incarnation {
-            // A new process took the id before we noticed the old one's death.
+            // A new process took the id before the deadline caught the old one's death.
+            let silent = slot.last_seen.elapsed().as_secs_f64();
             self.state.actors[w].deaths += 1;
-            slot.died_at = Some(Instant::now());
+            self.state.actors[w].last_detection_s = silent;
+            slot.lost_at = Some(slot.last_seen);
             eprintln!(
-                "learner: actor {w} restarted (pid {} -> {incarnation}); its old episode is dropped",
+                "learner: actor {w} restarted (pid {} -> {incarnation}) {silent:.2} s after its last answer; its old episode is dropped",
                 slot.incarnation
             );
         }
-        if let Some(t) = slot.died_at.take() {
-            self.state.actors[w].last_rejoin_s = t.elapsed().as_secs_f64();
-            eprintln!(
-                "learner: actor {w} is back after {:.2} s; joins at its next episode",
-                self.state.actors[w].last_rejoin_s
-            );
+        if slot.lost_at.is_some() {
+            eprintln!("learner: actor {w} (pid {incarnation}) said hello; it joins at its next episode");
         }
         slot.state = SlotState::Joining;
         slot.incarnation = incarnation;
@@ -578,7 +593,7 @@ impl Learner {
                 if slot.state == SlotState::Live {
                     let silent = slot.last_seen.elapsed().as_secs_f64();
                     slot.state = SlotState::Absent;
-                    slot.died_at = Some(Instant::now());
+                    slot.lost_at = Some(slot.last_seen);
                     let st = &mut self.state.actors[w];
                     st.deaths += 1;
                     st.last_detection_s = silent;

@@ -405,3 +405,85 @@ mod tests {
         assert!(a.wall_distance(3.0, -1.0) == 0.0 && a.wall_distance(0.0, 0.0) > 1.0);
     }
 }
+
+#[cfg(test)]
+mod render_tests {
+    use super::*;
+
+    fn cfg(task: Task) -> Config {
+        let mut c = Config::default();
+        c.env.task = task;
+        c.env.frame_size = 48;
+        c
+    }
+
+    fn mean_abs_diff(a: &[u8], b: &[u8]) -> f64 {
+        a.iter().zip(b).map(|(x, y)| (*x as f64 - *y as f64).abs()).sum::<f64>() / a.len() as f64
+    }
+
+    #[test]
+    fn four_cameras_give_four_distinct_images_for_every_task() {
+        for task in Task::ALL {
+            let mut env = MultiViewEnv::new(&cfg(task), &[0, 1, 2, 3]).unwrap();
+            env.reset(3).unwrap();
+            let mut diffs = Vec::new();
+            for i in 0..4 {
+                for j in i + 1..4 {
+                    let d = mean_abs_diff(env.frame(i), env.frame(j));
+                    assert!(d > 2.0, "{task:?}: cameras {i} and {j} look alike (mean |diff| {d:.2})");
+                    diffs.push(d);
+                }
+            }
+            println!("{task:?}: mean pairwise |diff| {:.1}", diffs.iter().sum::<f64>() / diffs.len() as f64);
+        }
+    }
+
+    #[test]
+    fn the_robot_is_visible_to_relevant_cameras_and_not_to_an_irrelevant_one() {
+        for task in Task::ALL {
+            let mut c = cfg(task);
+            c.run.actors = 4;
+            c.env.irrelevant_views = 1; // camera 3 (top) turned away
+            let render = |hide: bool| {
+                let mut env = MultiViewEnv::new(&c, &[0, 3]).unwrap();
+                if hide {
+                    env.hide_robot();
+                }
+                env.reset(3).unwrap();
+                (env.frame(0).to_vec(), env.frame(1).to_vec())
+            };
+            let (front, away) = render(false);
+            let (front_hidden, away_hidden) = render(true);
+            assert!(mean_abs_diff(&front, &front_hidden) > 0.5, "{task:?}: front camera does not see the robot");
+            assert_eq!(away, away_hidden, "{task:?}: the irrelevant camera sees the robot");
+        }
+    }
+
+    #[test]
+    fn perturbed_view_gets_extra_noise_of_the_configured_variance() {
+        let mut c = cfg(Task::WalkerWall);
+        c.env.perturbed_view_var = 0.05;
+        c.env.perturbed_view = Some(1);
+        let clean = {
+            let mut env = MultiViewEnv::with_cameras(&c, &[1], [false; MAX_VIEWS], [0.0; MAX_VIEWS]).unwrap();
+            env.reset(2).unwrap();
+            env.frame(0).to_vec()
+        };
+        let mut env = MultiViewEnv::new(&c, &[0, 1]).unwrap();
+        env.reset(2).unwrap();
+        let noisy = env.frame(1);
+        // Mid-range pixels only, where clipping at 0 and 1 does not shrink the variance much.
+        let d: Vec<f64> = clean
+            .iter()
+            .zip(noisy)
+            .filter(|(c, _)| (80..=175).contains(*c))
+            .map(|(c, n)| (*n as f64 - *c as f64) / 255.0)
+            .collect();
+        let var = d.iter().map(|x| x * x).sum::<f64>() / d.len() as f64;
+        assert!(d.len() > 1000 && (var - 0.05).abs() < 0.012, "measured variance {var} over {} pixels", d.len());
+        // The other camera is clean (sigma_E^2 = 0).
+        let mut clean0 = MultiViewEnv::with_cameras(&c, &[0], [false; MAX_VIEWS], [0.0; MAX_VIEWS]).unwrap();
+        clean0.reset(2).unwrap();
+        assert_eq!(clean0.frame(0), env.frame(0));
+    }
+}

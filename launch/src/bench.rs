@@ -1,0 +1,227 @@
+//! `adrl bench`: what the parts of the system cost on this machine, each timed over several
+//! repetitions (median and spread), written as JSON and a markdown table.
+//!
+//! Sections: MuJoCo physics per task; physics + rendering per task and number of views;
+//! the worker network's acting forward (batch 1) and train step (batch 32); and the
+//! resulting best possible 4-view step rate on one core.
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use adrl_common::config::{Config, Task};
+use adrl_common::envs::MultiViewEnv;
+use adrl_common::nets::NetSpec;
+use adrl_learner::replay::{Arrival, Replay};
+use adrl_learner::training::WorkerLearner;
+use anyhow::Result;
+use serde::Serialize;
+
+#[derive(clap::Args, Debug)]
+pub struct BenchArgs {
+    /// A few seconds per measurement instead of the full counts.
+    #[arg(long)]
+    pub quick: bool,
+    /// Also time the paper-sized network (84x84, 53M parameters: slow on a CPU).
+    #[arg(long)]
+    pub paper_net: bool,
+    #[arg(long, default_value = "bench-out")]
+    pub out: PathBuf,
+    /// Repetitions of each measurement.
+    #[arg(long, default_value_t = 3)]
+    pub reps: usize,
+}
+
+#[derive(Serialize, Debug, Clone)]
+pub struct Measurement {
+    pub section: String,
+    pub name: String,
+    pub unit: String,
+    pub median: f64,
+    pub min: f64,
+    pub max: f64,
+}
+
+fn measure(
+    section: &str,
+    name: &str,
+    unit: &str,
+    reps: usize,
+    mut f: impl FnMut() -> Result<f64>,
+) -> Result<Measurement> {
+    let mut v: Vec<f64> = (0..reps.max(1)).map(|_| f()).collect::<Result<_>>()?;
+    v.sort_by(|a, b| a.partial_cmp(b).unwrap());
+    let m = Measurement {
+        section: section.into(),
+        name: name.into(),
+        unit: unit.into(),
+        median: v[v.len() / 2],
+        min: v[0],
+        max: v[v.len() - 1],
+    };
+    println!("{:<10} {:<44} {:>12.1} {:<14} [{:.1} .. {:.1}]", m.section, m.name, m.median, m.unit, m.min, m.max);
+    Ok(m)
+}
+
+fn cfg_for(task: Task, frame: usize) -> Config {
+    let mut c = Config::load(None, &[]).expect("embedded default");
+    c.env.task = task;
+    c.env.frame_size = frame;
+    c.env.max_episode_steps = 1_000_000;
+    c
+}
+
+/// Agent steps per second of `env` with a fixed action pattern, resetting on termination.
+fn steps_per_s(env: &mut MultiViewEnv, steps: usize) -> Result<f64> {
+    env.reset(1)?;
+    let dim = env.action_dim();
+    let t0 = Instant::now();
+    for k in 0..steps {
+        let a: Vec<f32> = (0..dim).map(|i| ((k + i) as f32 * 0.37).sin() * 0.5).collect();
+        if env.step(&a)?.done() {
+            env.reset(k as u64)?;
+        }
+    }
+    Ok(steps as f64 / t0.elapsed().as_secs_f64())
+}
+
+pub fn run(args: BenchArgs) -> Result<()> {
+    tch::set_num_threads(1);
+    let reps = args.reps;
+    let scale = if args.quick { 1 } else { 4 };
+    let mut out = Vec::new();
+    println!(
+        "{:<10} {:<44} {:>12} {:<14} [min .. max] over {reps} runs, one thread",
+        "section", "what", "median", "unit"
+    );
+
+    let mut physics_rate = std::collections::BTreeMap::new();
+    for task in Task::ALL {
+        let cfg = cfg_for(task, 84);
+        let mut env = MultiViewEnv::new(&cfg, &[])?;
+        let substeps = (env.scene().frame_skip * cfg.env.action_repeat) as f64;
+        let m =
+            measure("physics", &format!("{} agent steps (x{substeps} mj_step)", task.name()), "steps/s", reps, || {
+                steps_per_s(&mut env, 500 * scale)
+            })?;
+        physics_rate.insert(task, m.median);
+        out.push(Measurement {
+            name: format!("{} mj_step", task.name()),
+            unit: "mj_step/s".into(),
+            median: m.median * substeps,
+            min: m.min * substeps,
+            max: m.max * substeps,
+            ..m.clone()
+        });
+        out.push(m);
+    }
+    let mut render_rate = std::collections::BTreeMap::new();
+    for task in Task::ALL {
+        for views in [1usize, 2, 4] {
+            let cfg = cfg_for(task, 84);
+            let v: Vec<usize> = (0..views).collect();
+            let mut env = MultiViewEnv::new(&cfg, &v)?;
+            let m = measure(
+                "render",
+                &format!("{} 84x84, {views} view(s) per step", task.name()),
+                "steps/s",
+                reps,
+                || steps_per_s(&mut env, 60 * scale),
+            )?;
+            if views == 1 {
+                // Renders/s alone: remove the physics share measured above.
+                let per_step = 1.0 / m.median - 1.0 / physics_rate[&task];
+                render_rate.insert(task, 1.0 / per_step.max(1e-9));
+            }
+            out.push(Measurement {
+                name: format!("{} 84x84 renders, {views} view(s)", task.name()),
+                unit: "renders/s".into(),
+                median: m.median * views as f64,
+                min: m.min * views as f64,
+                max: m.max * views as f64,
+                ..m.clone()
+            });
+            out.push(m);
+        }
+    }
+
+    let mut nets = vec![("default (48x48, bottleneck 50)", Config::load(None, &[])?)];
+    if args.paper_net {
+        nets.push(("paper (84x84, 53M)", Config::default()));
+    }
+    let mut net_cost = Vec::new();
+    for (label, cfg) in nets {
+        let spec = NetSpec::new(&cfg, 3);
+        let mut learner = WorkerLearner::new(&spec, tch::Device::Cpu, 1e-4, 1e-3);
+        let obs = vec![0.5f32; (spec.in_channels * spec.frame_size * spec.frame_size) as usize];
+        let fwd = measure("network", &format!("{label} act+value forward, batch 1"), "ms", reps, || {
+            let n = 50 * scale;
+            let t0 = Instant::now();
+            for _ in 0..n {
+                std::hint::black_box(learner.net.evaluate(&obs));
+            }
+            Ok(t0.elapsed().as_secs_f64() * 1e3 / n as f64)
+        })?;
+        let side = cfg.env.frame_size;
+        let mut replay = Replay::new(1, side, cfg.env.frame_stack, 3, 512);
+        let frame = vec![100u8; side * side * 3];
+        for k in 0..512 {
+            replay.push(Arrival {
+                frames: &frame,
+                live_mask: 1,
+                flags: if k % 50 == 0 { 1 } else { 0 },
+                action: &[0.1, 0.2, 0.3],
+                reward: 1.0,
+                reward_c: 1.0,
+            });
+        }
+        let mut rng = <rand::rngs::StdRng as rand::SeedableRng>::seed_from_u64(1);
+        let train = measure("network", &format!("{label} DDPG train step, batch 32"), "ms", reps, || {
+            let n = if args.paper_net && label.starts_with("paper") { 2 } else { 10 * scale };
+            let t0 = Instant::now();
+            for _ in 0..n {
+                let b = replay.sample(32, None, &mut rng, tch::Device::Cpu).expect("batch");
+                learner.update(&b, 0.99, 0.005);
+            }
+            Ok(t0.elapsed().as_secs_f64() * 1e3 / n as f64)
+        })?;
+        net_cost.push((label, fwd.median, train.median));
+        out.push(fwd);
+        out.push(train);
+    }
+
+    // The limit: one 4-view tick costs 4 x (physics + render + actor forward) + the learner's
+    // share of training (updates_per_tick x 4 worker updates), all on one core.
+    let default = Config::load(None, &[])?;
+    let (_, fwd_ms, train_ms) = net_cost[0];
+    for task in Task::ALL {
+        let per_actor_ms = 1e3 / physics_rate[&task] + 1e3 / render_rate[&task] + fwd_ms;
+        let learner_ms = default.ddpg.updates_per_tick * 4.0 * train_ms;
+        let acting = 1e3 / (4.0 * per_actor_ms);
+        let training = 1e3 / (4.0 * per_actor_ms + learner_ms);
+        for (what, v) in [("acting only", acting), ("acting + training", training)] {
+            let m = Measurement {
+                section: "limit".into(),
+                name: format!("{} 4-view ticks, one core, {what}", task.name()),
+                unit: "ticks/s".into(),
+                median: v,
+                min: v,
+                max: v,
+            };
+            println!("{:<10} {:<44} {:>12.1} {:<14} (x2 with both cores)", m.section, m.name, m.median, m.unit);
+            out.push(m);
+        }
+    }
+
+    std::fs::create_dir_all(&args.out)?;
+    std::fs::write(args.out.join("bench.json"), serde_json::to_vec_pretty(&out)?)?;
+    let mut md = String::from("| section | what | median | unit | min | max |\n|---|---|---:|---|---:|---:|\n");
+    for m in &out {
+        md.push_str(&format!(
+            "| {} | {} | {:.1} | {} | {:.1} | {:.1} |\n",
+            m.section, m.name, m.median, m.unit, m.min, m.max
+        ));
+    }
+    std::fs::write(args.out.join("bench.md"), md)?;
+    println!("wrote {} and {}", args.out.join("bench.json").display(), args.out.join("bench.md").display());
+    Ok(())
+}

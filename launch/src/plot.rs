@@ -1,0 +1,114 @@
+//! `adrl plot`: learning curves and attention weights of a run, as PNG, from its metrics.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result, bail};
+use plotters::prelude::*;
+
+#[derive(clap::Args, Debug)]
+pub struct PlotArgs {
+    /// The run folder (runs/<id>).
+    #[arg(long)]
+    pub run: PathBuf,
+    /// Where to write the PNGs (default: the run's plots/ folder).
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+}
+
+fn read_jsonl(path: &Path) -> Result<Vec<serde_json::Value>> {
+    let text = std::fs::read_to_string(path).with_context(|| {
+        format!("cannot read {}; is this a run folder that has trained for a while?", path.display())
+    })?;
+    text.lines()
+        .enumerate()
+        .filter(|(_, l)| !l.trim().is_empty())
+        .map(|(i, l)| serde_json::from_str(l).with_context(|| format!("{} line {}: not JSON", path.display(), i + 1)))
+        .collect()
+}
+
+/// Moving average over the last `k` points.
+fn smooth(points: &[(f64, f64)], k: usize) -> Vec<(f64, f64)> {
+    (0..points.len())
+        .map(|i| {
+            let lo = i.saturating_sub(k - 1);
+            let ys = &points[lo..=i];
+            (points[i].0, ys.iter().map(|p| p.1).sum::<f64>() / ys.len() as f64)
+        })
+        .collect()
+}
+
+fn line_chart(path: &Path, title: &str, y_label: &str, series: &[(String, Vec<(f64, f64)>)]) -> Result<()> {
+    let pts: Vec<&(f64, f64)> = series.iter().flat_map(|(_, s)| s.iter()).collect();
+    if pts.is_empty() {
+        bail!("nothing to plot for {title}");
+    }
+    let (x0, x1) = pts.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), p| (a.min(p.0), b.max(p.0)));
+    let (y0, y1) = pts.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), p| (a.min(p.1), b.max(p.1)));
+    let pad = ((y1 - y0) * 0.05).max(1e-3);
+    let root = BitMapBackend::new(path, (900, 500)).into_drawing_area();
+    root.fill(&WHITE)?;
+    let mut chart = ChartBuilder::on(&root)
+        .caption(title, ("sans-serif", 22))
+        .margin(12)
+        .x_label_area_size(40)
+        .y_label_area_size(60)
+        .build_cartesian_2d(x0..x1.max(x0 + 1.0), (y0 - pad)..(y1 + pad))?;
+    chart.configure_mesh().x_desc("tick (environment step)").y_desc(y_label).draw()?;
+    for (i, (name, s)) in series.iter().enumerate() {
+        let colour = Palette99::pick(i).to_rgba();
+        chart
+            .draw_series(LineSeries::new(s.iter().copied(), colour.stroke_width(2)))?
+            .label(name.clone())
+            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], colour.stroke_width(2)));
+    }
+    chart.configure_series_labels().background_style(WHITE.mix(0.8)).border_style(BLACK).draw()?;
+    root.present()?;
+    Ok(())
+}
+
+/// Write learning.png and attention.png; returns the paths written.
+pub fn plot_run(run: &Path, out: &Path) -> Result<Vec<PathBuf>> {
+    std::fs::create_dir_all(out)?;
+    let episodes = read_jsonl(&run.join("metrics/episodes.jsonl"))?;
+    let mut workers = Vec::new();
+    let mut global = Vec::new();
+    for e in &episodes {
+        let p = (e["tick"].as_f64().unwrap_or(0.0), e["return"].as_f64().unwrap_or(0.0));
+        if e["who"] == "global" { global.push(p) } else { workers.push(p) }
+    }
+    let mut series = vec![("workers' episodes (mean of 20)".to_string(), smooth(&workers, 20))];
+    if !global.is_empty() {
+        series.push(("global (lockstep) episodes (mean of 5)".to_string(), smooth(&global, 5)));
+    }
+    let mut written = Vec::new();
+    let learning = out.join("learning.png");
+    line_chart(&learning, "Episode return", "return", &series)?;
+    written.push(learning);
+
+    let train = read_jsonl(&run.join("metrics/train.jsonl"))?;
+    let views = train.iter().filter_map(|t| t["attention"].as_array().map(|a| a.len())).max().unwrap_or(0);
+    let attention: Vec<(String, Vec<(f64, f64)>)> = (0..views)
+        .map(|v| {
+            let s = train
+                .iter()
+                .filter(|t| t["lockstep"] == true)
+                .filter_map(|t| Some((t["tick"].as_f64()?, t["attention"].get(v)?.as_f64()?)))
+                .collect();
+            (format!("view {v} ({})", adrl_common::envs::CAMERA_NAMES.get(v).unwrap_or(&"?")), s)
+        })
+        .collect();
+    if attention.iter().any(|(_, s)| !s.is_empty()) {
+        let path = out.join("attention.png");
+        line_chart(&path, "Attention weight p^(w) per view (global stage)", "mean weight", &attention)?;
+        written.push(path);
+    }
+    Ok(written)
+}
+
+pub fn run(args: PlotArgs) -> Result<()> {
+    let out = args.out.unwrap_or_else(|| args.run.join("plots"));
+    for p in plot_run(&args.run, &out)? {
+        println!("wrote {}", p.display());
+    }
+    Ok(())
+}
