@@ -432,19 +432,18 @@ impl Learner {
             self.lock = None;
             return None;
         }
-        for w in 0..self.views {
-            if c.expect_mask & (1 << w) != 0 {
-                if self.slots[w].state == SlotState::Joining {
-                    self.slots[w].state = SlotState::Live;
-                    self.state.actors[w].joins += 1;
-                    if let Some(t) = self.slots[w].lost_at.take() {
-                        let st = &mut self.state.actors[w];
-                        st.last_rejoin_s = t.elapsed().as_secs_f64();
-                        eprintln!(
-                            "learner: actor {w} rejoined at tick {} ({:?} stage), {:.2} s after its last answer",
-                            c.tick, c.stage, st.last_rejoin_s
-                        );
-                    }
+        // Joining actors addressed this tick are live from now on.
+        for w in (0..self.views).filter(|w| c.expect_mask & (1 << w) != 0) {
+            if self.slots[w].state == SlotState::Joining {
+                self.slots[w].state = SlotState::Live;
+                self.state.actors[w].joins += 1;
+                if let Some(t) = self.slots[w].lost_at.take() {
+                    let st = &mut self.state.actors[w];
+                    st.last_rejoin_s = t.elapsed().as_secs_f64();
+                    eprintln!(
+                        "learner: actor {w} rejoined at tick {} ({:?} stage), {:.2} s after its last answer",
+                        c.tick, c.stage, st.last_rejoin_s
+                    );
                 }
             }
         }
