@@ -255,7 +255,10 @@ impl Config {
                 .span()
                 .map(|s| {
                     let line = text[..s.start.min(text.len())].matches('\n').count() + 1;
-                    format!(" at line {line}")
+                    match key_at(text, s.start) {
+                        Some(key) => format!(" at line {line} (key {key})"),
+                        None => format!(" at line {line}"),
+                    }
                 })
                 .unwrap_or_default();
             ConfigError(format!("config {origin}{at}: {msg} (see configs/paper.toml for every key and its type)"))
@@ -394,6 +397,22 @@ impl Config {
     }
 }
 
+/// "section.key" of the line holding byte `offset` of a TOML text, if it is a key line.
+fn key_at(text: &str, offset: usize) -> Option<String> {
+    let offset = offset.min(text.len());
+    let line_start = text[..offset].rfind('\n').map_or(0, |i| i + 1);
+    let line = text[line_start..].lines().next()?;
+    let key = line.split_once('=')?.0.trim();
+    let section = text[..line_start].lines().rev().find_map(|l| {
+        let l = l.trim();
+        (l.starts_with('[') && l.ends_with(']')).then(|| l.trim_matches(|c| c == '[' || c == ']').to_string())
+    });
+    Some(match section {
+        Some(sec) => format!("{sec}.{key}"),
+        None => key.to_string(),
+    })
+}
+
 fn apply_override(doc: &mut toml::Table, ov: &str) -> Result<(), ConfigError> {
     let (key, value) = ov.split_once('=').ok_or_else(|| {
         ConfigError(format!("--set '{ov}': expected section.key=value, e.g. --set ddpg.batch_size=64"))
@@ -439,7 +458,7 @@ mod tests {
     #[test]
     fn wrong_type_and_out_of_range_are_rejected() {
         let err = Config::from_toml("[ddpg]\nactor_lr = \"fast\"\n", "x").unwrap_err().to_string();
-        assert!(err.contains("actor_lr") || err.contains("invalid type"), "{err}");
+        assert!(err.contains("key ddpg.actor_lr") && err.contains("invalid type"), "{err}");
         for (text, key) in [
             ("[ddpg]\nactor_lr = -1e-4\n", "actor_lr"),
             ("[run]\nactors = 0\n", "run.actors"),

@@ -48,11 +48,6 @@ pub fn prepare_run(args: &TrainArgs) -> Result<(Config, String, PathBuf)> {
             );
         }
         let cfg = Config::load(Some(&cfg_path), &args.overrides)?;
-        if !args.overrides.is_empty() {
-            // The processes read the run's config.toml: record the changed values there.
-            std::fs::write(&cfg_path, cfg.to_toml())?;
-            println!("[adrl] resuming with {} (written to {})", args.overrides.join(", "), cfg_path.display());
-        }
         let run_id = dir.file_name().and_then(|n| n.to_str()).context("run folder has no name")?.to_string();
         return Ok((cfg, run_id, dir.clone()));
     }
@@ -197,6 +192,17 @@ fn wait_for(p: &mut Proc, timeout: Duration) -> Option<ExitStatus> {
 pub fn train(args: TrainArgs) -> Result<i32> {
     let (cfg, run_id, run_dir) = prepare_run(&args)?;
     let resume = args.resume.is_some();
+    if resume {
+        // Refuse a corrupt or incompatible checkpoint here, before any process starts.
+        let action_dim = adrl_common::envs::MultiViewEnv::new(&cfg, &[])?.action_dim();
+        adrl_learner::checkpoint::validate(&run_dir, &adrl_learner::checkpoint::Compatibility::of(&cfg, action_dim))?;
+        if !args.overrides.is_empty() {
+            // The processes read the run's config.toml: record the changed values there,
+            // only now that the checkpoint is known to fit them.
+            std::fs::write(run_dir.join("config.toml"), cfg.to_toml())?;
+            println!("[adrl] resuming with {}", args.overrides.join(", "));
+        }
+    }
     let stale = clean_stale_runs();
     let _lock = RunLock::take(&run_dir, &run_id)?;
     if stale > 0 {
@@ -255,8 +261,11 @@ pub fn train(args: TrainArgs) -> Result<i32> {
             break wait_for(&mut learner, Duration::from_secs(60));
         }
         if let Ok(Some(status)) = learner.child.try_wait() {
+            // Restart a learner that was killed (no exit code), never one that exited with an
+            // error: that error (bad config, corrupt checkpoint) would only repeat.
+            let killed = status.code().is_none();
             let can_resume = run_dir.join("checkpoint/COMPLETE").exists();
-            if status.success() || !can_resume || learner_restarts >= MAX_LEARNER_RESTARTS {
+            if !killed || !can_resume || learner_restarts >= MAX_LEARNER_RESTARTS {
                 break Some(status);
             }
             // The actors keep running and say hello to the new learner; it resumes from the

@@ -24,6 +24,60 @@ pub struct Compatibility {
     pub net: String,
 }
 
+impl Compatibility {
+    pub fn of(cfg: &adrl_common::config::Config, action_dim: usize) -> Compatibility {
+        let n = &cfg.net;
+        Compatibility {
+            task: cfg.env.task.name().to_string(),
+            views: cfg.run.actors,
+            action_dim,
+            frame_size: cfg.env.frame_size,
+            frame_stack: cfg.env.frame_stack,
+            net: format!(
+                "strides {:?} filters {} kernel {} bottleneck {} fc {:?}",
+                n.conv_strides, n.conv_filters, n.conv_kernel, n.bottleneck, n.fc
+            ),
+        }
+    }
+}
+
+/// Check, before any process starts, that `run_dir` holds a complete checkpoint that this
+/// config can load: marker, compatibility, state and a readable tensor file.
+pub fn validate(run_dir: &Path, compat: &Compatibility) -> Result<()> {
+    validate_meta(run_dir, compat)?;
+    load_tensors(run_dir).map(|_| ())
+}
+
+const FIX: &str = "delete the run folder's checkpoint/ to start over, or resume another run";
+
+fn load_tensors(run_dir: &Path) -> Result<HashMap<String, Tensor>> {
+    let dir = checkpoint_dir(run_dir);
+    let t = Tensor::load_multi(dir.join("tensors.ot")).map_err(|e| {
+        let first = e.to_string().lines().next().unwrap_or("").to_string();
+        anyhow::anyhow!("checkpoint {} is corrupt (tensors.ot: {first}); {FIX}", dir.display())
+    })?;
+    Ok(t.into_iter().collect())
+}
+
+fn validate_meta(run_dir: &Path, compat: &Compatibility) -> Result<()> {
+    let dir = checkpoint_dir(run_dir);
+    let fix = FIX;
+    if !dir.join("COMPLETE").exists() {
+        bail!("no complete checkpoint in {} (nothing to resume); start without --resume", dir.display());
+    }
+    let saved: Compatibility = serde_json::from_slice(&std::fs::read(dir.join("compat.json"))?)
+        .map_err(|e| anyhow::anyhow!("checkpoint {} is corrupt (compat.json: {e}); {fix}", dir.display()))?;
+    if &saved != compat {
+        bail!(
+            "checkpoint {} comes from an incompatible config (saved {saved:?}, now {compat:?}); resume with the run's own config.toml",
+            dir.display()
+        );
+    }
+    serde_json::from_slice::<serde_json::Value>(&std::fs::read(dir.join("state.json"))?)
+        .map_err(|e| anyhow::anyhow!("checkpoint {} is corrupt (state.json: {e}); {fix}", dir.display()))?;
+    Ok(())
+}
+
 pub fn checkpoint_dir(run_dir: &Path) -> PathBuf {
     run_dir.join("checkpoint")
 }
@@ -101,27 +155,12 @@ pub fn load<S: for<'de> Deserialize<'de>>(
     workers: &mut [WorkerLearner],
     global: &mut GlobalLearner,
 ) -> Result<Loaded<S>> {
+    validate_meta(run_dir, compat)?;
     let dir = checkpoint_dir(run_dir);
-    let fix = "delete the run folder's checkpoint/ to start over, or resume another run";
-    if !dir.join("COMPLETE").exists() {
-        bail!("no complete checkpoint in {} (nothing to resume); start without --resume", dir.display());
-    }
-    let saved: Compatibility = serde_json::from_slice(&std::fs::read(dir.join("compat.json"))?)
-        .map_err(|e| anyhow::anyhow!("checkpoint {} is corrupt (compat.json: {e}); {fix}", dir.display()))?;
-    if &saved != compat {
-        bail!(
-            "checkpoint {} comes from an incompatible config (saved {:?}, now {:?}); resume with the run's own config.toml",
-            dir.display(),
-            saved,
-            compat
-        );
-    }
+    let fix = FIX;
     let state: S = serde_json::from_slice(&std::fs::read(dir.join("state.json"))?)
         .map_err(|e| anyhow::anyhow!("checkpoint {} is corrupt (state.json: {e}); {fix}", dir.display()))?;
-    let tensors: HashMap<String, Tensor> = Tensor::load_multi(dir.join("tensors.ot"))
-        .map_err(|e| anyhow::anyhow!("checkpoint {} is corrupt (tensors.ot: {e}); {fix}", dir.display()))?
-        .into_iter()
-        .collect();
+    let tensors = load_tensors(run_dir)?;
     let named = named_tensors(workers, global);
     tch::no_grad(|| -> Result<()> {
         for (n, mut t) in named {

@@ -191,15 +191,7 @@ impl Learner {
             (0..views).map(|_| WorkerLearner::new(&spec, device, d.actor_lr, d.critic_lr)).collect();
         let mut global = GlobalLearner::new(&spec, views, 0.1, device, d.actor_lr, d.critic_lr);
         let side = cfg.env.frame_size;
-        let compat = Compatibility {
-            task: cfg.env.task.name().to_string(),
-            views,
-            action_dim,
-            frame_size: side,
-            frame_stack: cfg.env.frame_stack,
-            net: format!("{:?}", cfg.net.conv_strides)
-                + &format!("/{}/{}/{:?}", cfg.net.conv_filters, cfg.net.bottleneck, cfg.net.fc),
-        };
+        let compat = Compatibility::of(cfg, action_dim);
         let mut worker_replays: Vec<Replay> =
             (0..views).map(|_| Replay::new(1, side, cfg.env.frame_stack, action_dim, d.replay_capacity)).collect();
         let mut global_replay = Replay::new(views, side, cfg.env.frame_stack, action_dim, d.replay_capacity);
