@@ -1,0 +1,66 @@
+//! Does it learn? A tiny config (24x24 frames, small nets, 2 views, Hopper-Stairs with
+//! 40-step episodes) trains for a minute through the real processes; the return of its
+//! last episodes must beat both a uniformly random policy and its own first episodes.
+
+use adrl_common::config::{Config, Task};
+use adrl_common::envs::MultiViewEnv;
+use adrl_system_tests::*;
+use rand::{RngExt, SeedableRng};
+
+fn random_policy_return(episodes: usize, max_steps: usize) -> f64 {
+    let mut cfg = Config::default();
+    cfg.env.task = Task::HopperStairs;
+    cfg.env.max_episode_steps = max_steps;
+    let mut env = MultiViewEnv::new(&cfg, &[]).unwrap();
+    let mut rng = rand::rngs::StdRng::seed_from_u64(1);
+    let mut total = 0.0;
+    for e in 0..episodes {
+        env.reset(e as u64).unwrap();
+        loop {
+            let a: Vec<f32> = (0..3).map(|_| rng.random_range(-1.0..1.0)).collect();
+            let out = env.step(&a).unwrap();
+            total += out.reward;
+            if out.done() {
+                break;
+            }
+        }
+    }
+    total / episodes as f64
+}
+
+#[test]
+fn the_return_goes_up_against_a_random_policy() {
+    let run_id = "learning";
+    let out = scratch(run_id);
+    let ov: Vec<String> = [
+        format!("run.out_dir=\"{}\"", out.display()),
+        "run.seed=1".into(),
+        "env.frame_size=24".into(),
+        "env.max_episode_steps=40".into(),
+        "net.conv_filters=8".into(),
+        "net.bottleneck=16".into(),
+        "net.fc=[64, 64]".into(),
+        "ddpg.warmup=100".into(),
+        "ddpg.updates_per_tick=1.0".into(),
+        "ddpg.tau=0.01".into(),
+        "adrl.iterations=2".into(),
+        "adrl.episodes_per_iteration=60".into(),
+        "run.total_steps=2500".into(),
+        "run.log_every=250".into(),
+    ]
+    .into();
+    assert!(run_to_end(train_command(2, run_id, &ov)).status.success());
+    let text = std::fs::read_to_string(out.join(run_id).join("metrics/episodes.jsonl")).unwrap();
+    let returns: Vec<f64> = text
+        .lines()
+        .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap()["return"].as_f64().unwrap())
+        .collect();
+    assert!(returns.len() >= 60, "only {} episodes", returns.len());
+    let mean = |r: &[f64]| r.iter().sum::<f64>() / r.len() as f64;
+    let first = mean(&returns[..20]);
+    let last = mean(&returns[returns.len() - 20..]);
+    let random = random_policy_return(40, 40);
+    println!("random policy {random:.1} | first 20 episodes {first:.1} | last 20 episodes {last:.1}");
+    assert!(last > 1.5 * random.max(1.0), "last {last:.1} vs random {random:.1}");
+    assert!(last > first + 15.0, "last {last:.1} vs first {first:.1}");
+}
