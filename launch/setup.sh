@@ -20,6 +20,7 @@ fail() { printf '[setup] error: %s\n' "$*" >&2; exit 1; }
 need() { command -v "$1" >/dev/null 2>&1 || fail "'$1' is not installed; $2"; }
 need python3 "install Python 3 (with pip)"
 need cargo "install Rust with rustup (1.95 or newer)"
+export PIP_ROOT_USER_ACTION=ignore   # installs go into .deps/, not the system
 PIP=(python3 -m pip --disable-pip-version-check --no-input -q)
 
 mkdir -p "$DEPS"

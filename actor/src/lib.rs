@@ -121,6 +121,7 @@ pub fn run(cfg: &Config, run_id: &str, id: usize, stop: Arc<AtomicBool>) -> Resu
         while let Some(sample) = control.receive().map_err(|e| anyhow::anyhow!("iceoryx2: receive control: {e:?}"))? {
             let c: Control = *sample.payload();
             drop(sample);
+            let control_latency_ns = protocol::now_ns().saturating_sub(c.sent_at_ns);
             got_any = true;
             if c.version != PROTOCOL_VERSION {
                 eprintln!(
@@ -161,6 +162,7 @@ pub fn run(cfg: &Config, run_id: &str, id: usize, stop: Arc<AtomicBool>) -> Resu
             let mut h = base;
             h.tick = c.tick;
             h.stage = c.stage;
+            h.control_latency_ns = control_latency_ns;
             h.param_version = param_version;
             if let Some(seed) = reset_seed {
                 env.reset(seed)?;

@@ -21,7 +21,7 @@ use iceoryx2::prelude::*;
 use crate::config::MAX_VIEWS;
 
 /// Bumped whenever a layout below changes; both sides reject other versions.
-pub const PROTOCOL_VERSION: u32 = 1;
+pub const PROTOCOL_VERSION: u32 = 2;
 /// Largest action dimension of any task (Ant-Maze: 8).
 pub const MAX_ACTION: usize = 8;
 /// Publishers on the steps service: every actor, a restarted actor whose dead predecessor
@@ -79,6 +79,9 @@ pub struct Control {
     pub eps: [f32; MAX_VIEWS],
     /// The global action a^c in lockstep.
     pub action: [f32; MAX_ACTION],
+    /// Wall-clock time of the send (ns since the epoch): the actors, idle while they wait
+    /// for it, measure the learner -> actor latency.
+    pub sent_at_ns: u64,
 }
 
 /// Actor -> learner, once per tick; the payload is [frame u8 | features f32 LE].
@@ -111,6 +114,10 @@ pub struct StepHeader {
     /// f_w = Q^(w)(s^(w), a^(w)), eq:critic.
     pub q_value: f32,
     pub _pad: u32,
+    /// Wall-clock time of the send (ns since the epoch): transport latency on one host.
+    pub sent_at_ns: u64,
+    /// Latency (ns) of the control message this step answers, as the actor measured it.
+    pub control_latency_ns: u64,
 }
 
 /// Learner -> actor w: header of a parameter blob (f32 LE, sorted variable names).
@@ -343,12 +350,24 @@ impl RunChannels {
 pub fn send_step(publisher: &StepPublisher, header: StepHeader, frame: &[u8], features: &[f32]) -> Result<usize> {
     let len = frame.len() + 4 * features.len();
     let mut sample = publisher.loan_slice_uninit(len).map_err(ioerr("loan step sample"))?;
-    *sample.user_header_mut() =
-        StepHeader { frame_len: frame.len() as u32, feature_len: features.len() as u32, ..header };
-    let sample = sample.write_from_fn(|i| {
-        if i < frame.len() { frame[i] } else { features[(i - frame.len()) / 4].to_le_bytes()[(i - frame.len()) % 4] }
-    });
+    let payload = sample.payload_mut();
+    for (dst, &b) in payload.iter_mut().zip(frame.iter().chain(bytemuck_cast(features))) {
+        dst.write(b);
+    }
+    // SAFETY: the loop above wrote all `len` bytes (frame.len() + 4 * features.len()).
+    let mut sample = unsafe { sample.assume_init() };
+    *sample.user_header_mut() = StepHeader {
+        frame_len: frame.len() as u32,
+        feature_len: features.len() as u32,
+        sent_at_ns: now_ns(),
+        ..header
+    };
     sample.send().map_err(ioerr("send step"))
+}
+
+/// Wall-clock nanoseconds since the epoch (comparable across processes of one host).
+pub fn now_ns() -> u64 {
+    std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_nanos() as u64).unwrap_or(0)
 }
 
 /// Split a step payload into the frame and the features.

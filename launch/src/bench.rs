@@ -84,6 +84,11 @@ fn steps_per_s(env: &mut MultiViewEnv, steps: usize) -> Result<f64> {
     Ok(steps as f64 / t0.elapsed().as_secs_f64())
 }
 
+/// Floats in one worker's parameter blob for `cfg` (Hopper-Stairs action size).
+fn net_cost_floats(cfg: &Config) -> usize {
+    adrl_common::nets::WorkerNet::new(&NetSpec::new(cfg, 3), tch::Device::Cpu).num_params()
+}
+
 pub fn run(args: BenchArgs) -> Result<()> {
     tch::set_num_threads(1);
     let reps = args.reps;
@@ -188,6 +193,10 @@ pub fn run(args: BenchArgs) -> Result<()> {
         out.push(fwd);
         out.push(train);
     }
+
+    // Transport alone: echo actors, 84x84 frames, iceoryx2 and Unix sockets side by side.
+    let blob = net_cost_floats(&Config::load(None, &[])?);
+    out.extend(crate::transport_bench::run(4, 84 * 84 * 3, 200 * scale, blob)?);
 
     // The limit: one 4-view tick costs 4 x (physics + render + actor forward) + the learner's
     // share of training (updates_per_tick x 4 worker updates), all on one core.

@@ -7,6 +7,7 @@ mod bench;
 mod plot;
 mod render;
 pub mod supervisor;
+mod transport_bench;
 
 use std::path::PathBuf;
 use std::sync::Arc;
@@ -62,6 +63,9 @@ enum Command {
         #[arg(long, default_value_t = 0)]
         view: usize,
     },
+    /// A stand-in actor for the transport benchmark.
+    #[command(hide = true)]
+    BenchEcho(transport_bench::EchoArgs),
     /// Print the resolved config (embedded default, or a file, with --set overrides).
     Config {
         #[arg(long)]
@@ -111,6 +115,7 @@ fn run(cli: Cli) -> Result<i32> {
         Command::Render(a) => render::run(a).map(|_| 0),
         Command::Bench(a) => bench::run(a).map(|_| 0),
         Command::Plot(a) => plot::run(a).map(|_| 0),
+        Command::BenchEcho(a) => transport_bench::echo(a).map(|_| 0),
         Command::Probe { task, seed, steps, view } => {
             let mut cfg = Config::default();
             cfg.env.task = adrl_common::config::Task::parse(&task).map_err(anyhow::Error::msg)?;

@@ -69,12 +69,19 @@ pub struct RejectCounts {
 /// Everything that survives a checkpoint besides tensors.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct LearnerState {
+    #[serde(flatten)]
+    pub counters: RunCounters,
+    pub exploration: ExplorationLevels,
+    pub update_budget: f64,
+}
+
+/// Where the run is and what it has seen; in checkpoints and in `summary.json`.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct RunCounters {
     pub tick: u64,
     pub updates: u64,
     pub param_version: u64,
     pub position: SchedulePosition,
-    pub exploration: ExplorationLevels,
-    pub update_budget: f64,
     pub lockstep_episodes: u64,
     pub lockstep_steps: u64,
     pub lockstep_divergences: u64,
@@ -87,17 +94,15 @@ pub struct LearnerState {
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct Summary {
     pub run_id: String,
+    /// Actor -> learner step message (frame + header), send to receive, for messages that
+    /// found the learner waiting (microseconds); with the pipelined loop most replies arrive
+    /// while it trains, so this can have few samples.
+    pub transport_latency_us: LatencySummary,
+    /// Learner -> actor control message, send to receive, measured by the idle actors.
+    pub control_latency_us: LatencySummary,
     pub finished: bool,
-    pub tick: u64,
-    pub updates: u64,
-    pub param_version: u64,
-    pub position: SchedulePosition,
-    pub lockstep_episodes: u64,
-    pub lockstep_steps: u64,
-    pub lockstep_divergences: u64,
-    pub actors: Vec<ActorStats>,
-    pub rejected: RejectCounts,
-    pub resumed_from_tick: Option<u64>,
+    #[serde(flatten)]
+    pub counters: RunCounters,
     pub eps: Vec<f64>,
     pub worker_replay_sizes: Vec<usize>,
     pub global_replay_size: usize,
@@ -155,6 +160,10 @@ pub struct Learner {
     lock: Option<LockEpisode>,
     /// Views addressed on the previous tick (logged when it changes).
     last_live_count: u32,
+    /// When the current collect began (ns since the epoch), and the latencies measured.
+    waiting_since_ns: u64,
+    latency: LatencyStats,
+    control_latency: LatencyStats,
     rng: StdRng,
     compat: Compatibility,
     episodes_log: std::fs::File,
@@ -196,24 +205,26 @@ impl Learner {
             (0..views).map(|_| Replay::new(1, side, cfg.env.frame_stack, action_dim, d.replay_capacity)).collect();
         let mut global_replay = Replay::new(views, side, cfg.env.frame_stack, action_dim, d.replay_capacity);
         let mut state = LearnerState {
-            tick: 0,
-            updates: 0,
-            param_version: 1,
-            position: Schedule::new(&cfg.adrl).start(),
+            counters: RunCounters {
+                tick: 0,
+                updates: 0,
+                param_version: 1,
+                position: Schedule::new(&cfg.adrl).start(),
+                lockstep_episodes: 0,
+                lockstep_steps: 0,
+                lockstep_divergences: 0,
+                actors: vec![ActorStats::default(); views],
+                rejected: RejectCounts::default(),
+                resumed_from_tick: None,
+            },
             exploration: ExplorationLevels::new(views, &cfg.adrl),
             update_budget: 0.0,
-            lockstep_episodes: 0,
-            lockstep_steps: 0,
-            lockstep_divergences: 0,
-            actors: vec![ActorStats::default(); views],
-            rejected: RejectCounts::default(),
-            resumed_from_tick: None,
         };
         if resume {
             let loaded: checkpoint::Loaded<LearnerState> =
                 checkpoint::load(run_dir, &compat, &mut workers, &mut global)?;
             state = loaded.state;
-            state.resumed_from_tick = Some(state.tick);
+            state.counters.resumed_from_tick = Some(state.counters.tick);
             if let Some((w, g)) = loaded.replays {
                 worker_replays = w;
                 global_replay = g;
@@ -221,10 +232,10 @@ impl Learner {
             eprintln!(
                 "learner: resumed {} at tick {} (iteration {}, {} stage, {} updates)",
                 run_dir.display(),
-                state.tick,
-                state.position.iteration + 1,
-                if state.position.lockstep { "global" } else { "workers'" },
-                state.updates
+                state.counters.tick,
+                state.counters.position.iteration + 1,
+                if state.counters.position.lockstep { "global" } else { "workers'" },
+                state.counters.updates
             );
         }
         let metrics = run_dir.join("metrics");
@@ -243,7 +254,7 @@ impl Learner {
             worker_replays,
             global_replay,
             schedule: Schedule::new(&cfg.adrl),
-            rng: StdRng::seed_from_u64(cfg.run.seed ^ 0x1ea2_4e12 ^ state.tick),
+            rng: StdRng::seed_from_u64(cfg.run.seed ^ 0x1ea2_4e12 ^ state.counters.tick),
             state,
             slots: (0..views)
                 .map(|_| Slot {
@@ -257,6 +268,9 @@ impl Learner {
                 .collect(),
             lock: None,
             last_live_count: 0,
+            waiting_since_ns: u64::MAX,
+            latency: LatencyStats::default(),
+            control_latency: LatencyStats::default(),
             compat,
             episodes_log: open_append(&metrics.join("episodes.jsonl"))?,
             train_log: open_append(&metrics.join("train.jsonl"))?,
@@ -296,11 +310,12 @@ impl Learner {
         );
         let deadline = Duration::from_millis(self.cfg.runtime.actor_deadline_ms);
         let mut last_wait_note = Instant::now();
-        let mut last_log = (Instant::now(), self.state.tick, self.state.updates);
+        let mut last_log = (Instant::now(), self.state.counters.tick, self.state.counters.updates);
         let mut ctx = Io { steps: &steps, listener: &listener };
 
         let send = |c: &Control| {
-            if let Err(e) = control.send_copy(*c) {
+            let c = Control { sent_at_ns: protocol::now_ns(), ..*c };
+            if let Err(e) = control.send_copy(c) {
                 eprintln!("learner: control message for tick {} not delivered to every actor: {e:?}", c.tick);
             }
             let _ = notifier.notify();
@@ -330,7 +345,7 @@ impl Learner {
                 Stage::Independent => self.store_independent(&replies)?,
                 Stage::Lockstep => self.store_lockstep(&ctrl, &replies)?,
             }
-            self.state.tick += 1;
+            self.state.counters.tick += 1;
             if !self.should_stop(&stop) {
                 self.poll(&mut ctx, Duration::ZERO, None)?;
                 inflight = self.next_control();
@@ -339,11 +354,11 @@ impl Learner {
                 }
             }
             self.train(&params)?;
-            if self.state.tick.is_multiple_of(self.cfg.run.log_every) {
+            if self.state.counters.tick.is_multiple_of(self.cfg.run.log_every) {
                 self.log_progress(&mut last_log)?;
             }
             let every = self.cfg.runtime.checkpoint_every_ticks;
-            if every > 0 && self.state.tick.is_multiple_of(every) {
+            if every > 0 && self.state.counters.tick.is_multiple_of(every) {
                 self.checkpoint(false)?;
             }
         }
@@ -353,7 +368,7 @@ impl Learner {
             version: PROTOCOL_VERSION,
             kind: ControlKind::Shutdown,
             expect_mask: u32::MAX,
-            tick: self.state.tick,
+            tick: self.state.counters.tick,
             ..Default::default()
         };
         for _ in 0..3 {
@@ -366,8 +381,8 @@ impl Learner {
         eprintln!(
             "learner: {} after {} ticks, {} updates, {:.0} s; summary in {}",
             if finished { "finished" } else { "stopped" },
-            self.state.tick,
-            self.state.updates,
+            self.state.counters.tick,
+            self.state.counters.updates,
             summary.wall_seconds,
             self.run_dir.join("summary.json").display()
         );
@@ -376,17 +391,17 @@ impl Learner {
 
     fn should_stop(&self, stop: &AtomicBool) -> bool {
         stop.load(Ordering::SeqCst)
-            || self.state.tick >= self.cfg.run.total_steps
-            || self.schedule.finished(&self.state.position)
+            || self.state.counters.tick >= self.cfg.run.total_steps
+            || self.schedule.finished(&self.state.counters.position)
     }
 
     /// The control message of this tick, or None if no actor is there to answer.
     fn next_control(&mut self) -> Option<Control> {
-        let stage = Schedule::stage(&self.state.position);
+        let stage = Schedule::stage(&self.state.counters.position);
         let mut c = Control {
             version: PROTOCOL_VERSION,
             stage,
-            tick: self.state.tick,
+            tick: self.state.counters.tick,
             seed: self.cfg.run.seed,
             ..Default::default()
         };
@@ -415,7 +430,8 @@ impl Learner {
                 None => {
                     c.kind = ControlKind::Reset;
                     c.expect_mask = available;
-                    c.seed = self.cfg.run.seed.wrapping_mul(1_000_003).wrapping_add(self.state.lockstep_episodes);
+                    c.seed =
+                        self.cfg.run.seed.wrapping_mul(1_000_003).wrapping_add(self.state.counters.lockstep_episodes);
                 }
             },
         }
@@ -428,9 +444,9 @@ impl Learner {
         for w in (0..self.views).filter(|w| c.expect_mask & (1 << w) != 0) {
             if self.slots[w].state == SlotState::Joining {
                 self.slots[w].state = SlotState::Live;
-                self.state.actors[w].joins += 1;
+                self.state.counters.actors[w].joins += 1;
                 if let Some(t) = self.slots[w].lost_at.take() {
-                    let st = &mut self.state.actors[w];
+                    let st = &mut self.state.counters.actors[w];
                     st.last_rejoin_s = t.elapsed().as_secs_f64();
                     eprintln!(
                         "learner: actor {w} rejoined at tick {} ({:?} stage), {:.2} s after its last answer",
@@ -481,7 +497,7 @@ impl Learner {
         while let Some(sample) = io.steps.receive().map_err(|e| anyhow::anyhow!("iceoryx2: receive: {e:?}"))? {
             let h = *sample.user_header();
             if let Err(why) = h.check(sample.payload().len(), self.views, self.frame_len) {
-                let r = &mut self.state.rejected;
+                let r = &mut self.state.counters.rejected;
                 match why {
                     Rejected::WrongVersion => r.wrong_version += 1,
                     Rejected::UnknownActor => r.unknown_actor += 1,
@@ -520,12 +536,18 @@ impl Learner {
                 {
                     slot.last_seen = Instant::now();
                     let (frame, features) = protocol::split_step_payload(&h, sample.payload());
-                    let st = &mut self.state.actors[w];
+                    let st = &mut self.state.counters.actors[w];
                     st.received += 1;
                     st.param_version_seen = st.param_version_seen.max(h.param_version);
+                    // Transport only: a message sent while we were busy training waited in
+                    // the buffer, which is queueing, not transport.
+                    if h.sent_at_ns >= self.waiting_since_ns {
+                        self.latency.record(protocol::now_ns().saturating_sub(h.sent_at_ns));
+                    }
+                    self.control_latency.record(h.control_latency_ns);
                     replies.insert(w, Reply { header: h, frame, features });
                 }
-                _ => self.state.actors[w].stale += 1,
+                _ => self.state.counters.actors[w].stale += 1,
             }
         }
         Ok(())
@@ -539,8 +561,8 @@ impl Learner {
         if slot.state != SlotState::Absent && slot.incarnation != incarnation {
             // A new process took the id before the deadline caught the old one's death.
             let silent = slot.last_seen.elapsed().as_secs_f64();
-            self.state.actors[w].deaths += 1;
-            self.state.actors[w].last_detection_s = silent;
+            self.state.counters.actors[w].deaths += 1;
+            self.state.counters.actors[w].last_detection_s = silent;
             slot.lost_at = Some(slot.last_seen);
             eprintln!(
                 "learner: actor {w} restarted (pid {} -> {incarnation}) {silent:.2} s after its last answer; its old episode is dropped",
@@ -560,9 +582,10 @@ impl Learner {
     /// Wait for one answer per addressed actor; mask those that miss the deadline.
     fn collect(&mut self, io: &mut Io, ctrl: &Control, deadline: Duration) -> Result<BTreeMap<usize, Reply>> {
         let mut replies = BTreeMap::new();
+        self.waiting_since_ns = protocol::now_ns();
         for w in 0..self.views {
             if ctrl.expect_mask & (1 << w) != 0 {
-                self.state.actors[w].expected += 1;
+                self.state.counters.actors[w].expected += 1;
             }
         }
         let t0 = Instant::now();
@@ -580,12 +603,12 @@ impl Learner {
         for w in 0..self.views {
             if ctrl.expect_mask & (1 << w) != 0 && !replies.contains_key(&w) {
                 let slot = &mut self.slots[w];
-                self.state.actors[w].missed += 1;
+                self.state.counters.actors[w].missed += 1;
                 if slot.state == SlotState::Live {
                     let silent = slot.last_seen.elapsed().as_secs_f64();
                     slot.state = SlotState::Absent;
                     slot.lost_at = Some(slot.last_seen);
-                    let st = &mut self.state.actors[w];
+                    let st = &mut self.state.counters.actors[w];
                     st.deaths += 1;
                     st.last_detection_s = silent;
                     eprintln!(
@@ -611,7 +634,7 @@ impl Learner {
                 reward: h.reward as f32,
                 reward_c: h.reward as f32,
             });
-            self.state.actors[w].stored += 1;
+            self.state.counters.actors[w].stored += 1;
             let slot = &mut self.slots[w];
             if first {
                 slot.ep_return = 0.0;
@@ -622,13 +645,13 @@ impl Learner {
             slot.ep_len += 1;
             if h.flags & (flags::TERMINATED | flags::TRUNCATED) != 0 {
                 finished += 1.0;
-                self.state.actors[w].episodes += 1;
+                self.state.counters.actors[w].episodes += 1;
                 let (ret, len) = (slot.ep_return, slot.ep_len);
                 self.episode_done(&format!("worker{w}"), ret, None, len, h)?;
             }
         }
         let live = self.live_mask().count_ones().max(1) as f64;
-        if finished > 0.0 && self.schedule.advance(&mut self.state.position, finished / live) {
+        if finished > 0.0 && self.schedule.advance(&mut self.state.counters.position, finished / live) {
             self.stage_switched();
         }
         Ok(())
@@ -642,8 +665,8 @@ impl Learner {
         let h0 = reference.header;
         // MuJoCo is deterministic: every instance fed the same actions must agree.
         if replies.values().any(|r| r.header.state_hash != h0.state_hash || r.header.reward != h0.reward) {
-            self.state.lockstep_divergences += 1;
-            if self.state.lockstep_divergences.is_power_of_two() {
+            self.state.counters.lockstep_divergences += 1;
+            if self.state.counters.lockstep_divergences.is_power_of_two() {
                 eprintln!(
                     "learner: lockstep instances diverged at tick {} (episode seed {}): state hashes {:?}",
                     ctrl.tick,
@@ -681,9 +704,9 @@ impl Learner {
             reward_c: reward_c as f32,
         });
         for &w in replies.keys() {
-            self.state.actors[w].stored += 1;
+            self.state.counters.actors[w].stored += 1;
         }
-        self.state.lockstep_steps += 1;
+        self.state.counters.lockstep_steps += 1;
         if !first {
             lock.ret += reward;
             lock.ret_c += reward_c;
@@ -692,9 +715,9 @@ impl Learner {
         if flags_now & (flags::TERMINATED | flags::TRUNCATED) != 0 {
             let (ret, ret_c, len) = (lock.ret, lock.ret_c, lock.len);
             self.lock = None;
-            self.state.lockstep_episodes += 1;
+            self.state.counters.lockstep_episodes += 1;
             self.episode_done("global", ret, Some(ret_c), len, &h0)?;
-            if self.schedule.advance(&mut self.state.position, 1.0) {
+            if self.schedule.advance(&mut self.state.counters.position, 1.0) {
                 self.stage_switched();
             }
             return Ok(());
@@ -723,7 +746,7 @@ impl Learner {
     }
 
     fn stage_switched(&mut self) {
-        let pos = self.state.position;
+        let pos = self.state.counters.position;
         let (m_w, m_c) = self.schedule.episodes(pos.iteration.min(self.schedule.iterations - 1));
         if self.schedule.finished(&pos) {
             eprintln!("learner: schedule complete ({} iterations)", self.schedule.iterations);
@@ -745,8 +768,8 @@ impl Learner {
         }
         self.recent_returns.push_back(ret);
         let line = serde_json::json!({
-            "tick": self.state.tick, "who": who, "stage": if who == "global" { "global" } else { "workers" },
-            "iteration": self.state.position.iteration, "return": ret, "return_c": ret_c, "length": len,
+            "tick": self.state.counters.tick, "who": who, "stage": if who == "global" { "global" } else { "workers" },
+            "iteration": self.state.counters.position.iteration, "return": ret, "return_c": ret_c, "length": len,
             "time": h.time, "distance": h.distance, "terminated": h.flags & flags::TERMINATED != 0,
         });
         writeln!(self.episodes_log, "{line}")?;
@@ -760,7 +783,7 @@ impl Learner {
         while self.state.update_budget >= 1.0 {
             self.state.update_budget -= 1.0;
             let mut did = false;
-            if self.state.position.lockstep
+            if self.state.counters.position.lockstep
                 && self.global_replay.len() >= warmup
                 && let Some(batch) = self.global_replay.sample(b, None, &mut self.rng, self.device)
             {
@@ -789,9 +812,9 @@ impl Learner {
                 }
             }
             if did {
-                self.state.updates += 1;
-                if self.state.updates.is_multiple_of(self.cfg.runtime.param_every_updates.max(1)) {
-                    self.state.param_version += 1;
+                self.state.counters.updates += 1;
+                if self.state.counters.updates.is_multiple_of(self.cfg.runtime.param_every_updates.max(1)) {
+                    self.state.counters.param_version += 1;
                     self.publish_params(params)?;
                 }
             }
@@ -801,25 +824,25 @@ impl Learner {
 
     fn publish_params(&self, params: &[ParamPublisher]) -> Result<()> {
         for (w, p) in params.iter().enumerate() {
-            protocol::send_params(p, w, self.state.param_version, &self.workers[w].net.flat_params())?;
+            protocol::send_params(p, w, self.state.counters.param_version, &self.workers[w].net.flat_params())?;
         }
         Ok(())
     }
 
     fn log_progress(&mut self, last: &mut (Instant, u64, u64)) -> Result<()> {
         let dt = last.0.elapsed().as_secs_f64().max(1e-9);
-        let ticks_s = (self.state.tick - last.1) as f64 / dt;
-        let updates_s = (self.state.updates - last.2) as f64 / dt;
-        *last = (Instant::now(), self.state.tick, self.state.updates);
+        let ticks_s = (self.state.counters.tick - last.1) as f64 / dt;
+        let updates_s = (self.state.counters.updates - last.2) as f64 / dt;
+        *last = (Instant::now(), self.state.counters.tick, self.state.counters.updates);
         let attention: Vec<f64> = self.attention_sum.iter().map(|s| s / self.attention_count.max(1) as f64).collect();
         let deviation = self.deviation_sum / self.attention_count.max(1) as f64;
         let eps: Vec<f64> = (0..self.views).map(|w| self.state.exploration.eps(w)).collect();
         let mean_ret = self.recent_returns.iter().sum::<f64>() / self.recent_returns.len().max(1) as f64;
-        let pos = self.state.position;
+        let pos = self.state.counters.position;
         let live = self.live_mask().count_ones();
         eprintln!(
             "learner: tick {}/{} | it {}/{} {} | live {live}/{} | return(last {}) {:.2} | {:.1} ticks/s {:.1} updates/s | eps {} | attention {}",
-            self.state.tick,
+            self.state.counters.tick,
             self.cfg.run.total_steps,
             (pos.iteration + 1).min(self.schedule.iterations),
             self.schedule.iterations,
@@ -833,11 +856,11 @@ impl Learner {
             if self.attention_count > 0 { fmt_vec(&attention) } else { "-".into() },
         );
         let line = serde_json::json!({
-            "tick": self.state.tick, "updates": self.state.updates, "iteration": pos.iteration, "lockstep": pos.lockstep,
+            "tick": self.state.counters.tick, "updates": self.state.counters.updates, "iteration": pos.iteration, "lockstep": pos.lockstep,
             "ticks_per_s": ticks_s, "updates_per_s": updates_s, "live": live, "mean_return": mean_ret,
             "eps": eps, "attention": attention, "attention_g": self.global.net.g_values(), "deviation": deviation,
             "losses": self.last_losses, "worker_replay": self.worker_replays.iter().map(|r| r.len()).collect::<Vec<_>>(),
-            "global_replay": self.global_replay.len(), "param_version": self.state.param_version,
+            "global_replay": self.global_replay.len(), "param_version": self.state.counters.param_version,
         });
         writeln!(self.train_log, "{line}")?;
         self.attention_sum.iter_mut().for_each(|a| *a = 0.0);
@@ -859,17 +882,10 @@ impl Learner {
         let st = &self.state;
         Summary {
             run_id: self.run_id.clone(),
+            transport_latency_us: self.latency.summary(),
+            control_latency_us: self.control_latency.summary(),
             finished,
-            tick: st.tick,
-            updates: st.updates,
-            param_version: st.param_version,
-            position: st.position,
-            lockstep_episodes: st.lockstep_episodes,
-            lockstep_steps: st.lockstep_steps,
-            lockstep_divergences: st.lockstep_divergences,
-            actors: st.actors.clone(),
-            rejected: st.rejected.clone(),
-            resumed_from_tick: st.resumed_from_tick,
+            counters: st.counters.clone(),
             eps: (0..self.views).map(|w| st.exploration.eps(w)).collect(),
             worker_replay_sizes: self.worker_replays.iter().map(|r| r.len()).collect(),
             global_replay_size: self.global_replay.len(),
@@ -878,6 +894,38 @@ impl Learner {
             attention_g: self.global.net.g_values(),
             wall_seconds: self.started.elapsed().as_secs_f64(),
         }
+    }
+}
+
+/// Latencies kept for percentiles: the first 200k samples (a few hours of ticks).
+#[derive(Default)]
+struct LatencyStats {
+    samples_ns: Vec<u64>,
+}
+
+#[derive(Debug, Clone, Default, Serialize, Deserialize)]
+pub struct LatencySummary {
+    pub samples: usize,
+    pub median: f64,
+    pub p99: f64,
+    pub max: f64,
+}
+
+impl LatencyStats {
+    fn record(&mut self, ns: u64) {
+        if self.samples_ns.len() < 200_000 {
+            self.samples_ns.push(ns);
+        }
+    }
+
+    fn summary(&self) -> LatencySummary {
+        let mut v = self.samples_ns.clone();
+        if v.is_empty() {
+            return LatencySummary::default();
+        }
+        v.sort_unstable();
+        let at = |q: f64| v[((v.len() - 1) as f64 * q).round() as usize] as f64 / 1e3;
+        LatencySummary { samples: v.len(), median: at(0.5), p99: at(0.99), max: at(1.0) }
     }
 }
 

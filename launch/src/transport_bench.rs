@@ -1,0 +1,266 @@
+//! Transport part of `adrl bench`: the actor/learner exchange on its own, with echo
+//! processes standing in for the actors (no physics, no networks), over the real protocol
+//! module (iceoryx2) and, for comparison, over Unix domain sockets carrying the same bytes.
+
+use std::io::{Read, Write};
+use std::os::unix::net::{UnixListener, UnixStream};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use adrl_common::protocol::{self, Control, ControlKind, PROTOCOL_VERSION, RunChannels, StepHeader};
+use anyhow::{Context, Result, bail};
+
+use crate::bench::Measurement;
+
+#[derive(clap::Args, Debug)]
+pub struct EchoArgs {
+    #[arg(long)]
+    pub run_id: String,
+    #[arg(long)]
+    pub id: usize,
+    #[arg(long)]
+    pub frame_bytes: usize,
+    #[arg(long, default_value_t = 50)]
+    pub features: usize,
+    /// Use this Unix socket instead of iceoryx2.
+    #[arg(long)]
+    pub uds: Option<String>,
+}
+
+/// A stand-in actor: answer every control with one frame-sized step message.
+pub fn echo(a: EchoArgs) -> Result<()> {
+    let frame = vec![7u8; a.frame_bytes];
+    let features = vec![0.5f32; a.features];
+    if let Some(path) = a.uds {
+        let mut s = UnixStream::connect(&path).with_context(|| format!("connect {path}"))?;
+        let mut ctrl = [0u8; 16];
+        let mut msg = Vec::with_capacity(frame.len() + 4 * features.len() + 8);
+        loop {
+            if s.read_exact(&mut ctrl).is_err() {
+                return Ok(());
+            }
+            let tick = u64::from_le_bytes(ctrl[..8].try_into().unwrap());
+            if tick == u64::MAX {
+                return Ok(());
+            }
+            msg.clear();
+            msg.extend_from_slice(&tick.to_le_bytes());
+            msg.extend_from_slice(&frame);
+            for f in &features {
+                msg.extend_from_slice(&f.to_le_bytes());
+            }
+            s.write_all(&(msg.len() as u32).to_le_bytes())?;
+            s.write_all(&msg)?;
+        }
+    }
+    let chans = RunChannels::new(&a.run_id)?;
+    let node = chans.node(&format!("echo-{}", a.id))?;
+    let publisher = chans.steps_publisher(&node, frame.len() + 4 * features.len())?;
+    let steps_ev = chans.event(&node, "steps")?;
+    let notifier = steps_ev.notifier_builder().create().map_err(|e| anyhow::anyhow!("{e:?}"))?;
+    let control = chans.control_subscriber(&node)?;
+    let control_ev = chans.event(&node, "control")?;
+    let listener = control_ev.listener_builder().create().map_err(|e| anyhow::anyhow!("{e:?}"))?;
+    let params = chans.param_subscriber(&node, a.id)?;
+    let mut param_version = 0;
+    let t0 = Instant::now();
+    while t0.elapsed() < Duration::from_secs(120) {
+        protocol::wait_event(&listener, Duration::from_millis(100))?;
+        while let Some(sample) = control.receive().map_err(|e| anyhow::anyhow!("{e:?}"))? {
+            let c = *sample.payload();
+            drop(sample);
+            if c.kind == ControlKind::Shutdown {
+                return Ok(());
+            }
+            if let Some((v, _)) = protocol::receive_params(&params)? {
+                param_version = v;
+            }
+            let h = StepHeader {
+                version: PROTOCOL_VERSION,
+                actor_id: a.id as u32,
+                tick: c.tick,
+                param_version,
+                control_latency_ns: protocol::now_ns().saturating_sub(c.sent_at_ns),
+                ..Default::default()
+            };
+            protocol::send_step(&publisher, h, &frame, &features)?;
+            notifier.notify().map_err(|e| anyhow::anyhow!("{e:?}"))?;
+        }
+    }
+    Ok(())
+}
+
+fn spawn_echoes(n: usize, extra: &[String]) -> Result<Vec<Child>> {
+    let exe = std::env::current_exe()?;
+    (0..n)
+        .map(|w| {
+            let mut args = vec!["bench-echo".to_string(), "--id".into(), w.to_string()];
+            args.extend(extra.iter().cloned());
+            Command::new(&exe).args(&args).stdin(Stdio::null()).spawn().context("spawn echo")
+        })
+        .collect()
+}
+
+fn quantiles(mut v: Vec<f64>) -> (f64, f64, f64) {
+    v.sort_by(|a, b| a.partial_cmp(b).unwrap());
+    let at = |q: f64| v[((v.len() - 1) as f64 * q).round() as usize];
+    (at(0.5), at(0.99), at(0.0))
+}
+
+fn row(name: &str, unit: &str, v: Vec<f64>) -> Measurement {
+    let (median, p99, min) = quantiles(v);
+    let m = Measurement { section: "transport".into(), name: name.into(), unit: unit.into(), median, min, max: p99 };
+    println!("{:<10} {:<44} {:>12.1} {:<14} [min {:.1}, p99 {:.1}]", m.section, m.name, m.median, m.unit, min, p99);
+    m
+}
+
+/// Per-tick exchange with `n` echo actors over iceoryx2, then the same bytes over UDS.
+/// (For these rows `max` holds the p99.)
+pub fn run(n: usize, frame_bytes: usize, ticks: usize, blob_floats: usize) -> Result<Vec<Measurement>> {
+    let run_id = format!("bench-transport-{}", std::process::id());
+    let chans = RunChannels::new(&run_id)?;
+    let node = chans.node("bench-learner")?;
+    let steps = chans.steps_subscriber(&node)?;
+    let steps_ev = chans.event(&node, "steps")?;
+    let listener = steps_ev.listener_builder().create().map_err(|e| anyhow::anyhow!("{e:?}"))?;
+    let control = chans.control_publisher(&node)?;
+    let control_ev = chans.event(&node, "control")?;
+    let notifier = control_ev.notifier_builder().create().map_err(|e| anyhow::anyhow!("{e:?}"))?;
+    let params: Vec<_> = (0..n).map(|w| chans.param_publisher(&node, w, blob_floats)).collect::<Result<_>>()?;
+    let extra = vec!["--run-id".to_string(), run_id.clone(), "--frame-bytes".into(), frame_bytes.to_string()];
+    let mut children = spawn_echoes(n, &extra)?;
+    let mut tick = 0u64;
+    let exchange = |tick: u64, want_version: Option<u64>| -> Result<(f64, Vec<f64>, Vec<f64>)> {
+        let t0 = Instant::now();
+        let c = Control {
+            version: PROTOCOL_VERSION,
+            tick,
+            expect_mask: u32::MAX,
+            sent_at_ns: protocol::now_ns(),
+            ..Default::default()
+        };
+        control.send_copy(c).map_err(|e| anyhow::anyhow!("{e:?}"))?;
+        notifier.notify().map_err(|e| anyhow::anyhow!("{e:?}"))?;
+        let (mut got, mut one_way, mut ctrl) = (0, Vec::new(), Vec::new());
+        while got < n {
+            if t0.elapsed() > Duration::from_secs(5) {
+                bail!("echo actors did not answer tick {tick}");
+            }
+            protocol::wait_event(&listener, Duration::from_millis(20))?;
+            while let Some(s) = steps.receive().map_err(|e| anyhow::anyhow!("{e:?}"))? {
+                let h = *s.user_header();
+                if h.tick == tick && want_version.is_none_or(|v| h.param_version >= v) {
+                    got += 1;
+                    one_way.push(protocol::now_ns().saturating_sub(h.sent_at_ns) as f64 / 1e3);
+                    ctrl.push(h.control_latency_ns as f64 / 1e3);
+                } else if h.tick == tick {
+                    // Answered before the blob arrived: ask again.
+                    return Ok((-1.0, one_way, ctrl));
+                }
+            }
+        }
+        Ok((t0.elapsed().as_secs_f64() * 1e6, one_way, ctrl))
+    };
+    // Warm-up: connections are made lazily; wait until every echo answers.
+    let t0 = Instant::now();
+    loop {
+        tick += 1;
+        if exchange(tick, None).is_ok() {
+            break;
+        }
+        if t0.elapsed() > Duration::from_secs(30) {
+            bail!("echo actors never answered");
+        }
+    }
+    for _ in 0..50 {
+        tick += 1;
+        exchange(tick, None)?;
+    }
+    let (mut rt, mut ow, mut cl) = (Vec::new(), Vec::new(), Vec::new());
+    for _ in 0..ticks {
+        tick += 1;
+        let (r, o, c) = exchange(tick, None)?;
+        rt.push(r);
+        ow.extend(o);
+        cl.extend(c);
+    }
+    let kb = frame_bytes as f64 / 1024.0;
+    let mut out = vec![
+        row(&format!("iceoryx2 tick round trip, {n} views x {kb:.0} KB"), "us", rt),
+        row("iceoryx2 actor->learner step, one way", "us", ow),
+        row("iceoryx2 learner->actor control, one way", "us", cl),
+    ];
+    // Parameter broadcast: publish a blob to every actor, then a tick that must carry it.
+    let blob = vec![0.25f32; blob_floats];
+    let mut bc = Vec::new();
+    for v in 1..=20u64 {
+        let t0 = Instant::now();
+        for (w, p) in params.iter().enumerate() {
+            protocol::send_params(p, w, v, &blob)?;
+        }
+        loop {
+            tick += 1;
+            if exchange(tick, Some(v))?.0 >= 0.0 {
+                break;
+            }
+        }
+        bc.push(t0.elapsed().as_secs_f64() * 1e3);
+    }
+    out.push(row(&format!("iceoryx2 {:.1} MB blob to {n} actors + 1 tick", blob_floats as f64 * 4e-6), "ms", bc));
+    let bye =
+        Control { version: PROTOCOL_VERSION, kind: ControlKind::Shutdown, expect_mask: u32::MAX, ..Default::default() };
+    let _ = control.send_copy(bye);
+    let _ = notifier.notify();
+    for c in children.iter_mut() {
+        let _ = c.wait();
+    }
+    drop((steps, listener, control, notifier, params, steps_ev, control_ev, node));
+    let _ = protocol::remove_run_files(&run_id);
+
+    // The same exchange over Unix domain sockets.
+    let path = format!("/tmp/adrl-bench-{}.sock", std::process::id());
+    let _ = std::fs::remove_file(&path);
+    let server = UnixListener::bind(&path)?;
+    let mut children = spawn_echoes(
+        n,
+        &[
+            "--run-id".into(),
+            "uds".into(),
+            "--frame-bytes".into(),
+            frame_bytes.to_string(),
+            "--uds".into(),
+            path.clone(),
+        ],
+    )?;
+    let mut socks: Vec<UnixStream> = (0..n).map(|_| server.accept().map(|(s, _)| s)).collect::<std::io::Result<_>>()?;
+    let mut buf = vec![0u8; frame_bytes + 4096];
+    let mut uds_rt = Vec::new();
+    for t in 0..(ticks + 50) as u64 {
+        let t0 = Instant::now();
+        for s in socks.iter_mut() {
+            let mut msg = [0u8; 16];
+            msg[..8].copy_from_slice(&t.to_le_bytes());
+            s.write_all(&msg)?;
+        }
+        for s in socks.iter_mut() {
+            let mut len = [0u8; 4];
+            s.read_exact(&mut len)?;
+            let len = u32::from_le_bytes(len) as usize;
+            s.read_exact(&mut buf[..len])?;
+        }
+        if t >= 50 {
+            uds_rt.push(t0.elapsed().as_secs_f64() * 1e6);
+        }
+    }
+    for s in socks.iter_mut() {
+        let mut msg = [0u8; 16];
+        msg[..8].copy_from_slice(&u64::MAX.to_le_bytes());
+        let _ = s.write_all(&msg);
+    }
+    for c in children.iter_mut() {
+        let _ = c.wait();
+    }
+    let _ = std::fs::remove_file(&path);
+    out.push(row(&format!("unix socket tick round trip, {n} views x {kb:.0} KB"), "us", uds_rt));
+    Ok(out)
+}
