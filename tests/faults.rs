@@ -97,9 +97,8 @@ fn sigkill_three_of_four_actors_then_all_come_back() {
     }
     assert_eq!(s["actors"][0]["deaths"], 0);
     assert_eq!(s["actors"][0]["missed"], 0, "the surviving view missed ticks");
-    for w in 1..4 {
-        assert!(s["actors"][w]["missed"].as_u64().unwrap() >= 1, "{}", s["actors"][w]);
-    }
+    // (A killed actor need not have missed a tick: its answer to the tick in flight may have
+    // come before the kill, and its restarted incarnation then joins the next tick.)
     assert_nothing_received_was_lost(&s);
 }
 
@@ -111,12 +110,19 @@ fn a_hung_actor_is_masked_then_accepted_back() {
     let (_, pid) = run.actor_pid(1, 0, MINUTE).expect("actor 1 starts");
     let (at, _) = run.wait_for("tick 20/", 0, MINUTE).expect("progress");
     let _ = std::process::Command::new("kill").args(["-STOP", &pid.to_string()]).status();
+    let stopped = std::time::Instant::now();
     let (i, _) =
         run.wait_for("actor 1 silent for", at, MINUTE).unwrap_or_else(|| panic!("hang not detected:\n{}", run.text()));
+    let detected = stopped.elapsed().as_secs_f64();
     // Training goes on with one view while the sensor hangs.
     let (k, _) = run.wait_for("live 1/2", i, MINUTE).expect("progress with one view");
     let _ = std::process::Command::new("kill").args(["-CONT", &pid.to_string()]).status();
+    let resumed = std::time::Instant::now();
     run.wait_for("actor 1 rejoined", k, MINUTE).unwrap_or_else(|| panic!("never accepted back:\n{}", run.text()));
+    println!(
+        "SIGSTOP detected after {detected:.2} s; accepted back {:.2} s after SIGCONT",
+        resumed.elapsed().as_secs_f64()
+    );
     let run_dir = out.join(run_id);
     let (status, text) = run.stop();
     assert!(status.success(), "{text}");
@@ -140,11 +146,17 @@ fn a_killed_learner_is_restarted_from_its_checkpoint_and_the_actors_rejoin() {
         .unwrap();
     let pid: u32 = String::from_utf8_lossy(&pgrep.stdout).lines().next().expect("learner pid").trim().parse().unwrap();
     sigkill(pid);
+    let killed = std::time::Instant::now();
     let (i, _) =
         run.wait_for("restarting it from the last checkpoint", at, MINUTE).unwrap_or_else(|| panic!("{}", run.text()));
+    let restarted = killed.elapsed().as_secs_f64();
     let (j, resumed) = run.wait_for("learner: resumed", i, MINUTE).unwrap_or_else(|| panic!("{}", run.text()));
     println!("{resumed}");
-    run.wait_for("live 2/2", j, MINUTE).unwrap_or_else(|| panic!("actors did not rejoin:\n{}", run.text()));
+    run.wait_for("2/2 views live", j, MINUTE).unwrap_or_else(|| panic!("actors did not rejoin:\n{}", run.text()));
+    println!(
+        "learner SIGKILL: restart begun after {restarted:.2} s, both actors training again after {:.2} s",
+        killed.elapsed().as_secs_f64()
+    );
     let run_dir = out.join(run_id);
     let (status, text) = run.stop();
     assert!(status.success(), "{text}");

@@ -132,11 +132,7 @@ pub fn run(args: BenchArgs) -> Result<()> {
                 reps,
                 || steps_per_s(&mut env, 60 * scale),
             )?;
-            if views == 1 {
-                // Renders/s alone: remove the physics share measured above.
-                let per_step = 1.0 / m.median - 1.0 / physics_rate[&task];
-                render_rate.insert(task, 1.0 / per_step.max(1e-9));
-            }
+
             out.push(Measurement {
                 name: format!("{} 84x84 renders, {views} view(s)", task.name()),
                 unit: "renders/s".into(),
@@ -147,6 +143,23 @@ pub fn run(args: BenchArgs) -> Result<()> {
             });
             out.push(m);
         }
+    }
+
+    // Renders/s at the default config's frame size, for the limit below (physics removed).
+    let default_frame = Config::load(None, &[])?.env.frame_size;
+    for task in Task::ALL {
+        let cfg = cfg_for(task, default_frame);
+        let mut env = MultiViewEnv::new(&cfg, &[0])?;
+        let m = measure(
+            "render",
+            &format!("{} {default_frame}x{default_frame} (default), 1 view", task.name()),
+            "steps/s",
+            reps,
+            || steps_per_s(&mut env, 60 * scale),
+        )?;
+        let per_step = 1.0 / m.median - 1.0 / physics_rate[&task];
+        render_rate.insert(task, 1.0 / per_step.max(1e-9));
+        out.push(m);
     }
 
     let mut nets = vec![("default (48x48, bottleneck 50)", Config::load(None, &[])?)];
@@ -198,8 +211,9 @@ pub fn run(args: BenchArgs) -> Result<()> {
     let blob = net_cost_floats(&Config::load(None, &[])?);
     out.extend(crate::transport_bench::run(4, 84 * 84 * 3, 200 * scale, blob)?);
 
-    // The limit: one 4-view tick costs 4 x (physics + render + actor forward) + the learner's
-    // share of training (updates_per_tick x 4 worker updates), all on one core.
+    // The limit of the default config: one 4-view tick costs 4 x (physics + render + actor
+    // forward) + the learner's share of training (updates_per_tick x 4 worker updates), all
+    // on one core; with both cores at best twice that.
     let default = Config::load(None, &[])?;
     let (_, fwd_ms, train_ms) = net_cost[0];
     for task in Task::ALL {
@@ -216,7 +230,7 @@ pub fn run(args: BenchArgs) -> Result<()> {
                 min: v,
                 max: v,
             };
-            println!("{:<10} {:<44} {:>12.1} {:<14} (x2 with both cores)", m.section, m.name, m.median, m.unit);
+            println!("{:<10} {:<44} {:>12.1} {:<14} (at best x2 on two cores)", m.section, m.name, m.median, m.unit);
             out.push(m);
         }
     }
