@@ -96,3 +96,16 @@ fn a_second_run_with_the_same_id_is_refused() {
     let err = String::from_utf8_lossy(&second.stderr);
     assert!(err.contains("already running") && err.lines().count() == 1, "{err}");
 }
+
+#[test]
+fn ctrl_c_right_after_start_exits_cleanly_and_leaves_no_shared_memory() {
+    for (name, wait_for) in [("ctrlc-early", "[adrl] run "), ("ctrlc-actors-up", "up (pid ")] {
+        let out = scratch(name);
+        let run = LiveRun::start(train_command(4, name, &tiny_overrides(&out)));
+        run.wait_for(wait_for, 0, std::time::Duration::from_secs(60)).expect("started");
+        let (status, text) = run.stop();
+        assert!(status.success(), "{name}: {status}\n{text}");
+        assert!(shm_left(name).is_empty(), "{name}: shared memory left: {:?}", shm_left(name));
+        assert!(!std::path::Path::new(&out.join(name).join("supervisor.pid")).exists(), "{name}: lock left");
+    }
+}

@@ -3,6 +3,7 @@
 //! (with a back-off), stops everything on Ctrl-C, and leaves no shared memory behind.
 
 use std::io::{BufRead, BufReader, Write};
+use std::os::unix::process::ExitStatusExt;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, ExitStatus, Stdio};
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -334,14 +335,20 @@ pub fn train(args: TrainArgs) -> Result<i32> {
     if !left.is_empty() {
         println!("[adrl] warning: shared-memory files left: {left:?}");
     }
-    let code = learner_status.and_then(|s| s.code()).unwrap_or(1);
+    let stopped = stop.load(Ordering::SeqCst);
+    // A Ctrl-C that came before the learner installed its handler ends it by the signal:
+    // nothing was trained yet, so that is a clean stop too.
+    let code = match learner_status {
+        Some(s) if stopped && s.signal() == Some(libc::SIGINT) => 0,
+        Some(s) => s.code().unwrap_or(1),
+        None => 1,
+    };
     match crate::plot::plot_run(&run_dir, &run_dir.join("plots")) {
         Ok(files) => {
             println!("[adrl] plots: {}", files.iter().map(|f| f.display().to_string()).collect::<Vec<_>>().join(", "))
         }
         Err(e) => println!("[adrl] no plots ({e:#})"),
     }
-    let stopped = stop.load(Ordering::SeqCst);
     println!(
         "[adrl] {} (learner exit {code}, {restarts} actor restarts, {removed} iceoryx2 files cleaned); results in {}",
         if stopped {
