@@ -29,6 +29,9 @@ pub struct BenchArgs {
     /// Repetitions of each measurement.
     #[arg(long, default_value_t = 3)]
     pub reps: usize,
+    /// Skip the system section (whole trainings with 1, 2 and 4 actors).
+    #[arg(long)]
+    pub no_system: bool,
 }
 
 #[derive(Serialize, Debug, Clone)]
@@ -235,6 +238,15 @@ pub fn run(args: BenchArgs) -> Result<()> {
         }
     }
 
+    if !args.no_system {
+        let limits: std::collections::BTreeMap<String, f64> = out
+            .iter()
+            .filter(|m| m.section == "limit" && m.name.starts_with("hopper-stairs"))
+            .map(|m| (m.name.clone(), m.median))
+            .collect();
+        out.extend(system(&args, &limits)?);
+    }
+
     std::fs::create_dir_all(&args.out)?;
     std::fs::write(args.out.join("bench.json"), serde_json::to_vec_pretty(&out)?)?;
     let mut md = String::from("| section | what | median | unit | min | max |\n|---|---|---:|---|---:|---:|\n");
@@ -247,4 +259,110 @@ pub fn run(args: BenchArgs) -> Result<()> {
     std::fs::write(args.out.join("bench.md"), md)?;
     println!("wrote {} and {}", args.out.join("bench.json").display(), args.out.join("bench.md").display());
     Ok(())
+}
+
+/// Whole trainings through the supervisor (real processes, Hopper-Stairs, default config):
+/// ticks/s in each stage with and without training, and learner updates/s, for 1, 2 and 4
+/// actors. The stages alternate every 2 episodes; each progress line of `train.jsonl`
+/// (50 ticks) is one sample, so the spread is over those lines.
+fn system(args: &BenchArgs, limits: &std::collections::BTreeMap<String, f64>) -> Result<Vec<Measurement>> {
+    let ticks = if args.quick { 300 } else { 800 };
+    let runs = args.out.join("system-runs");
+    let _ = std::fs::remove_dir_all(&runs);
+    let exe = std::env::current_exe()?;
+    let mut out = Vec::new();
+    for actors in [1usize, 2, 4] {
+        for training in [false, true] {
+            let id = format!("bench-{actors}-{}", if training { "train" } else { "act" });
+            let sets = [
+                format!("run.out_dir=\"{}\"", runs.display()),
+                format!("run.total_steps={ticks}"),
+                "run.log_every=50".into(),
+                "runtime.checkpoint_every_ticks=0".into(),
+                "adrl.iterations=1000".into(),
+                "adrl.episodes_per_iteration=4".into(),
+                "adrl.stage_ratio_first=1.0".into(),
+                "adrl.stage_ratio_last=1.0".into(),
+                format!(
+                    "ddpg.updates_per_tick={}",
+                    if training { Config::load(None, &[])?.ddpg.updates_per_tick } else { 0.0 }
+                ),
+            ];
+            let mut c = std::process::Command::new(&exe);
+            c.args(["train", "--actors", &actors.to_string(), "--run-id", &id]);
+            for s in &sets {
+                c.args(["--set", s]);
+            }
+            let status = c.stdout(std::process::Stdio::null()).stderr(std::process::Stdio::null()).status()?;
+            anyhow::ensure!(
+                status.success(),
+                "benchmark training {id} failed ({status}); see {}",
+                runs.join(&id).display()
+            );
+            let text = std::fs::read_to_string(runs.join(&id).join("metrics/train.jsonl"))?;
+            let lines: Vec<serde_json::Value> = text.lines().filter_map(|l| serde_json::from_str(l).ok()).collect();
+            for (stage, lockstep) in [("independent", false), ("lockstep", true)] {
+                let v: Vec<f64> = lines
+                    .iter()
+                    .skip(1) // the first line includes start-up and warm-up
+                    .filter(|l| l["lockstep"] == lockstep)
+                    .filter_map(|l| l["ticks_per_s"].as_f64())
+                    .collect();
+                if v.is_empty() {
+                    continue;
+                }
+                let what = if training { "acting + training" } else { "acting only" };
+                let m = summarise("system", &format!("{actors} actor(s), {stage}, {what}"), "ticks/s", v);
+                if actors == 4 {
+                    let key = format!("hopper-stairs 4-view ticks, one core, {what}");
+                    if let Some(limit) = limits.get(&key) {
+                        println!(
+                            "{:<10} {:<44} {:>12.2} {:<14} (2.0 = both cores at the limit)",
+                            "system",
+                            format!("  ratio to the one-core limit"),
+                            m.median / limit,
+                            "x"
+                        );
+                    }
+                }
+                out.push(m);
+            }
+            if training {
+                let u: Vec<f64> =
+                    lines.iter().skip(1).filter_map(|l| l["updates_per_s"].as_f64()).filter(|&u| u > 0.0).collect();
+                if !u.is_empty() {
+                    out.push(summarise(
+                        "system",
+                        &format!("{actors} actor(s), learner updates (all workers)"),
+                        "updates/s",
+                        u,
+                    ));
+                }
+            }
+        }
+    }
+    Ok(out)
+}
+
+fn summarise(section: &str, name: &str, unit: &str, mut v: Vec<f64>) -> Measurement {
+    v.sort_by(|a, b| a.partial_cmp(b).unwrap());
+    let m = Measurement {
+        section: section.into(),
+        name: name.into(),
+        unit: unit.into(),
+        median: v[v.len() / 2],
+        min: v[0],
+        max: v[v.len() - 1],
+    };
+    println!(
+        "{:<10} {:<44} {:>12.1} {:<14} [{:.1} .. {:.1}] over {} progress lines",
+        m.section,
+        m.name,
+        m.median,
+        m.unit,
+        m.min,
+        m.max,
+        v.len()
+    );
+    m
 }
