@@ -1,7 +1,5 @@
 //! The actor/learner runtime with real processes: learner + 4 actors over iceoryx2.
 
-use std::io::{BufRead, BufReader};
-
 use adrl_system_tests::*;
 
 #[test]
@@ -45,16 +43,12 @@ fn ctrl_c_mid_run_checkpoints_cleans_shared_memory_and_resumes() {
     let mut ov = tiny_overrides(&out);
     ov.push("run.log_every=10".into());
     ov.push("adrl.iterations=20".into());
-    let mut child = spawn_piped(train_command(2, run_id, &ov));
-    let stdout = child.stdout.take().unwrap();
-    let mut lines = BufReader::new(stdout).lines().map_while(Result::ok);
-    let mut seen = Vec::new();
-    assert!(wait_for_line(&mut lines, "tick 30/", &mut seen), "no progress: {seen:#?}");
-    sigint(child.id());
-    let rest: Vec<String> = lines.collect();
-    let status = child.wait().unwrap();
-    assert!(status.success(), "Ctrl-C should stop cleanly: {status} {rest:#?}");
-    assert!(rest.iter().any(|l| l.contains("resume with")), "{rest:#?}");
+    let run = LiveRun::start(train_command(2, run_id, &ov));
+    run.wait_for("tick 30/", 0, std::time::Duration::from_secs(60))
+        .unwrap_or_else(|| panic!("no progress:\n{}", run.text()));
+    let (status, text) = run.stop();
+    assert!(status.success(), "Ctrl-C should stop cleanly: {status}\n{text}");
+    assert!(text.contains("resume with"), "{text}");
     let run_dir = out.join(run_id);
     let s = summary(&run_dir);
     assert_eq!(s["finished"], false);
@@ -83,15 +77,10 @@ fn ctrl_c_mid_run_checkpoints_cleans_shared_memory_and_resumes() {
 fn a_second_run_with_the_same_id_is_refused() {
     let out = scratch("same-id");
     let run_id = "systest-same-id";
-    let mut first = spawn_piped(train_command(1, run_id, &tiny_overrides(&out)));
-    let stdout = first.stdout.take().unwrap();
-    let mut lines = BufReader::new(stdout).lines().map_while(Result::ok);
-    let mut seen = Vec::new();
-    assert!(wait_for_line(&mut lines, "up (pid", &mut seen), "{seen:#?}");
+    let first = LiveRun::start(train_command(1, run_id, &tiny_overrides(&out)));
+    first.wait_for("up (pid", 0, std::time::Duration::from_secs(60)).unwrap_or_else(|| panic!("{}", first.text()));
     let second = train_command(1, run_id, &tiny_overrides(&out)).output().unwrap();
-    sigint(first.id());
-    let _ = lines.count();
-    let _ = first.wait();
+    let _ = first.stop();
     assert!(!second.status.success());
     let err = String::from_utf8_lossy(&second.stderr);
     assert!(err.contains("already running") && err.lines().count() == 1, "{err}");

@@ -81,21 +81,9 @@ pub fn shm_left(run_id: &str) -> Vec<String> {
     protocol::shm_files_of_run(run_id)
 }
 
-/// Spawn with piped stdout so a test can wait for a line.
-pub fn spawn_piped(mut c: Command) -> Child {
+/// Spawn with piped output (read by `LiveRun`).
+fn spawn_piped(mut c: Command) -> Child {
     c.stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().expect("adrl starts")
-}
-
-/// Read lines from a child's stdout until one contains `needle` (or the stream ends).
-pub fn wait_for_line(lines: &mut impl Iterator<Item = String>, needle: &str, seen: &mut Vec<String>) -> bool {
-    for l in lines.by_ref() {
-        let hit = l.contains(needle);
-        seen.push(l);
-        if hit {
-            return true;
-        }
-    }
-    false
 }
 
 pub fn sigint(pid: u32) {

@@ -51,18 +51,8 @@ fn measure(
     reps: usize,
     mut f: impl FnMut() -> Result<f64>,
 ) -> Result<Measurement> {
-    let mut v: Vec<f64> = (0..reps.max(1)).map(|_| f()).collect::<Result<_>>()?;
-    v.sort_by(|a, b| a.partial_cmp(b).unwrap());
-    let m = Measurement {
-        section: section.into(),
-        name: name.into(),
-        unit: unit.into(),
-        median: v[v.len() / 2],
-        min: v[0],
-        max: v[v.len() - 1],
-    };
-    println!("{:<10} {:<44} {:>12.1} {:<14} [{:.1} .. {:.1}]", m.section, m.name, m.median, m.unit, m.min, m.max);
-    Ok(m)
+    let v: Vec<f64> = (0..reps.max(1)).map(|_| f()).collect::<Result<_>>()?;
+    Ok(summarise(section, name, unit, v))
 }
 
 fn cfg_for(task: Task, frame: usize) -> Config {
@@ -344,6 +334,7 @@ fn system(args: &BenchArgs, limits: &std::collections::BTreeMap<String, f64>) ->
     Ok(out)
 }
 
+/// Median and spread of repeated measurements, printed as a table row.
 fn summarise(section: &str, name: &str, unit: &str, mut v: Vec<f64>) -> Measurement {
     v.sort_by(|a, b| a.partial_cmp(b).unwrap());
     let m = Measurement {
@@ -355,7 +346,7 @@ fn summarise(section: &str, name: &str, unit: &str, mut v: Vec<f64>) -> Measurem
         max: v[v.len() - 1],
     };
     println!(
-        "{:<10} {:<44} {:>12.1} {:<14} [{:.1} .. {:.1}] over {} progress lines",
+        "{:<10} {:<44} {:>12.1} {:<14} [{:.1} .. {:.1}] over {} samples",
         m.section,
         m.name,
         m.median,
