@@ -32,6 +32,10 @@ pub struct BenchArgs {
     /// Skip the system section (whole trainings with 1, 2 and 4 actors).
     #[arg(long)]
     pub no_system: bool,
+    /// Also run the Python peer (mujoco + torch + multiprocessing) side by side with the
+    /// system section; installs its venv on first use (launch/setup-peer.sh, ~2.7 GB).
+    #[arg(long, conflicts_with = "no_system")]
+    pub peer: bool,
 }
 
 #[derive(Serialize, Debug, Clone)]
@@ -234,7 +238,11 @@ pub fn run(args: BenchArgs) -> Result<()> {
             .filter(|m| m.section == "limit" && m.name.starts_with("hopper-stairs"))
             .map(|m| (m.name.clone(), m.median))
             .collect();
-        out.extend(system(&args, &limits)?);
+        let sys = system(&args, &limits)?;
+        if args.peer {
+            out.extend(peer(&args, &sys)?);
+        }
+        out.extend(sys);
     }
 
     std::fs::create_dir_all(&args.out)?;
@@ -356,4 +364,71 @@ fn summarise(section: &str, name: &str, unit: &str, mut v: Vec<f64>) -> Measurem
         v.len()
     );
     m
+}
+
+/// The Python peer on the same MJCF files, cameras and network sizes as the default config,
+/// 4 actors, acting only and acting + training; printed next to the system's own numbers.
+fn peer(args: &BenchArgs, system: &[Measurement]) -> Result<Vec<Measurement>> {
+    let root = std::env::var("ADRL_ROOT").map(PathBuf::from).unwrap_or_else(|_| PathBuf::from("."));
+    let setup = root.join("launch/setup-peer.sh");
+    anyhow::ensure!(setup.exists(), "cannot find {}; run adrl bench from the repository root", setup.display());
+    let ok = std::process::Command::new("bash").arg(&setup).status()?;
+    anyhow::ensure!(ok.success(), "the Python peer could not be installed (launch/setup-peer.sh)");
+    let cfg = Config::load(None, &[])?;
+    let scene = adrl_common::envs::Scene::new(cfg.env.task);
+    let dir = args.out.join("peer");
+    std::fs::create_dir_all(&dir)?;
+    let xml = dir.join("model.xml");
+    std::fs::write(&xml, scene.mjcf(&[false; 4], cfg.env.frame_size))?;
+    let n = net_fc(&cfg);
+    let mut c = std::process::Command::new(root.join(".deps/peer-venv/bin/python"));
+    c.arg(root.join("launch/peer/peer.py")).arg("--xml");
+    for _ in 0..4 {
+        c.arg(&xml);
+    }
+    c.arg("--cameras").args(adrl_common::envs::CAMERA_NAMES);
+    c.args(["--size", &cfg.env.frame_size.to_string(), "--stack", &cfg.env.frame_stack.to_string()]);
+    c.args(["--substeps", &(scene.frame_skip * cfg.env.action_repeat).to_string()]);
+    c.args(["--filters", &cfg.net.conv_filters.to_string(), "--kernel", &cfg.net.conv_kernel.to_string()]);
+    c.arg("--strides").args(cfg.net.conv_strides.iter().map(|s| s.to_string()));
+    c.args(["--bottleneck", &cfg.net.bottleneck.to_string()]);
+    c.arg("--fc").args(n);
+    c.args(["--max-steps", &cfg.env.max_episode_steps.to_string(), "--tau", &cfg.ddpg.tau.to_string()]);
+    c.args(["--updates-per-tick", &cfg.ddpg.updates_per_tick.to_string()]);
+    c.args(["--ticks", if args.quick { "150" } else { "400" }]);
+    let o = c.output()?;
+    anyhow::ensure!(o.status.success(), "the Python peer failed: {}", String::from_utf8_lossy(&o.stderr));
+    let stdout = String::from_utf8_lossy(&o.stdout);
+    let line = stdout.lines().last().unwrap_or("");
+    let v: serde_json::Value = serde_json::from_str(line).map_err(|e| anyhow::anyhow!("peer output '{line}': {e}"))?;
+    let mut out = Vec::new();
+    for (key, what) in [("acting_only", "acting only"), ("acting_training", "acting + training")] {
+        let rate = v[key].as_f64().unwrap_or(0.0);
+        let ours = system.iter().find(|m| m.name == format!("4 actor(s), independent, {what}")).map(|m| m.median);
+        let m = Measurement {
+            section: "peer".into(),
+            name: format!("python 4 actors, {what}"),
+            unit: "ticks/s".into(),
+            median: rate,
+            min: rate,
+            max: rate,
+        };
+        match ours {
+            Some(r) => println!(
+                "{:<10} {:<44} {:>12.1} {:<14} adrl {r:.1} ticks/s = {:.2}x the peer",
+                m.section,
+                m.name,
+                m.median,
+                m.unit,
+                r / rate
+            ),
+            None => println!("{:<10} {:<44} {:>12.1} {:<14}", m.section, m.name, m.median, m.unit),
+        }
+        out.push(m);
+    }
+    Ok(out)
+}
+
+fn net_fc(cfg: &Config) -> Vec<String> {
+    cfg.net.fc.iter().map(|u| u.to_string()).collect()
 }

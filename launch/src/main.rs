@@ -63,6 +63,14 @@ enum Command {
         #[arg(long, default_value_t = 0)]
         view: usize,
     },
+    /// Print a task's MJCF model (cameras included), e.g. to open it in MuJoCo's viewer.
+    Mjcf {
+        #[arg(long, default_value = "hopper-stairs")]
+        task: String,
+        /// Offscreen buffer size the model asks for.
+        #[arg(long, default_value_t = 84)]
+        size: usize,
+    },
     /// A stand-in actor for the transport benchmark.
     #[command(hide = true)]
     BenchEcho(transport_bench::EchoArgs),
@@ -115,6 +123,11 @@ fn run(cli: Cli) -> Result<i32> {
         Command::Render(a) => render::run(a).map(|_| 0),
         Command::Bench(a) => bench::run(a).map(|_| 0),
         Command::Plot(a) => plot::run(a).map(|_| 0),
+        Command::Mjcf { task, size } => {
+            let task = adrl_common::config::Task::parse(&task).map_err(anyhow::Error::msg)?;
+            print!("{}", adrl_common::envs::Scene::new(task).mjcf(&[false; 4], size));
+            Ok(0)
+        }
         Command::BenchEcho(a) => transport_bench::echo(a).map(|_| 0),
         Command::Probe { task, seed, steps, view } => {
             let mut cfg = Config::default();
