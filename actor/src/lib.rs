@@ -216,8 +216,3 @@ pub fn run(cfg: &Config, run_id: &str, id: usize, stop: Arc<AtomicBool>) -> Resu
         }
     }
 }
-
-/// Random actions: the baseline policy of the learning test and the benchmark.
-pub fn random_action(dim: usize, rng: &mut impl rand::Rng) -> Vec<f32> {
-    (0..dim).map(|_| rng.random_range(-1.0..1.0)).collect()
-}

@@ -135,6 +135,9 @@ pub struct AdrlConfig {
     pub stage_ratio_last: f64,
     /// gamma_r of eq:r_c.
     pub deviation_weight: f64,
+    /// Initial value of every attention parameter g_w of eq:pool (the paper gives none;
+    /// small, so that early critic values do not saturate the softmax).
+    pub attention_init: f64,
     /// T_w: window of delta^(w) averaged for eps^(w).
     pub eps_window: usize,
     /// eps^(w) = eps_scale * mean(delta^(w)), clamped to [eps_min, eps_max].
@@ -220,6 +223,7 @@ impl Default for AdrlConfig {
             stage_ratio_first: 10.0,
             stage_ratio_last: 0.1,
             deviation_weight: 0.1,
+            attention_init: 0.1,
             eps_window: 1000,
             eps_scale: 1.0,
             eps_min: 0.05,

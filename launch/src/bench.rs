@@ -206,7 +206,11 @@ pub fn run(args: BenchArgs) -> Result<()> {
 
     // Transport alone: echo actors, 84x84 frames, iceoryx2 and Unix sockets side by side.
     let blob = net_cost_floats(&Config::load(None, &[])?);
-    out.extend(crate::transport_bench::run(4, 84 * 84 * 3, 200 * scale, blob)?);
+    // 1, 2, 4 and 8 echo actors: how the exchange grows with the number of views (the real
+    // tasks stop at 4 cameras; the transport does not care).
+    for n in [1, 2, 4, 8] {
+        out.extend(crate::transport_bench::run(n, 84 * 84 * 3, 200 * scale, blob)?);
+    }
 
     // The limit of the default config: one 4-view tick costs 4 x (physics + render + actor
     // forward) + the learner's share of training (updates_per_tick x 4 worker updates), all

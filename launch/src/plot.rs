@@ -91,7 +91,8 @@ pub fn plot_run(run: &Path, out: &Path) -> Result<Vec<PathBuf>> {
         .map(|v| {
             let s = train
                 .iter()
-                .filter(|t| t["lockstep"] == true)
+                // Lines without lockstep steps carry no weights (older runs wrote zeros).
+                .filter(|t| t["attention"].as_array().is_some_and(|a| a.iter().any(|x| x.as_f64() != Some(0.0))))
                 .filter_map(|t| Some((t["tick"].as_f64()?, t["attention"].get(v)?.as_f64()?)))
                 .collect();
             (format!("view {v} ({})", adrl_common::envs::CAMERA_NAMES.get(v).unwrap_or(&"?")), s)

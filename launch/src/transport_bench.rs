@@ -187,8 +187,8 @@ pub fn run(n: usize, frame_bytes: usize, ticks: usize, blob_floats: usize) -> Re
     let kb = frame_bytes as f64 / 1024.0;
     let mut out = vec![
         row(&format!("iceoryx2 tick round trip, {n} views x {kb:.0} KB"), "us", rt),
-        row("iceoryx2 actor->learner step, one way", "us", ow),
-        row("iceoryx2 learner->actor control, one way", "us", cl),
+        row(&format!("iceoryx2 actor->learner step, one way ({n} views)"), "us", ow),
+        row(&format!("iceoryx2 learner->actor control, one way ({n} views)"), "us", cl),
     ];
     // Parameter broadcast: publish a blob to every actor, then a tick that must carry it.
     let blob = vec![0.25f32; blob_floats];

@@ -198,7 +198,7 @@ impl Learner {
         let d = &cfg.ddpg;
         let mut workers: Vec<WorkerLearner> =
             (0..views).map(|_| WorkerLearner::new(&spec, device, d.actor_lr, d.critic_lr)).collect();
-        let mut global = GlobalLearner::new(&spec, views, 0.1, device, d.actor_lr, d.critic_lr);
+        let mut global = GlobalLearner::new(&spec, views, cfg.adrl.attention_init, device, d.actor_lr, d.critic_lr);
         let side = cfg.env.frame_size;
         let compat = Compatibility::of(cfg, action_dim);
         let mut worker_replays: Vec<Replay> =
@@ -834,7 +834,12 @@ impl Learner {
         let ticks_s = (self.state.counters.tick - last.1) as f64 / dt;
         let updates_s = (self.state.counters.updates - last.2) as f64 / dt;
         *last = (Instant::now(), self.state.counters.tick, self.state.counters.updates);
-        let attention: Vec<f64> = self.attention_sum.iter().map(|s| s / self.attention_count.max(1) as f64).collect();
+        // Empty when no lockstep step happened since the last line (no attention computed).
+        let attention: Vec<f64> = if self.attention_count == 0 {
+            Vec::new()
+        } else {
+            self.attention_sum.iter().map(|s| s / self.attention_count as f64).collect()
+        };
         let deviation = self.deviation_sum / self.attention_count.max(1) as f64;
         let eps: Vec<f64> = (0..self.views).map(|w| self.state.exploration.eps(w)).collect();
         let mean_ret = self.recent_returns.iter().sum::<f64>() / self.recent_returns.len().max(1) as f64;
@@ -938,4 +943,5 @@ fn fmt_vec(v: &[f64]) -> String {
     format!("[{}]", v.iter().map(|x| format!("{x:.2}")).collect::<Vec<_>>().join(" "))
 }
 
+// Ant-Maze has the widest action (8): every task's action fits the protocol's arrays.
 const _: () = assert!(MAX_ACTION >= 8);
