@@ -251,7 +251,8 @@ pub fn run(args: BenchArgs) -> Result<()> {
 
     std::fs::create_dir_all(&args.out)?;
     std::fs::write(args.out.join("bench.json"), serde_json::to_vec_pretty(&out)?)?;
-    let mut md = String::from("| section | what | median | unit | min | max |\n|---|---|---:|---|---:|---:|\n");
+    let mut md =
+        String::from("| section | what | median | unit | min | max (transport: p99) |\n|---|---|---:|---|---:|---:|\n");
     for m in &out {
         md.push_str(&format!(
             "| {} | {} | {:.1} | {} | {:.1} | {:.1} |\n",
