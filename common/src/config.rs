@@ -155,7 +155,8 @@ pub struct RuntimeConfig {
     pub param_every_updates: u64,
     /// An actor silent for this long is treated as dead (its view masked).
     pub actor_deadline_ms: u64,
-    /// How long an actor waits for the learner before it gives up and exits.
+    /// How long an actor waits for the learner before it gives up and exits (long enough
+    /// for a paper-scale checkpoint, during which the learner sends nothing).
     pub learner_deadline_ms: u64,
     /// Checkpoint every this many ticks (0 = only at the end).
     pub checkpoint_every_ticks: u64,
@@ -238,7 +239,7 @@ impl Default for RuntimeConfig {
         RuntimeConfig {
             param_every_updates: 100,
             actor_deadline_ms: 3000,
-            learner_deadline_ms: 10_000,
+            learner_deadline_ms: 60_000,
             checkpoint_every_ticks: 10_000,
             checkpoint_replay: false,
         }

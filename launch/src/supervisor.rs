@@ -283,8 +283,10 @@ pub fn train(args: TrainArgs) -> Result<i32> {
                 && let Ok(Some(status)) = p.child.try_wait()
             {
                 let up = p.started.elapsed();
-                if status.code() == Some(0) || status.code() == Some(EXIT_LEARNER_SILENT) {
-                    // Told to stop, or the learner is gone: nothing to restart for.
+                // Told to stop: nothing to restart for. (An actor that gave up on a silent
+                // learner is restarted like a crashed one: the learner is alive, or it would
+                // have been noticed above.)
+                if status.code() == Some(0) {
                     println!("[adrl] {} exited ({status})", p.name);
                     actors[w] = None;
                     continue;
