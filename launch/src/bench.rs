@@ -307,8 +307,10 @@ fn system(args: &BenchArgs, limits: &std::collections::BTreeMap<String, f64>) ->
             for (stage, lockstep) in [("independent", false), ("lockstep", true)] {
                 let v: Vec<f64> = lines
                     .iter()
-                    .skip(1) // the first line includes start-up and warm-up
+                    .skip(1) // the first line includes start-up
                     .filter(|l| l["lockstep"] == lockstep)
+                    // With training, only lines where it ran (not the replay warm-up).
+                    .filter(|l| !training || l["updates_per_s"].as_f64().is_some_and(|u| u > 0.0))
                     .filter_map(|l| l["ticks_per_s"].as_f64())
                     .collect();
                 if v.is_empty() {
