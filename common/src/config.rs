@@ -371,11 +371,7 @@ impl Config {
             }
         }
         // The encoder must leave at least one pixel.
-        let mut side = e.frame_size as i64;
-        for &s in &n.conv_strides {
-            side = (side - n.conv_kernel) / s + 1;
-        }
-        if side < 1 {
+        if self.conv_output_side() < 1 {
             return Err(format!(
                 "net.conv_strides {:?} with kernel {} shrink a {}x{} frame to nothing; use a larger env.frame_size or smaller strides",
                 n.conv_strides, n.conv_kernel, e.frame_size, e.frame_size

@@ -211,10 +211,6 @@ impl RunChannels {
             .map_err(ioerr("create node"))
     }
 
-    pub fn iox_config(&self) -> &Config {
-        &self.config
-    }
-
     fn name(&self, what: &str) -> Result<ServiceName> {
         ServiceName::new(&format!("adrl/{}/{what}", self.run_id)).map_err(ioerr("service name"))
     }

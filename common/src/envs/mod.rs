@@ -56,7 +56,6 @@ pub struct MultiViewEnv {
 }
 
 struct RenderedView {
-    view: usize,
     camera_id: usize,
     noise_var: f64,
     stack: FrameStack,
@@ -127,7 +126,6 @@ impl MultiViewEnv {
             .iter()
             .zip(camera_ids)
             .map(|(&view, camera_id)| RenderedView {
-                view,
                 camera_id,
                 noise_var: noise[view],
                 stack: FrameStack::new(ecfg.frame_stack),
@@ -300,10 +298,6 @@ impl MultiViewEnv {
     /// The frame stack of the `i`-th rendered view as CHW floats in [0,1].
     pub fn observation(&self, i: usize) -> Vec<f32> {
         self.views[i].stack.to_chw(self.cfg.frame_size)
-    }
-
-    pub fn rendered_views(&self) -> Vec<usize> {
-        self.views.iter().map(|v| v.view).collect()
     }
 
     /// Hash of the physical state (time, qpos, qvel): equal across lockstep instances.
