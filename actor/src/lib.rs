@@ -1,9 +1,10 @@
 //! An actor process: one camera view of its own MuJoCo instance.
 //!
 //! It waits for the learner's `Control` each tick, applies its own exploratory action
-//! (workers' stage) or the global action (lockstep), renders its camera, evaluates its copy
-//! of worker w's network for x^(w), a^(w) and f_w (eq:critic), and publishes one step message.
-//! New worker parameters are swapped in between steps.
+//! (workers' stage), the global action (lockstep) or the action the learner chose for it
+//! (directed: the on-policy baselines), renders its camera, evaluates its copy of worker w's
+//! network for x^(w), a^(w) and f_w (eq:critic) unless the learner does the inference, and
+//! publishes one step message. New worker parameters are swapped in between steps.
 
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -43,7 +44,8 @@ struct Episode {
 
 pub fn run(cfg: &Config, run_id: &str, id: usize, stop: Arc<AtomicBool>) -> Result<ActorExit> {
     tch::set_num_threads(1);
-    let mut env = MultiViewEnv::new(cfg, &[id]).with_context(|| format!("actor {id}: building the environment"))?;
+    let camera = cfg.camera_of(id);
+    let mut env = MultiViewEnv::new(cfg, &[camera]).with_context(|| format!("actor {id}: building the environment"))?;
     let dim = env.action_dim();
     let mut net = WorkerNet::new(&NetSpec::new(cfg, dim), Device::Cpu);
     let mut param_version = 0u64;
@@ -94,7 +96,7 @@ pub fn run(cfg: &Config, run_id: &str, id: usize, stop: Arc<AtomicBool>) -> Resu
     marker(flags::HELLO, param_version)?;
     eprintln!(
         "actor {id}: up (pid {incarnation}, camera {}, {} params)",
-        adrl_common::envs::CAMERA_NAMES[id],
+        adrl_common::envs::CAMERA_NAMES[camera],
         net.num_params()
     );
 
@@ -150,7 +152,11 @@ pub fn run(cfg: &Config, run_id: &str, id: usize, stop: Arc<AtomicBool>) -> Resu
             }
             let reset_seed = match (c.kind, c.stage, &episode) {
                 (ControlKind::Reset, Stage::Lockstep, _) => Some(c.seed),
-                (ControlKind::Reset, Stage::Independent, _) | (ControlKind::Step, Stage::Independent, None) => {
+                (ControlKind::Step, Stage::Directed, _) if c.reset_mask & (1 << id) != 0 => {
+                    Some(independent_seed(c.seed, id, episodes_started))
+                }
+                (ControlKind::Reset, Stage::Independent | Stage::Directed, _)
+                | (ControlKind::Step, Stage::Independent | Stage::Directed, None) => {
                     Some(independent_seed(c.seed, id, episodes_started))
                 }
                 (ControlKind::Step, Stage::Lockstep, None) => {
@@ -174,6 +180,7 @@ pub fn run(cfg: &Config, run_id: &str, id: usize, stop: Arc<AtomicBool>) -> Resu
                 let ep = episode.as_mut().expect("checked above");
                 let action: Vec<f32> = match c.stage {
                     Stage::Lockstep => c.action[..dim].to_vec(),
+                    Stage::Directed => c.actions[id][..dim].to_vec(),
                     Stage::Independent => {
                         let eps = c.eps[id];
                         ep.worker_action
@@ -191,7 +198,12 @@ pub fn run(cfg: &Config, run_id: &str, id: usize, stop: Arc<AtomicBool>) -> Resu
                     | if out.truncated { flags::TRUNCATED } else { 0 };
                 h.applied_action[..dim].copy_from_slice(&action);
             }
-            let (x, a, f) = net.evaluate(&env.observation(0));
+            // In the directed stage the learner runs the policy on the frames it receives.
+            let (x, a, f) = if c.stage == Stage::Directed {
+                (Vec::new(), vec![0.0; dim], 0.0)
+            } else {
+                net.evaluate(&env.observation(0))
+            };
             let ep = episode.as_mut().expect("episode");
             h.episode = ep.index;
             h.step = ep.step;

@@ -23,7 +23,107 @@ pub struct Config {
     pub net: NetConfig,
     pub ddpg: DdpgConfig,
     pub adrl: AdrlConfig,
+    pub ppo: PpoConfig,
+    pub a3c: A3cConfig,
+    pub eval: EvalConfig,
     pub runtime: RuntimeConfig,
+}
+
+/// The learning algorithm of a run: ADRL or one of the paper's baselines (section
+/// "Baselines"). All share the actors, transport, networks, replay and evaluation.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Algo {
+    /// Attention over the workers' views, two-stage training (the paper's method).
+    Adrl,
+    /// One DDPG worker on the front view.
+    Ddpg,
+    /// Distributed DDPG: every actor on the front view of its own world, one shared replay,
+    /// one network.
+    D3pg,
+    /// PPO (clipped surrogate, GAE), Gaussian policy, front view, one world per actor.
+    Ppo,
+    /// Advantage actor-critic with n-step returns, Gaussian policy, front view, one world per
+    /// actor; run synchronously by the central learner (the A2C form of A3C).
+    A3c,
+    /// One DDPG worker per view; the applied action is the workers' average.
+    ActAvg,
+    /// ... the worker action with the least total Euclidean distance to the others.
+    ActCnt,
+    /// ... per dimension the centre of the most populated of 10 equal bins.
+    ActMjv,
+    /// One DDPG on the concatenated features of all views.
+    FtComb,
+}
+
+impl Algo {
+    pub const ALL: [Algo; 9] = [
+        Algo::Adrl,
+        Algo::Ddpg,
+        Algo::D3pg,
+        Algo::Ppo,
+        Algo::A3c,
+        Algo::ActAvg,
+        Algo::ActCnt,
+        Algo::ActMjv,
+        Algo::FtComb,
+    ];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Algo::Adrl => "adrl",
+            Algo::Ddpg => "ddpg",
+            Algo::D3pg => "d3pg",
+            Algo::Ppo => "ppo",
+            Algo::A3c => "a3c",
+            Algo::ActAvg => "act-avg",
+            Algo::ActCnt => "act-cnt",
+            Algo::ActMjv => "act-mjv",
+            Algo::FtComb => "ft-comb",
+        }
+    }
+
+    /// The name as the paper's tables print it.
+    pub fn label(self) -> &'static str {
+        match self {
+            Algo::Adrl => "ADRL",
+            Algo::Ddpg => "DDPG",
+            Algo::D3pg => "D3PG",
+            Algo::Ppo => "PPO",
+            Algo::A3c => "A3C",
+            Algo::ActAvg => "ACT-AVG",
+            Algo::ActCnt => "ACT-CNT",
+            Algo::ActMjv => "ACT-MJV",
+            Algo::FtComb => "FT-COMB",
+        }
+    }
+
+    pub fn parse(s: &str) -> Result<Algo, String> {
+        Algo::ALL.into_iter().find(|a| a.name() == s).ok_or_else(|| {
+            let names: Vec<&str> = Algo::ALL.iter().map(|a| a.name()).collect();
+            format!("unknown algorithm '{s}'; use one of {}", names.join(", "))
+        })
+    }
+
+    /// Baselines that see only the front camera (every actor renders camera 0).
+    pub fn single_view(self) -> bool {
+        matches!(self, Algo::Ddpg | Algo::D3pg | Algo::Ppo | Algo::A3c)
+    }
+
+    /// On-policy baselines: the learner picks every action (central inference).
+    pub fn on_policy(self) -> bool {
+        matches!(self, Algo::Ppo | Algo::A3c)
+    }
+
+    /// Baselines whose actors all step one world in lockstep with one applied action.
+    pub fn lockstep_only(self) -> bool {
+        matches!(self, Algo::ActAvg | Algo::ActCnt | Algo::ActMjv | Algo::FtComb)
+    }
+
+    /// DDPG-style learners with one network shared by every actor.
+    pub fn shared_network(self) -> bool {
+        matches!(self, Algo::Ddpg | Algo::D3pg)
+    }
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize)]
@@ -59,7 +159,10 @@ pub struct RunConfig {
     /// Folder under which each run gets `<out_dir>/<run_id>/`.
     pub out_dir: PathBuf,
     pub seed: u64,
-    /// Number of actor processes = number of views N_w (at most the task's cameras).
+    /// ADRL or a baseline: adrl, ddpg, d3pg, ppo, a3c, act-avg, act-cnt, act-mjv, ft-comb.
+    pub algo: Algo,
+    /// Number of actor processes = number of views N_w (at most the task's cameras); the
+    /// single-view baselines run this many copies of the front view.
     pub actors: usize,
     /// Environment steps (all views together count once per lockstep/independent tick).
     pub total_steps: u64,
@@ -148,6 +251,49 @@ pub struct AdrlConfig {
     pub eps_init: f64,
 }
 
+/// PPO (Schulman et al. 2017); the paper gives no values, these are the usual MuJoCo ones.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PpoConfig {
+    /// Steps each actor collects before an update.
+    pub rollout_steps: usize,
+    pub epochs: usize,
+    pub minibatch_size: usize,
+    pub lr: f64,
+    pub clip: f64,
+    pub gae_lambda: f64,
+    pub value_coef: f64,
+    pub entropy_coef: f64,
+    /// log sigma of the Gaussian policy at the start (learned, state-independent).
+    pub init_log_std: f64,
+    pub max_grad_norm: f64,
+}
+
+/// A3C (Mnih et al. 2016): n-step returns, one gradient step per rollout.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct A3cConfig {
+    /// t_max: steps each actor collects before an update.
+    pub n_steps: usize,
+    pub lr: f64,
+    pub value_coef: f64,
+    pub entropy_coef: f64,
+    pub init_log_std: f64,
+    pub max_grad_norm: f64,
+}
+
+/// `adrl eval`: the paper's evaluation protocol (section "Comparison with Baselines").
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct EvalConfig {
+    /// Episodes with the deterministic policy (paper: 100).
+    pub episodes: usize,
+    /// sigma_E^2 added to all views during evaluation (paper: 0.01).
+    pub env_noise_var: f64,
+    /// Reset seeds of evaluation episodes start here (apart from training's).
+    pub seed: u64,
+}
+
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct RuntimeConfig {
@@ -166,7 +312,14 @@ pub struct RuntimeConfig {
 
 impl Default for RunConfig {
     fn default() -> Self {
-        RunConfig { out_dir: PathBuf::from("runs"), seed: 1, actors: 4, total_steps: 30_000_000, log_every: 1000 }
+        RunConfig {
+            out_dir: PathBuf::from("runs"),
+            seed: 1,
+            algo: Algo::Adrl,
+            actors: 4,
+            total_steps: 30_000_000,
+            log_every: 1000,
+        }
     }
 }
 
@@ -231,6 +384,42 @@ impl Default for AdrlConfig {
             eps_max: 0.5,
             eps_init: 0.3,
         }
+    }
+}
+
+impl Default for PpoConfig {
+    fn default() -> Self {
+        PpoConfig {
+            rollout_steps: 512,
+            epochs: 10,
+            minibatch_size: 64,
+            lr: 3e-4,
+            clip: 0.2,
+            gae_lambda: 0.95,
+            value_coef: 0.5,
+            entropy_coef: 0.0,
+            init_log_std: -0.5,
+            max_grad_norm: 0.5,
+        }
+    }
+}
+
+impl Default for A3cConfig {
+    fn default() -> Self {
+        A3cConfig {
+            n_steps: 20,
+            lr: 1e-4,
+            value_coef: 0.5,
+            entropy_coef: 1e-4,
+            init_log_std: -0.5,
+            max_grad_norm: 40.0,
+        }
+    }
+}
+
+impl Default for EvalConfig {
+    fn default() -> Self {
+        EvalConfig { episodes: 100, env_noise_var: 0.01, seed: 1_000_000 }
     }
 }
 
@@ -370,6 +559,34 @@ impl Config {
                 return Err(msg);
             }
         }
+        let (p, a3) = (&self.ppo, &self.a3c);
+        let algo_checks: [(bool, String); 5] = [
+            (
+                self.run.algo != Algo::Ddpg || self.run.actors == 1,
+                format!(
+                    "run.algo = \"ddpg\" is one worker on the front view: set run.actors = 1 (d3pg runs {} copies)",
+                    self.run.actors
+                ),
+            ),
+            (
+                p.rollout_steps >= 1 && p.epochs >= 1 && p.minibatch_size >= 1 && p.lr > 0.0 && p.clip > 0.0,
+                "ppo.rollout_steps, ppo.epochs, ppo.minibatch_size must be >= 1; ppo.lr and ppo.clip > 0".into(),
+            ),
+            (
+                (0.0..=1.0).contains(&p.gae_lambda) && p.max_grad_norm > 0.0 && a3.max_grad_norm > 0.0,
+                "ppo.gae_lambda must be in [0, 1]; ppo/a3c.max_grad_norm > 0".into(),
+            ),
+            (a3.n_steps >= 1 && a3.lr > 0.0, "a3c.n_steps must be >= 1 and a3c.lr > 0".into()),
+            (
+                self.eval.episodes >= 1 && self.eval.env_noise_var >= 0.0,
+                "eval.episodes must be >= 1 and eval.env_noise_var >= 0".into(),
+            ),
+        ];
+        for (ok, msg) in algo_checks {
+            if !ok {
+                return Err(msg);
+            }
+        }
         // The encoder must leave at least one pixel.
         if self.conv_output_side() < 1 {
             return Err(format!(
@@ -387,6 +604,11 @@ impl Config {
             side = (side - self.net.conv_kernel) / s + 1;
         }
         side
+    }
+
+    /// The camera actor `actor` renders: the front one for the single-view baselines.
+    pub fn camera_of(&self, actor: usize) -> usize {
+        if self.run.algo.single_view() { 0 } else { actor }
     }
 
     /// The camera that gets sigma_P^2 noise, if any.
@@ -448,6 +670,27 @@ mod tests {
         assert_eq!(paper.ddpg, defaults.ddpg);
         assert_eq!(paper.adrl, defaults.adrl);
         assert_eq!(paper.env, defaults.env);
+        assert_eq!(paper.ppo, defaults.ppo);
+        assert_eq!(paper.a3c, defaults.a3c);
+        assert_eq!(paper.eval, defaults.eval);
+        assert_eq!(paper.run.algo, Algo::Adrl);
+    }
+
+    #[test]
+    fn algorithms_parse_and_ddpg_needs_one_actor() {
+        for a in Algo::ALL {
+            let c = Config::load(None, &[format!("run.algo=\"{}\"", a.name()), "run.actors=1".into()]).unwrap();
+            assert_eq!(c.run.algo, a);
+            assert_eq!(Algo::parse(a.name()), Ok(a));
+        }
+        let err = Config::load(None, &["run.algo=\"ddpg\"".into()]).unwrap_err().to_string();
+        assert!(err.contains("run.actors = 1"), "{err}");
+        let err = Config::load(None, &["run.algo=\"sac\"".into()]).unwrap_err().to_string();
+        assert!(err.contains("unknown variant") && err.contains("run.algo"), "{err}");
+        let c = Config::load(None, &["run.algo=\"d3pg\"".into()]).unwrap();
+        assert_eq!((0..4).map(|w| c.camera_of(w)).collect::<Vec<_>>(), vec![0, 0, 0, 0]);
+        let c = Config::load(None, &["run.algo=\"act-cnt\"".into()]).unwrap();
+        assert_eq!((0..4).map(|w| c.camera_of(w)).collect::<Vec<_>>(), vec![0, 1, 2, 3]);
     }
 
     #[test]

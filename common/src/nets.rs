@@ -281,6 +281,21 @@ impl Adam {
         }
     }
 
+    /// Scale all gradients so that their joint L2 norm is at most `max_norm`; returns the
+    /// norm before scaling.
+    pub fn clip_grad_norm(&mut self, max_norm: f64) -> f64 {
+        tch::no_grad(|| {
+            let grads: Vec<Tensor> = self.params.iter().map(|(_, p)| p.grad()).filter(|g| g.defined()).collect();
+            let total: f64 = grads.iter().map(|g| g.square().sum(Kind::Double).double_value(&[])).sum::<f64>().sqrt();
+            if total > max_norm {
+                for mut g in grads {
+                    let _ = g.g_mul_scalar_(max_norm / (total + 1e-6));
+                }
+            }
+            total
+        })
+    }
+
     /// One Adam step on every parameter that has a gradient.
     pub fn step(&mut self) {
         self.steps += 1;

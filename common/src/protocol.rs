@@ -3,7 +3,8 @@
 //!
 //! Stepping is driven by the learner, one tick at a time:
 //! 1. learner -> all actors: `Control` (Step with per-worker eps, or the global action in
-//!    lockstep; Reset with a common seed; Shutdown), then a `control` event;
+//!    lockstep, or one action per actor in the directed stage; Reset with a common seed;
+//!    Shutdown), then a `control` event;
 //! 2. each actor -> learner: one `StepHeader` + payload [frame u8 | features f32 LE], then a
 //!    `steps` event. The reply carries the step just taken (applied action, reward, flags)
 //!    and the new state (frame, x^(w), a^(w) = mu^(w)(s), f_w = Q^(w)(s, a^(w)), eq:critic).
@@ -21,7 +22,7 @@ use iceoryx2::prelude::*;
 use crate::config::MAX_VIEWS;
 
 /// Bumped whenever a layout below changes; both sides reject other versions.
-pub const PROTOCOL_VERSION: u32 = 2;
+pub const PROTOCOL_VERSION: u32 = 3;
 /// Largest action dimension of any task (Ant-Maze: 8).
 pub const MAX_ACTION: usize = 8;
 /// Publishers on the steps service: every actor, a restarted actor whose dead predecessor
@@ -61,6 +62,9 @@ pub enum Stage {
     Independent = 0,
     /// Global stage: all actors apply the learner's global action to identical worlds.
     Lockstep = 1,
+    /// Each actor runs its own episodes and applies the action the learner chose for it
+    /// (`Control::actions`): central inference for the on-policy baselines (PPO, A3C).
+    Directed = 2,
 }
 
 /// Learner -> actors, once per tick.
@@ -79,6 +83,12 @@ pub struct Control {
     pub eps: [f32; MAX_VIEWS],
     /// The global action a^c in lockstep.
     pub action: [f32; MAX_ACTION],
+    /// Per-actor actions in the directed stage.
+    pub actions: [[f32; MAX_ACTION]; MAX_VIEWS],
+    /// Directed stage: actors (bit w) that must start a new episode now, because the
+    /// learner knows no episode of theirs (it restarted, or they just joined).
+    pub reset_mask: u32,
+    pub _pad: u32,
     /// Wall-clock time of the send (ns since the epoch): the actors, idle while they wait
     /// for it, measure the learner -> actor latency.
     pub sent_at_ns: u64,

@@ -69,6 +69,11 @@ impl FrameStack {
         self.frames.push_back(frame.to_vec());
     }
 
+    /// The frames, oldest first, concatenated (HWC u8 each): the replay's storage layout.
+    pub fn bytes(&self) -> Vec<u8> {
+        self.frames.iter().flat_map(|f| f.iter().copied()).collect()
+    }
+
     /// Channels-first float planes [depth*3, side, side] in [0,1], the network's input layout.
     pub fn to_chw(&self, side: usize) -> Vec<f32> {
         let refs: Vec<&[u8]> = self.frames.iter().map(|f| f.as_slice()).collect();
