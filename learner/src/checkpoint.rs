@@ -10,12 +10,13 @@ use anyhow::{Context, Result, bail};
 use serde::{Deserialize, Serialize};
 use tch::Tensor;
 
+use crate::networks::Networks;
 use crate::replay::Replay;
-use crate::training::{GlobalLearner, WorkerLearner};
 
 /// What must match between the run that wrote a checkpoint and the one that loads it.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Compatibility {
+    pub algo: String,
     pub task: String,
     pub views: usize,
     pub action_dim: usize,
@@ -28,6 +29,7 @@ impl Compatibility {
     pub fn of(cfg: &adrl_common::config::Config, action_dim: usize) -> Compatibility {
         let n = &cfg.net;
         Compatibility {
+            algo: cfg.run.algo.name().to_string(),
             task: cfg.env.task.name().to_string(),
             views: cfg.run.actors,
             action_dim,
@@ -82,9 +84,9 @@ pub fn checkpoint_dir(run_dir: &Path) -> PathBuf {
     run_dir.join("checkpoint")
 }
 
-fn named_tensors(workers: &[WorkerLearner], global: &GlobalLearner) -> Vec<(String, Tensor)> {
+fn named_tensors(nets: &Networks) -> Vec<(String, Tensor)> {
     let mut out = Vec::new();
-    for (w, l) in workers.iter().enumerate() {
+    for (w, l) in nets.workers.iter().enumerate() {
         for (n, t) in l.net.named_variables() {
             out.push((format!("w{w}.net.{n}"), t));
         }
@@ -94,16 +96,21 @@ fn named_tensors(workers: &[WorkerLearner], global: &GlobalLearner) -> Vec<(Stri
         out.extend(l.critic_opt.state(&format!("w{w}.critic_opt")));
         out.extend(l.actor_opt.state(&format!("w{w}.actor_opt")));
     }
-    for (tag, net) in [("g.net", &global.net), ("g.target", &global.target)] {
-        for (n, t) in adrl_common::nets::sorted_variables(&net.critic_vs, "critic/") {
-            out.push((format!("{tag}.{n}"), t));
+    if let Some(global) = &nets.global {
+        for (tag, net) in [("g.net", &global.net), ("g.target", &global.target)] {
+            for (n, t) in adrl_common::nets::sorted_variables(&net.critic_vs, "critic/") {
+                out.push((format!("{tag}.{n}"), t));
+            }
+            for (n, t) in adrl_common::nets::sorted_variables(&net.actor_vs, "actor/") {
+                out.push((format!("{tag}.{n}"), t));
+            }
         }
-        for (n, t) in adrl_common::nets::sorted_variables(&net.actor_vs, "actor/") {
-            out.push((format!("{tag}.{n}"), t));
-        }
+        out.extend(global.critic_opt.state("g.critic_opt"));
+        out.extend(global.actor_opt.state("g.actor_opt"));
     }
-    out.extend(global.critic_opt.state("g.critic_opt"));
-    out.extend(global.actor_opt.state("g.actor_opt"));
+    if let Some(op) = &nets.onpolicy {
+        out.extend(op.checkpoint_tensors());
+    }
     out
 }
 
@@ -112,15 +119,14 @@ pub fn save<S: Serialize>(
     run_dir: &Path,
     compat: &Compatibility,
     state: &S,
-    workers: &[WorkerLearner],
-    global: &GlobalLearner,
+    nets: &Networks,
     replays: Option<(&[Replay], &Replay)>,
 ) -> Result<()> {
     let dir = checkpoint_dir(run_dir);
     let tmp = run_dir.join("checkpoint.tmp");
     let _ = std::fs::remove_dir_all(&tmp);
     std::fs::create_dir_all(&tmp).with_context(|| format!("cannot create {}", tmp.display()))?;
-    let named = named_tensors(workers, global);
+    let named = named_tensors(nets);
     let refs: Vec<(&str, &Tensor)> = named.iter().map(|(n, t)| (n.as_str(), t)).collect();
     Tensor::save_multi(&refs, tmp.join("tensors.ot")).context("writing checkpoint tensors")?;
     std::fs::write(tmp.join("compat.json"), serde_json::to_vec_pretty(compat)?)?;
@@ -152,8 +158,7 @@ pub struct Loaded<S> {
 pub fn load<S: for<'de> Deserialize<'de>>(
     run_dir: &Path,
     compat: &Compatibility,
-    workers: &mut [WorkerLearner],
-    global: &mut GlobalLearner,
+    nets: &mut Networks,
 ) -> Result<Loaded<S>> {
     validate_meta(run_dir, compat)?;
     let dir = checkpoint_dir(run_dir);
@@ -161,10 +166,11 @@ pub fn load<S: for<'de> Deserialize<'de>>(
     let state: S = serde_json::from_slice(&std::fs::read(dir.join("state.json"))?)
         .map_err(|e| anyhow::anyhow!("checkpoint {} is corrupt (state.json: {e}); {fix}", dir.display()))?;
     let tensors = load_tensors(run_dir)?;
-    let named = named_tensors(workers, global);
+    let named = named_tensors(nets);
     tch::no_grad(|| -> Result<()> {
         for (n, mut t) in named {
-            if n.contains("_opt.") {
+            // Optimiser states and the on-policy network have loaders of their own.
+            if n.contains("_opt.") || n.starts_with("op.") {
                 continue;
             }
             let src =
@@ -176,12 +182,18 @@ pub fn load<S: for<'de> Deserialize<'de>>(
         }
         Ok(())
     })?;
-    for (w, l) in workers.iter_mut().enumerate() {
-        l.critic_opt.load_state(&format!("w{w}.critic_opt"), &tensors)?;
-        l.actor_opt.load_state(&format!("w{w}.actor_opt"), &tensors)?;
+    let corrupt = |e: anyhow::Error| anyhow::anyhow!("checkpoint {}: {e:#}; {fix}", dir.display());
+    for (w, l) in nets.workers.iter_mut().enumerate() {
+        l.critic_opt.load_state(&format!("w{w}.critic_opt"), &tensors).map_err(corrupt)?;
+        l.actor_opt.load_state(&format!("w{w}.actor_opt"), &tensors).map_err(corrupt)?;
     }
-    global.critic_opt.load_state("g.critic_opt", &tensors)?;
-    global.actor_opt.load_state("g.actor_opt", &tensors)?;
+    if let Some(global) = nets.global.as_mut() {
+        global.critic_opt.load_state("g.critic_opt", &tensors).map_err(corrupt)?;
+        global.actor_opt.load_state("g.actor_opt", &tensors).map_err(corrupt)?;
+    }
+    if let Some(op) = nets.onpolicy.as_mut() {
+        op.load_checkpoint(&tensors).map_err(corrupt)?;
+    }
     let replays = if dir.join("replay.bin").exists() {
         let f = std::fs::File::open(dir.join("replay.bin"))?;
         let r: (Vec<Replay>, Replay) =

@@ -1,8 +1,13 @@
 //! The ADRL learner: replay, DDPG for the workers and the global network, the attention
-//! (eq:pool) and deviation penalty (eq:r_c, eq:delta0), the two-stage schedule, and the
-//! runtime that drives the actors over iceoryx2.
+//! (eq:pool) and deviation penalty (eq:r_c, eq:delta0), the two-stage schedule, the
+//! baselines (combination rules, FT-COMB, PPO/A3C), the trained policies `adrl eval` runs,
+//! and the runtime that drives the actors over iceoryx2.
 pub mod attention;
 pub mod checkpoint;
+pub mod combine;
+pub mod networks;
+pub mod onpolicy;
+pub mod policy;
 pub mod replay;
 pub mod runtime;
 pub mod schedule;

@@ -198,19 +198,64 @@ impl Replay {
                 }
             }
         }
-        let (b, nv, st, side) = (ages.len() as i64, views.len() as i64, self.stack as i64, self.side as i64);
-        // HWC frames -> [B, V, 3*S, H, W] with channel index = frame * 3 + colour, as the
-        // actor's FrameStack, stored channels-last ([B, V, H, W, 3*S] in memory): libtorch's
-        // CPU convolutions run ~25% faster on that layout than on contiguous NCHW.
-        Tensor::from_slice(&bytes)
-            .to_device(device)
-            .view([b, nv, st, side, side, 3])
-            .permute([0, 1, 3, 4, 2, 5])
-            .contiguous()
-            .view([b, nv, side, side, st * 3])
-            .permute([0, 1, 4, 2, 3])
-            .to_kind(Kind::Float)
-            / 255.0
+        stacks_to_tensor(&bytes, ages.len(), views.len(), self.stack, self.side, device)
+    }
+}
+
+/// Frame stacks as stored (per sample, per view, `stack` HWC u8 frames oldest first) to the
+/// network input [B, V, 3*S, H, W] in [0,1], channel index = frame * 3 + colour as in the
+/// actor's FrameStack. The tensor is channels-last in memory ([B, V, H, W, 3*S]): libtorch's
+/// CPU convolutions run ~25% faster on that layout than on contiguous NCHW.
+pub fn stacks_to_tensor(bytes: &[u8], batch: usize, views: usize, stack: usize, side: usize, device: Device) -> Tensor {
+    let (b, nv, st, side) = (batch as i64, views as i64, stack as i64, side as i64);
+    Tensor::from_slice(bytes)
+        .to_device(device)
+        .view([b, nv, st, side, side, 3])
+        .permute([0, 1, 3, 4, 2, 5])
+        .contiguous()
+        .view([b, nv, side, side, st * 3])
+        .permute([0, 1, 4, 2, 3])
+        .to_kind(Kind::Float)
+        / 255.0
+}
+
+impl Replay {
+    /// Sample from several replays as one: each of the `n` transitions comes from a memory
+    /// chosen in proportion to its size (D3PG's shared replay, kept as one ring per actor
+    /// so that frame stacks never mix two actors' episodes).
+    pub fn sample_union(replays: &[Replay], n: usize, rng: &mut impl rand::Rng, device: Device) -> Option<Batch> {
+        let total: usize = replays.iter().map(|r| r.len()).sum();
+        if total < 2 {
+            return None;
+        }
+        let mut counts = vec![0usize; replays.len()];
+        for _ in 0..n {
+            let mut k = rng.random_range(0..total);
+            for (i, r) in replays.iter().enumerate() {
+                if k < r.len() {
+                    counts[i] += 1;
+                    break;
+                }
+                k -= r.len();
+            }
+        }
+        let parts: Vec<Batch> = replays
+            .iter()
+            .zip(&counts)
+            .filter(|(_, c)| **c > 0)
+            .map(|(r, &c)| r.sample(c, None, rng, device))
+            .collect::<Option<Vec<_>>>()?;
+        let cat = |f: fn(&Batch) -> &Tensor| Tensor::cat(&parts.iter().map(f).collect::<Vec<_>>(), 0);
+        Some(Batch {
+            obs: cat(|b| &b.obs),
+            next_obs: cat(|b| &b.next_obs),
+            action: cat(|b| &b.action),
+            reward: cat(|b| &b.reward),
+            reward_c: cat(|b| &b.reward_c),
+            terminated: cat(|b| &b.terminated),
+            live: cat(|b| &b.live),
+            next_live: cat(|b| &b.next_live),
+        })
     }
 }
 

@@ -9,9 +9,8 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
-use adrl_common::config::Config;
+use adrl_common::config::{Algo, Config};
 use adrl_common::envs::MultiViewEnv;
-use adrl_common::nets::NetSpec;
 use adrl_common::protocol::{
     self, Control, ControlKind, MAX_ACTION, PROTOCOL_VERSION, ParamPublisher, Rejected, RunChannels, Stage, StepHeader,
     flags,
@@ -24,9 +23,10 @@ use tch::Device;
 
 use crate::attention::{ExplorationLevels, deviations, modified_reward};
 use crate::checkpoint::{self, Compatibility};
+use crate::combine;
+use crate::networks::Networks;
 use crate::replay::{Arrival, Replay};
 use crate::schedule::{Schedule, SchedulePosition};
-use crate::training::{GlobalLearner, WorkerLearner};
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 enum SlotState {
@@ -94,6 +94,7 @@ pub struct RunCounters {
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct Summary {
     pub run_id: String,
+    pub algo: String,
     /// Actor -> learner step message (frame + header), send to receive, for messages that
     /// found the learner waiting (microseconds); with the pipelined loop most replies arrive
     /// while it trains, so this can have few samples.
@@ -150,8 +151,8 @@ pub struct Learner {
     action_dim: usize,
     frame_len: usize,
     device: Device,
-    workers: Vec<WorkerLearner>,
-    global: GlobalLearner,
+    algo: Algo,
+    nets: Networks,
     worker_replays: Vec<Replay>,
     global_replay: Replay,
     schedule: Schedule,
@@ -194,16 +195,20 @@ impl Learner {
         tch::set_num_threads(cfg.net.learner_threads.max(1));
         let views = cfg.run.actors;
         let action_dim = MultiViewEnv::new(cfg, &[])?.action_dim();
-        let spec = NetSpec::new(cfg, action_dim);
+        let algo = cfg.run.algo;
         let d = &cfg.ddpg;
-        let mut workers: Vec<WorkerLearner> =
-            (0..views).map(|_| WorkerLearner::new(&spec, device, d.actor_lr, d.critic_lr)).collect();
-        let mut global = GlobalLearner::new(&spec, views, cfg.adrl.attention_init, device, d.actor_lr, d.critic_lr);
+        let mut nets = Networks::new(cfg, action_dim, device);
         let side = cfg.env.frame_size;
         let compat = Compatibility::of(cfg, action_dim);
+        // Replays an algorithm never fills get 2 slots instead of the configured capacity
+        // (they are allocated up front): per-actor rings for the independent stage (ADRL's
+        // workers, DDPG, D3PG's shared replay), the all-views ring for lockstep steps.
+        let independent = matches!(algo, Algo::Adrl | Algo::Ddpg | Algo::D3pg);
+        let lockstep = algo == Algo::Adrl || algo.lockstep_only();
+        let cap = |used: bool| if used { d.replay_capacity } else { 2 };
         let mut worker_replays: Vec<Replay> =
-            (0..views).map(|_| Replay::new(1, side, cfg.env.frame_stack, action_dim, d.replay_capacity)).collect();
-        let mut global_replay = Replay::new(views, side, cfg.env.frame_stack, action_dim, d.replay_capacity);
+            (0..views).map(|_| Replay::new(1, side, cfg.env.frame_stack, action_dim, cap(independent))).collect();
+        let mut global_replay = Replay::new(views, side, cfg.env.frame_stack, action_dim, cap(lockstep));
         let mut state = LearnerState {
             counters: RunCounters {
                 tick: 0,
@@ -221,8 +226,7 @@ impl Learner {
             update_budget: 0.0,
         };
         if resume {
-            let loaded: checkpoint::Loaded<LearnerState> =
-                checkpoint::load(run_dir, &compat, &mut workers, &mut global)?;
+            let loaded: checkpoint::Loaded<LearnerState> = checkpoint::load(run_dir, &compat, &mut nets)?;
             state = loaded.state;
             state.counters.resumed_from_tick = Some(state.counters.tick);
             if let Some((w, g)) = loaded.replays {
@@ -249,8 +253,8 @@ impl Learner {
             action_dim,
             frame_len: side * side * 3,
             device,
-            workers,
-            global,
+            algo,
+            nets,
             worker_replays,
             global_replay,
             schedule: Schedule::new(&cfg.adrl),
@@ -295,13 +299,18 @@ impl Learner {
         let control_event = chans.event(&node, "control")?;
         let notifier =
             control_event.notifier_builder().create().map_err(|e| anyhow::anyhow!("iceoryx2: notifier: {e:?}"))?;
-        let nparams = self.workers[0].net.num_params();
-        let params: Vec<ParamPublisher> =
-            (0..self.views).map(|w| chans.param_publisher(&node, w, nparams)).collect::<Result<_>>()?;
+        // Actors that run a worker network get its parameters; under central inference
+        // (PPO, A3C) nobody does.
+        let nparams = self.nets.workers.first().map(|w| w.net.num_params()).unwrap_or(0);
+        let params: Vec<(usize, ParamPublisher)> = (0..self.views)
+            .filter_map(|a| self.nets.worker_of_actor(a).map(|w| (a, w)))
+            .map(|(a, w)| Ok((w, chans.param_publisher(&node, a, nparams)?)))
+            .collect::<Result<_>>()?;
         self.publish_params(&params)?;
         eprintln!(
-            "learner: run {} | {} views of {} | {} params per worker | replay {} B per worker step, {} B per lockstep step",
+            "learner: run {} | {} | {} actors on {} | {} params per worker | replay {} B per worker step, {} B per lockstep step",
             self.run_id,
+            self.algo.label(),
             self.views,
             self.cfg.env.task.name(),
             nparams,
@@ -342,7 +351,7 @@ impl Learner {
             };
             let replies = self.collect(&mut ctx, &ctrl, deadline)?;
             match ctrl.stage {
-                Stage::Independent => self.store_independent(&replies)?,
+                Stage::Independent | Stage::Directed => self.store_independent(&replies)?,
                 Stage::Lockstep => self.store_lockstep(&ctrl, &replies)?,
             }
             self.state.counters.tick += 1;
@@ -392,12 +401,22 @@ impl Learner {
     fn should_stop(&self, stop: &AtomicBool) -> bool {
         stop.load(Ordering::SeqCst)
             || self.state.counters.tick >= self.cfg.run.total_steps
-            || self.schedule.finished(&self.state.counters.position)
+            || (self.algo == Algo::Adrl && self.schedule.finished(&self.state.counters.position))
+    }
+
+    /// The stage of this tick: ADRL follows its schedule, each baseline has one stage.
+    fn stage(&self) -> Stage {
+        match self.algo {
+            Algo::Adrl => Schedule::stage(&self.state.counters.position),
+            Algo::Ddpg | Algo::D3pg => Stage::Independent,
+            Algo::Ppo | Algo::A3c => Stage::Directed,
+            Algo::ActAvg | Algo::ActCnt | Algo::ActMjv | Algo::FtComb => Stage::Lockstep,
+        }
     }
 
     /// The control message of this tick, or None if no actor is there to answer.
     fn next_control(&mut self) -> Option<Control> {
-        let stage = Schedule::stage(&self.state.counters.position);
+        let stage = self.stage();
         let mut c = Control {
             version: PROTOCOL_VERSION,
             stage,
@@ -419,6 +438,24 @@ impl Learner {
                 c.expect_mask = available;
                 for w in 0..self.views {
                     c.eps[w] = self.state.exploration.eps(w) as f32;
+                }
+            }
+            Stage::Directed => {
+                self.lock = None;
+                c.kind = ControlKind::Step;
+                c.expect_mask = available;
+                let addressed: Vec<usize> = (0..self.views).filter(|w| available & (1 << w) != 0).collect();
+                let op = self.nets.onpolicy.as_mut().expect("directed stage = on-policy algorithm");
+                let acted = op.act(&addressed, &mut self.rng);
+                for (w, a) in &acted {
+                    c.actions[*w][..self.action_dim].copy_from_slice(a);
+                }
+                // Whoever the policy could not act for has no episode the learner knows of
+                // (just joined, or a new learner): it starts one now.
+                for &w in &addressed {
+                    if !acted.iter().any(|(a, _)| *a == w) {
+                        c.reset_mask |= 1 << w;
+                    }
                 }
             }
             Stage::Lockstep => match &self.lock {
@@ -602,6 +639,9 @@ impl Learner {
         }
         for w in 0..self.views {
             if ctrl.expect_mask & (1 << w) != 0 && !replies.contains_key(&w) {
+                if let Some(op) = self.nets.onpolicy.as_mut() {
+                    op.forget(w);
+                }
                 let slot = &mut self.slots[w];
                 self.state.counters.actors[w].missed += 1;
                 if slot.state == SlotState::Live {
@@ -626,14 +666,18 @@ impl Learner {
         for (&w, r) in replies {
             let h = &r.header;
             let first = h.flags & flags::FIRST != 0;
-            self.worker_replays[w].push(Arrival {
-                frames: &r.frame,
-                live_mask: 1,
-                flags: h.flags,
-                action: &h.applied_action[..self.action_dim],
-                reward: h.reward as f32,
-                reward_c: h.reward as f32,
-            });
+            match self.nets.onpolicy.as_mut() {
+                // On-policy: the step joins the rollout of the policy that chose its action.
+                Some(op) => op.observe(w, h.flags, h.reward, &r.frame),
+                None => self.worker_replays[w].push(Arrival {
+                    frames: &r.frame,
+                    live_mask: 1,
+                    flags: h.flags,
+                    action: &h.applied_action[..self.action_dim],
+                    reward: h.reward as f32,
+                    reward_c: h.reward as f32,
+                }),
+            }
             self.state.counters.actors[w].stored += 1;
             let slot = &mut self.slots[w];
             if first {
@@ -651,7 +695,10 @@ impl Learner {
             }
         }
         let live = self.live_mask().count_ones().max(1) as f64;
-        if finished > 0.0 && self.schedule.advance(&mut self.state.counters.position, finished / live) {
+        if self.algo == Algo::Adrl
+            && finished > 0.0
+            && self.schedule.advance(&mut self.state.counters.position, finished / live)
+        {
             self.stage_switched();
         }
         Ok(())
@@ -688,8 +735,13 @@ impl Learner {
             // eq:delta0 on A_k (the workers' actions at the state where a^c_k was chosen),
             // then eq:r_c; both over the views live at that state.
             let deltas = deviations(&lock.worker_actions, &lock.live);
-            let rc = modified_reward(h0.reward, self.cfg.adrl.deviation_weight, &deltas, &lock.live);
-            self.state.exploration.record(&deltas, &lock.live);
+            // The deviation penalty and the deviation-driven exploration are ADRL's; the
+            // baselines train on the environment's reward and explore with eps_init.
+            let (weight, adrl) = (self.cfg.adrl.deviation_weight, self.algo == Algo::Adrl);
+            let rc = if adrl { modified_reward(h0.reward, weight, &deltas, &lock.live) } else { h0.reward };
+            if adrl {
+                self.state.exploration.record(&deltas, &lock.live);
+            }
             let n_live = lock.live.iter().filter(|l| **l).count().max(1) as f64;
             self.deviation_sum += deltas.iter().sum::<f64>() / n_live;
             (h0.reward, rc)
@@ -717,30 +769,38 @@ impl Learner {
             self.lock = None;
             self.state.counters.lockstep_episodes += 1;
             self.episode_done("global", ret, Some(ret_c), len, &h0)?;
-            if self.schedule.advance(&mut self.state.counters.position, 1.0) {
+            if self.algo == Algo::Adrl && self.schedule.advance(&mut self.state.counters.position, 1.0) {
                 self.stage_switched();
             }
             return Ok(());
         }
-        // The next global action from the actors' x^(w) and f_w (eq:pool), plus eps^c noise.
+        // The next applied action: ADRL's from the actors' x^(w) and f_w (eq:pool), FT-COMB's
+        // from their concatenated x^(w), ACT-*'s by combining their a^(w); plus eps^c noise.
         let features: Vec<Vec<f32>> =
             (0..self.views).map(|w| replies.get(&w).map(|r| r.features.clone()).unwrap_or_default()).collect();
         let f: Vec<f64> =
             (0..self.views).map(|w| replies.get(&w).map(|r| r.header.q_value as f64).unwrap_or(0.0)).collect();
-        let (mut a, p) = self.global.act(&features, &f, &live);
+        let worker_actions: Vec<Vec<f32>> = (0..self.views)
+            .map(|w| replies.get(&w).map(|r| r.header.worker_action[..self.action_dim].to_vec()).unwrap_or_default())
+            .collect();
+        let (mut a, p) = match (combine::rule_of(self.algo), &self.nets.global) {
+            (Some(rule), _) => (rule(&worker_actions, &live), Vec::new()),
+            (None, Some(global)) => global.act(&features, &f, &live),
+            (None, None) => unreachable!("lockstep stage without a way to choose the action"),
+        };
         let eps = self.state.exploration.eps_global() as f32;
         for x in a.iter_mut() {
             *x = (*x + eps * rand::RngExt::sample::<f32, _>(&mut self.rng, StandardNormal)).clamp(-1.0, 1.0);
         }
-        for (acc, pw) in self.attention_sum.iter_mut().zip(&p) {
-            *acc += pw;
+        if self.algo == Algo::Adrl {
+            for (acc, pw) in self.attention_sum.iter_mut().zip(&p) {
+                *acc += pw;
+            }
         }
         self.attention_count += 1;
         let lock = self.lock.as_mut().expect("checked");
         lock.next_action = a;
-        lock.worker_actions = (0..self.views)
-            .map(|w| replies.get(&w).map(|r| r.header.worker_action[..self.action_dim].to_vec()).unwrap_or_default())
-            .collect();
+        lock.worker_actions = worker_actions;
         lock.live = live;
         Ok(())
     }
@@ -776,41 +836,34 @@ impl Learner {
         Ok(())
     }
 
-    fn train(&mut self, params: &[ParamPublisher]) -> Result<()> {
+    fn train(&mut self, params: &[(usize, ParamPublisher)]) -> Result<()> {
+        if let Some(op) = self.nets.onpolicy.as_mut() {
+            // On-policy: one update per full rollout, then the rollout is gone.
+            if op.ready() {
+                let l = op.update(&mut self.rng);
+                for (k, v) in [
+                    ("policy", l.policy),
+                    ("value", l.value),
+                    ("entropy", l.entropy),
+                    ("approx_kl", l.approx_kl),
+                    ("clip_fraction", l.clip_fraction),
+                ] {
+                    self.last_losses.insert(k.into(), v);
+                }
+                self.state.counters.updates += 1;
+            }
+            return Ok(());
+        }
         self.state.update_budget += self.cfg.ddpg.updates_per_tick;
         let (b, gamma, tau, warmup) =
             (self.cfg.ddpg.batch_size, self.cfg.ddpg.gamma, self.cfg.ddpg.tau, self.cfg.ddpg.warmup);
         while self.state.update_budget >= 1.0 {
             self.state.update_budget -= 1.0;
-            let mut did = false;
-            if self.state.counters.position.lockstep
-                && self.global_replay.len() >= warmup
-                && let Some(batch) = self.global_replay.sample(b, None, &mut self.rng, self.device)
-            {
-                {
-                    let l = self.global.update(&mut self.workers, &batch, gamma, tau);
-                    self.last_losses.insert("global_critic".into(), l.critic);
-                    self.last_losses.insert("global_actor".into(), l.actor);
-                    for (w, wl) in l.workers.iter().enumerate() {
-                        self.last_losses.insert(format!("worker{w}_critic"), wl.critic);
-                        self.last_losses.insert(format!("worker{w}_actor"), wl.actor);
-                    }
-                    did = true;
-                }
-            }
-            if !did {
-                for w in 0..self.views {
-                    if self.worker_replays[w].len() < warmup {
-                        continue;
-                    }
-                    if let Some(batch) = self.worker_replays[w].sample(b, None, &mut self.rng, self.device) {
-                        let l = self.workers[w].update(&batch, gamma, tau);
-                        self.last_losses.insert(format!("worker{w}_critic"), l.critic);
-                        self.last_losses.insert(format!("worker{w}_actor"), l.actor);
-                        did = true;
-                    }
-                }
-            }
+            let did = match self.algo {
+                Algo::Adrl => self.train_adrl(b, gamma, tau, warmup),
+                Algo::Ddpg | Algo::D3pg => self.train_shared(b, gamma, tau, warmup),
+                _ => self.train_lockstep_baseline(b, gamma, tau, warmup),
+            };
             if did {
                 self.state.counters.updates += 1;
                 if self.state.counters.updates.is_multiple_of(self.cfg.runtime.param_every_updates.max(1)) {
@@ -822,9 +875,80 @@ impl Learner {
         Ok(())
     }
 
-    fn publish_params(&self, params: &[ParamPublisher]) -> Result<()> {
-        for (w, p) in params.iter().enumerate() {
-            protocol::send_params(p, w, self.state.counters.param_version, &self.workers[w].net.flat_params())?;
+    /// ADRL: the joint update in the global stage, each worker on its own view otherwise.
+    fn train_adrl(&mut self, b: usize, gamma: f64, tau: f64, warmup: usize) -> bool {
+        if self.state.counters.position.lockstep
+            && self.global_replay.len() >= warmup
+            && let Some(batch) = self.global_replay.sample(b, None, &mut self.rng, self.device)
+        {
+            let global = self.nets.global.as_mut().expect("ADRL has a global network");
+            let l = global.update(&mut self.nets.workers, &batch, gamma, tau);
+            self.last_losses.insert("global_critic".into(), l.critic);
+            self.last_losses.insert("global_actor".into(), l.actor);
+            for (w, wl) in l.workers.iter().enumerate() {
+                self.last_losses.insert(format!("worker{w}_critic"), wl.critic);
+                self.last_losses.insert(format!("worker{w}_actor"), wl.actor);
+            }
+            return true;
+        }
+        let mut did = false;
+        for w in 0..self.views {
+            if self.worker_replays[w].len() < warmup {
+                continue;
+            }
+            if let Some(batch) = self.worker_replays[w].sample(b, None, &mut self.rng, self.device) {
+                let l = self.nets.workers[w].update(&batch, gamma, tau);
+                self.last_losses.insert(format!("worker{w}_critic"), l.critic);
+                self.last_losses.insert(format!("worker{w}_actor"), l.actor);
+                did = true;
+            }
+        }
+        did
+    }
+
+    /// DDPG and D3PG: one network, one replay shared by every actor.
+    fn train_shared(&mut self, b: usize, gamma: f64, tau: f64, warmup: usize) -> bool {
+        let stored: usize = self.worker_replays.iter().map(|r| r.len()).sum();
+        if stored < warmup {
+            return false;
+        }
+        let Some(batch) = Replay::sample_union(&self.worker_replays, b, &mut self.rng, self.device) else {
+            return false;
+        };
+        let l = self.nets.workers[0].update(&batch, gamma, tau);
+        self.last_losses.insert("critic".into(), l.critic);
+        self.last_losses.insert("actor".into(), l.actor);
+        true
+    }
+
+    /// ACT-*: every worker on its own view of a lockstep batch; FT-COMB: its one network.
+    fn train_lockstep_baseline(&mut self, b: usize, gamma: f64, tau: f64, warmup: usize) -> bool {
+        if self.global_replay.len() < warmup {
+            return false;
+        }
+        let Some(batch) = self.global_replay.sample(b, None, &mut self.rng, self.device) else {
+            return false;
+        };
+        match self.nets.global.as_mut() {
+            Some(ft) => {
+                let l = ft.update_concat(&mut self.nets.workers, &batch, gamma, tau);
+                self.last_losses.insert("critic".into(), l.critic);
+                self.last_losses.insert("actor".into(), l.actor);
+            }
+            None => {
+                for (w, worker) in self.nets.workers.iter_mut().enumerate() {
+                    let l = worker.update_view(&batch, w, gamma, tau);
+                    self.last_losses.insert(format!("worker{w}_critic"), l.critic);
+                    self.last_losses.insert(format!("worker{w}_actor"), l.actor);
+                }
+            }
+        }
+        true
+    }
+
+    fn publish_params(&self, params: &[(usize, ParamPublisher)]) -> Result<()> {
+        for (w, p) in params {
+            protocol::send_params(p, *w, self.state.counters.param_version, &self.nets.workers[*w].net.flat_params())?;
         }
         Ok(())
     }
@@ -835,7 +959,7 @@ impl Learner {
         let updates_s = (self.state.counters.updates - last.2) as f64 / dt;
         *last = (Instant::now(), self.state.counters.tick, self.state.counters.updates);
         // Empty when no lockstep step happened since the last line (no attention computed).
-        let attention: Vec<f64> = if self.attention_count == 0 {
+        let attention: Vec<f64> = if self.attention_count == 0 || self.algo != Algo::Adrl {
             Vec::new()
         } else {
             self.attention_sum.iter().map(|s| s / self.attention_count as f64).collect()
@@ -845,25 +969,31 @@ impl Learner {
         let mean_ret = self.recent_returns.iter().sum::<f64>() / self.recent_returns.len().max(1) as f64;
         let pos = self.state.counters.position;
         let live = self.live_mask().count_ones();
+        let stage = match self.algo {
+            Algo::Adrl => format!(
+                "it {}/{} {}",
+                (pos.iteration + 1).min(self.schedule.iterations),
+                self.schedule.iterations,
+                if pos.lockstep { "global" } else { "workers" }
+            ),
+            other => other.label().to_string(),
+        };
         eprintln!(
-            "learner: tick {}/{} | it {}/{} {} | live {live}/{} | return(last {}) {:.2} | {:.1} ticks/s {:.1} updates/s | eps {} | attention {}",
+            "learner: tick {}/{} | {stage} | live {live}/{} | return(last {}) {:.2} | {:.1} ticks/s {:.1} updates/s | eps {} | attention {}",
             self.state.counters.tick,
             self.cfg.run.total_steps,
-            (pos.iteration + 1).min(self.schedule.iterations),
-            self.schedule.iterations,
-            if pos.lockstep { "global" } else { "workers" },
             self.views,
             self.recent_returns.len(),
             mean_ret,
             ticks_s,
             updates_s,
             fmt_vec(&eps),
-            if self.attention_count > 0 { fmt_vec(&attention) } else { "-".into() },
+            if attention.is_empty() { "-".into() } else { fmt_vec(&attention) },
         );
         let line = serde_json::json!({
             "tick": self.state.counters.tick, "updates": self.state.counters.updates, "iteration": pos.iteration, "lockstep": pos.lockstep,
             "ticks_per_s": ticks_s, "updates_per_s": updates_s, "live": live, "mean_return": mean_ret,
-            "eps": eps, "attention": attention, "attention_g": self.global.net.g_values(), "deviation": deviation,
+            "eps": eps, "attention": attention, "attention_g": self.nets.attention_g(), "deviation": deviation,
             "losses": self.last_losses, "worker_replay": self.worker_replays.iter().map(|r| r.len()).collect::<Vec<_>>(),
             "global_replay": self.global_replay.len(), "param_version": self.state.counters.param_version,
         });
@@ -877,7 +1007,7 @@ impl Learner {
     fn checkpoint(&mut self, finished: bool) -> Result<()> {
         let replays =
             self.cfg.runtime.checkpoint_replay.then_some((self.worker_replays.as_slice(), &self.global_replay));
-        checkpoint::save(&self.run_dir, &self.compat, &self.state, &self.workers, &self.global, replays)?;
+        checkpoint::save(&self.run_dir, &self.compat, &self.state, &self.nets, replays)?;
         let s = self.summary(finished);
         std::fs::write(self.run_dir.join("summary.json"), serde_json::to_vec_pretty(&s)?)?;
         Ok(())
@@ -887,6 +1017,7 @@ impl Learner {
         let st = &self.state;
         Summary {
             run_id: self.run_id.clone(),
+            algo: self.algo.name().to_string(),
             transport_latency_us: self.latency.summary(),
             control_latency_us: self.control_latency.summary(),
             finished,
@@ -896,7 +1027,7 @@ impl Learner {
             global_replay_size: self.global_replay.len(),
             bytes_per_worker_arrival: self.worker_replays[0].bytes_per_arrival(),
             bytes_per_global_arrival: self.global_replay.bytes_per_arrival(),
-            attention_g: self.global.net.g_values(),
+            attention_g: self.nets.attention_g(),
             wall_seconds: self.started.elapsed().as_secs_f64(),
         }
     }

@@ -58,7 +58,13 @@ impl WorkerLearner {
 
     /// One DDPG update on a batch of this worker's view (the batch's only view, index 0).
     pub fn update(&mut self, b: &Batch, gamma: f64, tau: f64) -> Losses {
-        let v = ViewBatch::of(b, 0, &b.reward);
+        self.update_view(b, 0, gamma, tau)
+    }
+
+    /// One DDPG update on view `view` of a (lockstep) batch: the ACT baselines train each
+    /// worker on its own camera's frames with the combined action that was applied.
+    pub fn update_view(&mut self, b: &Batch, view: usize, gamma: f64, tau: f64) -> Losses {
+        let v = ViewBatch::of(b, view, &b.reward);
         self.critic_opt.zero_grad();
         let lc = self.critic_loss(&v, gamma);
         lc.backward();
@@ -110,6 +116,16 @@ fn masked_mean(values: &Tensor, mask: &Tensor) -> Tensor {
     (values * mask).sum(Kind::Float) / mask.sum(Kind::Float).clamp_min(1.0)
 }
 
+/// How the global network sees the views.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Pooling {
+    /// ADRL: x_k = attention-weighted sum of the workers' features (eq:pool).
+    Attention,
+    /// FT-COMB: the concatenation of all views' features (dead views: zeros); the encoders
+    /// are trained by this network's critic loss.
+    Concat,
+}
+
 /// The global network: actor mu^c and critic Q^c on the pooled state, and the attention
 /// parameters g (one per view), which live with the critic (its loss trains them).
 pub struct GlobalNet {
@@ -121,10 +137,13 @@ pub struct GlobalNet {
 }
 
 impl GlobalNet {
-    pub fn new(spec: &NetSpec, views: usize, attention_init: f64, device: Device) -> GlobalNet {
+    pub fn new(spec: &NetSpec, views: usize, attention_init: f64, pooling: Pooling, device: Device) -> GlobalNet {
         let critic_vs = nn::VarStore::new(device);
         let actor_vs = nn::VarStore::new(device);
-        let feat = spec.feature_dim();
+        let feat = match pooling {
+            Pooling::Attention => spec.feature_dim(),
+            Pooling::Concat => spec.feature_dim() * views as i64,
+        };
         let critic = Mlp::new(&(critic_vs.root() / "qc"), feat + spec.action_dim, &spec.fc, 1);
         let actor = Mlp::new(&(actor_vs.root() / "muc"), feat, &spec.fc, spec.action_dim);
         let g = critic_vs.root().var("attention_g", &[views as i64], nn::Init::Const(attention_init));
@@ -141,6 +160,7 @@ pub struct GlobalLearner {
     pub target: GlobalNet,
     pub critic_opt: Adam,
     pub actor_opt: Adam,
+    pub pooling: Pooling,
 }
 
 #[derive(Debug, Clone, Default, serde::Serialize)]
@@ -157,12 +177,12 @@ impl GlobalLearner {
         spec: &NetSpec,
         views: usize,
         attention_init: f64,
+        pooling: Pooling,
         device: Device,
-        actor_lr: f64,
-        critic_lr: f64,
+        (actor_lr, critic_lr): (f64, f64),
     ) -> GlobalLearner {
-        let net = GlobalNet::new(spec, views, attention_init, device);
-        let target = GlobalNet::new(spec, views, attention_init, device);
+        let net = GlobalNet::new(spec, views, attention_init, pooling, device);
+        let target = GlobalNet::new(spec, views, attention_init, pooling, device);
         tch::no_grad(|| {
             for (src, dst) in [(&net.critic_vs, &target.critic_vs), (&net.actor_vs, &target.actor_vs)] {
                 let s = src.variables();
@@ -173,7 +193,7 @@ impl GlobalLearner {
         });
         let critic_opt = Adam::new(sorted_variables(&net.critic_vs, ""), critic_lr);
         let actor_opt = Adam::new(sorted_variables(&net.actor_vs, ""), actor_lr);
-        GlobalLearner { net, target, critic_opt, actor_opt }
+        GlobalLearner { net, target, critic_opt, actor_opt, pooling }
     }
 
     /// Pooled state x_k (eq:pool) of a batch through the given worker networks and g.
@@ -275,19 +295,86 @@ impl GlobalLearner {
         }
     }
 
-    /// The global action for one lockstep step from the actors' reports:
-    /// p = softmax(g_w f_w) over live views (eq:pool), x_k = sum p x^(w), a^c = mu^c(x_k).
-    pub fn act(&self, features: &[Vec<f32>], f: &[f64], live: &[bool]) -> (Vec<f32>, Vec<f64>) {
-        let p = crate::attention::attention_weights_plain(&self.net.g_values(), f, live);
-        let dim = features.iter().find(|x| !x.is_empty()).map(|x| x.len()).unwrap_or(0);
-        let mut xk = vec![0f32; dim];
-        for (w, x) in features.iter().enumerate() {
-            if live[w] && x.len() == dim {
-                for (acc, v) in xk.iter_mut().zip(x) {
-                    *acc += p[w] as f32 * v;
-                }
-            }
+    /// FT-COMB's state: the views' features side by side, zeros for dead views. The
+    /// features keep their gradient: this network's critic loss trains the encoders.
+    pub fn concat(workers: &[&WorkerNet], obs: &Tensor, live: &Tensor) -> Tensor {
+        let xs: Vec<Tensor> = workers
+            .iter()
+            .enumerate()
+            .map(|(w, net)| {
+                let m = live.select(1, w as i64).to_kind(Kind::Float).unsqueeze(1);
+                net.features(&obs.select(1, w as i64)) * m
+            })
+            .collect();
+        Tensor::cat(&xs, 1)
+    }
+
+    /// FT-COMB: one DDPG update of the network on the concatenated features; the critic
+    /// loss trains Q, and through the features every view's encoder.
+    pub fn update_concat(&mut self, workers: &mut [WorkerLearner], b: &Batch, gamma: f64, tau: f64) -> Losses {
+        for w in workers.iter_mut() {
+            w.critic_opt.zero_grad();
         }
+        self.critic_opt.zero_grad();
+        let online: Vec<&WorkerNet> = workers.iter().map(|w| &w.net).collect();
+        let x = Self::concat(&online, &b.obs, &b.live);
+        let q = value(&self.net.critic, &x, &b.action);
+        let y: Tensor = tch::no_grad(|| {
+            let targets: Vec<&WorkerNet> = workers.iter().map(|w| &w.target).collect();
+            let xn = Self::concat(&targets, &b.next_obs, &b.next_live);
+            let an = policy(&self.target.actor, &xn);
+            &b.reward + (1.0 - &b.terminated) * value(&self.target.critic, &xn, &an) * gamma
+        });
+        let lc = (q - y).square().mean(Kind::Float);
+        lc.backward();
+        // Only the encoders have gradients in the workers' critic stores (their own Q heads
+        // are unused: Adam leaves parameters without gradient in place).
+        for w in workers.iter_mut() {
+            w.critic_opt.step();
+        }
+        self.critic_opt.step();
+        self.actor_opt.zero_grad();
+        let xd = x.detach();
+        let la = -value(&self.net.critic, &xd, &policy(&self.net.actor, &xd)).mean(Kind::Float);
+        la.backward();
+        self.actor_opt.step();
+        for w in workers.iter_mut() {
+            soft_update(&w.target.critic_vs, &w.net.critic_vs, tau);
+        }
+        soft_update(&self.target.critic_vs, &self.net.critic_vs, tau);
+        soft_update(&self.target.actor_vs, &self.net.actor_vs, tau);
+        Losses { critic: lc.double_value(&[]), actor: la.double_value(&[]) }
+    }
+
+    /// The global action for one lockstep step from the actors' reports. Attention:
+    /// p = softmax(g_w f_w) over live views (eq:pool), x_k = sum p x^(w), a^c = mu^c(x_k).
+    /// Concat (FT-COMB): a = mu([x^(1) .. x^(N)]), p = 1/N for the record.
+    pub fn act(&self, features: &[Vec<f32>], f: &[f64], live: &[bool]) -> (Vec<f32>, Vec<f64>) {
+        let dim = features.iter().find(|x| !x.is_empty()).map(|x| x.len()).unwrap_or(0);
+        let (xk, p) = match self.pooling {
+            Pooling::Attention => {
+                let p = crate::attention::attention_weights_plain(&self.net.g_values(), f, live);
+                let mut xk = vec![0f32; dim];
+                for (w, x) in features.iter().enumerate() {
+                    if live[w] && x.len() == dim {
+                        for (acc, v) in xk.iter_mut().zip(x) {
+                            *acc += p[w] as f32 * v;
+                        }
+                    }
+                }
+                (xk, p)
+            }
+            Pooling::Concat => {
+                let mut xk = vec![0f32; dim * features.len()];
+                for (w, x) in features.iter().enumerate() {
+                    if live[w] && x.len() == dim {
+                        xk[w * dim..(w + 1) * dim].copy_from_slice(x);
+                    }
+                }
+                (xk, vec![1.0 / features.len().max(1) as f64; features.len()])
+            }
+        };
+        let dim = xk.len();
         let a = tch::no_grad(|| {
             let x = Tensor::from_slice(&xk).view([1, dim as i64]).to_device(self.net.g.device());
             adrl_common::nets::to_vec(&policy(&self.net.actor, &x))
@@ -339,7 +426,7 @@ mod tests {
         let views = 3;
         let workers: Vec<WorkerLearner> =
             (0..views).map(|_| WorkerLearner::new(&spec(), Device::Cpu, 1e-3, 1e-3)).collect();
-        let global = GlobalLearner::new(&spec(), views, 0.1, Device::Cpu, 1e-3, 1e-3);
+        let global = GlobalLearner::new(&spec(), views, 0.1, Pooling::Attention, Device::Cpu, (1e-3, 1e-3));
         let mut rng = rand::rngs::StdRng::seed_from_u64(5);
         let b = lockstep_replay(views).sample(8, None, &mut rng, Device::Cpu).unwrap();
         for w in &workers {
@@ -377,7 +464,7 @@ mod tests {
         let views = 2;
         let mut w1: Vec<WorkerLearner> =
             (0..views).map(|_| WorkerLearner::new(&spec(), Device::Cpu, 1e-3, 1e-3)).collect();
-        let mut g1 = GlobalLearner::new(&spec(), views, 0.1, Device::Cpu, 1e-3, 1e-3);
+        let mut g1 = GlobalLearner::new(&spec(), views, 0.1, Pooling::Attention, Device::Cpu, (1e-3, 1e-3));
         // Copies, not seeds: other tests draw from libtorch's global generator concurrently.
         let mut w2: Vec<WorkerLearner> = w1
             .iter()
@@ -405,6 +492,38 @@ mod tests {
                 assert!(diff < 1e-7, "{n} differs by {diff}");
             }
         }
+    }
+
+    #[test]
+    fn ft_comb_concatenates_every_views_features_and_trains_the_encoders() {
+        let views = 3;
+        let mut workers: Vec<WorkerLearner> =
+            (0..views).map(|_| WorkerLearner::new(&spec(), Device::Cpu, 1e-3, 1e-3)).collect();
+        let mut ft = GlobalLearner::new(&spec(), views, 0.0, Pooling::Concat, Device::Cpu, (1e-3, 1e-3));
+        let mut rng = rand::rngs::StdRng::seed_from_u64(8);
+        let b = lockstep_replay(views).sample(8, None, &mut rng, Device::Cpu).unwrap();
+        let online: Vec<&WorkerNet> = workers.iter().map(|w| &w.net).collect();
+        let x = GlobalLearner::concat(&online, &b.obs, &b.live);
+        let f = spec().feature_dim();
+        assert_eq!(x.size(), vec![8, views as i64 * f]);
+        // View 1's block is worker 1's features of view 1.
+        let own = workers[1].net.features(&b.obs.select(1, 1));
+        assert!((x.narrow(1, f, f) - own).abs().max().double_value(&[]) < 1e-6);
+        // A dead view contributes zeros.
+        let dead = b.live.copy();
+        let _ = dead.select(1, 2).fill_(0);
+        let xd = GlobalLearner::concat(&online, &b.obs, &dead);
+        assert_eq!(xd.narrow(1, 2 * f, f).abs().sum(Kind::Float).double_value(&[]), 0.0);
+        // The acting path gives the same layout: features side by side.
+        let feats: Vec<Vec<f32>> = (0..views).map(|v| vec![0.1 * v as f32; f as usize]).collect();
+        let (a, p) = ft.act(&feats, &[0.0; 3], &[true; 3]);
+        assert_eq!((a.len(), p.len()), (2, 3));
+        let conv_before: Vec<f32> =
+            workers[0].net.conv_variables().iter().flat_map(|(_, t)| adrl_common::nets::to_vec(t)).collect();
+        ft.update_concat(&mut workers, &b, 0.99, 0.01);
+        let conv_after: Vec<f32> =
+            workers[0].net.conv_variables().iter().flat_map(|(_, t)| adrl_common::nets::to_vec(t)).collect();
+        assert_ne!(conv_before, conv_after, "FT-COMB's critic loss must train the encoders");
     }
 
     #[test]
