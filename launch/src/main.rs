@@ -1,11 +1,15 @@
 //! `adrl`: the command-line front door of the ADRL training system.
 //!
 //! `adrl train` is the supervisor (see `launch/run.sh`); `adrl learner` and `adrl actor` are
-//! the processes it starts; `adrl render` writes every camera of a task to PNG files.
+//! the processes it starts; `adrl eval`, `adrl report` and `adrl experiment` make the paper's
+//! tables and figures; `adrl render` writes every camera of a task to PNG files.
 
 mod bench;
+mod eval;
+mod experiment;
 mod plot;
 mod render;
+mod report;
 pub mod supervisor;
 mod transport_bench;
 
@@ -46,6 +50,13 @@ enum Command {
     },
     /// Render every camera of a task to PNG files.
     Render(render::RenderArgs),
+    /// Evaluate a trained run: deterministic policy, N(0, 0.01) on every view, time and
+    /// distance before termination (the paper's protocol).
+    Eval(eval::EvalArgs),
+    /// Table 1, Table 2, the irrelevant-views figure and training curves from run folders.
+    Report(report::ReportArgs),
+    /// Train, evaluate and report one experiment file (configs/experiments/); resumable.
+    Experiment(experiment::ExperimentArgs),
     /// Draw a run's learning curves and attention weights to PNG.
     Plot(plot::PlotArgs),
     /// Time the parts: physics, rendering, networks, and the resulting step-rate limit.
@@ -123,6 +134,9 @@ fn run(cli: Cli) -> Result<i32> {
         Command::Render(a) => render::run(a).map(|_| 0),
         Command::Bench(a) => bench::run(a).map(|_| 0),
         Command::Plot(a) => plot::run(a).map(|_| 0),
+        Command::Eval(a) => eval::run(a).map(|_| 0),
+        Command::Report(a) => report::run(a).map(|_| 0),
+        Command::Experiment(a) => experiment::run(a).map(|_| 0),
         Command::Mjcf { task, size } => {
             let task = adrl_common::config::Task::parse(&task).map_err(anyhow::Error::msg)?;
             print!("{}", adrl_common::envs::Scene::new(task).mjcf(&[false; 4], size));

@@ -15,7 +15,7 @@ pub struct PlotArgs {
     pub out: Option<PathBuf>,
 }
 
-fn read_jsonl(path: &Path) -> Result<Vec<serde_json::Value>> {
+pub(crate) fn read_jsonl(path: &Path) -> Result<Vec<serde_json::Value>> {
     let text = std::fs::read_to_string(path).with_context(|| {
         format!("cannot read {}; is this a run folder that has trained for a while?", path.display())
     })?;
@@ -37,7 +37,17 @@ fn smooth(points: &[(f64, f64)], k: usize) -> Vec<(f64, f64)> {
         .collect()
 }
 
-fn line_chart(path: &Path, title: &str, y_label: &str, series: &[(String, Vec<(f64, f64)>)]) -> Result<()> {
+pub(crate) fn line_chart(path: &Path, title: &str, y_label: &str, series: &[(String, Vec<(f64, f64)>)]) -> Result<()> {
+    line_chart_xy(path, title, "tick (environment step)", y_label, series)
+}
+
+pub(crate) fn line_chart_xy(
+    path: &Path,
+    title: &str,
+    x_label: &str,
+    y_label: &str,
+    series: &[(String, Vec<(f64, f64)>)],
+) -> Result<()> {
     let pts: Vec<&(f64, f64)> = series.iter().flat_map(|(_, s)| s.iter()).collect();
     if pts.is_empty() {
         bail!("nothing to plot for {title}");
@@ -53,7 +63,7 @@ fn line_chart(path: &Path, title: &str, y_label: &str, series: &[(String, Vec<(f
         .x_label_area_size(40)
         .y_label_area_size(60)
         .build_cartesian_2d(x0..x1.max(x0 + 1.0), (y0 - pad)..(y1 + pad))?;
-    chart.configure_mesh().x_desc("tick (environment step)").y_desc(y_label).draw()?;
+    chart.configure_mesh().x_desc(x_label).y_desc(y_label).draw()?;
     for (i, (name, s)) in series.iter().enumerate() {
         let colour = Palette99::pick(i).to_rgba();
         chart

@@ -52,11 +52,15 @@ pub fn prepare_run(args: &TrainArgs) -> Result<(Config, String, PathBuf)> {
         let run_id = dir.file_name().and_then(|n| n.to_str()).context("run folder has no name")?.to_string();
         return Ok((cfg, run_id, dir.clone()));
     }
-    let mut cfg = Config::load(args.config.as_deref(), &args.overrides)?;
+    // --actors is one more override, applied with the others (so that e.g. `--actors 1
+    // --set run.algo="ddpg"` validates as a whole).
+    let mut overrides = args.overrides.clone();
     if let Some(n) = args.actors {
-        cfg.run.actors = n;
-        cfg.validate().map_err(|e| anyhow::anyhow!("--actors {n}: {e}"))?;
+        overrides.push(format!("run.actors={n}"));
     }
+    let cfg = Config::load(args.config.as_deref(), &overrides).map_err(|e| {
+        anyhow::anyhow!("{e}{}", args.actors.map(|n| format!(" (with --actors {n})")).unwrap_or_default())
+    })?;
     let run_id = match &args.run_id {
         Some(id) => {
             if id.is_empty() || !id.chars().all(|c| c.is_ascii_alphanumeric() || "-_.".contains(c)) {

@@ -1,0 +1,227 @@
+//! `adrl eval`: the paper's evaluation protocol (section "Comparison with Baselines").
+//! A trained run's deterministic policy plays `eval.episodes` episodes (paper: 100) with
+//! N(0, sigma_E^2 = 0.01) on every view, optionally one perturbed view (sigma_P^2) or
+//! cameras turned away from the robot (irrelevant views); time and distance moved before
+//! termination are recorded per episode in `<run>/eval/<scenario>.json`.
+
+use std::path::{Path, PathBuf};
+
+use adrl_common::config::MAX_VIEWS;
+use adrl_common::envs::MultiViewEnv;
+use adrl_learner::policy::TrainedPolicy;
+use anyhow::{Context, Result, bail};
+use serde::{Deserialize, Serialize};
+
+#[derive(clap::Args, Debug)]
+pub struct EvalArgs {
+    /// The run folder `adrl train` wrote (runs/<id>).
+    pub run_dir: PathBuf,
+    /// Episodes (default: the run's eval.episodes).
+    #[arg(long)]
+    pub episodes: Option<usize>,
+    /// sigma_E^2 on every view (default: the run's eval.env_noise_var, 0.01 in the paper).
+    #[arg(long)]
+    pub env_noise: Option<f64>,
+    /// sigma_P^2 of the extra noise on one view.
+    #[arg(long, default_value_t = 0.0)]
+    pub perturbed_var: f64,
+    /// Which camera is perturbed (default: chosen from the run's seed).
+    #[arg(long)]
+    pub perturbed_view: Option<usize>,
+    /// Cameras turned away from the robot after training, last first (0-3).
+    #[arg(long, default_value_t = 0)]
+    pub irrelevant_views: usize,
+}
+
+/// The conditions of one evaluation.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Scenario {
+    pub env_noise_var: f64,
+    #[serde(default)]
+    pub perturbed_view_var: f64,
+    #[serde(default)]
+    pub perturbed_view: Option<usize>,
+    #[serde(default)]
+    pub irrelevant_views: usize,
+}
+
+impl Scenario {
+    /// File name of the scenario's results, e.g. `noise0.01`, `noise0.01-perturbed0.05`.
+    pub fn name(&self) -> String {
+        let mut n = format!("noise{}", self.env_noise_var);
+        if self.perturbed_view_var > 0.0 {
+            n += &format!("-perturbed{}", self.perturbed_view_var);
+            if let Some(v) = self.perturbed_view {
+                n += &format!("-view{v}");
+            }
+        }
+        if self.irrelevant_views > 0 {
+            n += &format!("-irrelevant{}", self.irrelevant_views);
+        }
+        n
+    }
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct EpisodeResult {
+    #[serde(rename = "return")]
+    pub ret: f64,
+    /// Simulated seconds until termination (or the time limit).
+    pub time: f64,
+    /// Metres moved forward (Ant-Maze: towards the goal) until then.
+    pub distance: f64,
+    pub length: u64,
+    pub terminated: bool,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct EvalResult {
+    pub run: String,
+    pub algo: String,
+    pub task: String,
+    pub actors: usize,
+    pub seed: u64,
+    pub scenario: Scenario,
+    pub episodes: Vec<EpisodeResult>,
+    pub mean_return: f64,
+    pub mean_time: f64,
+    pub mean_distance: f64,
+    /// ADRL: mean attention weight of each view over all evaluation steps.
+    pub attention: Vec<f64>,
+}
+
+pub fn mean_std(v: &[f64]) -> (f64, f64) {
+    if v.is_empty() {
+        return (f64::NAN, f64::NAN);
+    }
+    let m = v.iter().sum::<f64>() / v.len() as f64;
+    let var = v.iter().map(|x| (x - m).powi(2)).sum::<f64>() / v.len() as f64;
+    (m, var.sqrt())
+}
+
+pub fn result_path(run_dir: &Path, scenario: &Scenario) -> PathBuf {
+    run_dir.join("eval").join(format!("{}.json", scenario.name()))
+}
+
+/// Evaluate a run under `scenario` and write its result file.
+pub fn evaluate(run_dir: &Path, scenario: &Scenario, episodes: Option<usize>) -> Result<EvalResult> {
+    let policy = TrainedPolicy::load(run_dir)?;
+    let mut cfg = policy.cfg.clone();
+    let cameras = policy.cameras();
+    if scenario.irrelevant_views >= cameras.len() {
+        bail!(
+            "--irrelevant-views {} leaves no relevant camera: {} uses {} camera(s); use 0..{}",
+            scenario.irrelevant_views,
+            cfg.run.algo.name(),
+            cameras.len(),
+            cameras.len() - 1
+        );
+    }
+    if let Some(v) = scenario.perturbed_view
+        && v >= cameras.len().min(MAX_VIEWS)
+    {
+        bail!("--perturbed-view {v}: the policy sees cameras 0..{}", cameras.len());
+    }
+    cfg.env.env_noise_var = scenario.env_noise_var;
+    cfg.env.perturbed_view_var = scenario.perturbed_view_var;
+    cfg.env.perturbed_view = scenario.perturbed_view;
+    cfg.env.irrelevant_views = scenario.irrelevant_views;
+    let n = episodes.unwrap_or(cfg.eval.episodes);
+    let mut env = MultiViewEnv::new(&cfg, &cameras).context("building the evaluation environment")?;
+    let name = run_dir.file_name().and_then(|s| s.to_str()).unwrap_or("run").to_string();
+    eprintln!(
+        "eval {name}: {} on {}, {n} episodes, scenario {}",
+        cfg.run.algo.label(),
+        cfg.env.task.name(),
+        scenario.name()
+    );
+    let mut results = Vec::with_capacity(n);
+    let mut attention_sum = vec![0.0; cameras.len()];
+    let mut attention_n = 0usize;
+    let t0 = std::time::Instant::now();
+    for e in 0..n {
+        env.reset(cfg.eval.seed + e as u64)?;
+        let mut ret = 0.0;
+        let mut length = 0;
+        loop {
+            let obs: Vec<Vec<f32>> = (0..cameras.len()).map(|i| env.observation(i)).collect();
+            let (a, p) = policy.act(&obs);
+            if !p.is_empty() {
+                attention_sum.iter_mut().zip(&p).for_each(|(s, x)| *s += x);
+                attention_n += 1;
+            }
+            let out = env.step(&a)?;
+            ret += out.reward;
+            length += 1;
+            if out.done() {
+                results.push(EpisodeResult {
+                    ret,
+                    time: out.time,
+                    distance: out.distance,
+                    length,
+                    terminated: out.terminated,
+                });
+                break;
+            }
+        }
+        if (e + 1) % 10 == 0 || e + 1 == n {
+            let (m, _) = mean_std(&results.iter().map(|r| r.ret).collect::<Vec<_>>());
+            eprintln!("eval {name}: {}/{n} episodes, mean return {m:.2}, {:.0} s", e + 1, t0.elapsed().as_secs_f64());
+        }
+    }
+    let col = |f: fn(&EpisodeResult) -> f64| mean_std(&results.iter().map(f).collect::<Vec<_>>()).0;
+    let result = EvalResult {
+        run: name,
+        algo: cfg.run.algo.name().to_string(),
+        task: cfg.env.task.name().to_string(),
+        actors: cfg.run.actors,
+        seed: cfg.run.seed,
+        scenario: scenario.clone(),
+        mean_return: col(|r| r.ret),
+        mean_time: col(|r| r.time),
+        mean_distance: col(|r| r.distance),
+        episodes: results,
+        attention: attention_sum.iter().map(|s| s / attention_n.max(1) as f64).filter(|_| attention_n > 0).collect(),
+    };
+    let path = result_path(run_dir, scenario);
+    std::fs::create_dir_all(path.parent().expect("eval folder"))?;
+    let tmp = path.with_extension("json.tmp");
+    std::fs::write(&tmp, serde_json::to_vec_pretty(&result)?)?;
+    std::fs::rename(&tmp, &path)?;
+    Ok(result)
+}
+
+pub fn run(args: EvalArgs) -> Result<()> {
+    if !args.run_dir.join("config.toml").exists() {
+        bail!("{} is not a run folder (no config.toml); pass the folder `adrl train` wrote", args.run_dir.display());
+    }
+    let cfg_noise = || -> Result<f64> {
+        let cfg = adrl_common::config::Config::load(Some(&args.run_dir.join("config.toml")), &[])?;
+        Ok(cfg.eval.env_noise_var)
+    };
+    let scenario = Scenario {
+        env_noise_var: match args.env_noise {
+            Some(v) => v,
+            None => cfg_noise()?,
+        },
+        perturbed_view_var: args.perturbed_var,
+        perturbed_view: args.perturbed_view,
+        irrelevant_views: args.irrelevant_views,
+    };
+    if scenario.env_noise_var < 0.0 || scenario.perturbed_view_var < 0.0 {
+        bail!("--env-noise and --perturbed-var are variances: use values >= 0");
+    }
+    let r = evaluate(&args.run_dir, &scenario, args.episodes)?;
+    let (t, td) = mean_std(&r.episodes.iter().map(|e| e.time).collect::<Vec<_>>());
+    let (d, dd) = mean_std(&r.episodes.iter().map(|e| e.distance).collect::<Vec<_>>());
+    println!(
+        "{} {}: return {:.2}, time {t:.2} +- {td:.2} s, distance {d:.2} +- {dd:.2} m over {} episodes; {}",
+        r.algo,
+        r.scenario.name(),
+        r.mean_return,
+        r.episodes.len(),
+        result_path(&args.run_dir, &scenario).display()
+    );
+    Ok(())
+}

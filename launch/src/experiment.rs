@@ -1,0 +1,273 @@
+//! `adrl experiment FILE`: run one of the paper's experiments end to end: train every
+//! (method, task, seed) through the real multi-process system (`adrl train`), evaluate each
+//! run under the experiment's scenarios (`adrl eval`), and write the report (`adrl
+//! report`). Finished runs and existing evaluations are reused, an interrupted run is
+//! resumed, so the command can be stopped and started again; runs are shared between
+//! experiments that name the same `out_dir` and settings.
+
+use std::path::{Path, PathBuf};
+
+use adrl_common::config::{Algo, Config, Task};
+use anyhow::{Context, Result, bail};
+use serde::Deserialize;
+
+use crate::eval::{self, Scenario};
+
+#[derive(clap::Args, Debug)]
+pub struct ExperimentArgs {
+    /// The experiment file (configs/experiments/*.toml).
+    pub file: PathBuf,
+    /// Print the runs and evaluations it would do, and stop.
+    #[arg(long)]
+    pub dry_run: bool,
+}
+
+/// An experiment file.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Experiment {
+    pub name: String,
+    /// Base config of every run (absent: the embedded CPU default).
+    #[serde(default)]
+    pub config: Option<PathBuf>,
+    /// Runs go to `<out_dir>/<run id>`, the report to `<out_dir>/reports/<name>/`.
+    pub out_dir: PathBuf,
+    pub tasks: Vec<Task>,
+    pub seeds: Vec<u64>,
+    /// `section.key=value` overrides for every run.
+    #[serde(default)]
+    pub set: Vec<String>,
+    /// Evaluation episodes (absent: the config's eval.episodes).
+    #[serde(default)]
+    pub eval_episodes: Option<usize>,
+    pub methods: Vec<Method>,
+    pub scenarios: Vec<ScenarioSpec>,
+    /// The scenario Table 1 reads (default noise0.01).
+    #[serde(default)]
+    pub table1_scenario: Option<String>,
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Method {
+    pub algo: Algo,
+    /// Views / actor processes (absent: the config's run.actors; DDPG: 1).
+    #[serde(default)]
+    pub actors: Option<usize>,
+    #[serde(default)]
+    pub set: Vec<String>,
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ScenarioSpec {
+    pub env_noise_var: f64,
+    #[serde(default)]
+    pub perturbed_view_var: f64,
+    #[serde(default)]
+    pub perturbed_view: Option<usize>,
+    #[serde(default)]
+    pub irrelevant_views: usize,
+    /// Only these methods are evaluated under it (absent: all).
+    #[serde(default)]
+    pub algos: Option<Vec<Algo>>,
+    /// ... with this many views (absent: any).
+    #[serde(default)]
+    pub actors: Option<usize>,
+}
+
+/// One training run of the plan.
+#[derive(Debug, Clone)]
+pub struct PlannedRun {
+    pub run_id: String,
+    pub dir: PathBuf,
+    pub overrides: Vec<String>,
+    pub config: Config,
+    pub scenarios: Vec<Scenario>,
+}
+
+impl Experiment {
+    pub fn load(path: &Path) -> Result<Experiment> {
+        let text =
+            std::fs::read_to_string(path).with_context(|| format!("cannot read experiment file {}", path.display()))?;
+        let e: Experiment = toml::from_str(&text).map_err(|err| {
+            anyhow::anyhow!("experiment file {}: {} (see configs/experiments/)", path.display(), err.message().trim())
+        })?;
+        if e.methods.is_empty() || e.tasks.is_empty() || e.seeds.is_empty() || e.scenarios.is_empty() {
+            bail!("experiment file {}: methods, tasks, seeds and scenarios must not be empty", path.display());
+        }
+        Ok(e)
+    }
+
+    /// Every run, with its resolved config (so a bad override fails before anything runs).
+    pub fn plan(&self) -> Result<Vec<PlannedRun>> {
+        let mut out = Vec::new();
+        for m in &self.methods {
+            for &task in &self.tasks {
+                for &seed in &self.seeds {
+                    let mut ov = vec![
+                        format!("run.out_dir=\"{}\"", self.out_dir.display()),
+                        format!("run.algo=\"{}\"", m.algo.name()),
+                        format!("env.task=\"{}\"", task.name()),
+                        format!("run.seed={seed}"),
+                    ];
+                    let actors = m.actors.or((m.algo == Algo::Ddpg).then_some(1));
+                    if let Some(n) = actors {
+                        ov.push(format!("run.actors={n}"));
+                    }
+                    ov.extend(self.set.iter().cloned());
+                    ov.extend(m.set.iter().cloned());
+                    let config = Config::load(self.config.as_deref(), &ov).with_context(|| {
+                        format!("experiment {}: method {} on {}", self.name, m.algo.name(), task.name())
+                    })?;
+                    let n = config.run.actors;
+                    let run_id = format!("{}-n{n}-{}-s{seed}", m.algo.name(), task.name());
+                    let scenarios = self
+                        .scenarios
+                        .iter()
+                        .filter(|s| s.algos.as_ref().is_none_or(|a| a.contains(&m.algo)))
+                        .filter(|s| s.actors.is_none_or(|k| k == n))
+                        .map(|s| Scenario {
+                            env_noise_var: s.env_noise_var,
+                            perturbed_view_var: s.perturbed_view_var,
+                            perturbed_view: s.perturbed_view,
+                            irrelevant_views: s.irrelevant_views,
+                        })
+                        .collect();
+                    out.push(PlannedRun { dir: self.out_dir.join(&run_id), run_id, overrides: ov, config, scenarios });
+                }
+            }
+        }
+        Ok(out)
+    }
+}
+
+fn finished(dir: &Path) -> bool {
+    std::fs::read(dir.join("summary.json"))
+        .ok()
+        .and_then(|b| serde_json::from_slice::<serde_json::Value>(&b).ok())
+        .is_some_and(|s| s["finished"] == true)
+}
+
+pub fn run(args: ExperimentArgs) -> Result<()> {
+    let exp = Experiment::load(&args.file)?;
+    let plan = exp.plan()?;
+    let evals: usize = plan.iter().map(|p| p.scenarios.len()).sum();
+    println!("[experiment] {}: {} runs, {evals} evaluations; runs in {}", exp.name, plan.len(), exp.out_dir.display());
+    if args.dry_run {
+        for p in &plan {
+            let names: Vec<String> = p.scenarios.iter().map(|s| s.name()).collect();
+            println!("  {} -> eval {}", p.run_id, names.join(", "));
+        }
+        return Ok(());
+    }
+    let exe = std::env::current_exe().context("cannot find the adrl binary")?;
+    // Ctrl-C reaches the training child too (same process group); it writes its final
+    // checkpoint. Wait for it, then stop: the next start resumes that run.
+    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let flag = stop.clone();
+    ctrlc::set_handler(move || flag.store(true, std::sync::atomic::Ordering::SeqCst))
+        .context("cannot install the Ctrl-C handler")?;
+    let stopped = || stop.load(std::sync::atomic::Ordering::SeqCst);
+    let t0 = std::time::Instant::now();
+    for (i, p) in plan.iter().enumerate() {
+        if stopped() {
+            bail!("experiment {} stopped by Ctrl-C after {i} runs; start it again to go on", exp.name);
+        }
+        // A run of the same id from another experiment is reused only if it is the same run.
+        let saved = p.dir.join("config.toml");
+        if saved.exists() {
+            let existing = Config::load(Some(&saved), &[])?;
+            if existing != p.config {
+                bail!(
+                    "{} holds a run with another config than experiment {} asks for; use another out_dir or delete it",
+                    p.dir.display(),
+                    exp.name
+                );
+            }
+        }
+        if !finished(&p.dir) {
+            let mut cmd = std::process::Command::new(&exe);
+            cmd.arg("train");
+            if p.dir.join("checkpoint/COMPLETE").exists() {
+                println!(
+                    "[experiment] {}/{} resume {} ({:.0} s so far)",
+                    i + 1,
+                    plan.len(),
+                    p.run_id,
+                    t0.elapsed().as_secs_f64()
+                );
+                cmd.arg("--resume").arg(&p.dir);
+            } else {
+                println!(
+                    "[experiment] {}/{} train {} ({:.0} s so far)",
+                    i + 1,
+                    plan.len(),
+                    p.run_id,
+                    t0.elapsed().as_secs_f64()
+                );
+                if p.dir.exists() {
+                    // Started but never checkpointed: nothing to keep.
+                    std::fs::remove_dir_all(&p.dir)?;
+                }
+                if let Some(c) = &exp.config {
+                    cmd.arg("--config").arg(c);
+                }
+                cmd.args(["--run-id", &p.run_id]);
+                for o in &p.overrides {
+                    cmd.args(["--set", o]);
+                }
+            }
+            let status = cmd.status().context("cannot start adrl train")?;
+            if stopped() {
+                bail!("experiment {} stopped by Ctrl-C during {}; start it again to resume", exp.name, p.run_id);
+            }
+            if !status.success() || !finished(&p.dir) {
+                bail!(
+                    "training {} did not finish ({status}); see {}/logs, then rerun the experiment to resume it",
+                    p.run_id,
+                    p.dir.display()
+                );
+            }
+        }
+        for s in &p.scenarios {
+            if eval::result_path(&p.dir, s).exists() {
+                continue;
+            }
+            eval::evaluate(&p.dir, s, exp.eval_episodes)?;
+        }
+    }
+    let runs: Vec<crate::report::RunInfo> =
+        plan.iter().map(|p| crate::report::load_run(&p.dir)).collect::<Result<_>>()?;
+    let out = exp.out_dir.join("reports").join(&exp.name);
+    let md = crate::report::write_report(&runs, &out, exp.table1_scenario.as_deref().unwrap_or("noise0.01"))?;
+    println!("[experiment] {} done in {:.0} s; report: {}", exp.name, t0.elapsed().as_secs_f64(), md.display());
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_experiment_file_parses_and_plans() {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/experiments");
+        let mut n = 0;
+        for entry in std::fs::read_dir(&dir).unwrap() {
+            let path = entry.unwrap().path();
+            if path.extension().is_none_or(|x| x != "toml") {
+                continue;
+            }
+            let mut e = Experiment::load(&path).unwrap_or_else(|err| panic!("{err:#}"));
+            // Base configs are named relative to the repository root.
+            if let Some(c) = &e.config {
+                e.config = Some(dir.join("../..").join(c));
+            }
+            let plan = e.plan().unwrap_or_else(|err| panic!("{}: {err:#}", path.display()));
+            assert!(!plan.is_empty());
+            assert!(plan.iter().all(|p| !p.scenarios.is_empty()), "{}: a run without evaluation", path.display());
+            n += 1;
+        }
+        assert!(n >= 6, "expected the paper-scale and CPU variants of three experiments, found {n}");
+    }
+}

@@ -1,0 +1,457 @@
+//! `adrl report`: the paper's tables and figures from a set of run folders.
+//!
+//! - Table 1: methods x tasks, mean / standard deviation of the time and the distance moved
+//!   before termination over all evaluation episodes of all seeds, normalised by the
+//!   maximum over all runs of the task in the table (as the paper does), and in raw
+//!   seconds and metres;
+//! - Table 2: ADRL vs ACT-AVG under noise scenarios (sigma_E^2, sigma_P^2, N_w), normalised
+//!   the same way over the table's rows;
+//! - irrelevant views: ADRL's average evaluation reward with 0..3 cameras turned away;
+//! - training curves: average episode return against environment steps, mean over seeds.
+//!
+//! Everything lands in `<out>/report.md` with PNG figures next to it.
+
+use std::collections::BTreeMap;
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+
+use adrl_common::config::{Algo, Config, Task};
+use anyhow::{Context, Result, bail};
+
+use crate::eval::{EpisodeResult, EvalResult, mean_std};
+
+#[derive(clap::Args, Debug)]
+pub struct ReportArgs {
+    /// Run folders, or folders that hold run folders (an experiment's output folder).
+    #[arg(required = true)]
+    pub runs: Vec<PathBuf>,
+    /// Where report.md and the figures go.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// The evaluation scenario of Table 1, the irrelevant-views figure's noise level.
+    #[arg(long, default_value = "noise0.01")]
+    pub table1_scenario: String,
+}
+
+pub struct RunInfo {
+    pub dir: PathBuf,
+    pub algo: Algo,
+    pub task: Task,
+    pub actors: usize,
+    pub evals: Vec<EvalResult>,
+    /// (tick, return) of every training episode.
+    pub training: Vec<(f64, f64)>,
+}
+
+/// The method as a table row names it: the paper's label, with N_w where a multi-view
+/// method runs with other than 4 views.
+pub fn method_label(algo: Algo, actors: usize) -> String {
+    if !algo.single_view() && actors != 4 {
+        format!("{} (N_w={actors})", algo.label())
+    } else {
+        algo.label().to_string()
+    }
+}
+
+/// Row order: the paper's method order, then fewer views first.
+fn method_key(algo: Algo, actors: usize) -> (usize, usize) {
+    (Algo::ALL.iter().position(|a| *a == algo).unwrap_or(99), actors)
+}
+
+fn is_run(dir: &Path) -> bool {
+    dir.join("config.toml").exists() && dir.join("metrics").exists()
+}
+
+/// Every run folder among `paths` (given directly or one level below).
+pub fn find_runs(paths: &[PathBuf]) -> Result<Vec<PathBuf>> {
+    let mut out = Vec::new();
+    for p in paths {
+        if is_run(p) {
+            out.push(p.clone());
+            continue;
+        }
+        let entries = std::fs::read_dir(p)
+            .with_context(|| format!("cannot read {}; pass run folders or an experiment folder", p.display()))?;
+        let mut found: Vec<PathBuf> = entries.filter_map(|e| e.ok().map(|e| e.path())).filter(|d| is_run(d)).collect();
+        found.sort();
+        out.extend(found);
+    }
+    if out.is_empty() {
+        bail!("no run folders (with config.toml and metrics/) under {paths:?}");
+    }
+    Ok(out)
+}
+
+pub fn load_run(dir: &Path) -> Result<RunInfo> {
+    let cfg = Config::load(Some(&dir.join("config.toml")), &[])?;
+    let mut evals = Vec::new();
+    if let Ok(entries) = std::fs::read_dir(dir.join("eval")) {
+        let mut files: Vec<PathBuf> = entries
+            .filter_map(|e| e.ok().map(|e| e.path()))
+            .filter(|p| p.extension().is_some_and(|x| x == "json"))
+            .collect();
+        files.sort();
+        for f in files {
+            let r: EvalResult = serde_json::from_slice(&std::fs::read(&f)?).with_context(|| {
+                format!("{} is not an evaluation result; delete it and rerun adrl eval", f.display())
+            })?;
+            evals.push(r);
+        }
+    }
+    let episodes = dir.join("metrics/episodes.jsonl");
+    let training = if episodes.exists() {
+        crate::plot::read_jsonl(&episodes)?
+            .iter()
+            .filter_map(|e| Some((e["tick"].as_f64()?, e["return"].as_f64()?)))
+            .collect()
+    } else {
+        Vec::new()
+    };
+    Ok(RunInfo {
+        dir: dir.to_path_buf(),
+        algo: cfg.run.algo,
+        task: cfg.env.task,
+        actors: cfg.run.actors,
+        evals,
+        training,
+    })
+}
+
+/// One table cell: mean / std of time and distance, normalised by the given maxima.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Cell {
+    pub time: (f64, f64),
+    pub distance: (f64, f64),
+    pub raw_time: (f64, f64),
+    pub raw_distance: (f64, f64),
+    pub episodes: usize,
+    pub seeds: usize,
+}
+
+/// The paper's normalisation: every episode's time and distance divided by the maximum
+/// over all episodes of all rows of the table (per task), then mean and std per row.
+pub fn normalised_cells(rows: &[(String, Vec<&EvalResult>)]) -> Vec<(String, Cell)> {
+    let all: Vec<&EpisodeResult> = rows.iter().flat_map(|(_, rs)| rs.iter().flat_map(|r| r.episodes.iter())).collect();
+    let max_t = all.iter().map(|e| e.time).fold(0.0, f64::max);
+    let max_d = all.iter().map(|e| e.distance.abs()).fold(0.0, f64::max);
+    let norm = |x: f64, m: f64| if m > 0.0 { x / m } else { 0.0 };
+    rows.iter()
+        .map(|(name, rs)| {
+            let eps: Vec<&EpisodeResult> = rs.iter().flat_map(|r| r.episodes.iter()).collect();
+            let t: Vec<f64> = eps.iter().map(|e| e.time).collect();
+            let d: Vec<f64> = eps.iter().map(|e| e.distance).collect();
+            let cell = Cell {
+                time: mean_std(&t.iter().map(|&x| norm(x, max_t)).collect::<Vec<_>>()),
+                distance: mean_std(&d.iter().map(|&x| norm(x, max_d)).collect::<Vec<_>>()),
+                raw_time: mean_std(&t),
+                raw_distance: mean_std(&d),
+                episodes: eps.len(),
+                seeds: rs.len(),
+            };
+            (name.clone(), cell)
+        })
+        .collect()
+}
+
+fn pair((m, s): (f64, f64)) -> String {
+    format!("{m:.2} / {s:.2}")
+}
+
+pub fn run(args: ReportArgs) -> Result<()> {
+    let dirs = find_runs(&args.runs)?;
+    let runs: Vec<RunInfo> = dirs.iter().map(|d| load_run(d)).collect::<Result<_>>()?;
+    let md = write_report(&runs, &args.out, &args.table1_scenario)?;
+    println!("wrote {}", md.display());
+    Ok(())
+}
+
+/// Write report.md and the figures; returns report.md's path.
+pub fn write_report(runs: &[RunInfo], out: &Path, table1_scenario: &str) -> Result<PathBuf> {
+    std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
+    let mut md = String::new();
+    let tasks: Vec<Task> = {
+        let mut t: Vec<Task> = runs.iter().map(|r| r.task).collect();
+        t.sort();
+        t.dedup();
+        t
+    };
+    writeln!(md, "# Results\n")?;
+    writeln!(
+        md,
+        "{} runs: {}.\n",
+        runs.len(),
+        runs.iter().map(|r| r.dir.file_name().unwrap_or_default().to_string_lossy()).collect::<Vec<_>>().join(", ")
+    )?;
+
+    // Table 1.
+    writeln!(md, "## Table 1: methods x tasks (evaluation scenario `{table1_scenario}`)\n")?;
+    writeln!(
+        md,
+        "Mean / standard deviation over all evaluation episodes of all seeds of the time and the distance \
+         moved before termination, each divided by the maximum over all episodes of the task's column.\n"
+    )?;
+    let mut methods: Vec<(Algo, usize)> = runs.iter().map(|r| (r.algo, r.actors)).collect();
+    methods.sort_by_key(|&(a, n)| method_key(a, n));
+    methods.dedup();
+    let mut per_task: BTreeMap<Task, BTreeMap<String, Cell>> = BTreeMap::new();
+    for &task in &tasks {
+        let rows: Vec<(String, Vec<&EvalResult>)> = methods
+            .iter()
+            .map(|&(a, n)| {
+                let rs: Vec<&EvalResult> = runs
+                    .iter()
+                    .filter(|r| r.task == task && r.algo == a && r.actors == n)
+                    .flat_map(|r| r.evals.iter().filter(|e| e.scenario.name() == table1_scenario))
+                    .collect();
+                (method_label(a, n), rs)
+            })
+            .filter(|(_, rs)| !rs.is_empty())
+            .collect();
+        per_task.insert(task, normalised_cells(&rows).into_iter().collect());
+    }
+    let header: Vec<String> =
+        tasks.iter().flat_map(|t| [format!("{} time", t.name()), format!("{} distance", t.name())]).collect();
+    writeln!(md, "| Method | {} | seeds |", header.join(" | "))?;
+    writeln!(md, "|---|{}---|", "---|".repeat(header.len()))?;
+    let mut raw = String::new();
+    let raw_header: Vec<String> =
+        tasks.iter().flat_map(|t| [format!("{} time (s)", t.name()), format!("{} distance (m)", t.name())]).collect();
+    writeln!(raw, "| Method | {} |", raw_header.join(" | "))?;
+    writeln!(raw, "|---|{}", "---|".repeat(header.len()))?;
+    for &(a, n) in &methods {
+        let label = method_label(a, n);
+        if per_task.values().all(|c| !c.contains_key(&label)) {
+            continue;
+        }
+        let mut cells = Vec::new();
+        let mut raw_cells = Vec::new();
+        let mut seeds = Vec::new();
+        for t in &tasks {
+            match per_task[t].get(&label) {
+                Some(c) => {
+                    cells.push(pair(c.time));
+                    cells.push(pair(c.distance));
+                    raw_cells.push(pair(c.raw_time));
+                    raw_cells.push(pair(c.raw_distance));
+                    seeds.push(c.seeds.to_string());
+                }
+                None => {
+                    cells.extend(["-".to_string(), "-".to_string()]);
+                    raw_cells.extend(["-".to_string(), "-".to_string()]);
+                }
+            }
+        }
+        writeln!(md, "| **{label}** | {} | {} |", cells.join(" | "), seeds.join(", "))?;
+        writeln!(raw, "| **{label}** | {} |", raw_cells.join(" | "))?;
+    }
+    writeln!(md, "\nThe same in seconds and metres (mean / std):\n\n{raw}")?;
+
+    // Table 2.
+    writeln!(md, "## Table 2: noise scenarios, ADRL vs ACT-AVG\n")?;
+    for &task in &tasks {
+        let mut rows: Vec<Table2Row> = Vec::new();
+        for r in runs.iter().filter(|r| r.task == task && matches!(r.algo, Algo::Adrl | Algo::ActAvg)) {
+            for e in r.evals.iter().filter(|e| e.scenario.irrelevant_views == 0) {
+                let s = &e.scenario;
+                let key = (s.env_noise_var, s.perturbed_view_var, r.actors, method_key(r.algo, r.actors).0);
+                match rows.iter_mut().find(|row| row.0 == key) {
+                    Some(row) => row.2.push(e),
+                    None => rows.push(Table2Row(key, r.algo.label().to_string(), vec![e])),
+                }
+            }
+        }
+        if rows.is_empty() {
+            continue;
+        }
+        rows.sort_by(|a, b| (a.0.2, a.0.1, a.0.0, a.0.3).partial_cmp(&(b.0.2, b.0.1, b.0.0, b.0.3)).expect("finite"));
+        let named: Vec<(String, Vec<&EvalResult>)> =
+            rows.iter().enumerate().map(|(i, row)| (i.to_string(), row.2.clone())).collect();
+        let cells = normalised_cells(&named);
+        writeln!(md, "{} (normalised over the rows of this table):\n", task.name())?;
+        writeln!(md, "| Method | sigma_E^2 | sigma_P^2 | N_w | time | distance | time (s) | distance (m) | seeds |")?;
+        writeln!(md, "|---|---|---|---|---|---|---|---|---|")?;
+        for (Table2Row(key, label, _), (_, c)) in rows.iter().zip(&cells) {
+            let sp = if key.1 > 0.0 { format!("{}", key.1) } else { "---".into() };
+            writeln!(
+                md,
+                "| **{label}** | {} | {sp} | {} | {} | {} | {} | {} | {} |",
+                key.0,
+                key.2,
+                pair(c.time),
+                pair(c.distance),
+                pair(c.raw_time),
+                pair(c.raw_distance),
+                c.seeds
+            )?;
+        }
+        writeln!(md)?;
+    }
+
+    // Irrelevant views.
+    writeln!(md, "## Irrelevant views: ADRL's average evaluation reward\n")?;
+    let noise_of = |name: &str| name.strip_prefix("noise").and_then(|s| s.split('-').next()?.parse::<f64>().ok());
+    let base_noise = noise_of(table1_scenario);
+    let mut irrelevant_series = Vec::new();
+    for &task in &tasks {
+        let mut by_k: BTreeMap<usize, Vec<f64>> = BTreeMap::new();
+        for r in runs.iter().filter(|r| r.task == task && r.algo == Algo::Adrl && r.actors == 4) {
+            for e in r
+                .evals
+                .iter()
+                .filter(|e| e.scenario.perturbed_view_var == 0.0 && Some(e.scenario.env_noise_var) == base_noise)
+            {
+                // Per episode: reward per step, the paper's "average reward".
+                by_k.entry(e.scenario.irrelevant_views)
+                    .or_default()
+                    .extend(e.episodes.iter().map(|x| x.ret / x.length.max(1) as f64));
+            }
+        }
+        if by_k.len() < 2 {
+            continue;
+        }
+        writeln!(
+            md,
+            "{}:\n\n| irrelevant views | average reward per step (mean / std over episodes) | change vs 0 |",
+            task.name()
+        )?;
+        writeln!(md, "|---|---|---|")?;
+        let base = by_k.get(&0).map(|v| mean_std(v).0);
+        for (k, v) in &by_k {
+            let (m, s) = mean_std(v);
+            let change = base.map(|b| format!("{:+.0}%", 100.0 * (m - b) / b.abs().max(1e-9))).unwrap_or("-".into());
+            writeln!(md, "| {k} | {m:.3} / {s:.3} | {change} |")?;
+        }
+        writeln!(md)?;
+        irrelevant_series
+            .push((task.name().to_string(), by_k.iter().map(|(k, v)| (*k as f64, mean_std(v).0)).collect::<Vec<_>>()));
+    }
+    if !irrelevant_series.is_empty() {
+        let path = out.join("irrelevant-views.png");
+        crate::plot::line_chart_xy(
+            &path,
+            "ADRL: average reward with irrelevant views",
+            "irrelevant views",
+            "average reward per step",
+            &irrelevant_series,
+        )?;
+        writeln!(md, "![irrelevant views](irrelevant-views.png)\n")?;
+    }
+
+    // Training curves.
+    writeln!(md, "## Training curves: average episode return, mean over seeds\n")?;
+    for &task in &tasks {
+        let mut series = Vec::new();
+        for &(a, n) in &methods {
+            let rs: Vec<&RunInfo> = runs
+                .iter()
+                .filter(|r| r.task == task && r.algo == a && r.actors == n && !r.training.is_empty())
+                .collect();
+            if let Some(curve) = mean_curve(&rs, 20) {
+                series.push((format!("{} ({} seeds)", method_label(a, n), rs.len()), curve));
+            }
+        }
+        if series.is_empty() {
+            continue;
+        }
+        let file = format!("training-{}.png", task.name());
+        crate::plot::line_chart(&out.join(&file), &format!("{}: training return", task.name()), "return", &series)?;
+        writeln!(md, "![{} training curves]({file})\n", task.name())?;
+    }
+    let path = out.join("report.md");
+    std::fs::write(&path, md)?;
+    Ok(path)
+}
+
+/// A Table 2 row: (sigma_E^2, sigma_P^2, N_w, method order), the method, its evaluations.
+struct Table2Row<'a>((f64, f64, usize, usize), String, Vec<&'a EvalResult>);
+
+/// Mean return per tick bin for each run, then the mean over runs, bin by bin.
+fn mean_curve(runs: &[&RunInfo], bins: usize) -> Option<Vec<(f64, f64)>> {
+    let max_tick = runs.iter().flat_map(|r| r.training.iter().map(|p| p.0)).fold(0.0, f64::max);
+    if max_tick <= 0.0 {
+        return None;
+    }
+    let width = max_tick / bins as f64;
+    let mut sums = vec![(0.0, 0usize); bins];
+    for r in runs {
+        let mut per = vec![(0.0, 0usize); bins];
+        for &(t, ret) in &r.training {
+            let b = ((t / width) as usize).min(bins - 1);
+            per[b].0 += ret;
+            per[b].1 += 1;
+        }
+        for (s, p) in sums.iter_mut().zip(per) {
+            if p.1 > 0 {
+                s.0 += p.0 / p.1 as f64;
+                s.1 += 1;
+            }
+        }
+    }
+    let curve: Vec<(f64, f64)> = sums
+        .iter()
+        .enumerate()
+        .filter(|(_, s)| s.1 > 0)
+        .map(|(i, s)| ((i as f64 + 0.5) * width, s.0 / s.1 as f64))
+        .collect();
+    (!curve.is_empty()).then_some(curve)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::eval::Scenario;
+
+    fn result(times: &[f64], dists: &[f64]) -> EvalResult {
+        EvalResult {
+            run: "r".into(),
+            algo: "adrl".into(),
+            task: "hopper-stairs".into(),
+            actors: 4,
+            seed: 1,
+            scenario: Scenario {
+                env_noise_var: 0.01,
+                perturbed_view_var: 0.0,
+                perturbed_view: None,
+                irrelevant_views: 0,
+            },
+            episodes: times
+                .iter()
+                .zip(dists)
+                .map(|(&time, &distance)| EpisodeResult { ret: 0.0, time, distance, length: 10, terminated: true })
+                .collect(),
+            mean_return: 0.0,
+            mean_time: 0.0,
+            mean_distance: 0.0,
+            attention: vec![],
+        }
+    }
+
+    #[test]
+    fn normalisation_divides_by_the_maximum_over_every_row() {
+        let a = result(&[2.0, 4.0], &[1.0, 3.0]);
+        let b1 = result(&[8.0], &[6.0]);
+        let b2 = result(&[4.0], &[-1.5]);
+        let rows = vec![("A".to_string(), vec![&a]), ("B".to_string(), vec![&b1, &b2])];
+        let cells = normalised_cells(&rows);
+        // max time 8, max |distance| 6.
+        let (_, ca) = &cells[0];
+        assert!((ca.time.0 - 0.375).abs() < 1e-12 && (ca.time.1 - 0.125).abs() < 1e-12, "{ca:?}");
+        assert!((ca.distance.0 - 1.0 / 3.0).abs() < 1e-12);
+        let (_, cb) = &cells[1];
+        assert!((cb.time.0 - 0.75).abs() < 1e-12 && (cb.time.1 - 0.25).abs() < 1e-12);
+        assert!((cb.distance.0 - (1.0 - 0.25) / 2.0).abs() < 1e-12);
+        assert_eq!((cb.episodes, cb.seeds), (2, 2));
+        assert_eq!(cb.raw_time, (6.0, 2.0));
+        // The best episode of all is exactly 1.
+        let best = normalised_cells(&[("B".to_string(), vec![&b1])]);
+        assert_eq!(best[0].1.time, (1.0, 0.0));
+    }
+
+    #[test]
+    fn labels_name_the_view_count_only_where_it_differs_from_the_papers() {
+        assert_eq!(method_label(Algo::Adrl, 4), "ADRL");
+        assert_eq!(method_label(Algo::Adrl, 1), "ADRL (N_w=1)");
+        assert_eq!(method_label(Algo::D3pg, 4), "D3PG");
+        assert_eq!(method_label(Algo::Ddpg, 1), "DDPG");
+    }
+}
