@@ -42,6 +42,25 @@ fn config_errors_are_one_line_and_create_no_run() {
     assert_eq!(entries.len(), 1, "a failed start wrote something: {entries:?}");
 }
 
+#[test]
+fn eval_report_and_experiment_refuse_bad_input_in_one_line() {
+    let out = scratch("bad-eval");
+    let dir = out.to_str().unwrap();
+    fails_with(&["eval", dir], "not a run folder");
+    fails_with(&["report", dir, "--out", dir], "no run folders");
+    let file = out.join("exp.toml");
+    std::fs::write(&file, "name = \"x\"\nout_dir = \"y\"\ntasks = [\"hopper-stairs\"]\nseeds = [1]\nmethod = []\n")
+        .unwrap();
+    fails_with(&["experiment", file.to_str().unwrap()], "unknown field `method`");
+    std::fs::write(
+        &file,
+        "name = \"x\"\nout_dir = \"y\"\ntasks = [\"hopper-stairs\"]\nseeds = [1]\n[[methods]]\nalgo = \"ddpg\"\nactors = 4\n[[scenarios]]\nenv_noise_var = 0.01\n",
+    )
+    .unwrap();
+    fails_with(&["experiment", file.to_str().unwrap(), "--dry-run"], "set run.actors = 1");
+    fails_with(&["experiment", "/nonexistent.toml"], "cannot read experiment file");
+}
+
 /// A finished short run to corrupt.
 fn short_run(name: &str) -> std::path::PathBuf {
     let out = scratch(name);
