@@ -89,6 +89,10 @@ pub struct EvalResult {
     pub mean_distance: f64,
     /// ADRL: mean attention weight of each view over all evaluation steps.
     pub attention: Vec<f64>,
+    /// Fraction of action components at the bounds (|a| > 0.99): a policy that always
+    /// saturates plays the same episode whatever the noise.
+    #[serde(default)]
+    pub saturated_actions: f64,
 }
 
 pub fn mean_std(v: &[f64]) -> (f64, f64) {
@@ -139,6 +143,7 @@ pub fn evaluate(run_dir: &Path, scenario: &Scenario, episodes: Option<usize>) ->
     let mut results = Vec::with_capacity(n);
     let mut attention_sum = vec![0.0; cameras.len()];
     let mut attention_n = 0usize;
+    let (mut saturated, mut components) = (0usize, 0usize);
     let t0 = std::time::Instant::now();
     for e in 0..n {
         env.reset(cfg.eval.seed + e as u64)?;
@@ -151,6 +156,8 @@ pub fn evaluate(run_dir: &Path, scenario: &Scenario, episodes: Option<usize>) ->
                 attention_sum.iter_mut().zip(&p).for_each(|(s, x)| *s += x);
                 attention_n += 1;
             }
+            saturated += a.iter().filter(|x| x.abs() > 0.99).count();
+            components += a.len();
             let out = env.step(&a)?;
             ret += out.reward;
             length += 1;
@@ -183,6 +190,7 @@ pub fn evaluate(run_dir: &Path, scenario: &Scenario, episodes: Option<usize>) ->
         mean_distance: col(|r| r.distance),
         episodes: results,
         attention: attention_sum.iter().map(|s| s / attention_n.max(1) as f64).filter(|_| attention_n > 0).collect(),
+        saturated_actions: saturated as f64 / components.max(1) as f64,
     };
     let path = result_path(run_dir, scenario);
     std::fs::create_dir_all(path.parent().expect("eval folder"))?;
@@ -216,11 +224,12 @@ pub fn run(args: EvalArgs) -> Result<()> {
     let (t, td) = mean_std(&r.episodes.iter().map(|e| e.time).collect::<Vec<_>>());
     let (d, dd) = mean_std(&r.episodes.iter().map(|e| e.distance).collect::<Vec<_>>());
     println!(
-        "{} {}: return {:.2}, time {t:.2} +- {td:.2} s, distance {d:.2} +- {dd:.2} m over {} episodes; {}",
+        "{} {}: return {:.2}, time {t:.2} +- {td:.2} s, distance {d:.2} +- {dd:.2} m over {} episodes, {:.0}% of actions at the bounds; {}",
         r.algo,
         r.scenario.name(),
         r.mean_return,
         r.episodes.len(),
+        100.0 * r.saturated_actions,
         result_path(&args.run_dir, &scenario).display()
     );
     Ok(())

@@ -423,6 +423,7 @@ mod tests {
             mean_time: 0.0,
             mean_distance: 0.0,
             attention: vec![],
+            saturated_actions: 0.0,
         }
     }
 

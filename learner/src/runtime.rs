@@ -307,15 +307,22 @@ impl Learner {
             .map(|(a, w)| Ok((w, chans.param_publisher(&node, a, nparams)?)))
             .collect::<Result<_>>()?;
         self.publish_params(&params)?;
+        let memory = if self.algo.on_policy() {
+            "on-policy: no replay".to_string()
+        } else {
+            format!(
+                "replay {} B per worker step, {} B per lockstep step",
+                self.worker_replays[0].bytes_per_arrival(),
+                self.global_replay.bytes_per_arrival()
+            )
+        };
         eprintln!(
-            "learner: run {} | {} | {} actors on {} | {} params per worker | replay {} B per worker step, {} B per lockstep step",
+            "learner: run {} | {} | {} actors on {} | {} params per worker | {memory}",
             self.run_id,
             self.algo.label(),
             self.views,
             self.cfg.env.task.name(),
             nparams,
-            self.worker_replays[0].bytes_per_arrival(),
-            self.global_replay.bytes_per_arrival()
         );
         let deadline = Duration::from_millis(self.cfg.runtime.actor_deadline_ms);
         let mut last_wait_note = Instant::now();
