@@ -205,3 +205,63 @@ pub fn load<S: for<'de> Deserialize<'de>>(
     };
     Ok(Loaded { state, replays })
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use adrl_common::config::{Algo, Config};
+
+    fn all_params(n: &Networks) -> Vec<f32> {
+        named_tensors(n)
+            .iter()
+            .filter(|(k, _)| !k.contains(".steps"))
+            .flat_map(|(_, t)| adrl_common::nets::to_vec(t))
+            .collect()
+    }
+
+    #[test]
+    fn every_algorithms_networks_and_optimisers_survive_a_checkpoint() {
+        for algo in Algo::ALL {
+            let mut cfg = Config::default();
+            cfg.run.algo = algo;
+            cfg.run.actors = if algo == Algo::Ddpg { 1 } else { 3 };
+            cfg.env.frame_size = 16;
+            cfg.net.conv_strides = vec![2, 2];
+            cfg.net.conv_filters = 4;
+            cfg.net.bottleneck = 8;
+            cfg.net.fc = vec![8];
+            let compat = Compatibility::of(&cfg, 3);
+            let saved = Networks::new(&cfg, 3, tch::Device::Cpu);
+            // Non-zero Adam moments, so that loading them is seen (the named tensors share
+            // storage with the optimisers' buffers).
+            tch::no_grad(|| {
+                for (k, mut t) in named_tensors(&saved) {
+                    if k.contains("opt.m.") || k.contains("opt.v.") {
+                        t.copy_(&t.rand_like());
+                    }
+                }
+            });
+            let dir = std::env::temp_dir().join(format!("adrl-ckpt-test-{}-{}", algo.name(), std::process::id()));
+            let _ = std::fs::remove_dir_all(&dir);
+            std::fs::create_dir_all(&dir).unwrap();
+            save(&dir, &compat, &serde_json::json!({"tick": 7}), &saved, None).unwrap();
+            // Fresh networks start from other random weights; loading must make them equal.
+            let mut loaded = Networks::new(&cfg, 3, tch::Device::Cpu);
+            assert_ne!(all_params(&saved), all_params(&loaded), "{algo:?}");
+            let l: Loaded<serde_json::Value> = load(&dir, &compat, &mut loaded).unwrap();
+            assert_eq!(l.state["tick"], 7);
+            assert_eq!(all_params(&saved), all_params(&loaded), "{algo:?}: weights or optimiser moments differ");
+            // Another algorithm's checkpoint is refused by name.
+            let mut other = cfg.clone();
+            other.run.algo = if algo == Algo::Adrl { Algo::FtComb } else { Algo::Adrl };
+            other.run.actors = 3;
+            let err = load::<serde_json::Value>(
+                &dir,
+                &Compatibility::of(&other, 3),
+                &mut Networks::new(&other, 3, tch::Device::Cpu),
+            );
+            assert!(err.is_err_and(|e| e.to_string().contains("incompatible config")), "{algo:?}");
+            let _ = std::fs::remove_dir_all(&dir);
+        }
+    }
+}
