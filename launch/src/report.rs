@@ -246,8 +246,8 @@ pub fn write_report(runs: &[RunInfo], out: &Path, table1_scenario: &str) -> Resu
     }
     writeln!(md, "\nThe same in seconds and metres (mean / std):\n\n{raw}")?;
 
-    // Table 2.
-    writeln!(md, "## Table 2: noise scenarios, ADRL vs ACT-AVG\n")?;
+    // Table 2 (and the sections after it) only where the runs have something to show.
+    let mut t2 = String::new();
     for &task in &tasks {
         let mut rows: Vec<Table2Row> = Vec::new();
         for r in runs.iter().filter(|r| r.task == task && matches!(r.algo, Algo::Adrl | Algo::ActAvg)) {
@@ -267,9 +267,9 @@ pub fn write_report(runs: &[RunInfo], out: &Path, table1_scenario: &str) -> Resu
         let named: Vec<(String, Vec<&EvalResult>)> =
             rows.iter().enumerate().map(|(i, row)| (i.to_string(), row.2.clone())).collect();
         let cells = normalised_cells(&named);
-        writeln!(md, "{} (normalised over the rows of this table):\n", task.name())?;
-        writeln!(md, "| Method | sigma_E^2 | sigma_P^2 | N_w | time | distance | time (s) | distance (m) | seeds |")?;
-        writeln!(md, "|---|---|---|---|---|---|---|---|---|")?;
+        writeln!(t2, "{} (normalised over the rows of this table):\n", task.name())?;
+        writeln!(t2, "| Method | sigma_E^2 | sigma_P^2 | N_w | time | distance | time (s) | distance (m) | seeds |")?;
+        writeln!(t2, "|---|---|---|---|---|---|---|---|---|")?;
         for (Table2Row(key, label, _), (_, c)) in rows.iter().zip(&cells) {
             let sp = if key.1 > 0.0 { format!("{}", key.1) } else { "---".into() };
             writeln!(
@@ -284,11 +284,15 @@ pub fn write_report(runs: &[RunInfo], out: &Path, table1_scenario: &str) -> Resu
                 c.seeds
             )?;
         }
-        writeln!(md)?;
+        writeln!(t2)?;
+    }
+
+    if !t2.is_empty() {
+        writeln!(md, "## Table 2: noise scenarios, ADRL vs ACT-AVG\n\n{t2}")?;
     }
 
     // Irrelevant views.
-    writeln!(md, "## Irrelevant views: ADRL's average evaluation reward\n")?;
+    let mut iv = String::new();
     let noise_of = |name: &str| name.strip_prefix("noise").and_then(|s| s.split('-').next()?.parse::<f64>().ok());
     let base_noise = noise_of(table1_scenario);
     let mut irrelevant_series = Vec::new();
@@ -314,14 +318,14 @@ pub fn write_report(runs: &[RunInfo], out: &Path, table1_scenario: &str) -> Resu
             "{}:\n\n| irrelevant views | average reward per step (mean / std over episodes) | change vs 0 |",
             task.name()
         )?;
-        writeln!(md, "|---|---|---|")?;
+        writeln!(iv, "|---|---|---|")?;
         let base = by_k.get(&0).map(|v| mean_std(v).0);
         for (k, v) in &by_k {
             let (m, s) = mean_std(v);
             let change = base.map(|b| format!("{:+.0}%", 100.0 * (m - b) / b.abs().max(1e-9))).unwrap_or("-".into());
-            writeln!(md, "| {k} | {m:.3} / {s:.3} | {change} |")?;
+            writeln!(iv, "| {k} | {m:.3} / {s:.3} | {change} |")?;
         }
-        writeln!(md)?;
+        writeln!(iv)?;
         irrelevant_series
             .push((task.name().to_string(), by_k.iter().map(|(k, v)| (*k as f64, mean_std(v).0)).collect::<Vec<_>>()));
     }
@@ -334,7 +338,35 @@ pub fn write_report(runs: &[RunInfo], out: &Path, table1_scenario: &str) -> Resu
             "average reward per step",
             &irrelevant_series,
         )?;
-        writeln!(md, "![irrelevant views](irrelevant-views.png)\n")?;
+        writeln!(iv, "![irrelevant views](irrelevant-views.png)\n")?;
+    }
+    if !iv.is_empty() {
+        writeln!(md, "## Irrelevant views: ADRL's average evaluation reward\n\n{iv}")?;
+    }
+
+    // Attention weights per scenario (ADRL with 4 views): does a degraded view lose weight?
+    let mut att = String::new();
+    for &task in &tasks {
+        let mut by_scenario: BTreeMap<String, Vec<&Vec<f64>>> = BTreeMap::new();
+        for r in runs.iter().filter(|r| r.task == task && r.algo == Algo::Adrl && r.actors == 4) {
+            for e in r.evals.iter().filter(|e| e.attention.len() == 4) {
+                by_scenario.entry(e.scenario.name()).or_default().push(&e.attention);
+            }
+        }
+        if by_scenario.is_empty() {
+            continue;
+        }
+        writeln!(att, "{} (mean over seeds; views front, left, right, top):\n", task.name())?;
+        writeln!(att, "| scenario | p(front) | p(left) | p(right) | p(top) | seeds |\n|---|---|---|---|---|---|")?;
+        for (name, ws) in &by_scenario {
+            let mean: Vec<String> =
+                (0..4).map(|v| format!("{:.3}", ws.iter().map(|w| w[v]).sum::<f64>() / ws.len() as f64)).collect();
+            writeln!(att, "| {name} | {} | {} |", mean.join(" | "), ws.len())?;
+        }
+        writeln!(att)?;
+    }
+    if !att.is_empty() {
+        writeln!(md, "## ADRL's attention weights during evaluation\n\n{att}")?;
     }
 
     // Training curves.
