@@ -297,37 +297,43 @@ pub fn write_report(runs: &[RunInfo], out: &Path, table1_scenario: &str) -> Resu
     let base_noise = noise_of(table1_scenario);
     let mut irrelevant_series = Vec::new();
     for &task in &tasks {
-        let mut by_k: BTreeMap<usize, Vec<f64>> = BTreeMap::new();
-        for r in runs.iter().filter(|r| r.task == task && r.algo == Algo::Adrl && r.actors == 4) {
+        // One series per view count: N_w = 1 and N_w = 4 runs do not average together.
+        let mut by_n: BTreeMap<usize, BTreeMap<usize, Vec<f64>>> = BTreeMap::new();
+        for r in runs.iter().filter(|r| r.task == task && r.algo == Algo::Adrl) {
             for e in r
                 .evals
                 .iter()
                 .filter(|e| e.scenario.perturbed_view_var == 0.0 && Some(e.scenario.env_noise_var) == base_noise)
             {
                 // Per episode: reward per step, the paper's "average reward".
-                by_k.entry(e.scenario.irrelevant_views)
+                by_n.entry(r.actors)
+                    .or_default()
+                    .entry(e.scenario.irrelevant_views)
                     .or_default()
                     .extend(e.episodes.iter().map(|x| x.ret / x.length.max(1) as f64));
             }
         }
-        if by_k.len() < 2 {
-            continue;
+        for (n, by_k) in by_n.iter().filter(|(_, by_k)| by_k.len() >= 2) {
+            writeln!(
+                iv,
+                "{}, {}:\n\n| irrelevant views | average reward per step (mean / std over episodes) | change vs 0 |",
+                task.name(),
+                method_label(Algo::Adrl, *n)
+            )?;
+            writeln!(iv, "|---|---|---|")?;
+            let base = by_k.get(&0).map(|v| mean_std(v).0);
+            for (k, v) in by_k {
+                let (m, s) = mean_std(v);
+                let change =
+                    base.map(|b| format!("{:+.0}%", 100.0 * (m - b) / b.abs().max(1e-9))).unwrap_or("-".into());
+                writeln!(iv, "| {k} | {m:.3} / {s:.3} | {change} |")?;
+            }
+            writeln!(iv)?;
+            irrelevant_series.push((
+                format!("{} {}", task.name(), method_label(Algo::Adrl, *n)),
+                by_k.iter().map(|(k, v)| (*k as f64, mean_std(v).0)).collect::<Vec<_>>(),
+            ));
         }
-        writeln!(
-            md,
-            "{}:\n\n| irrelevant views | average reward per step (mean / std over episodes) | change vs 0 |",
-            task.name()
-        )?;
-        writeln!(iv, "|---|---|---|")?;
-        let base = by_k.get(&0).map(|v| mean_std(v).0);
-        for (k, v) in &by_k {
-            let (m, s) = mean_std(v);
-            let change = base.map(|b| format!("{:+.0}%", 100.0 * (m - b) / b.abs().max(1e-9))).unwrap_or("-".into());
-            writeln!(iv, "| {k} | {m:.3} / {s:.3} | {change} |")?;
-        }
-        writeln!(iv)?;
-        irrelevant_series
-            .push((task.name().to_string(), by_k.iter().map(|(k, v)| (*k as f64, mean_std(v).0)).collect::<Vec<_>>()));
     }
     if !irrelevant_series.is_empty() {
         let path = out.join("irrelevant-views.png");
