@@ -108,9 +108,14 @@ pub fn result_path(run_dir: &Path, scenario: &Scenario) -> PathBuf {
     run_dir.join("eval").join(format!("{}.json", scenario.name()))
 }
 
-/// Evaluate a run under `scenario` and write its result file.
-pub fn evaluate(run_dir: &Path, scenario: &Scenario, episodes: Option<usize>) -> Result<EvalResult> {
-    let policy = TrainedPolicy::load(run_dir)?;
+/// Evaluate a run's policy (`TrainedPolicy::load(run_dir)`, loaded once for any number of
+/// scenarios) under `scenario` and write its result file.
+pub fn evaluate(
+    policy: &TrainedPolicy,
+    run_dir: &Path,
+    scenario: &Scenario,
+    episodes: Option<usize>,
+) -> Result<EvalResult> {
     let mut cfg = policy.cfg.clone();
     let cameras = policy.cameras();
     if scenario.irrelevant_views >= cameras.len() {
@@ -201,18 +206,9 @@ pub fn evaluate(run_dir: &Path, scenario: &Scenario, episodes: Option<usize>) ->
 }
 
 pub fn run(args: EvalArgs) -> Result<()> {
-    if !args.run_dir.join("config.toml").exists() {
-        bail!("{} is not a run folder (no config.toml); pass the folder `adrl train` wrote", args.run_dir.display());
-    }
-    let cfg_noise = || -> Result<f64> {
-        let cfg = adrl_common::config::Config::load(Some(&args.run_dir.join("config.toml")), &[])?;
-        Ok(cfg.eval.env_noise_var)
-    };
+    let policy = TrainedPolicy::load(&args.run_dir)?;
     let scenario = Scenario {
-        env_noise_var: match args.env_noise {
-            Some(v) => v,
-            None => cfg_noise()?,
-        },
+        env_noise_var: args.env_noise.unwrap_or(policy.cfg.eval.env_noise_var),
         perturbed_view_var: args.perturbed_var,
         perturbed_view: args.perturbed_view,
         irrelevant_views: args.irrelevant_views,
@@ -220,7 +216,7 @@ pub fn run(args: EvalArgs) -> Result<()> {
     if scenario.env_noise_var < 0.0 || scenario.perturbed_view_var < 0.0 {
         bail!("--env-noise and --perturbed-var are variances: use values >= 0");
     }
-    let r = evaluate(&args.run_dir, &scenario, args.episodes)?;
+    let r = evaluate(&policy, &args.run_dir, &scenario, args.episodes)?;
     let (t, td) = mean_std(&r.episodes.iter().map(|e| e.time).collect::<Vec<_>>());
     let (d, dd) = mean_std(&r.episodes.iter().map(|e| e.distance).collect::<Vec<_>>());
     println!(

@@ -230,11 +230,13 @@ pub fn run(args: ExperimentArgs) -> Result<()> {
                 );
             }
         }
-        for s in &p.scenarios {
-            if eval::result_path(&p.dir, s).exists() {
-                continue;
+        // The trained networks are loaded once for all of the run's missing evaluations.
+        let missing: Vec<&Scenario> = p.scenarios.iter().filter(|s| !eval::result_path(&p.dir, s).exists()).collect();
+        if !missing.is_empty() {
+            let policy = adrl_learner::policy::TrainedPolicy::load(&p.dir)?;
+            for s in missing {
+                eval::evaluate(&policy, &p.dir, s, exp.eval_episodes)?;
             }
-            eval::evaluate(&p.dir, s, exp.eval_episodes)?;
         }
     }
     let runs: Vec<crate::report::RunInfo> =
