@@ -258,27 +258,27 @@ impl OnPolicyLearner {
         }
         let obs: Vec<Vec<u8>> = ready.iter().map(|&w| self.tracks[w].stack.as_ref().expect("ready").bytes()).collect();
         let dim = self.net.spec.action_dim as usize;
-        let (mean, value) = tch::no_grad(|| {
+        let n = ready.len();
+        // a = mu(s) + sigma * N(0, 1), drawn from our seeded generator; then the behaviour
+        // log-probabilities of the whole batch in one call.
+        let noise: Vec<f32> = (0..n * dim).map(|_| rand::RngExt::sample::<f32, _>(rng, StandardNormal)).collect();
+        let (actions, log_probs, values) = tch::no_grad(|| {
             let x = self.obs_tensor(&obs.iter().map(|o| o.as_slice()).collect::<Vec<_>>());
-            self.net.forward(&x)
+            let (mean, value) = self.net.forward(&x);
+            let eps = Tensor::from_slice(&noise).view([n as i64, dim as i64]).to_device(self.net.vs.device());
+            let action = &mean + eps * self.net.log_std.exp();
+            let log_prob = self.net.log_prob(&mean, &action);
+            (
+                adrl_common::nets::to_vec(&action),
+                adrl_common::nets::to_vec(&log_prob),
+                adrl_common::nets::to_vec(&value),
+            )
         });
-        let mean = adrl_common::nets::to_vec(&mean);
-        let value = adrl_common::nets::to_vec(&value);
-        let sigma = adrl_common::nets::to_vec(&self.net.log_std.exp());
-        let mut out = Vec::new();
+        let mut out = Vec::with_capacity(n);
         for (i, (&w, o)) in ready.iter().zip(obs).enumerate() {
-            let action: Vec<f32> = (0..dim)
-                .map(|d| mean[i * dim + d] + sigma[d] * rand::RngExt::sample::<f32, _>(rng, StandardNormal))
-                .collect();
-            let log_prob = tch::no_grad(|| {
-                let m = Tensor::from_slice(&mean[i * dim..(i + 1) * dim]).view([1, dim as i64]);
-                let a = Tensor::from_slice(&action).view([1, dim as i64]);
-                self.net
-                    .log_prob(&m.to_device(self.net.vs.device()), &a.to_device(self.net.vs.device()))
-                    .double_value(&[0])
-            }) as f32;
+            let action = actions[i * dim..(i + 1) * dim].to_vec();
             out.push((w, action.iter().map(|a| a.clamp(-1.0, 1.0)).collect()));
-            self.tracks[w].pending = Some(Pending { obs: o, action, log_prob, value: value[i] });
+            self.tracks[w].pending = Some(Pending { obs: o, action, log_prob: log_probs[i], value: values[i] });
         }
         out
     }
@@ -503,6 +503,19 @@ mod tests {
         let (adv, _) = l.advantages();
         assert!((adv[0] - (1.0 + 0.5 * v[1] - v[0])).abs() < 1e-5);
         assert!((adv[2] - (4.0 - v[2])).abs() < 1e-5);
+    }
+
+    #[test]
+    fn stored_log_probabilities_are_the_behaviour_policys_for_the_stored_actions() {
+        let l = three_steps(1.0);
+        for s in &l.tracks[0].steps {
+            let lp = tch::no_grad(|| {
+                let (mean, _) = l.net.forward(&l.obs_tensor(&[s.obs.as_slice()]));
+                let a = Tensor::from_slice(&s.action).view([1, s.action.len() as i64]);
+                l.net.log_prob(&mean, &a).double_value(&[0]) as f32
+            });
+            assert!((lp - s.log_prob).abs() < 1e-5, "{lp} vs {}", s.log_prob);
+        }
     }
 
     #[test]
