@@ -954,8 +954,10 @@ impl Learner {
     }
 
     fn publish_params(&self, params: &[(usize, ParamPublisher)]) -> Result<()> {
+        // One blob per worker network: DDPG/D3PG send the same one to every actor.
+        let blobs: Vec<Vec<f32>> = self.nets.workers.iter().map(|w| w.net.flat_params()).collect();
         for (w, p) in params {
-            protocol::send_params(p, *w, self.state.counters.param_version, &self.nets.workers[*w].net.flat_params())?;
+            protocol::send_params(p, *w, self.state.counters.param_version, &blobs[*w])?;
         }
         Ok(())
     }
