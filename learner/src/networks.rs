@@ -25,10 +25,12 @@ impl Networks {
         let spec = NetSpec::new(cfg, action_dim);
         let views = cfg.run.actors;
         let d = &cfg.ddpg;
-        let n_workers = match algo {
-            Algo::Ppo | Algo::A3c => 0,
-            Algo::Ddpg | Algo::D3pg => 1,
-            _ => views,
+        let n_workers = if algo.on_policy() {
+            0
+        } else if algo.shared_network() {
+            1
+        } else {
+            views
         };
         let workers = (0..n_workers).map(|_| WorkerLearner::new(&spec, device, d.actor_lr, d.critic_lr)).collect();
         let pooling = match algo {
@@ -45,10 +47,12 @@ impl Networks {
     /// The worker network whose parameters actor `actor` runs; None when the learner does
     /// the inference (PPO, A3C).
     pub fn worker_of_actor(&self, actor: usize) -> Option<usize> {
-        match self.algo {
-            Algo::Ppo | Algo::A3c => None,
-            Algo::Ddpg | Algo::D3pg => Some(0),
-            _ => Some(actor),
+        if self.algo.on_policy() {
+            None
+        } else if self.algo.shared_network() {
+            Some(0)
+        } else {
+            Some(actor)
         }
     }
 
