@@ -90,6 +90,8 @@ pub fn run(args: BenchArgs) -> Result<()> {
     tch::set_num_threads(1);
     let reps = args.reps;
     let scale = if args.quick { 1 } else { 4 };
+    // The embedded CPU-sized config: its frame size, network and training rate.
+    let default = Config::load(None, &[])?;
     let mut out = Vec::new();
     println!(
         "{:<10} {:<44} {:>12} {:<14} [min .. max] over {reps} runs, one thread",
@@ -129,7 +131,6 @@ pub fn run(args: BenchArgs) -> Result<()> {
                 reps,
                 || steps_per_s(&mut env, 60 * scale),
             )?;
-
             out.push(Measurement {
                 name: format!("{} 84x84 renders, {views} view(s)", task.name()),
                 unit: "renders/s".into(),
@@ -143,7 +144,7 @@ pub fn run(args: BenchArgs) -> Result<()> {
     }
 
     // Renders/s at the default config's frame size, for the limit below (physics removed).
-    let default_frame = Config::load(None, &[])?.env.frame_size;
+    let default_frame = default.env.frame_size;
     for task in Task::ALL {
         let cfg = cfg_for(task, default_frame);
         let mut env = MultiViewEnv::new(&cfg, &[0])?;
@@ -159,7 +160,7 @@ pub fn run(args: BenchArgs) -> Result<()> {
         out.push(m);
     }
 
-    let mut nets = vec![("default (48x48, bottleneck 50)", Config::load(None, &[])?)];
+    let mut nets = vec![("default (48x48, bottleneck 50)", default.clone())];
     if args.paper_net {
         nets.push(("paper (84x84, 53M)", Config::default()));
     }
@@ -205,7 +206,7 @@ pub fn run(args: BenchArgs) -> Result<()> {
     }
 
     // Transport alone: echo actors, 84x84 frames, iceoryx2 and Unix sockets side by side.
-    let blob = net_cost_floats(&Config::load(None, &[])?);
+    let blob = net_cost_floats(&default);
     // 1, 2, 4 and 8 echo actors: how the exchange grows with the number of views (the real
     // tasks stop at 4 cameras; the transport does not care).
     for n in [1, 2, 4, 8] {
@@ -215,7 +216,6 @@ pub fn run(args: BenchArgs) -> Result<()> {
     // The limit of the default config: one 4-view tick costs 4 x (physics + render + actor
     // forward) + the learner's share of training (updates_per_tick x 4 worker updates), all
     // on one core; with both cores at best twice that.
-    let default = Config::load(None, &[])?;
     let (_, fwd_ms, train_ms) = net_cost[0];
     for task in Task::ALL {
         let per_actor_ms = 1e3 / physics_rate[&task] + 1e3 / render_rate[&task] + fwd_ms;
@@ -324,7 +324,7 @@ fn system(args: &BenchArgs, limits: &std::collections::BTreeMap<String, f64>) ->
                         println!(
                             "{:<10} {:<44} {:>12.2} {:<14} (2.0 = both cores at the limit)",
                             "system",
-                            format!("  ratio to the one-core limit"),
+                            "  ratio to the one-core limit",
                             m.median / limit,
                             "x"
                         );
