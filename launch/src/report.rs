@@ -293,18 +293,16 @@ pub fn write_report(runs: &[RunInfo], out: &Path, table1_scenario: &str) -> Resu
 
     // Irrelevant views.
     let mut iv = String::new();
-    let noise_of = |name: &str| name.strip_prefix("noise").and_then(|s| s.split('-').next()?.parse::<f64>().ok());
-    let base_noise = noise_of(table1_scenario);
+    // Table 1's scenario with some cameras turned away (rather than parsing its name).
+    let table1_with_irrelevant = |s: &crate::eval::Scenario| {
+        crate::eval::Scenario { irrelevant_views: 0, ..s.clone() }.name() == table1_scenario
+    };
     let mut irrelevant_series = Vec::new();
     for &task in &tasks {
         // One series per view count: N_w = 1 and N_w = 4 runs do not average together.
         let mut by_n: BTreeMap<usize, BTreeMap<usize, Vec<f64>>> = BTreeMap::new();
         for r in runs.iter().filter(|r| r.task == task && r.algo == Algo::Adrl) {
-            for e in r
-                .evals
-                .iter()
-                .filter(|e| e.scenario.perturbed_view_var == 0.0 && Some(e.scenario.env_noise_var) == base_noise)
-            {
+            for e in r.evals.iter().filter(|e| table1_with_irrelevant(&e.scenario)) {
                 // Per episode: reward per step, the paper's "average reward".
                 by_n.entry(r.actors)
                     .or_default()
