@@ -96,7 +96,7 @@ fn foreign_messages_on_the_runs_services_are_rejected_and_counted() {
     let out = scratch("foreign");
     let run_id = "systest-foreign";
     let run = LiveRun::start(train_command(2, run_id, &tiny_overrides(&out)));
-    run.wait_for("tick 50/", 0, std::time::Duration::from_secs(60)).expect("progress");
+    run.wait_for("(tick 50)", 0, std::time::Duration::from_secs(60)).expect("progress");
     // A foreign process publishes on the run's steps service.
     let chans = RunChannels::new(run_id).unwrap();
     let node = chans.node("intruder").unwrap();

@@ -48,10 +48,15 @@ fn every_baseline_trains_through_the_real_processes_and_its_policy_evaluates() {
         let s = summary(&run);
         assert_eq!(s["algo"], algo);
         assert_eq!(s["finished"], true, "{algo}");
-        assert_eq!(s["tick"], 200, "{algo}");
+        // Every method gets the same budget of environment steps, to the step.
+        assert_eq!(s["env_steps"], 200, "{algo}");
         assert!(s["updates"].as_u64().unwrap() > 0, "{algo} never trained: {s}");
+        // Lockstep methods: every actor sees the shared world's steps (a late starter from its
+        // first episode on); the others share the budget between their worlds.
+        let lockstep = algo.starts_with("act") || algo == "ft-comb";
+        let least = if lockstep { 150 } else { 150 / actors as u64 };
         for a in s["actors"].as_array().unwrap() {
-            assert!(a["received"].as_u64().unwrap() > 150, "{algo}: {a}");
+            assert!(a["received"].as_u64().unwrap() >= least, "{algo}: {a}");
             assert_eq!(a["received"], a["stored"], "{algo} lost data: {a}");
             assert_eq!(a["missed"], 0, "{algo}: {a}");
         }

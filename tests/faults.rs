@@ -11,6 +11,10 @@ fn overrides(out: &std::path::Path, extra: &[&str]) -> Vec<String> {
     let mut o = tiny_overrides(out);
     o.push("runtime.actor_deadline_ms=1500".into());
     o.push("adrl.iterations=50".into());
+    o.push("run.total_steps=100000".into());
+    // Long enough global stages from the first iteration on (the default ratio gives the
+    // workers' stage 40 of every 41 steps there).
+    o.push("adrl.stage_ratio_first=1.0".into());
     o.push("run.log_every=10".into());
     o.extend(extra.iter().map(|s| s.to_string()));
     o
@@ -29,8 +33,8 @@ fn kill_one_actor(stage_line: &str, run_id: &str) {
     let run = LiveRun::start(train_command(4, run_id, &overrides(&out, &[])));
     let (_, pid) = run.actor_pid(2, 0, MINUTE).expect("actor 2 starts");
     let (at, _) = run.wait_for(stage_line, 0, MINUTE).unwrap_or_else(|| panic!("no '{stage_line}':\n{}", run.text()));
-    // A progress line ("tick N/100000 | ...") after the stage began.
-    run.wait_for("/100000 |", at, MINUTE).expect("progress");
+    // A progress line ("step N/100000 (tick T) | ...") after the stage began.
+    run.wait_for("/100000 (tick", at, MINUTE).expect("progress");
     sigkill(pid);
     // Detected by the deadline, or by the restarted actor's hello if that comes first.
     let (i, died) = run
@@ -40,7 +44,7 @@ fn kill_one_actor(stage_line: &str, run_id: &str) {
     let (k, back) =
         run.wait_for("actor 2 rejoined", i, MINUTE).unwrap_or_else(|| panic!("not rejoined:\n{}", run.text()));
     println!("{stage_line}: {died}\n{back}");
-    run.wait_for("/100000 |", k, MINUTE).expect("progress after rejoin");
+    run.wait_for("/100000 (tick", k, MINUTE).expect("progress after rejoin");
     let run_dir = out.join(run_id);
     let (status, text) = run.stop();
     assert!(status.success(), "{text}");
@@ -77,7 +81,7 @@ fn sigkill_three_of_four_actors_then_all_come_back() {
     let out = scratch(run_id);
     let run = LiveRun::start(train_command(4, run_id, &overrides(&out, &[])));
     let pids: Vec<u32> = (1..4).map(|w| run.actor_pid(w, 0, MINUTE).expect("actor starts").1).collect();
-    let (at, _) = run.wait_for("tick 20/", 0, MINUTE).expect("progress");
+    let (at, _) = run.wait_for("(tick 20)", 0, MINUTE).expect("progress");
     for p in pids {
         sigkill(p);
     }
@@ -87,7 +91,7 @@ fn sigkill_three_of_four_actors_then_all_come_back() {
     }
     let (i, _) =
         run.wait_for("live 4/4", at + 1, MINUTE).unwrap_or_else(|| panic!("never back to four:\n{}", run.text()));
-    run.wait_for("tick ", i + 1, MINUTE).expect("progress after");
+    run.wait_for("(tick ", i + 1, MINUTE).expect("progress after");
     let run_dir = out.join(run_id);
     let (status, text) = run.stop();
     assert!(status.success(), "{text}");
@@ -108,7 +112,7 @@ fn a_hung_actor_is_masked_then_accepted_back() {
     let out = scratch(run_id);
     let run = LiveRun::start(train_command(2, run_id, &overrides(&out, &[])));
     let (_, pid) = run.actor_pid(1, 0, MINUTE).expect("actor 1 starts");
-    let (at, _) = run.wait_for("tick 20/", 0, MINUTE).expect("progress");
+    let (at, _) = run.wait_for("(tick 20)", 0, MINUTE).expect("progress");
     let _ = std::process::Command::new("kill").args(["-STOP", &pid.to_string()]).status();
     let stopped = std::time::Instant::now();
     let (i, _) =
@@ -138,7 +142,7 @@ fn a_killed_learner_is_restarted_from_its_checkpoint_and_the_actors_rejoin() {
     let run_id = "fault-kill-learner";
     let out = scratch(run_id);
     let run = LiveRun::start(train_command(2, run_id, &overrides(&out, &["runtime.checkpoint_every_ticks=20"])));
-    let (at, _) = run.wait_for("tick 50/", 0, MINUTE).expect("progress");
+    let (at, _) = run.wait_for("(tick 50)", 0, MINUTE).expect("progress");
     // The learner is the supervisor's child running `adrl learner`.
     let pgrep = std::process::Command::new("pgrep")
         .args(["-f", &format!("learner --run-dir {}", out.join(run_id).display())])

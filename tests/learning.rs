@@ -48,8 +48,7 @@ fn the_return_goes_up_against_a_random_policy() {
         "ddpg.updates_per_tick=1.0".into(),
         "ddpg.tau=0.01".into(),
         "adrl.iterations=2".into(),
-        "adrl.episodes_per_iteration=60".into(),
-        "run.total_steps=2500".into(),
+        "run.total_steps=3000".into(),
         "run.log_every=250".into(),
     ]
     .into();

@@ -44,7 +44,7 @@ fn ctrl_c_mid_run_checkpoints_cleans_shared_memory_and_resumes() {
     ov.push("run.log_every=10".into());
     ov.push("adrl.iterations=20".into());
     let run = LiveRun::start(train_command(2, run_id, &ov));
-    run.wait_for("tick 30/", 0, std::time::Duration::from_secs(60))
+    run.wait_for("(tick 30)", 0, std::time::Duration::from_secs(60))
         .unwrap_or_else(|| panic!("no progress:\n{}", run.text()));
     let (status, text) = run.stop();
     assert!(status.success(), "Ctrl-C should stop cleanly: {status}\n{text}");
@@ -53,18 +53,27 @@ fn ctrl_c_mid_run_checkpoints_cleans_shared_memory_and_resumes() {
     let s = summary(&run_dir);
     assert_eq!(s["finished"], false);
     let stopped_at = s["tick"].as_u64().unwrap();
+    let stopped_env = s["env_steps"].as_u64().unwrap();
     assert!(stopped_at >= 30);
     assert!(run_dir.join("checkpoint/COMPLETE").exists());
     assert!(shm_left(run_id).is_empty(), "shared memory left: {:?}", shm_left(run_id));
 
     // Resume: continues from the checkpoint's tick with the schedule position kept.
     let mut c = std::process::Command::new(adrl_bin());
-    c.args(["train", "--resume", run_dir.to_str().unwrap(), "--set", &format!("run.total_steps={}", stopped_at + 100)]);
+    c.args([
+        "train",
+        "--resume",
+        run_dir.to_str().unwrap(),
+        "--set",
+        &format!("run.total_steps={}", stopped_env + 100),
+    ]);
     let o = run_to_end(c);
     assert!(o.status.success());
     let s2 = summary(&run_dir);
     assert_eq!(s2["resumed_from_tick"].as_u64(), Some(stopped_at));
-    assert_eq!(s2["tick"].as_u64(), Some(stopped_at + 100));
+    // The budget counts environment steps, and is met exactly.
+    assert_eq!(s2["env_steps"].as_u64(), Some(stopped_env + 100));
+    assert!(s2["tick"].as_u64().unwrap() > stopped_at);
     // The replay is not checkpointed (runtime.checkpoint_replay = false): it refills past
     // warm-up, then training continues from the restored update count.
     assert!(s2["updates"].as_u64() > s["updates"].as_u64(), "{s2}");

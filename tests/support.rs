@@ -42,10 +42,9 @@ pub fn tiny_overrides(out: &Path) -> Vec<String> {
         "ddpg.batch_size=16".into(),
         "ddpg.updates_per_tick=0.5".into(),
         "adrl.iterations=2".into(),
-        "adrl.episodes_per_iteration=4".into(),
         "runtime.param_every_updates=5".into(),
         "run.log_every=50".into(),
-        "run.total_steps=100000".into(),
+        "run.total_steps=600".into(),
     ]
     .into()
 }

@@ -44,16 +44,19 @@ struct Episode {
 
 pub fn run(cfg: &Config, run_id: &str, id: usize, stop: Arc<AtomicBool>) -> Result<ActorExit> {
     tch::set_num_threads(1);
-    let camera = cfg.camera_of(id);
+    // The method says which camera this actor renders and whose network it runs.
+    let plan = adrl_learner::algorithms::actor_plan(cfg, id);
+    let camera = plan.camera;
     let mut env = MultiViewEnv::new(cfg, &[camera]).with_context(|| format!("actor {id}: building the environment"))?;
     let dim = env.action_dim();
-    let mut net = WorkerNet::new(&NetSpec::new(cfg, dim), Device::Cpu);
+    // None under central inference: the learner picks this actor's actions.
+    let mut net = plan.network.map(|_| WorkerNet::new(&NetSpec::new(cfg, &env.shape()), Device::Cpu));
     let mut param_version = 0u64;
 
     let chans = RunChannels::new(run_id)?;
     let node = chans.node(&format!("actor-{id}"))?;
-    let frame_len = cfg.env.frame_size * cfg.env.frame_size * 3;
-    let feature_len = net.spec.feature_dim() as usize;
+    let frame_len = env.shape().obs.bytes();
+    let feature_len = net.as_ref().map_or(0, |n| n.reported_dim(plan.features) as usize);
     let publisher = chans.steps_publisher(&node, frame_len + 4 * feature_len)?;
     let steps_event = chans.event(&node, "steps")?;
     let notifier = steps_event.notifier_builder().create().map_err(|e| anyhow::anyhow!("iceoryx2: notifier: {e:?}"))?;
@@ -95,9 +98,9 @@ pub fn run(cfg: &Config, run_id: &str, id: usize, stop: Arc<AtomicBool>) -> Resu
     let mut joined = false;
     marker(flags::HELLO, param_version)?;
     eprintln!(
-        "actor {id}: up (pid {incarnation}, camera {}, {} params)",
+        "actor {id}: up (pid {incarnation}, camera {}, {})",
         adrl_common::envs::CAMERA_NAMES[camera],
-        net.num_params()
+        net.as_ref().map_or("actions from the learner".to_string(), |n| format!("{} params", n.num_params()))
     );
 
     loop {
@@ -105,7 +108,9 @@ pub fn run(cfg: &Config, run_id: &str, id: usize, stop: Arc<AtomicBool>) -> Resu
             marker(flags::BYE, param_version)?;
             return Ok(ActorExit::Shutdown);
         }
-        if let Some((v, blob)) = protocol::receive_params(&params)? {
+        if let Some((v, blob)) = protocol::receive_params(&params)?
+            && let Some(net) = net.as_mut()
+        {
             net.load_flat_params(&blob).with_context(|| format!("actor {id}: parameters version {v}"))?;
             param_version = v;
         }
@@ -146,7 +151,9 @@ pub fn run(cfg: &Config, run_id: &str, id: usize, stop: Arc<AtomicBool>) -> Resu
             }
             joined = true;
             // Pick up parameters published just before this tick.
-            if let Some((v, blob)) = protocol::receive_params(&params)? {
+            if let Some((v, blob)) = protocol::receive_params(&params)?
+                && let Some(net) = net.as_mut()
+            {
                 net.load_flat_params(&blob)?;
                 param_version = v;
             }
@@ -181,6 +188,9 @@ pub fn run(cfg: &Config, run_id: &str, id: usize, stop: Arc<AtomicBool>) -> Resu
                 let action: Vec<f32> = match c.stage {
                     Stage::Lockstep => c.action[..dim].to_vec(),
                     Stage::Directed => c.actions[id][..dim].to_vec(),
+                    Stage::Independent if c.random_mask & (1 << id) != 0 => {
+                        (0..dim).map(|_| noise.random_range(-1.0f32..=1.0)).collect()
+                    }
                     Stage::Independent => {
                         let eps = c.eps[id];
                         ep.worker_action
@@ -198,11 +208,10 @@ pub fn run(cfg: &Config, run_id: &str, id: usize, stop: Arc<AtomicBool>) -> Resu
                     | if out.truncated { flags::TRUNCATED } else { 0 };
                 h.applied_action[..dim].copy_from_slice(&action);
             }
-            // In the directed stage the learner runs the policy on the frames it receives.
-            let (x, a, f) = if c.stage == Stage::Directed {
-                (Vec::new(), vec![0.0; dim], 0.0)
-            } else {
-                net.evaluate(&env.observation(0))
+            // Under central inference the learner runs the policy on the frames it receives.
+            let (x, a, f) = match net.as_ref() {
+                Some(net) if c.stage != Stage::Directed => net.evaluate(&env.observation(0), plan.features),
+                _ => (Vec::new(), vec![0.0; dim], 0.0),
             };
             let ep = episode.as_mut().expect("episode");
             h.episode = ep.index;

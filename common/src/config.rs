@@ -104,26 +104,6 @@ impl Algo {
             format!("unknown algorithm '{s}'; use one of {}", names.join(", "))
         })
     }
-
-    /// Baselines that see only the front camera (every actor renders camera 0).
-    pub fn single_view(self) -> bool {
-        matches!(self, Algo::Ddpg | Algo::D3pg | Algo::Ppo | Algo::A3c)
-    }
-
-    /// On-policy baselines: the learner picks every action (central inference).
-    pub fn on_policy(self) -> bool {
-        matches!(self, Algo::Ppo | Algo::A3c)
-    }
-
-    /// Baselines whose actors all step one world in lockstep with one applied action.
-    pub fn lockstep_only(self) -> bool {
-        matches!(self, Algo::ActAvg | Algo::ActCnt | Algo::ActMjv | Algo::FtComb)
-    }
-
-    /// DDPG-style learners with one network shared by every actor.
-    pub fn shared_network(self) -> bool {
-        matches!(self, Algo::Ddpg | Algo::D3pg)
-    }
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize)]
@@ -132,25 +112,70 @@ pub enum Task {
     HopperStairs,
     WalkerWall,
     AntMaze,
+    /// The standard flat-ground hopper with gymnasium's Hopper-v4/v5 rules: the DDPG
+    /// correctness anchor (`configs/anchor-hopper-ddpg.toml`).
+    Hopper,
 }
 
 impl Task {
-    pub const ALL: [Task; 3] = [Task::HopperStairs, Task::WalkerWall, Task::AntMaze];
+    pub const ALL: [Task; 4] = [Task::HopperStairs, Task::WalkerWall, Task::AntMaze, Task::Hopper];
+    /// The paper's multi-view tasks (rendered in `adrl render --task all`).
+    pub const PAPER: [Task; 3] = [Task::HopperStairs, Task::WalkerWall, Task::AntMaze];
 
     pub fn name(self) -> &'static str {
         match self {
             Task::HopperStairs => "hopper-stairs",
             Task::WalkerWall => "walker-wall",
             Task::AntMaze => "ant-maze",
+            Task::Hopper => "hopper",
         }
     }
 
     pub fn parse(s: &str) -> Result<Task, String> {
-        Task::ALL
-            .into_iter()
-            .find(|t| t.name() == s)
-            .ok_or_else(|| format!("unknown task '{s}'; use one of hopper-stairs, walker-wall, ant-maze"))
+        Task::ALL.into_iter().find(|t| t.name() == s).ok_or_else(|| {
+            let names: Vec<&str> = Task::ALL.iter().map(|t| t.name()).collect();
+            format!("unknown task '{s}'; use one of {}", names.join(", "))
+        })
     }
+}
+
+/// What a view observes (`env.observation`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Observation {
+    /// The camera's rendered RGB frame (the paper); conv encoder.
+    Pixels,
+    /// The camera's 2D projections of the robot's points and the task's landmarks, with
+    /// visibility; MLP encoder.
+    Keypoints,
+    /// Low-dimensional proprioception (qpos without the root's x (and y), qvel clipped to
+    /// +-10), the same for every view; MLP. The DDPG anchor's observation.
+    State,
+}
+
+impl Observation {
+    pub fn name(self) -> &'static str {
+        match self {
+            Observation::Pixels => "pixels",
+            Observation::Keypoints => "keypoints",
+            Observation::State => "state",
+        }
+    }
+}
+
+/// How ADRL's global stage reaches the workers (`adrl.global_stage`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum GlobalStage {
+    /// The paper (Method section): x^(w) is the output of worker w's task-dependent FC
+    /// layers (its actor's hidden layers); the global critic and actor losses, on r^c,
+    /// train those layers, the global network and g, and each worker's own losses in this
+    /// stage use r^c too. Each worker's encoder (conv) gets gradients only from its own loss.
+    Paper,
+    /// The earlier routing, kept for comparison: x^(w) is the encoder's output (detached),
+    /// the global losses reach the workers only through f_w into their critics' FC layers,
+    /// and the workers' own losses use r.
+    Encoder,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -164,7 +189,9 @@ pub struct RunConfig {
     /// Number of actor processes = number of views N_w (at most the task's cameras); the
     /// single-view baselines run this many copies of the front view.
     pub actors: usize,
-    /// Environment steps (all views together count once per lockstep/independent tick).
+    /// Budget in environment steps: a lockstep tick is one step of the shared world, an
+    /// independent or directed tick one step per actor that stepped. Every method of an
+    /// experiment gets the same budget; ADRL spreads its M iterations over it.
     pub total_steps: u64,
     /// Print a progress line every this many ticks.
     pub log_every: u64,
@@ -174,6 +201,8 @@ pub struct RunConfig {
 #[serde(deny_unknown_fields, default)]
 pub struct EnvConfig {
     pub task: Task,
+    /// What each view observes: "pixels" (the paper), "keypoints" or "state".
+    pub observation: Observation,
     /// Side of the square RGB frame fed to the networks (paper: 84).
     pub frame_size: usize,
     /// Render at `frame_size * render_scale` and average down (1 = render at frame size).
@@ -199,8 +228,12 @@ pub struct NetConfig {
     pub conv_strides: Vec<i64>,
     pub conv_filters: i64,
     pub conv_kernel: i64,
-    /// Linear + LayerNorm + tanh bottleneck after the convs; 0 = paper (flatten feeds FC).
+    /// Linear + LayerNorm + tanh bottleneck after the convs (or the vector encoder's hidden
+    /// layers); 0 = paper (flatten feeds FC) / the vector itself.
     pub bottleneck: i64,
+    /// Hidden layers (ReLU) of the view-dependent encoder of vector observations
+    /// (keypoints, state); empty = none.
+    pub vector_encoder: Vec<i64>,
     /// Task-dependent FC layers of every actor and critic (paper: 600, 400).
     pub fc: Vec<i64>,
     /// "cpu" or "cuda" (falls back to a clear error when CUDA is absent).
@@ -223,15 +256,15 @@ pub struct DdpgConfig {
     pub warmup: usize,
     /// Gradient updates per network per environment tick.
     pub updates_per_tick: f64,
+    /// The first this many environment steps act uniformly at random (warm-up data).
+    pub random_steps: u64,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct AdrlConfig {
-    /// M: iterations of (workers' stage, global stage).
+    /// M: iterations of (workers' stage, global stage), spread over `run.total_steps`.
     pub iterations: usize,
-    /// M_w + M_c: episodes in one iteration.
-    pub episodes_per_iteration: usize,
     /// M_w / M_c at the first iteration (paper: 10) ...
     pub stage_ratio_first: f64,
     /// ... and at the last (paper: 0.1); geometric in between.
@@ -243,12 +276,17 @@ pub struct AdrlConfig {
     pub attention_init: f64,
     /// T_w: window of delta^(w) averaged for eps^(w).
     pub eps_window: usize,
-    /// eps^(w) = eps_scale * mean(delta^(w)), clamped to [eps_min, eps_max].
+    /// eps^(w) = eps_scale * mean_T(delta^(w)) / dim(a), clamped to [eps_min, eps_max]:
+    /// linear in the mean deviation (paper), per action dimension so that one scale fits
+    /// every task (delta^(w) / dim(a) is a mean squared disagreement in [0, 4]).
     pub eps_scale: f64,
     pub eps_min: f64,
     pub eps_max: f64,
-    /// eps before any deviation has been measured.
+    /// eps before any deviation has been measured, with fewer than two live views, and the
+    /// fixed level of the DDPG-style baselines.
     pub eps_init: f64,
+    /// How the global stage trains the workers: "paper" or "encoder" (see `GlobalStage`).
+    pub global_stage: GlobalStage,
 }
 
 /// PPO (Schulman et al. 2017); the paper gives no values, these are the usual MuJoCo ones.
@@ -292,6 +330,11 @@ pub struct EvalConfig {
     pub env_noise_var: f64,
     /// Reset seeds of evaluation episodes start here (apart from training's).
     pub seed: u64,
+    /// During training: evaluate the deterministic policy every this many environment
+    /// steps in the learner (0 = never), into `metrics/eval.jsonl`.
+    pub every_steps: u64,
+    /// ... with this many episodes each time.
+    pub during_training_episodes: usize,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -327,6 +370,7 @@ impl Default for EnvConfig {
     fn default() -> Self {
         EnvConfig {
             task: Task::HopperStairs,
+            observation: Observation::Pixels,
             frame_size: 84,
             render_scale: 1,
             frame_stack: 3,
@@ -347,6 +391,7 @@ impl Default for NetConfig {
             conv_filters: 32,
             conv_kernel: 3,
             bottleneck: 0,
+            vector_encoder: Vec::new(),
             fc: vec![600, 400],
             device: "cpu".into(),
             learner_threads: 1,
@@ -365,6 +410,7 @@ impl Default for DdpgConfig {
             tau: 0.001,
             warmup: 1000,
             updates_per_tick: 1.0,
+            random_steps: 0,
         }
     }
 }
@@ -373,7 +419,6 @@ impl Default for AdrlConfig {
     fn default() -> Self {
         AdrlConfig {
             iterations: 100,
-            episodes_per_iteration: 22,
             stage_ratio_first: 10.0,
             stage_ratio_last: 0.1,
             deviation_weight: 0.1,
@@ -383,6 +428,7 @@ impl Default for AdrlConfig {
             eps_min: 0.05,
             eps_max: 0.5,
             eps_init: 0.3,
+            global_stage: GlobalStage::Paper,
         }
     }
 }
@@ -419,7 +465,7 @@ impl Default for A3cConfig {
 
 impl Default for EvalConfig {
     fn default() -> Self {
-        EvalConfig { episodes: 100, env_noise_var: 0.01, seed: 1_000_000 }
+        EvalConfig { episodes: 100, env_noise_var: 0.01, seed: 1_000_000, every_steps: 0, during_training_episodes: 10 }
     }
 }
 
@@ -541,10 +587,7 @@ impl Config {
                 d.batch_size >= 1 && d.replay_capacity >= d.batch_size,
                 "ddpg.batch_size must be >= 1 and <= ddpg.replay_capacity".into(),
             ),
-            (
-                a.iterations >= 1 && a.episodes_per_iteration >= 2,
-                "adrl.iterations >= 1 and adrl.episodes_per_iteration >= 2 (one per stage)".into(),
-            ),
+            (a.iterations >= 1, "adrl.iterations must be at least 1".into()),
             (
                 a.stage_ratio_first > 0.0 && a.stage_ratio_last > 0.0 && a.eps_window >= 1,
                 "adrl.stage_ratio_first/last must be > 0 and adrl.eps_window >= 1".into(),
@@ -604,11 +647,6 @@ impl Config {
             side = (side - self.net.conv_kernel) / s + 1;
         }
         side
-    }
-
-    /// The camera actor `actor` renders: the front one for the single-view baselines.
-    pub fn camera_of(&self, actor: usize) -> usize {
-        if self.run.algo.single_view() { 0 } else { actor }
     }
 
     /// The camera that gets sigma_P^2 noise, if any.
@@ -687,10 +725,6 @@ mod tests {
         assert!(err.contains("run.actors = 1"), "{err}");
         let err = Config::load(None, &["run.algo=\"sac\"".into()]).unwrap_err().to_string();
         assert!(err.contains("unknown variant") && err.contains("run.algo"), "{err}");
-        let c = Config::load(None, &["run.algo=\"d3pg\"".into()]).unwrap();
-        assert_eq!((0..4).map(|w| c.camera_of(w)).collect::<Vec<_>>(), vec![0, 0, 0, 0]);
-        let c = Config::load(None, &["run.algo=\"act-cnt\"".into()]).unwrap();
-        assert_eq!((0..4).map(|w| c.camera_of(w)).collect::<Vec<_>>(), vec![0, 1, 2, 3]);
     }
 
     #[test]

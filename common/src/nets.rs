@@ -11,74 +11,134 @@ use tch::nn;
 use tch::{Device, Kind, Tensor};
 
 use crate::config::Config;
+use crate::envs::{ObsShape, TaskShape};
+
+/// What a network takes in: a stack of frames or of vectors.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum NetInput {
+    /// [B, channels (3 per stacked frame), side, side] in [0, 1].
+    Pixels { channels: i64, side: i64 },
+    /// [B, dim]: the stacked vectors side by side.
+    Vector { dim: i64 },
+}
 
 /// Shapes of a worker's networks, derived from the config and the task.
 #[derive(Debug, Clone, PartialEq)]
 pub struct NetSpec {
-    pub in_channels: i64,
-    pub frame_size: i64,
+    pub input: NetInput,
     pub conv_strides: Vec<i64>,
     pub conv_filters: i64,
     pub conv_kernel: i64,
     pub bottleneck: i64,
+    /// Hidden layers of the encoder of vector inputs.
+    pub vector_encoder: Vec<i64>,
     pub fc: Vec<i64>,
     pub action_dim: i64,
 }
 
 impl NetSpec {
-    pub fn new(cfg: &Config, action_dim: usize) -> NetSpec {
+    pub fn new(cfg: &Config, task: &TaskShape) -> NetSpec {
+        let stack = cfg.env.frame_stack as i64;
+        let input = match task.obs {
+            ObsShape::Pixels { side } => NetInput::Pixels { channels: 3 * stack, side: side as i64 },
+            ObsShape::Vector { dim } => NetInput::Vector { dim: stack * dim as i64 },
+        };
         NetSpec {
-            in_channels: 3 * cfg.env.frame_stack as i64,
-            frame_size: cfg.env.frame_size as i64,
+            input,
             conv_strides: cfg.net.conv_strides.clone(),
             conv_filters: cfg.net.conv_filters,
             conv_kernel: cfg.net.conv_kernel,
             bottleneck: cfg.net.bottleneck,
+            vector_encoder: cfg.net.vector_encoder.clone(),
             fc: cfg.net.fc.clone(),
-            action_dim: action_dim as i64,
+            action_dim: task.action_dim as i64,
         }
     }
 
-    fn conv_side(&self) -> i64 {
-        self.conv_strides.iter().fold(self.frame_size, |side, &s| (side - self.conv_kernel) / s + 1)
+    fn conv_side(&self, side: i64) -> i64 {
+        self.conv_strides.iter().fold(side, |side, &s| (side - self.conv_kernel) / s + 1)
     }
 
-    /// Size of x^(w), the features the attention pools.
+    /// Width of the encoder's output before any bottleneck.
+    fn encoder_flat(&self) -> i64 {
+        match self.input {
+            NetInput::Pixels { side, .. } => self.conv_filters * self.conv_side(side) * self.conv_side(side),
+            NetInput::Vector { dim } => self.vector_encoder.last().copied().unwrap_or(dim),
+        }
+    }
+
+    /// Size of the encoder's output z (the view-dependent features).
     pub fn feature_dim(&self) -> i64 {
-        if self.bottleneck > 0 { self.bottleneck } else { self.conv_filters * self.conv_side() * self.conv_side() }
+        if self.bottleneck > 0 { self.bottleneck } else { self.encoder_flat() }
+    }
+
+    /// Floats of one observation (a whole stack) of one view.
+    pub fn input_len(&self) -> usize {
+        match self.input {
+            NetInput::Pixels { channels, side } => (channels * side * side) as usize,
+            NetInput::Vector { dim } => dim as usize,
+        }
+    }
+
+    /// A flat batch of observations as the network's input tensor.
+    pub fn input_tensor(&self, obs: &[f32], batch: i64, device: Device) -> Tensor {
+        let t = Tensor::from_slice(obs);
+        match self.input {
+            NetInput::Pixels { channels, side } => t.view([batch, channels, side, side]),
+            NetInput::Vector { dim } => t.view([batch, dim]),
+        }
+        .to_device(device)
     }
 }
 
+/// The view-dependent layers: convolutions (pixels) or an MLP (vectors), then an optional
+/// bottleneck (linear + LayerNorm + tanh).
 #[derive(Debug)]
 pub struct Encoder {
     convs: Vec<nn::Conv2D>,
+    layers: Vec<nn::Linear>,
     bottleneck: Option<(nn::Linear, nn::LayerNorm)>,
 }
 
 impl Encoder {
     pub fn new(p: &nn::Path, spec: &NetSpec) -> Encoder {
         let mut convs = Vec::new();
-        let mut c_in = spec.in_channels;
-        for (i, &s) in spec.conv_strides.iter().enumerate() {
-            let cfg = nn::ConvConfig { stride: s, ..Default::default() };
-            convs.push(nn::conv2d(p / format!("conv{i}"), c_in, spec.conv_filters, spec.conv_kernel, cfg));
-            c_in = spec.conv_filters;
+        let mut layers = Vec::new();
+        match spec.input {
+            NetInput::Pixels { channels, .. } => {
+                let mut c_in = channels;
+                for (i, &s) in spec.conv_strides.iter().enumerate() {
+                    let cfg = nn::ConvConfig { stride: s, ..Default::default() };
+                    convs.push(nn::conv2d(p / format!("conv{i}"), c_in, spec.conv_filters, spec.conv_kernel, cfg));
+                    c_in = spec.conv_filters;
+                }
+            }
+            NetInput::Vector { dim } => {
+                let mut d = dim;
+                for (i, &h) in spec.vector_encoder.iter().enumerate() {
+                    layers.push(nn::linear(p / format!("fc{i}"), d, h, Default::default()));
+                    d = h;
+                }
+            }
         }
-        let flat = spec.conv_filters * spec.conv_side() * spec.conv_side();
+        let flat = spec.encoder_flat();
         let bottleneck = (spec.bottleneck > 0).then(|| {
             (
                 nn::linear(p / "bottleneck", flat, spec.bottleneck, Default::default()),
                 nn::layer_norm(p / "bottleneck_norm", vec![spec.bottleneck], Default::default()),
             )
         });
-        Encoder { convs, bottleneck }
+        Encoder { convs, layers, bottleneck }
     }
 
-    /// [B, 3*stack, H, W] in [0,1] -> x^(w) [B, feature_dim].
+    /// Observations ([B, 3*stack, H, W] in [0,1], or [B, dim]) -> z [B, feature_dim].
     pub fn forward(&self, obs: &Tensor) -> Tensor {
         let mut x = obs.shallow_clone();
         for c in &self.convs {
             x = x.apply(c).relu();
+        }
+        for l in &self.layers {
+            x = x.apply(l).relu();
         }
         let x = x.flatten(1, -1);
         match &self.bottleneck {
@@ -114,15 +174,26 @@ impl Mlp {
     }
 
     pub fn forward(&self, x: &Tensor) -> Tensor {
-        let n = self.layers.len();
+        self.head(&self.hidden(x))
+    }
+
+    /// The hidden layers' output (after the last ReLU); the input itself without hidden layers.
+    pub fn hidden(&self, x: &Tensor) -> Tensor {
         let mut x = x.shallow_clone();
-        for (i, l) in self.layers.iter().enumerate() {
-            x = x.apply(l);
-            if i + 1 < n {
-                x = x.relu();
-            }
+        for l in &self.layers[..self.layers.len() - 1] {
+            x = x.apply(l).relu();
         }
         x
+    }
+
+    /// The output layer on a hidden representation.
+    pub fn head(&self, h: &Tensor) -> Tensor {
+        h.apply(self.layers.last().expect("an output layer"))
+    }
+
+    /// Width of `hidden`'s output.
+    pub fn hidden_dim(&self) -> i64 {
+        self.layers.last().expect("an output layer").ws.size()[1]
     }
 }
 
@@ -136,11 +207,25 @@ pub fn value(mlp: &Mlp, features: &Tensor, action: &Tensor) -> Tensor {
     mlp.forward(&Tensor::cat(&[features, action], 1))
 }
 
+/// Which representation of a state a worker reports as x^(w).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum FeatureSource {
+    /// The encoder's output z (view-dependent layers): FT-COMB, and ADRL's "encoder" routing.
+    Encoder,
+    /// The output of the actor's hidden FC (task-dependent) layers on z: ADRL as the paper
+    /// states it.
+    ActorHidden,
+}
+
 /// One worker w: encoder + actor mu^(w) + critic Q^(w).
 pub struct WorkerNet {
     pub spec: NetSpec,
     pub critic_vs: nn::VarStore,
     pub actor_vs: nn::VarStore,
+    /// Every variable of each store in one buffer (`flatten_variables`): the parameter blob
+    /// is these two side by side.
+    pub critic_flat: Tensor,
+    pub actor_flat: Tensor,
     pub encoder: Encoder,
     pub critic: Mlp,
     pub actor: Mlp,
@@ -154,7 +239,8 @@ impl WorkerNet {
         let encoder = Encoder::new(&(critic_vs.root() / "enc"), spec);
         let critic = Mlp::new(&(critic_vs.root() / "q"), feat + spec.action_dim, &spec.fc, 1);
         let actor = Mlp::new(&(actor_vs.root() / "mu"), feat, &spec.fc, spec.action_dim);
-        WorkerNet { spec: spec.clone(), critic_vs, actor_vs, encoder, critic, actor }
+        let (critic_flat, actor_flat) = (flatten_variables(&critic_vs), flatten_variables(&actor_vs));
+        WorkerNet { spec: spec.clone(), critic_vs, actor_vs, critic_flat, actor_flat, encoder, critic, actor }
     }
 
     pub fn features(&self, obs: &Tensor) -> Tensor {
@@ -169,14 +255,26 @@ impl WorkerNet {
         value(&self.critic, features, action)
     }
 
-    /// What an actor needs each step: (x^(w), a^(w) = mu^(w)(s), f_w = Q^(w)(s, a^(w))).
-    pub fn evaluate(&self, obs_chw: &[f32]) -> (Vec<f32>, Vec<f32>, f32) {
+    /// Size of x^(w) from `source`.
+    pub fn reported_dim(&self, source: FeatureSource) -> i64 {
+        match source {
+            FeatureSource::Encoder => self.spec.feature_dim(),
+            FeatureSource::ActorHidden => self.actor.hidden_dim(),
+        }
+    }
+
+    /// What an actor needs each step: (x^(w) from `source`, a^(w) = mu^(w)(s),
+    /// f_w = Q^(w)(s, a^(w))), from one observation stack (`NetSpec::input_len` floats).
+    pub fn evaluate(&self, obs: &[f32], source: FeatureSource) -> (Vec<f32>, Vec<f32>, f32) {
         tch::no_grad(|| {
-            let s = self.spec.frame_size;
-            let obs = Tensor::from_slice(obs_chw).view([1, self.spec.in_channels, s, s]).to_device(self.device());
-            let x = self.features(&obs);
-            let a = self.act(&x);
-            let f = self.q(&x, &a);
+            let z = self.features(&self.spec.input_tensor(obs, 1, self.device()));
+            let h = self.actor.hidden(&z);
+            let a = self.actor.head(&h).tanh();
+            let f = self.q(&z, &a);
+            let x = match source {
+                FeatureSource::Encoder => z,
+                FeatureSource::ActorHidden => h,
+            };
             (to_vec(&x), to_vec(&a), f.double_value(&[0, 0]) as f32)
         })
     }
@@ -196,33 +294,26 @@ impl WorkerNet {
         self.named_variables().iter().map(|(_, t)| t.numel()).sum()
     }
 
-    /// Copy all parameters into one f32 vector (memcpy speed; save_to_stream is far slower).
+    /// All parameters as one f32 vector, in `named_variables` order (the blob layout).
     pub fn flat_params(&self) -> Vec<f32> {
-        let vars = self.named_variables();
-        let mut out = Vec::with_capacity(vars.iter().map(|(_, t)| t.numel()).sum());
-        for (_, t) in vars {
-            out.extend(to_vec(&t));
-        }
+        let mut out = to_vec(&self.critic_flat);
+        out.extend(to_vec(&self.actor_flat));
         out
     }
 
     pub fn load_flat_params(&mut self, flat: &[f32]) -> Result<()> {
-        let vars = self.named_variables();
-        let total: usize = vars.iter().map(|(_, t)| t.numel()).sum();
-        if total != flat.len() {
+        let (nc, na) = (self.critic_flat.numel(), self.actor_flat.numel());
+        if nc + na != flat.len() {
             bail!(
-                "parameter blob has {} floats, this network needs {total}: actor and learner configs differ",
-                flat.len()
+                "parameter blob has {} floats, this network needs {}: actor and learner configs differ",
+                flat.len(),
+                nc + na
             );
         }
-        let mut off = 0;
         tch::no_grad(|| {
-            for (_, mut t) in vars {
-                let n = t.numel();
-                let src = Tensor::from_slice(&flat[off..off + n]).view(t.size().as_slice()).to_device(t.device());
-                t.copy_(&src);
-                off += n;
-            }
+            let device = self.device();
+            self.critic_flat.copy_(&Tensor::from_slice(&flat[..nc]).to_device(device));
+            self.actor_flat.copy_(&Tensor::from_slice(&flat[nc..]).to_device(device));
         });
         Ok(())
     }
@@ -245,83 +336,143 @@ pub fn to_vec(t: &Tensor) -> Vec<f32> {
     Vec::<f32>::try_from(&t).expect("float tensor")
 }
 
-/// Soft target update: target <- (1 - tau) target + tau source.
-pub fn soft_update(target: &nn::VarStore, source: &nn::VarStore, tau: f64) {
+/// Re-home every variable of `vs` into one contiguous buffer, in `sorted_variables` order,
+/// and return the buffer: each variable becomes a view of it (`set_data`), so an optimiser
+/// step, a target update or a parameter blob is a few operations on one tensor instead of
+/// a few per layer (small networks are bound by per-operation overhead, not arithmetic).
+pub fn flatten_variables(vs: &nn::VarStore) -> Tensor {
+    let vars = sorted_variables(vs, "");
+    let total: i64 = vars.iter().map(|(_, t)| t.numel() as i64).sum();
+    let flat = Tensor::zeros([total], (Kind::Float, vs.device()));
     tch::no_grad(|| {
-        let src = source.variables();
-        for (name, mut t) in target.variables() {
-            let s = &src[&name];
-            t.copy_(&(&t * (1.0 - tau) + s * tau));
+        for ((_, mut t), mut view) in vars.iter().map(|(n, t)| (n, t.shallow_clone())).zip(views_like(&flat, &vars)) {
+            view.copy_(&t);
+            t.set_data(&view);
         }
+    });
+    flat
+}
+
+/// Views of a flat buffer shaped like `params`, in their order.
+fn views_like(buf: &Tensor, params: &[(String, Tensor)]) -> Vec<Tensor> {
+    let mut off = 0;
+    params
+        .iter()
+        .map(|(_, p)| {
+            let n = p.numel() as i64;
+            let v = buf.narrow(0, off, n).view(p.size().as_slice());
+            off += n;
+            v
+        })
+        .collect()
+}
+
+/// Soft target update on flat parameter buffers: target <- (1 - tau) target + tau source.
+pub fn soft_update(target: &Tensor, source: &Tensor, tau: f64) {
+    tch::no_grad(|| {
+        let _ = target.shallow_clone().lerp_(source, tau);
     });
 }
 
-/// Adam written out so that its moments go into checkpoints with the weights.
+/// Adam written out so that its moments go into checkpoints with the weights. It runs on
+/// the flat buffer of a store (`flatten_variables`): the first step moves every parameter's
+/// gradient into one buffer too (autograd then accumulates into it in place), so a step is
+/// about eight tensor operations whatever the number of layers.
 pub struct Adam {
     pub lr: f64,
     beta1: f64,
     beta2: f64,
     eps: f64,
     pub steps: i64,
+    /// The parameters, one buffer; `params` are views of it.
+    flat: Tensor,
     params: Vec<(String, Tensor)>,
-    m: Vec<Tensor>,
-    v: Vec<Tensor>,
+    /// The gradients, one buffer; each parameter's gradient is moved into its view.
+    grad: Tensor,
+    grad_views: Vec<Tensor>,
+    m: Tensor,
+    v: Tensor,
 }
 
 impl Adam {
-    pub fn new(params: Vec<(String, Tensor)>, lr: f64) -> Adam {
-        let m = params.iter().map(|(_, p)| p.zeros_like()).collect();
-        let v = params.iter().map(|(_, p)| p.zeros_like()).collect();
-        Adam { lr, beta1: 0.9, beta2: 0.999, eps: 1e-8, steps: 0, params, m, v }
+    /// `flat`: the buffer of `flatten_variables`; `params`: the store's `sorted_variables`.
+    pub fn new(flat: &Tensor, params: Vec<(String, Tensor)>, lr: f64) -> Adam {
+        let grad = flat.zeros_like();
+        let grad_views = views_like(&grad, &params);
+        Adam {
+            lr,
+            beta1: 0.9,
+            beta2: 0.999,
+            eps: 1e-8,
+            steps: 0,
+            flat: flat.shallow_clone(),
+            m: flat.zeros_like(),
+            v: flat.zeros_like(),
+            params,
+            grad,
+            grad_views,
+        }
+    }
+
+    /// Move any gradient autograd created since the last call into the flat buffer. A
+    /// parameter that never got a gradient keeps zeros there.
+    fn home_gradients(&mut self) {
+        tch::no_grad(|| {
+            for ((_, p), view) in self.params.iter().zip(&self.grad_views) {
+                let mut g = p.grad();
+                if g.defined() && g.data_ptr() != view.data_ptr() {
+                    view.shallow_clone().copy_(&g);
+                    g.set_data(view);
+                }
+            }
+        });
     }
 
     pub fn zero_grad(&mut self) {
-        for (_, p) in self.params.iter_mut() {
-            p.zero_grad();
-        }
+        self.home_gradients();
+        let _ = self.grad.zero_();
     }
 
     /// Scale all gradients so that their joint L2 norm is at most `max_norm`; returns the
     /// norm before scaling.
     pub fn clip_grad_norm(&mut self, max_norm: f64) -> f64 {
+        self.home_gradients();
         tch::no_grad(|| {
-            let grads: Vec<Tensor> = self.params.iter().map(|(_, p)| p.grad()).filter(|g| g.defined()).collect();
-            let total: f64 = grads.iter().map(|g| g.square().sum(Kind::Double).double_value(&[])).sum::<f64>().sqrt();
+            let total = self.grad.square().sum(Kind::Double).double_value(&[]).sqrt();
             if total > max_norm {
-                for mut g in grads {
-                    let _ = g.g_mul_scalar_(max_norm / (total + 1e-6));
-                }
+                let _ = self.grad.g_mul_scalar_(max_norm / (total + 1e-6));
             }
             total
         })
     }
 
-    /// One Adam step on every parameter that has a gradient.
+    /// One Adam step on every parameter (those without a gradient see zeros).
     pub fn step(&mut self) {
+        self.home_gradients();
         self.steps += 1;
         let (b1, b2) = (self.beta1, self.beta2);
         let c1 = 1.0 - b1.powi(self.steps as i32);
         let c2 = 1.0 - b2.powi(self.steps as i32);
         tch::no_grad(|| {
-            for (i, (_, p)) in self.params.iter_mut().enumerate() {
-                let g = p.grad();
-                if !g.defined() {
-                    continue;
-                }
-                let _ = self.m[i].g_mul_scalar_(b1).g_add_(&(&g * (1.0 - b1)));
-                let _ = self.v[i].g_mul_scalar_(b2).g_add_(&(&g * &g * (1.0 - b2)));
-                let update = (&self.m[i] / c1) / ((&self.v[i] / c2).sqrt() + self.eps) * self.lr;
-                let _ = p.g_sub_(&update);
-            }
+            let _ = self.m.lerp_(&self.grad, 1.0 - b1);
+            let _ = self.v.lerp_(&self.grad.square(), 1.0 - b2);
+            let denom = self.v.sqrt().g_div_scalar_(c2.sqrt()).g_add_scalar_(self.eps);
+            let _ = self.flat.addcdiv_(&(&self.m * (-self.lr / c1)), &denom);
         });
+    }
+
+    /// Per-parameter views of a moment buffer.
+    fn moment_views(&self, buf: &Tensor) -> Vec<Tensor> {
+        views_like(buf, &self.params)
     }
 
     /// Moments and step count, named under `prefix`, for a checkpoint.
     pub fn state(&self, prefix: &str) -> Vec<(String, Tensor)> {
         let mut out = vec![(format!("{prefix}.steps"), Tensor::from_slice(&[self.steps]))];
+        let (m, v) = (self.moment_views(&self.m), self.moment_views(&self.v));
         for (i, (n, _)) in self.params.iter().enumerate() {
-            out.push((format!("{prefix}.m.{n}"), self.m[i].shallow_clone()));
-            out.push((format!("{prefix}.v.{n}"), self.v[i].shallow_clone()));
+            out.push((format!("{prefix}.m.{n}"), m[i].shallow_clone()));
+            out.push((format!("{prefix}.v.{n}"), v[i].shallow_clone()));
         }
         out
     }
@@ -329,9 +480,10 @@ impl Adam {
     pub fn load_state(&mut self, prefix: &str, saved: &std::collections::HashMap<String, Tensor>) -> Result<()> {
         let get = |k: &str| saved.get(k).ok_or_else(|| anyhow::anyhow!("checkpoint lacks '{k}'"));
         self.steps = get(&format!("{prefix}.steps"))?.int64_value(&[0]);
+        let (m, v) = (self.moment_views(&self.m), self.moment_views(&self.v));
         tch::no_grad(|| -> Result<()> {
             for (i, (n, _)) in self.params.iter().enumerate() {
-                for (buf, which) in [(&mut self.m[i], "m"), (&mut self.v[i], "v")] {
+                for (buf, which) in [(&m[i], "m"), (&v[i], "v")] {
                     let src = get(&format!("{prefix}.{which}.{n}"))?;
                     if src.size() != buf.size() {
                         bail!(
@@ -340,7 +492,7 @@ impl Adam {
                             buf.size()
                         );
                     }
-                    buf.copy_(src);
+                    buf.shallow_clone().copy_(src);
                 }
             }
             Ok(())
@@ -354,12 +506,12 @@ mod tests {
 
     fn spec() -> NetSpec {
         NetSpec {
-            in_channels: 6,
-            frame_size: 24,
+            input: NetInput::Pixels { channels: 6, side: 24 },
             conv_strides: vec![2, 2, 1],
             conv_filters: 8,
             conv_kernel: 3,
             bottleneck: 16,
+            vector_encoder: vec![],
             fc: vec![32, 16],
             action_dim: 3,
         }
@@ -369,7 +521,8 @@ mod tests {
     fn paper_sized_worker_has_the_documented_parameter_count() {
         let mut cfg = Config::default();
         cfg.env.frame_size = 84;
-        let net = WorkerNet::new(&NetSpec::new(&cfg, 3), Device::Cpu);
+        let task = TaskShape { action_dim: 3, obs: ObsShape::Pixels { side: 84 } };
+        let net = WorkerNet::new(&NetSpec::new(&cfg, &task), Device::Cpu);
         // 84 -> 41 -> 39 -> 37; 32*37*37 = 43808 features feed FC 600 in both heads
         // (26.3M weights each): the paper's sizes make a 53M-parameter worker.
         assert_eq!(net.spec.feature_dim(), 43_808);
@@ -382,16 +535,17 @@ mod tests {
         let a = WorkerNet::new(&spec(), Device::Cpu);
         let mut b = WorkerNet::new(&spec(), Device::Cpu);
         let obs = vec![0.5f32; 6 * 24 * 24];
-        assert_ne!(a.evaluate(&obs).2, b.evaluate(&obs).2);
+        let e = FeatureSource::Encoder;
+        assert_ne!(a.evaluate(&obs, e).2, b.evaluate(&obs, e).2);
         b.load_flat_params(&a.flat_params()).unwrap();
-        assert_eq!(a.evaluate(&obs), b.evaluate(&obs));
+        assert_eq!(a.evaluate(&obs, e), b.evaluate(&obs, e));
         assert!(b.load_flat_params(&[0.0; 3]).unwrap_err().to_string().contains("configs differ"));
     }
 
     #[test]
     fn adam_moves_parameters_downhill() {
         let net = WorkerNet::new(&spec(), Device::Cpu);
-        let mut opt = Adam::new(sorted_variables(&net.actor_vs, ""), 1e-2);
+        let mut opt = Adam::new(&net.actor_flat, sorted_variables(&net.actor_vs, ""), 1e-2);
         let x = Tensor::ones([4, 16], (Kind::Float, Device::Cpu));
         let loss = || (net.act(&x) - 0.5).square().mean(Kind::Float).double_value(&[]);
         let before = loss();

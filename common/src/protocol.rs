@@ -22,7 +22,7 @@ use iceoryx2::prelude::*;
 use crate::config::MAX_VIEWS;
 
 /// Bumped whenever a layout below changes; both sides reject other versions.
-pub const PROTOCOL_VERSION: u32 = 3;
+pub const PROTOCOL_VERSION: u32 = 4;
 /// Largest action dimension of any task (Ant-Maze: 8).
 pub const MAX_ACTION: usize = 8;
 /// Publishers on the steps service: every actor, a restarted actor whose dead predecessor
@@ -88,7 +88,9 @@ pub struct Control {
     /// Directed stage: actors (bit w) that must start a new episode now, because the
     /// learner knows no episode of theirs (it restarted, or they just joined).
     pub reset_mask: u32,
-    pub _pad: u32,
+    /// Independent stage: actors (bit w) that act uniformly at random this tick instead of
+    /// mu(s) + eps N(0, 1) (the `ddpg.random_steps` warm-up).
+    pub random_mask: u32,
     /// Wall-clock time of the send (ns since the epoch): the actors, idle while they wait
     /// for it, measure the learner -> actor latency.
     pub sent_at_ns: u64,

@@ -9,7 +9,7 @@ use std::path::PathBuf;
 use std::time::Instant;
 
 use adrl_common::config::{Config, Task};
-use adrl_common::envs::MultiViewEnv;
+use adrl_common::envs::{MultiViewEnv, ObsShape, TaskShape};
 use adrl_common::nets::NetSpec;
 use adrl_learner::replay::{Arrival, Replay};
 use adrl_learner::training::WorkerLearner;
@@ -83,7 +83,8 @@ fn steps_per_s(env: &mut MultiViewEnv, steps: usize) -> Result<f64> {
 
 /// Floats in one worker's parameter blob for `cfg` (Hopper-Stairs action size).
 fn net_cost_floats(cfg: &Config) -> usize {
-    adrl_common::nets::WorkerNet::new(&NetSpec::new(cfg, 3), tch::Device::Cpu).num_params()
+    let task = TaskShape { action_dim: 3, obs: ObsShape::Pixels { side: cfg.env.frame_size } };
+    adrl_common::nets::WorkerNet::new(&NetSpec::new(cfg, &task), tch::Device::Cpu).num_params()
 }
 
 pub fn run(args: BenchArgs) -> Result<()> {
@@ -166,19 +167,19 @@ pub fn run(args: BenchArgs) -> Result<()> {
     }
     let mut net_cost = Vec::new();
     for (label, cfg) in nets {
-        let spec = NetSpec::new(&cfg, 3);
+        let side = cfg.env.frame_size;
+        let spec = NetSpec::new(&cfg, &TaskShape { action_dim: 3, obs: ObsShape::Pixels { side } });
         let mut learner = WorkerLearner::new(&spec, tch::Device::Cpu, 1e-4, 1e-3);
-        let obs = vec![0.5f32; (spec.in_channels * spec.frame_size * spec.frame_size) as usize];
+        let obs = vec![0.5f32; spec.input_len()];
         let fwd = measure("network", &format!("{label} act+value forward, batch 1"), "ms", reps, || {
             let n = 50 * scale;
             let t0 = Instant::now();
             for _ in 0..n {
-                std::hint::black_box(learner.net.evaluate(&obs));
+                std::hint::black_box(learner.net.evaluate(&obs, adrl_common::nets::FeatureSource::ActorHidden));
             }
             Ok(t0.elapsed().as_secs_f64() * 1e3 / n as f64)
         })?;
-        let side = cfg.env.frame_size;
-        let mut replay = Replay::new(1, side, cfg.env.frame_stack, 3, 512);
+        let mut replay = Replay::new(1, ObsShape::Pixels { side }, cfg.env.frame_stack, 3, 512);
         let frame = vec![100u8; side * side * 3];
         for k in 0..512 {
             replay.push(Arrival {

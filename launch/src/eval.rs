@@ -8,6 +8,8 @@ use std::path::{Path, PathBuf};
 
 use adrl_common::config::MAX_VIEWS;
 use adrl_common::envs::MultiViewEnv;
+use adrl_learner::evaluation::play_episodes;
+pub use adrl_learner::evaluation::{EpisodeResult, mean_std};
 use adrl_learner::policy::TrainedPolicy;
 use anyhow::{Context, Result, bail};
 use serde::{Deserialize, Serialize};
@@ -64,18 +66,6 @@ impl Scenario {
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
-pub struct EpisodeResult {
-    #[serde(rename = "return")]
-    pub ret: f64,
-    /// Simulated seconds until termination (or the time limit).
-    pub time: f64,
-    /// Metres moved forward (Ant-Maze: towards the goal) until then.
-    pub distance: f64,
-    pub length: u64,
-    pub terminated: bool,
-}
-
-#[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct EvalResult {
     pub run: String,
     pub algo: String,
@@ -93,15 +83,6 @@ pub struct EvalResult {
     /// saturates plays the same episode whatever the noise.
     #[serde(default)]
     pub saturated_actions: f64,
-}
-
-pub fn mean_std(v: &[f64]) -> (f64, f64) {
-    if v.is_empty() {
-        return (f64::NAN, f64::NAN);
-    }
-    let m = v.iter().sum::<f64>() / v.len() as f64;
-    let var = v.iter().map(|x| (x - m).powi(2)).sum::<f64>() / v.len() as f64;
-    (m, var.sqrt())
 }
 
 pub fn result_path(run_dir: &Path, scenario: &Scenario) -> PathBuf {
@@ -145,43 +126,18 @@ pub fn evaluate(
         cfg.env.task.name(),
         scenario.name()
     );
-    let mut results = Vec::with_capacity(n);
-    let mut attention_sum = vec![0.0; cameras.len()];
-    let mut attention_n = 0usize;
-    let (mut saturated, mut components) = (0usize, 0usize);
     let t0 = std::time::Instant::now();
-    for e in 0..n {
-        env.reset(cfg.eval.seed + e as u64)?;
-        let mut ret = 0.0;
-        let mut length = 0;
-        loop {
-            let obs: Vec<Vec<f32>> = (0..cameras.len()).map(|i| env.observation(i)).collect();
-            let (a, p) = policy.act(&obs);
-            if !p.is_empty() {
-                attention_sum.iter_mut().zip(&p).for_each(|(s, x)| *s += x);
-                attention_n += 1;
+    let (results, stats) =
+        play_episodes(&mut env, n, cfg.eval.seed, cameras.len(), &|obs: &[Vec<f32>]| policy.act(obs), |done| {
+            if done.len() % 10 == 0 || done.len() == n {
+                let (m, _) = mean_std(&done.iter().map(|r| r.ret).collect::<Vec<_>>());
+                eprintln!(
+                    "eval {name}: {}/{n} episodes, mean return {m:.2}, {:.0} s",
+                    done.len(),
+                    t0.elapsed().as_secs_f64()
+                );
             }
-            saturated += a.iter().filter(|x| x.abs() > 0.99).count();
-            components += a.len();
-            let out = env.step(&a)?;
-            ret += out.reward;
-            length += 1;
-            if out.done() {
-                results.push(EpisodeResult {
-                    ret,
-                    time: out.time,
-                    distance: out.distance,
-                    length,
-                    terminated: out.terminated,
-                });
-                break;
-            }
-        }
-        if (e + 1) % 10 == 0 || e + 1 == n {
-            let (m, _) = mean_std(&results.iter().map(|r| r.ret).collect::<Vec<_>>());
-            eprintln!("eval {name}: {}/{n} episodes, mean return {m:.2}, {:.0} s", e + 1, t0.elapsed().as_secs_f64());
-        }
-    }
+        })?;
     let col = |f: fn(&EpisodeResult) -> f64| mean_std(&results.iter().map(f).collect::<Vec<_>>()).0;
     let result = EvalResult {
         run: name,
@@ -194,8 +150,8 @@ pub fn evaluate(
         mean_time: col(|r| r.time),
         mean_distance: col(|r| r.distance),
         episodes: results,
-        attention: attention_sum.iter().map(|s| s / attention_n.max(1) as f64).filter(|_| attention_n > 0).collect(),
-        saturated_actions: saturated as f64 / components.max(1) as f64,
+        attention: stats.attention,
+        saturated_actions: stats.saturated_actions,
     };
     let path = result_path(run_dir, scenario);
     std::fs::create_dir_all(path.parent().expect("eval folder"))?;

@@ -26,6 +26,11 @@ pub(crate) fn read_jsonl(path: &Path) -> Result<Vec<serde_json::Value>> {
         .collect()
 }
 
+/// The x of a metrics line: its environment step (older runs logged only ticks).
+fn step_of(line: &serde_json::Value) -> f64 {
+    line["env_steps"].as_f64().or(line["tick"].as_f64()).unwrap_or(0.0)
+}
+
 /// Moving average over the last `k` points.
 fn smooth(points: &[(f64, f64)], k: usize) -> Vec<(f64, f64)> {
     (0..points.len())
@@ -38,7 +43,7 @@ fn smooth(points: &[(f64, f64)], k: usize) -> Vec<(f64, f64)> {
 }
 
 pub(crate) fn line_chart(path: &Path, title: &str, y_label: &str, series: &[(String, Vec<(f64, f64)>)]) -> Result<()> {
-    line_chart_xy(path, title, "tick (environment step)", y_label, series)
+    line_chart_xy(path, title, "environment step", y_label, series)
 }
 
 pub(crate) fn line_chart_xy(
@@ -83,7 +88,7 @@ pub fn plot_run(run: &Path, out: &Path) -> Result<Vec<PathBuf>> {
     let mut workers = Vec::new();
     let mut global = Vec::new();
     for e in &episodes {
-        let p = (e["tick"].as_f64().unwrap_or(0.0), e["return"].as_f64().unwrap_or(0.0));
+        let p = (step_of(e), e["return"].as_f64().unwrap_or(0.0));
         if e["who"] == "global" { global.push(p) } else { workers.push(p) }
     }
     let mut series = vec![("workers' episodes (mean of 20)".to_string(), smooth(&workers, 20))];
@@ -103,7 +108,7 @@ pub fn plot_run(run: &Path, out: &Path) -> Result<Vec<PathBuf>> {
                 .iter()
                 // Lines without lockstep steps carry no weights (older runs wrote zeros).
                 .filter(|t| t["attention"].as_array().is_some_and(|a| a.iter().any(|x| x.as_f64() != Some(0.0))))
-                .filter_map(|t| Some((t["tick"].as_f64()?, t["attention"].get(v)?.as_f64()?)))
+                .filter_map(|t| Some((step_of(t), t["attention"].get(v)?.as_f64()?)))
                 .collect();
             (format!("view {v} ({})", adrl_common::envs::CAMERA_NAMES.get(v).unwrap_or(&"?")), s)
         })
@@ -113,7 +118,50 @@ pub fn plot_run(run: &Path, out: &Path) -> Result<Vec<PathBuf>> {
         line_chart(&path, "Attention weight p^(w) per view (global stage)", "mean weight", &attention)?;
         written.push(path);
     }
+    written.extend(plot_diagnostics(&train, out)?);
+    let evals = run.join("metrics/eval.jsonl");
+    if evals.exists() {
+        let points: Vec<(f64, f64)> =
+            read_jsonl(&evals)?.iter().filter_map(|e| Some((step_of(e), e["mean_return"].as_f64()?))).collect();
+        if !points.is_empty() {
+            let path = out.join("evaluation.png");
+            let series = vec![("deterministic policy (mean of the episodes)".to_string(), points)];
+            line_chart(&path, "Evaluation return during training", "return", &series)?;
+            written.push(path);
+        }
+    }
     Ok(written)
+}
+
+/// diagnostics.png (the critics' Q against the discounted return that followed) and
+/// saturation.png (the policies' share of actions at the bounds), from train.jsonl.
+fn plot_diagnostics(train: &[serde_json::Value], out: &Path) -> Result<Vec<PathBuf>> {
+    let mut names: Vec<String> = train
+        .iter()
+        .filter_map(|t| t["diagnostics"].as_object())
+        .flat_map(|d| d.keys().cloned().collect::<Vec<_>>())
+        .collect();
+    names.sort();
+    names.dedup();
+    // The global network and the first worker: enough to see a myopic critic.
+    names.retain(|n| n == "global" || n == "net" || n == "worker0");
+    if names.is_empty() {
+        return Ok(Vec::new());
+    }
+    let series = |name: &str, key: &str| -> Vec<(f64, f64)> {
+        train.iter().filter_map(|t| Some((step_of(t), t["diagnostics"][name][key].as_f64()?))).collect()
+    };
+    let mut q = Vec::new();
+    let mut sat = Vec::new();
+    for n in &names {
+        q.push((format!("{n}: Q(s, a)"), series(n, "q")));
+        q.push((format!("{n}: discounted return"), series(n, "mc_return")));
+        sat.push((format!("{n}: share of |a| > 0.99"), series(n, "saturated")));
+    }
+    let (qp, sp) = (out.join("diagnostics.png"), out.join("saturation.png"));
+    line_chart(&qp, "Critic: mean Q of stored transitions vs the return that followed", "value", &q)?;
+    line_chart(&sp, "Policy: actions at the bounds", "share", &sat)?;
+    Ok(vec![qp, sp])
 }
 
 pub fn run(args: PlotArgs) -> Result<()> {

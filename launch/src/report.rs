@@ -39,14 +39,18 @@ pub struct RunInfo {
     pub task: Task,
     pub actors: usize,
     pub evals: Vec<EvalResult>,
-    /// (tick, return) of every training episode.
+    /// (environment step, return) of every training episode.
     pub training: Vec<(f64, f64)>,
+    /// What the run cost, from its summary: environment steps, learner updates, ticks.
+    pub env_steps: u64,
+    pub updates: u64,
+    pub ticks: u64,
 }
 
 /// The method as a table row names it: the paper's label, with N_w where a multi-view
 /// method runs with other than 4 views.
 pub fn method_label(algo: Algo, actors: usize) -> String {
-    if !algo.single_view() && actors != 4 {
+    if adrl_learner::algorithms::multi_view(algo) && actors != 4 {
         format!("{} (N_w={actors})", algo.label())
     } else {
         algo.label().to_string()
@@ -102,11 +106,17 @@ pub fn load_run(dir: &Path) -> Result<RunInfo> {
     let training = if episodes.exists() {
         crate::plot::read_jsonl(&episodes)?
             .iter()
-            .filter_map(|e| Some((e["tick"].as_f64()?, e["return"].as_f64()?)))
+            // Older runs logged ticks only.
+            .filter_map(|e| Some((e["env_steps"].as_f64().or(e["tick"].as_f64())?, e["return"].as_f64()?)))
             .collect()
     } else {
         Vec::new()
     };
+    let summary: serde_json::Value = std::fs::read(dir.join("summary.json"))
+        .ok()
+        .and_then(|b| serde_json::from_slice(&b).ok())
+        .unwrap_or(serde_json::Value::Null);
+    let count = |k: &str| summary[k].as_u64().unwrap_or(0);
     Ok(RunInfo {
         dir: dir.to_path_buf(),
         algo: cfg.run.algo,
@@ -114,6 +124,9 @@ pub fn load_run(dir: &Path) -> Result<RunInfo> {
         actors: cfg.run.actors,
         evals,
         training,
+        env_steps: count("env_steps"),
+        updates: count("updates"),
+        ticks: count("tick"),
     })
 }
 
@@ -151,6 +164,32 @@ pub fn normalised_cells(rows: &[(String, Vec<&EvalResult>)]) -> Vec<(String, Cel
             (name.clone(), cell)
         })
         .collect()
+}
+
+/// What every method's training cost, mean over its runs: the same environment steps for
+/// all (the budget), and the learner updates and ticks that came with them.
+fn budget_table(runs: &[RunInfo], methods: &[(Algo, usize)]) -> String {
+    let mut t = String::from(
+        "Training budget per run (mean over the method's runs): environment steps (the same for every method), \
+         learner updates and ticks.\n\n| Method | runs | environment steps | updates | ticks |\n|---|---|---|---|---|\n",
+    );
+    for &(a, n) in methods {
+        let rs: Vec<&RunInfo> = runs.iter().filter(|r| r.algo == a && r.actors == n).collect();
+        if rs.is_empty() {
+            continue;
+        }
+        let mean = |f: fn(&RunInfo) -> u64| rs.iter().map(|r| f(r) as f64).sum::<f64>() / rs.len() as f64;
+        let _ = writeln!(
+            t,
+            "| **{}** | {} | {:.0} | {:.0} | {:.0} |",
+            method_label(a, n),
+            rs.len(),
+            mean(|r| r.env_steps),
+            mean(|r| r.updates),
+            mean(|r| r.ticks)
+        );
+    }
+    t
 }
 
 fn pair((m, s): (f64, f64)) -> String {
@@ -245,6 +284,7 @@ pub fn write_report(runs: &[RunInfo], out: &Path, table1_scenario: &str) -> Resu
         writeln!(raw, "| **{label}** | {} |", raw_cells.join(" | "))?;
     }
     writeln!(md, "\nThe same in seconds and metres (mean / std):\n\n{raw}")?;
+    writeln!(md, "{}", budget_table(runs, &methods))?;
 
     // Table 2 (and the sections after it) only where the runs have something to show.
     let mut t2 = String::new();

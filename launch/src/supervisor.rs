@@ -228,7 +228,7 @@ pub fn train(args: TrainArgs) -> Result<i32> {
     let logs = run_dir.join("logs");
     std::fs::create_dir_all(&logs)?;
     println!(
-        "[adrl] run {run_id}: {} actors on {}, {} ticks; folder {}",
+        "[adrl] run {run_id}: {} actors on {}, {} environment steps; folder {}",
         cfg.run.actors,
         cfg.env.task.name(),
         cfg.run.total_steps,

@@ -61,8 +61,13 @@ pub fn modified_reward(reward: f64, deviation_weight: f64, deltas: &[f64], live:
     reward - deviation_weight * mean
 }
 
-/// eps^(w), linearly proportional to the mean of delta^(w) over the last T_w instances;
-/// eps^c is the mean of the eps^(w) (Setup paragraph of the paper).
+/// eps^(w), linearly proportional to the mean of delta^(w) over the last T_w instances
+/// (paper, Method section): eps^(w) = eps_scale * mean_T(delta^(w)) / dim(a), clamped to
+/// [eps_min, eps_max]. Dividing by the action dimension makes delta a mean squared
+/// per-dimension disagreement (0 when the workers agree, 4 at most for actions in [-1, 1]),
+/// so one scale fits every task. eps^c is the mean of the eps^(w). Before any deviation is
+/// measured, and with fewer than two live views (nobody to deviate from: nothing is
+/// recorded), eps^(w) is eps_init, the DDPG level.
 #[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
 pub struct ExplorationLevels {
     window: usize,
@@ -70,22 +75,29 @@ pub struct ExplorationLevels {
     min: f64,
     max: f64,
     init: f64,
+    action_dim: usize,
     history: Vec<std::collections::VecDeque<f64>>,
 }
 
 impl ExplorationLevels {
-    pub fn new(workers: usize, cfg: &adrl_common::config::AdrlConfig) -> ExplorationLevels {
+    pub fn new(workers: usize, action_dim: usize, cfg: &adrl_common::config::AdrlConfig) -> ExplorationLevels {
         ExplorationLevels {
             window: cfg.eps_window,
             scale: cfg.eps_scale,
             min: cfg.eps_min,
             max: cfg.eps_max,
             init: cfg.eps_init,
+            action_dim: action_dim.max(1),
             history: vec![Default::default(); workers],
         }
     }
 
+    /// Record one step's deviations of the live views; a step with fewer than two live
+    /// views has no deviation and is not recorded.
     pub fn record(&mut self, deltas: &[f64], live: &[bool]) {
+        if live.iter().filter(|l| **l).count() < 2 {
+            return;
+        }
         for (w, h) in self.history.iter_mut().enumerate() {
             if live[w] {
                 if h.len() == self.window {
@@ -103,7 +115,7 @@ impl ExplorationLevels {
 
     pub fn eps(&self, w: usize) -> f64 {
         match self.mean_deviation(w) {
-            Some(m) => (self.scale * m).clamp(self.min, self.max),
+            Some(m) => (self.scale * m / self.action_dim as f64).clamp(self.min, self.max),
             None => self.init,
         }
     }
@@ -184,22 +196,61 @@ mod tests {
     }
 
     #[test]
-    fn eps_follows_the_windowed_mean_deviation() {
+    fn eps_follows_the_windowed_mean_deviation_per_action_dimension() {
         let cfg = adrl_common::config::AdrlConfig {
             eps_window: 2,
-            eps_scale: 0.5,
+            eps_scale: 1.0,
             eps_min: 0.0,
             eps_max: 1.0,
             eps_init: 0.3,
             ..Default::default()
         };
-        let mut e = ExplorationLevels::new(2, &cfg);
+        // 2-d actions: eps = mean(delta) / 2.
+        let mut e = ExplorationLevels::new(3, 2, &cfg);
         assert_eq!(e.eps(0), 0.3);
-        e.record(&[0.2, 1.0], &[true, true]);
-        e.record(&[0.4, 1.0], &[true, true]);
-        e.record(&[0.6, 1.0], &[true, false]);
-        // Window 2: view 0 keeps [0.4, 0.6] -> mean 0.5 -> eps 0.25; view 1 keeps [1, 1] -> 0.5.
+        e.record(&[0.2, 1.0, 0.0], &[true, true, false]);
+        e.record(&[0.4, 1.0, 0.0], &[true, true, false]);
+        e.record(&[0.6, 1.0, 0.0], &[true, false, true]);
+        // Window 2: view 0 keeps [0.4, 0.6] -> 0.5 / 2; view 1 keeps [1, 1] -> 1 / 2.
         assert!((e.eps(0) - 0.25).abs() < 1e-12 && (e.eps(1) - 0.5).abs() < 1e-12);
-        assert!((e.eps_global() - 0.375).abs() < 1e-12);
+        assert!((e.eps(2) - 0.0).abs() < 1e-12);
+        assert!((e.eps_global() - 0.25).abs() < 1e-12);
+    }
+
+    #[test]
+    fn eps_moves_between_its_bounds_as_the_deviation_changes_and_stays_at_init_with_one_view() {
+        let cfg = adrl_common::config::AdrlConfig {
+            eps_window: 10,
+            eps_scale: 1.0,
+            eps_min: 0.05,
+            eps_max: 0.5,
+            eps_init: 0.3,
+            ..Default::default()
+        };
+        // A deviation that grows from 0 to 1.5 per dimension (3-d actions) over 100 steps:
+        // eps follows it, rising through intermediate values, from eps_min to eps_max.
+        let mut e = ExplorationLevels::new(2, 3, &cfg);
+        let mut seen = Vec::new();
+        for k in 0..100 {
+            let d = 3.0 * 1.5 * k as f64 / 99.0;
+            e.record(&[d, d], &[true, true]);
+            seen.push(e.eps(0));
+        }
+        assert!((seen[0] - 0.05).abs() < 1e-12, "agreeing workers: eps_min");
+        assert!((seen[99] - 0.5).abs() < 1e-12, "strong disagreement: eps_max");
+        assert!(seen.windows(2).all(|w| w[1] >= w[0]), "monotone in the deviation");
+        let between = seen.iter().filter(|&&x| x > 0.06 && x < 0.49).count();
+        assert!(between > 20, "eps switched between its bounds instead of moving: {between} values in between");
+        // ... and back down when the workers come to agree.
+        for _ in 0..10 {
+            e.record(&[0.3, 0.3], &[true, true]);
+        }
+        assert!((e.eps(0) - 0.1).abs() < 1e-9, "{}", e.eps(0));
+        // One live view: no deviation, nothing recorded, eps stays at the DDPG level.
+        let mut one = ExplorationLevels::new(2, 3, &cfg);
+        for _ in 0..50 {
+            one.record(&deviations(&[vec![0.9; 3], vec![-0.9; 3]], &[true, false]), &[true, false]);
+        }
+        assert_eq!((one.eps(0), one.eps(1), one.eps_global()), (0.3, 0.3, 0.3));
     }
 }

@@ -10,7 +10,7 @@ use anyhow::{Context, Result, bail};
 use serde::{Deserialize, Serialize};
 use tch::Tensor;
 
-use crate::networks::Networks;
+use crate::algorithms::Method;
 use crate::replay::Replay;
 
 /// What must match between the run that wrote a checkpoint and the one that loads it.
@@ -23,6 +23,10 @@ pub struct Compatibility {
     pub frame_size: usize,
     pub frame_stack: usize,
     pub net: String,
+    /// The observation kind and, for ADRL, the routing of its global stage (both change
+    /// the networks' shapes).
+    #[serde(default)]
+    pub observation: String,
 }
 
 impl Compatibility {
@@ -36,9 +40,16 @@ impl Compatibility {
             frame_size: cfg.env.frame_size,
             frame_stack: cfg.env.frame_stack,
             net: format!(
-                "strides {:?} filters {} kernel {} bottleneck {} fc {:?}",
-                n.conv_strides, n.conv_filters, n.conv_kernel, n.bottleneck, n.fc
+                "strides {:?} filters {} kernel {} bottleneck {} vector encoder {:?} fc {:?} global stage {:?}",
+                n.conv_strides,
+                n.conv_filters,
+                n.conv_kernel,
+                n.bottleneck,
+                n.vector_encoder,
+                n.fc,
+                cfg.adrl.global_stage
             ),
+            observation: cfg.env.observation.name().to_string(),
         }
     }
 }
@@ -84,57 +95,28 @@ pub fn checkpoint_dir(run_dir: &Path) -> PathBuf {
     run_dir.join("checkpoint")
 }
 
-fn named_tensors(nets: &Networks) -> Vec<(String, Tensor)> {
-    let mut out = Vec::new();
-    for (w, l) in nets.workers.iter().enumerate() {
-        for (n, t) in l.net.named_variables() {
-            out.push((format!("w{w}.net.{n}"), t));
-        }
-        for (n, t) in l.target.named_variables() {
-            out.push((format!("w{w}.target.{n}"), t));
-        }
-        out.extend(l.critic_opt.state(&format!("w{w}.critic_opt")));
-        out.extend(l.actor_opt.state(&format!("w{w}.actor_opt")));
-    }
-    if let Some(global) = &nets.global {
-        for (tag, net) in [("g.net", &global.net), ("g.target", &global.target)] {
-            for (n, t) in adrl_common::nets::sorted_variables(&net.critic_vs, "critic/") {
-                out.push((format!("{tag}.{n}"), t));
-            }
-            for (n, t) in adrl_common::nets::sorted_variables(&net.actor_vs, "actor/") {
-                out.push((format!("{tag}.{n}"), t));
-            }
-        }
-        out.extend(global.critic_opt.state("g.critic_opt"));
-        out.extend(global.actor_opt.state("g.actor_opt"));
-    }
-    if let Some(op) = &nets.onpolicy {
-        out.extend(op.checkpoint_tensors());
-    }
-    out
-}
-
-/// Save atomically under `run_dir/checkpoint`.
+/// Save atomically under `run_dir/checkpoint`: the method's tensors, the state, and with
+/// `with_replays` its replay memories.
 pub fn save<S: Serialize>(
     run_dir: &Path,
     compat: &Compatibility,
     state: &S,
-    nets: &Networks,
-    replays: Option<(&[Replay], &Replay)>,
+    method: &dyn Method,
+    with_replays: bool,
 ) -> Result<()> {
     let dir = checkpoint_dir(run_dir);
     let tmp = run_dir.join("checkpoint.tmp");
     let _ = std::fs::remove_dir_all(&tmp);
     std::fs::create_dir_all(&tmp).with_context(|| format!("cannot create {}", tmp.display()))?;
-    let named = named_tensors(nets);
+    let named = method.checkpoint_tensors();
     let refs: Vec<(&str, &Tensor)> = named.iter().map(|(n, t)| (n.as_str(), t)).collect();
     Tensor::save_multi(&refs, tmp.join("tensors.ot")).context("writing checkpoint tensors")?;
     std::fs::write(tmp.join("compat.json"), serde_json::to_vec_pretty(compat)?)?;
     std::fs::write(tmp.join("state.json"), serde_json::to_vec_pretty(state)?)?;
-    if let Some((worker_replays, global_replay)) = replays {
+    if with_replays {
         let f = std::fs::File::create(tmp.join("replay.bin"))?;
         let mut w = std::io::BufWriter::new(f);
-        bincode::serde::encode_into_std_write((worker_replays, global_replay), &mut w, bincode::config::standard())
+        bincode::serde::encode_into_std_write(method.replays(), &mut w, bincode::config::standard())
             .context("writing the replay memories")?;
     }
     // Marker written last: a folder without it is not a checkpoint.
@@ -149,61 +131,31 @@ pub fn save<S: Serialize>(
     Ok(())
 }
 
-pub struct Loaded<S> {
-    pub state: S,
-    pub replays: Option<(Vec<Replay>, Replay)>,
-}
-
-/// Load into the given (freshly built) learners; every error says what to do.
+/// Load into the given (freshly built) method and return the saved state; every error
+/// says what to do. The replay memories, if saved, come back with `with_replays`.
 pub fn load<S: for<'de> Deserialize<'de>>(
     run_dir: &Path,
     compat: &Compatibility,
-    nets: &mut Networks,
-) -> Result<Loaded<S>> {
+    method: &mut dyn Method,
+    with_replays: bool,
+) -> Result<S> {
     validate_meta(run_dir, compat)?;
     let dir = checkpoint_dir(run_dir);
     let fix = FIX;
     let state: S = serde_json::from_slice(&std::fs::read(dir.join("state.json"))?)
         .map_err(|e| anyhow::anyhow!("checkpoint {} is corrupt (state.json: {e}); {fix}", dir.display()))?;
     let tensors = load_tensors(run_dir)?;
-    let named = named_tensors(nets);
-    tch::no_grad(|| -> Result<()> {
-        for (n, mut t) in named {
-            // Optimiser states and the on-policy network have loaders of their own.
-            if n.contains("_opt.") || n.starts_with("op.") {
-                continue;
-            }
-            let src =
-                tensors.get(&n).ok_or_else(|| anyhow::anyhow!("checkpoint {} lacks '{n}'; {fix}", dir.display()))?;
-            if src.size() != t.size() {
-                bail!("checkpoint '{n}' has shape {:?}, the network {:?}; {fix}", src.size(), t.size());
-            }
-            t.copy_(src);
-        }
-        Ok(())
-    })?;
-    let corrupt = |e: anyhow::Error| anyhow::anyhow!("checkpoint {}: {e:#}; {fix}", dir.display());
-    for (w, l) in nets.workers.iter_mut().enumerate() {
-        l.critic_opt.load_state(&format!("w{w}.critic_opt"), &tensors).map_err(corrupt)?;
-        l.actor_opt.load_state(&format!("w{w}.actor_opt"), &tensors).map_err(corrupt)?;
-    }
-    if let Some(global) = nets.global.as_mut() {
-        global.critic_opt.load_state("g.critic_opt", &tensors).map_err(corrupt)?;
-        global.actor_opt.load_state("g.actor_opt", &tensors).map_err(corrupt)?;
-    }
-    if let Some(op) = nets.onpolicy.as_mut() {
-        op.load_checkpoint(&tensors).map_err(corrupt)?;
-    }
-    let replays = if dir.join("replay.bin").exists() {
+    method
+        .load_checkpoint_tensors(&tensors)
+        .map_err(|e| anyhow::anyhow!("checkpoint {}: {e:#}; {fix}", dir.display()))?;
+    if with_replays && dir.join("replay.bin").exists() {
         let f = std::fs::File::open(dir.join("replay.bin"))?;
-        let r: (Vec<Replay>, Replay) =
+        let r: Vec<Replay> =
             bincode::serde::decode_from_std_read(&mut std::io::BufReader::new(f), bincode::config::standard())
                 .map_err(|e| anyhow::anyhow!("checkpoint {} is corrupt (replay.bin: {e}); {fix}", dir.display()))?;
-        Some(r)
-    } else {
-        None
-    };
-    Ok(Loaded { state, replays })
+        method.restore_replays(r).map_err(|e| anyhow::anyhow!("checkpoint {}: {e:#}; {fix}", dir.display()))?;
+    }
+    Ok(state)
 }
 
 #[cfg(test)]
@@ -211,8 +163,8 @@ mod tests {
     use super::*;
     use adrl_common::config::{Algo, Config};
 
-    fn all_params(n: &Networks) -> Vec<f32> {
-        named_tensors(n)
+    fn all_params(m: &dyn Method) -> Vec<f32> {
+        m.checkpoint_tensors()
             .iter()
             .filter(|(k, _)| !k.contains(".steps"))
             .flat_map(|(_, t)| adrl_common::nets::to_vec(t))
@@ -230,12 +182,18 @@ mod tests {
             cfg.net.conv_filters = 4;
             cfg.net.bottleneck = 8;
             cfg.net.fc = vec![8];
+            cfg.ddpg.replay_capacity = 64;
             let compat = Compatibility::of(&cfg, 3);
-            let saved = Networks::new(&cfg, 3, tch::Device::Cpu);
+            let task = adrl_common::envs::TaskShape {
+                action_dim: 3,
+                obs: adrl_common::envs::ObsShape::Pixels { side: cfg.env.frame_size },
+            };
+            let build = |c: &Config| crate::algorithms::build(c, task, tch::Device::Cpu).unwrap();
+            let saved = build(&cfg);
             // Non-zero Adam moments, so that loading them is seen (the named tensors share
             // storage with the optimisers' buffers).
             tch::no_grad(|| {
-                for (k, mut t) in named_tensors(&saved) {
+                for (k, mut t) in saved.checkpoint_tensors() {
                     if k.contains("opt.m.") || k.contains("opt.v.") {
                         t.copy_(&t.rand_like());
                     }
@@ -244,22 +202,23 @@ mod tests {
             let dir = std::env::temp_dir().join(format!("adrl-ckpt-test-{}-{}", algo.name(), std::process::id()));
             let _ = std::fs::remove_dir_all(&dir);
             std::fs::create_dir_all(&dir).unwrap();
-            save(&dir, &compat, &serde_json::json!({"tick": 7}), &saved, None).unwrap();
+            save(&dir, &compat, &serde_json::json!({"tick": 7}), saved.as_ref(), true).unwrap();
             // Fresh networks start from other random weights; loading must make them equal.
-            let mut loaded = Networks::new(&cfg, 3, tch::Device::Cpu);
-            assert_ne!(all_params(&saved), all_params(&loaded), "{algo:?}");
-            let l: Loaded<serde_json::Value> = load(&dir, &compat, &mut loaded).unwrap();
-            assert_eq!(l.state["tick"], 7);
-            assert_eq!(all_params(&saved), all_params(&loaded), "{algo:?}: weights or optimiser moments differ");
+            let mut loaded = build(&cfg);
+            assert_ne!(all_params(saved.as_ref()), all_params(loaded.as_ref()), "{algo:?}");
+            let state: serde_json::Value = load(&dir, &compat, loaded.as_mut(), true).unwrap();
+            assert_eq!(state["tick"], 7);
+            assert_eq!(
+                all_params(saved.as_ref()),
+                all_params(loaded.as_ref()),
+                "{algo:?}: weights or optimiser moments differ"
+            );
+            assert_eq!(saved.replays().len(), loaded.replays().len(), "{algo:?}: replay memories");
             // Another algorithm's checkpoint is refused by name.
             let mut other = cfg.clone();
             other.run.algo = if algo == Algo::Adrl { Algo::FtComb } else { Algo::Adrl };
             other.run.actors = 3;
-            let err = load::<serde_json::Value>(
-                &dir,
-                &Compatibility::of(&other, 3),
-                &mut Networks::new(&other, 3, tch::Device::Cpu),
-            );
+            let err = load::<serde_json::Value>(&dir, &Compatibility::of(&other, 3), build(&other).as_mut(), false);
             assert!(err.is_err_and(|e| e.to_string().contains("incompatible config")), "{algo:?}");
             let _ = std::fs::remove_dir_all(&dir);
         }

@@ -2,10 +2,11 @@
 //! (eq:pool) and deviation penalty (eq:r_c, eq:delta0), the two-stage schedule, the
 //! baselines (combination rules, FT-COMB, PPO/A3C), the trained policies `adrl eval` runs,
 //! and the runtime that drives the actors over iceoryx2.
+pub mod algorithms;
 pub mod attention;
 pub mod checkpoint;
 pub mod combine;
-pub mod networks;
+pub mod evaluation;
 pub mod onpolicy;
 pub mod policy;
 pub mod replay;

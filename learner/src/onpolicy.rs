@@ -8,7 +8,7 @@
 //! - A3C: n-step returns (lambda = 1) and one gradient step on the whole rollout. A central
 //!   learner applies the actors' experience synchronously, so this is A3C's A2C form.
 
-use adrl_common::config::{Algo, Config};
+use adrl_common::config::Config;
 use adrl_common::envs::frames::FrameStack;
 use adrl_common::nets::{Adam, Encoder, Mlp, NetSpec, sorted_variables};
 use adrl_common::protocol::flags;
@@ -16,9 +16,11 @@ use rand::seq::SliceRandom;
 use rand_distr::StandardNormal;
 use tch::{Device, Kind, Tensor, nn};
 
-use crate::replay::stacks_to_tensor;
+use crate::replay::obs_to_tensor;
+use adrl_common::envs::ObsShape;
 
-/// One update rule for both algorithms; A3C is the special case documented on `of`.
+/// One update rule for both algorithms: `algorithms::ppo::params` and `algorithms::a3c::params`
+/// fill it in (A3C is PPO without clipping, one epoch, one batch, lambda = 1).
 #[derive(Debug, Clone, PartialEq)]
 pub struct OnPolicyParams {
     pub rollout: usize,
@@ -37,55 +39,13 @@ pub struct OnPolicyParams {
     pub normalize_advantages: bool,
 }
 
-impl OnPolicyParams {
-    /// A3C: one step on the whole rollout, lambda = 1 (n-step returns), no clipping; the
-    /// surrogate ratio * A then has exactly the gradient A * grad log pi of A3C's loss.
-    pub fn of(cfg: &Config) -> OnPolicyParams {
-        let gamma = cfg.ddpg.gamma;
-        match cfg.run.algo {
-            Algo::A3c => {
-                let a = &cfg.a3c;
-                OnPolicyParams {
-                    rollout: a.n_steps,
-                    epochs: 1,
-                    minibatch: None,
-                    lr: a.lr,
-                    clip: None,
-                    gamma,
-                    gae_lambda: 1.0,
-                    value_coef: a.value_coef,
-                    entropy_coef: a.entropy_coef,
-                    init_log_std: a.init_log_std,
-                    max_grad_norm: a.max_grad_norm,
-                    normalize_advantages: false,
-                }
-            }
-            _ => {
-                let p = &cfg.ppo;
-                OnPolicyParams {
-                    rollout: p.rollout_steps,
-                    epochs: p.epochs,
-                    minibatch: Some(p.minibatch_size),
-                    lr: p.lr,
-                    clip: Some(p.clip),
-                    gamma,
-                    gae_lambda: p.gae_lambda,
-                    value_coef: p.value_coef,
-                    entropy_coef: p.entropy_coef,
-                    init_log_std: p.init_log_std,
-                    max_grad_norm: p.max_grad_norm,
-                    normalize_advantages: true,
-                }
-            }
-        }
-    }
-}
-
 /// Encoder + Gaussian policy head (mean tanh(mlp), state-independent learned log sigma) +
 /// state-value head V(s), one variable store, one optimiser.
 pub struct GaussianPolicy {
     pub spec: NetSpec,
     pub vs: nn::VarStore,
+    /// Every variable in one buffer (`flatten_variables`), for the optimiser.
+    pub flat: Tensor,
     encoder: Encoder,
     mean: Mlp,
     value: Mlp,
@@ -103,7 +63,8 @@ impl GaussianPolicy {
         let mean = Mlp::new(&(&root / "pi"), feat, &spec.fc, spec.action_dim);
         let value = Mlp::new(&(&root / "v"), feat, &spec.fc, 1);
         let log_std = root.var("log_std", &[spec.action_dim], nn::Init::Const(init_log_std));
-        GaussianPolicy { spec: spec.clone(), vs, encoder, mean, value, log_std }
+        let flat = adrl_common::nets::flatten_variables(&vs);
+        GaussianPolicy { spec: spec.clone(), vs, flat, encoder, mean, value, log_std }
     }
 
     /// obs [B, 3*stack, H, W] -> (mean [B, A], V(s) [B])
@@ -130,8 +91,7 @@ impl GaussianPolicy {
     /// The deterministic action (the mean) for one observation, CHW floats (evaluation).
     pub fn mean_action(&self, obs_chw: &[f32]) -> Vec<f32> {
         tch::no_grad(|| {
-            let s = self.spec.frame_size;
-            let obs = Tensor::from_slice(obs_chw).view([1, self.spec.in_channels, s, s]).to_device(self.vs.device());
+            let obs = self.spec.input_tensor(obs_chw, 1, self.vs.device());
             adrl_common::nets::to_vec(&self.forward(&obs).0)
         })
     }
@@ -185,23 +145,28 @@ pub struct OnPolicyLearner {
     pub params: OnPolicyParams,
     tracks: Vec<Track>,
     frame_stack: usize,
-    side: usize,
+    obs: ObsShape,
     pub updates: u64,
 }
 
 impl OnPolicyLearner {
-    pub fn new(spec: &NetSpec, params: OnPolicyParams, actors: usize, device: Device) -> OnPolicyLearner {
+    pub fn new(
+        spec: &NetSpec,
+        obs: ObsShape,
+        frame_stack: usize,
+        params: OnPolicyParams,
+        actors: usize,
+        device: Device,
+    ) -> OnPolicyLearner {
         let net = GaussianPolicy::new(spec, params.init_log_std, device);
-        let opt = Adam::new(net.named_variables(), params.lr);
-        let frame_stack = spec.in_channels as usize / 3;
-        let side = spec.frame_size as usize;
+        let opt = Adam::new(&net.flat, net.named_variables(), params.lr);
         OnPolicyLearner {
             net,
             opt,
             params,
             tracks: (0..actors).map(|_| Track::default()).collect(),
             frame_stack,
-            side,
+            obs,
             updates: 0,
         }
     }
@@ -285,7 +250,7 @@ impl OnPolicyLearner {
 
     fn obs_tensor(&self, stacks: &[&[u8]]) -> Tensor {
         let bytes: Vec<u8> = stacks.iter().flat_map(|s| s.iter().copied()).collect();
-        stacks_to_tensor(&bytes, stacks.len(), 1, self.frame_stack, self.side, self.net.vs.device()).squeeze_dim(1)
+        obs_to_tensor(&bytes, stacks.len(), 1, self.frame_stack, self.obs, self.net.vs.device()).squeeze_dim(1)
     }
 
     pub fn collected(&self) -> usize {
@@ -436,6 +401,119 @@ impl OnPolicyLearner {
     }
 }
 
+/// An on-policy baseline under central inference: the learner acts for every actor (front
+/// camera, own world) and updates once per full rollout. `R` is the update rule.
+pub struct OnPolicyMethod<R> {
+    cfg: Config,
+    learner: OnPolicyLearner,
+    losses: std::collections::BTreeMap<String, f64>,
+    _rule: std::marker::PhantomData<R>,
+}
+
+/// PPO's or A3C's setting of the shared update (`algorithms::ppo`, `algorithms::a3c`).
+pub trait UpdateRule: 'static {
+    fn params(cfg: &Config) -> OnPolicyParams;
+}
+
+impl<R: UpdateRule> crate::algorithms::MethodKind for OnPolicyMethod<R> {
+    fn actor_plan(cfg: &Config, actor: usize) -> crate::algorithms::ActorPlan {
+        crate::algorithms::plans::front_central_inference(cfg, actor)
+    }
+
+    fn build(ctx: &crate::algorithms::BuildContext) -> anyhow::Result<Self> {
+        Ok(OnPolicyMethod {
+            cfg: ctx.cfg.clone(),
+            learner: OnPolicyLearner::new(
+                &ctx.spec(),
+                ctx.task.obs,
+                ctx.cfg.env.frame_stack,
+                R::params(ctx.cfg),
+                ctx.views(),
+                ctx.device,
+            ),
+            losses: Default::default(),
+            _rule: std::marker::PhantomData,
+        })
+    }
+}
+
+impl<R: UpdateRule> crate::algorithms::Method for OnPolicyMethod<R> {
+    fn stage(&self) -> adrl_common::protocol::Stage {
+        adrl_common::protocol::Stage::Directed
+    }
+
+    fn directed_actions(&mut self, addressed: &[usize], rng: &mut rand::rngs::StdRng) -> Vec<(usize, Vec<f32>)> {
+        self.learner.act(addressed, rng)
+    }
+
+    /// Each step joins the rollout of the policy that chose its action.
+    fn store_own_episodes(
+        &mut self,
+        _stage: adrl_common::protocol::Stage,
+        replies: &crate::algorithms::Replies,
+    ) -> anyhow::Result<()> {
+        for (&w, r) in replies {
+            self.learner.observe(w, r.header.flags, r.header.reward, &r.frame);
+        }
+        Ok(())
+    }
+
+    fn actor_lost(&mut self, actor: usize) {
+        self.learner.forget(actor);
+    }
+
+    /// One update per full rollout, then the rollout is gone.
+    fn train(&mut self, ctx: &mut crate::algorithms::TrainContext) -> anyhow::Result<u64> {
+        if !self.learner.ready() {
+            return Ok(0);
+        }
+        let l = self.learner.update(ctx.rng);
+        for (k, v) in [
+            ("policy", l.policy),
+            ("value", l.value),
+            ("entropy", l.entropy),
+            ("approx_kl", l.approx_kl),
+            ("clip_fraction", l.clip_fraction),
+        ] {
+            self.losses.insert(k.into(), v);
+        }
+        Ok(1)
+    }
+
+    fn worker_params(&self) -> Vec<(usize, Vec<f32>)> {
+        Vec::new()
+    }
+
+    fn params_per_worker(&self) -> usize {
+        0
+    }
+
+    /// The network and Adam, not the half-collected rollout: a resume loses at most one.
+    fn checkpoint_tensors(&self) -> Vec<(String, Tensor)> {
+        self.learner.checkpoint_tensors()
+    }
+
+    fn load_checkpoint_tensors(&mut self, saved: &std::collections::HashMap<String, Tensor>) -> anyhow::Result<()> {
+        self.learner.load_checkpoint(saved)
+    }
+
+    fn progress_label(&self) -> String {
+        self.cfg.run.algo.label().to_string()
+    }
+
+    fn log_window(&mut self) -> crate::algorithms::LogWindow {
+        crate::algorithms::LogWindow { losses: self.losses.clone(), ..Default::default() }
+    }
+
+    fn memory_note(&self) -> String {
+        "on-policy: no replay".into()
+    }
+
+    fn act_deterministic(&self, obs: &[Vec<f32>]) -> (Vec<f32>, Vec<f64>) {
+        (self.learner.net.mean_action(&obs[0]), Vec::new())
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -443,12 +521,12 @@ mod tests {
 
     fn spec() -> NetSpec {
         NetSpec {
-            in_channels: 3,
-            frame_size: 8,
+            input: adrl_common::nets::NetInput::Pixels { channels: 3, side: 8 },
             conv_strides: vec![2],
             conv_filters: 4,
             conv_kernel: 3,
             bottleneck: 8,
+            vector_encoder: vec![],
             fc: vec![16],
             action_dim: 2,
         }
@@ -474,7 +552,7 @@ mod tests {
     /// Drive one actor through: first frame, 3 steps with rewards 1, 2, 4 (the last
     /// terminates), and return the learner.
     fn three_steps(lambda: f64) -> OnPolicyLearner {
-        let mut l = OnPolicyLearner::new(&spec(), params(lambda), 1, Device::Cpu);
+        let mut l = OnPolicyLearner::new(&spec(), ObsShape::Pixels { side: 8 }, 1, params(lambda), 1, Device::Cpu);
         let mut rng = rand::rngs::StdRng::seed_from_u64(1);
         let frame = vec![100u8; 8 * 8 * 3];
         l.observe(0, flags::FIRST, 0.0, &frame);
@@ -520,7 +598,7 @@ mod tests {
 
     #[test]
     fn truncation_bootstraps_and_a_lost_actor_cuts_the_segment() {
-        let mut l = OnPolicyLearner::new(&spec(), params(1.0), 1, Device::Cpu);
+        let mut l = OnPolicyLearner::new(&spec(), ObsShape::Pixels { side: 8 }, 1, params(1.0), 1, Device::Cpu);
         let mut rng = rand::rngs::StdRng::seed_from_u64(2);
         let frame = vec![50u8; 8 * 8 * 3];
         l.observe(0, flags::FIRST, 0.0, &frame);
@@ -551,7 +629,7 @@ mod tests {
         let mut p = params(1.0);
         p.rollout = 32;
         p.lr = 3e-3;
-        let mut l = OnPolicyLearner::new(&spec(), p, 2, Device::Cpu);
+        let mut l = OnPolicyLearner::new(&spec(), ObsShape::Pixels { side: 8 }, 1, p, 2, Device::Cpu);
         let mut rng = rand::rngs::StdRng::seed_from_u64(3);
         let frame = vec![80u8; 8 * 8 * 3];
         let mean0 = l.net.mean_action(&vec![80.0 / 255.0; 3 * 8 * 8])[0];

@@ -3,6 +3,7 @@
 //! (action, reward(s), flags). A transition is (stack ending at i-1, a_i, r_i, stack ending
 //! at i); stacks never reach past an episode's first arrival.
 
+use adrl_common::envs::ObsShape;
 use adrl_common::protocol::flags;
 use rand::RngExt;
 use serde::{Deserialize, Serialize};
@@ -11,8 +12,9 @@ use tch::{Device, Kind, Tensor};
 #[derive(Serialize, Deserialize)]
 pub struct Replay {
     pub views: usize,
+    /// Bytes of one view's observation at one step.
     pub frame_len: usize,
-    pub side: usize,
+    pub obs: ObsShape,
     pub stack: usize,
     pub action_dim: usize,
     pub capacity: usize,
@@ -23,6 +25,16 @@ pub struct Replay {
     reward_c: Vec<f32>,
     flag: Vec<u8>,
     live: Vec<u8>,
+    /// Discounted return-to-go of r^c from each arrival to its episode's end, filled in
+    /// when the episode ends (diagnostics: the critic's Q against what really came).
+    #[serde(default)]
+    mc_return: Vec<f32>,
+    /// ... and whether it is filled (the episode ended while the arrival was stored).
+    #[serde(default)]
+    mc_known: Vec<bool>,
+    /// gamma of those returns.
+    #[serde(default)]
+    discount: f32,
     next: usize,
     len: usize,
     /// Arrivals ever pushed (also counts those overwritten).
@@ -31,7 +43,7 @@ pub struct Replay {
 
 /// A sampled mini-batch, as tensors on the training device.
 pub struct Batch {
-    /// [B, V, 3*stack, H, W] in [0,1]
+    /// [B, V, 3*stack, H, W] in [0,1] (pixels) or [B, V, stack*dim] (vectors)
     pub obs: Tensor,
     pub next_obs: Tensor,
     pub action: Tensor,
@@ -56,12 +68,12 @@ pub struct Arrival<'a> {
 }
 
 impl Replay {
-    pub fn new(views: usize, side: usize, stack: usize, action_dim: usize, capacity: usize) -> Replay {
-        let frame_len = side * side * 3;
+    pub fn new(views: usize, obs: ObsShape, stack: usize, action_dim: usize, capacity: usize) -> Replay {
+        let frame_len = obs.bytes();
         Replay {
             views,
             frame_len,
-            side,
+            obs,
             stack,
             action_dim,
             capacity,
@@ -71,10 +83,19 @@ impl Replay {
             reward_c: vec![0.0; capacity],
             flag: vec![0; capacity],
             live: vec![0; capacity],
+            mc_return: vec![0.0; capacity],
+            mc_known: vec![false; capacity],
+            discount: 0.99,
             next: 0,
             len: 0,
             pushed: 0,
         }
+    }
+
+    /// The discount of the Monte-Carlo returns kept for diagnostics (the critic's gamma).
+    pub fn with_discount(mut self, gamma: f64) -> Replay {
+        self.discount = gamma as f32;
+        self
     }
 
     /// Bytes held per arrival (frames of all views + metadata).
@@ -102,9 +123,29 @@ impl Replay {
         self.reward_c[i] = a.reward_c;
         self.flag[i] = a.flags as u8;
         self.live[i] = a.live_mask;
+        self.mc_known[i] = false;
         self.next = (i + 1) % self.capacity;
         self.len = (self.len + 1).min(self.capacity);
         self.pushed += 1;
+        if a.flags & (flags::TERMINATED | flags::TRUNCATED) != 0 {
+            self.fill_returns();
+        }
+    }
+
+    /// The newest arrival ended an episode: walk back to its first arrival, filling in the
+    /// discounted return of r^c from each. A truncated episode's returns stop at the time
+    /// limit (they leave out what the critic bootstraps past it).
+    fn fill_returns(&mut self) {
+        let mut g = 0.0f32;
+        for k in (0..self.len).rev() {
+            let s = self.slot(k);
+            if self.flag[s] as u32 & flags::FIRST != 0 {
+                break;
+            }
+            g = self.reward_c[s] + self.discount * g;
+            self.mc_return[s] = g;
+            self.mc_known[s] = true;
+        }
     }
 
     /// Ring position of the k-th oldest arrival.
@@ -133,6 +174,27 @@ impl Replay {
     /// Sample `n` transitions uniformly; with `view`, only those where that view was live in
     /// both states, and only that view's frames. None if too few are available.
     pub fn sample(&self, n: usize, view: Option<usize>, rng: &mut impl rand::Rng, device: Device) -> Option<Batch> {
+        let picked = self.pick(n, view, false, rng)?;
+        Some(self.batch(&picked, view, device))
+    }
+
+    /// Sample `n` transitions whose episode has ended, with their discounted returns [B, 1]
+    /// (see `fill_returns`): what the critic's Q(s, a) of the stored action should match.
+    pub fn sample_with_returns(
+        &self,
+        n: usize,
+        view: Option<usize>,
+        rng: &mut impl rand::Rng,
+        device: Device,
+    ) -> Option<(Batch, Tensor)> {
+        let picked = self.pick(n, view, true, rng)?;
+        let g: Vec<f32> = picked.iter().map(|&k| self.mc_return[self.slot(k)]).collect();
+        Some((self.batch(&picked, view, device), Tensor::from_slice(&g).view([-1, 1]).to_device(device)))
+    }
+
+    /// Ages of `n` random transitions (with `view` live at both ends; with `known_return`
+    /// only of finished episodes); None if too few are there.
+    fn pick(&self, n: usize, view: Option<usize>, known_return: bool, rng: &mut impl rand::Rng) -> Option<Vec<usize>> {
         if self.len < 2 {
             return None;
         }
@@ -145,7 +207,7 @@ impl Replay {
             }
             let k = rng.random_range(1..self.len);
             let (s, p) = (self.slot(k), self.slot(k - 1));
-            if self.flag[s] as u32 & flags::FIRST != 0 {
+            if self.flag[s] as u32 & flags::FIRST != 0 || (known_return && !self.mc_known[s]) {
                 continue;
             }
             if let Some(v) = view
@@ -155,12 +217,17 @@ impl Replay {
             }
             picked.push(k);
         }
+        Some(picked)
+    }
+
+    fn batch(&self, picked: &[usize], view: Option<usize>, device: Device) -> Batch {
+        let n = picked.len();
         let views: Vec<usize> = match view {
             Some(v) => vec![v],
             None => (0..self.views).collect(),
         };
         let obs = self.gather(&picked.iter().map(|k| k - 1).collect::<Vec<_>>(), &views, device);
-        let next_obs = self.gather(&picked, &views, device);
+        let next_obs = self.gather(picked, &views, device);
         let slots: Vec<usize> = picked.iter().map(|&k| self.slot(k)).collect();
         let prev: Vec<usize> = picked.iter().map(|&k| self.slot(k - 1)).collect();
         let ad = self.action_dim;
@@ -172,7 +239,7 @@ impl Replay {
             let bits: Vec<u8> = ss.iter().flat_map(|&s| views.iter().map(move |&v| (self.live[s] >> v) & 1)).collect();
             Tensor::from_slice(&bits).view([ss.len() as i64, views.len() as i64]).to_kind(Kind::Bool).to_device(device)
         };
-        Some(Batch {
+        Batch {
             obs,
             next_obs,
             action: Tensor::from_slice(&action).view([n as i64, ad as i64]).to_device(device),
@@ -181,10 +248,10 @@ impl Replay {
             terminated: Tensor::from_slice(&term).view([-1, 1]).to_device(device),
             live: live_of(&prev),
             next_live: live_of(&slots),
-        })
+        }
     }
 
-    /// Frame stacks ending at the given ages: [B, V, 3*stack, H, W] floats in [0,1].
+    /// Observation stacks ending at the given ages, as network input (see `Batch::obs`).
     fn gather(&self, ages: &[usize], views: &[usize], device: Device) -> Tensor {
         let fl = self.frame_len;
         let mut bytes = Vec::with_capacity(ages.len() * views.len() * self.stack * fl);
@@ -198,7 +265,18 @@ impl Replay {
                 }
             }
         }
-        stacks_to_tensor(&bytes, ages.len(), views.len(), self.stack, self.side, device)
+        obs_to_tensor(&bytes, ages.len(), views.len(), self.stack, self.obs, device)
+    }
+}
+
+/// Stored stacks (per sample, per view, `stack` observations oldest first) to the network
+/// input: frames as `stacks_to_tensor` lays them out, vectors as [B, V, stack * dim].
+pub fn obs_to_tensor(bytes: &[u8], batch: usize, views: usize, stack: usize, obs: ObsShape, device: Device) -> Tensor {
+    match obs {
+        ObsShape::Pixels { side } => stacks_to_tensor(bytes, batch, views, stack, side, device),
+        ObsShape::Vector { dim } => Tensor::from_slice(&adrl_common::envs::bytes_f32(bytes))
+            .view([batch as i64, views as i64, (stack * dim) as i64])
+            .to_device(device),
     }
 }
 
@@ -270,7 +348,7 @@ mod tests {
 
     #[test]
     fn stacks_stop_at_episode_start_and_transitions_never_cross_episodes() {
-        let mut r = Replay::new(1, 1, 3, 1, 16);
+        let mut r = Replay::new(1, ObsShape::Pixels { side: 1 }, 3, 1, 16);
         // Episode 1: frames 10, 11, 12; episode 2: frames 20, 21.
         let push = |r: &mut Replay, v: u8, f: u32, a: f32| {
             r.push(Arrival { frames: &frame(v), live_mask: 1, flags: f, action: &[a], reward: v as f32, reward_c: 0.0 })
@@ -304,7 +382,7 @@ mod tests {
 
     #[test]
     fn ring_overwrites_oldest_and_view_sampling_respects_liveness() {
-        let mut r = Replay::new(2, 1, 1, 1, 4);
+        let mut r = Replay::new(2, ObsShape::Pixels { side: 1 }, 1, 1, 4);
         for k in 0..10u8 {
             let f = [frame(k), frame(100 + k)].concat();
             let live = if k % 2 == 0 { 0b11 } else { 0b01 };

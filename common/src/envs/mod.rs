@@ -16,9 +16,46 @@ use mujoco_rs::renderer::MjRenderer;
 use rand::{RngExt, SeedableRng, rngs::StdRng};
 use rand_distr::StandardNormal;
 
-use crate::config::{Config, EnvConfig, MAX_VIEWS, Task};
+use crate::config::{Config, EnvConfig, MAX_VIEWS, Observation, Task};
 use frames::{FrameStack, add_pixel_noise, downsample_rgb};
 pub use scene::{CAMERA_NAMES, Scene};
+
+/// The shape of one view's observation at one step, as actors send it and replays store
+/// it; stacks of `env.frame_stack` of them feed the networks.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
+pub enum ObsShape {
+    /// An RGB frame, side x side x 3 bytes (HWC).
+    Pixels { side: usize },
+    /// `dim` floats, sent and stored as f32 little endian.
+    Vector { dim: usize },
+}
+
+impl ObsShape {
+    /// Bytes of one view's observation at one step.
+    pub fn bytes(&self) -> usize {
+        match *self {
+            ObsShape::Pixels { side } => side * side * 3,
+            ObsShape::Vector { dim } => 4 * dim,
+        }
+    }
+}
+
+/// What the networks of a task need to know about it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct TaskShape {
+    pub action_dim: usize,
+    pub obs: ObsShape,
+}
+
+/// f32 values as little-endian bytes (the wire and replay layout of vector observations).
+pub fn f32_bytes(v: &[f32]) -> Vec<u8> {
+    v.iter().flat_map(|x| x.to_le_bytes()).collect()
+}
+
+/// The inverse of `f32_bytes`.
+pub fn bytes_f32(b: &[u8]) -> Vec<f32> {
+    b.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect()
+}
 
 /// What one agent step reports: the figures the paper's tables are made of included.
 #[derive(Debug, Clone, PartialEq)]
@@ -55,6 +92,8 @@ pub struct MultiViewEnv {
     noise_rng: StdRng,
 }
 
+/// One camera this instance observes through: its stack of observations (frames, or
+/// vectors as f32 bytes) and the newest one.
 struct RenderedView {
     camera_id: usize,
     noise_var: f64,
@@ -92,6 +131,9 @@ impl MultiViewEnv {
         noise: [f64; MAX_VIEWS],
     ) -> Result<MultiViewEnv> {
         let ecfg = cfg.env.clone();
+        if ecfg.observation == Observation::Keypoints {
+            bail!("env.observation = \"keypoints\" is not available yet; use \"pixels\" or \"state\"");
+        }
         let scene = Scene::new(ecfg.task);
         let render_side = ecfg.frame_size * ecfg.render_scale;
         let xml = scene.mjcf(&irrelevant, render_side);
@@ -106,7 +148,7 @@ impl MultiViewEnv {
             }
             camera_ids.push(model.name_to_id(MjtObjBase::mjOBJ_CAMERA, CAMERA_NAMES[v]).context("camera missing")?);
         }
-        let renderer = if views.is_empty() {
+        let renderer = if views.is_empty() || ecfg.observation != Observation::Pixels {
             None
         } else {
             Some(
@@ -160,6 +202,30 @@ impl MultiViewEnv {
         &self.scene
     }
 
+    /// Action size and observation shape (what the networks are built for).
+    pub fn shape(&self) -> TaskShape {
+        let obs = match self.cfg.observation {
+            Observation::Pixels => ObsShape::Pixels { side: self.cfg.frame_size },
+            _ => ObsShape::Vector { dim: self.observe(0).len() / 4 },
+        };
+        TaskShape { action_dim: self.action_dim, obs }
+    }
+
+    /// Proprioception: qpos without the root's horizontal position, then qvel clipped to
+    /// +-10 (gymnasium's Hopper observation, the same rule for every robot).
+    pub fn state_vector(&self) -> Vec<f32> {
+        let skip = if self.cfg.task == Task::AntMaze { 2 } else { 1 };
+        let qpos = self.data.qpos().iter().skip(skip).map(|&q| q as f32);
+        let qvel = self.data.qvel().iter().map(|&v| v.clamp(-10.0, 10.0) as f32);
+        qpos.chain(qvel).collect()
+    }
+
+    /// The newest observation of the `i`-th view, as sent and stored (frame bytes, or
+    /// f32 bytes of a vector).
+    fn observe(&self, _i: usize) -> Vec<u8> {
+        f32_bytes(&self.state_vector())
+    }
+
     /// Seeded reset: small uniform noise on the joints, as in the gym versions of the robots.
     pub fn reset(&mut self, seed: u64) -> Result<()> {
         self.data.reset();
@@ -171,8 +237,13 @@ impl MultiViewEnv {
             }
         }
         for v in self.data.qvel_mut() {
-            let n: f64 = rng.sample(StandardNormal);
-            *v += 0.005 * n;
+            if self.cfg.task == Task::Hopper {
+                // gymnasium: U(-5e-3, 5e-3) on qvel as on qpos.
+                *v += rng.random_range(-0.005..0.005);
+            } else {
+                let n: f64 = rng.sample(StandardNormal);
+                *v += 0.005 * n;
+            }
         }
         self.data.forward();
         self.steps = 0;
@@ -237,6 +308,14 @@ impl MultiViewEnv {
                 let r = vx + 1.0 + 0.5 * (height - 1.2).clamp(-0.5, 0.3) - 1e-3 * ctrl_cost;
                 (r, healthy, false)
             }
+            Task::Hopper => {
+                // gymnasium Hopper-v4/v5: healthy while z > 0.7, |angle| < 0.2 and every
+                // element of (qpos[2:], qvel) within +-100; reward 1 + x velocity - 1e-3 |a|^2.
+                let (z, angle) = (qpos[1], qpos[2]);
+                let bounded = qpos[2..].iter().chain(self.data.qvel()).all(|v| v.is_finite() && v.abs() < 100.0);
+                let healthy = z > 0.7 && angle.abs() < 0.2 && bounded;
+                (1.0 + vx - 1e-3 * ctrl_cost, healthy, false)
+            }
             Task::WalkerWall => {
                 let height = p[2] - self.scene.terrain_height(p[0], p[1]);
                 let angle = qpos[2];
@@ -279,7 +358,18 @@ impl MultiViewEnv {
     }
 
     fn render_index(&mut self, i: usize) -> Result<Vec<u8>> {
-        let renderer = self.renderer.as_mut().expect("views imply a renderer");
+        if self.cfg.observation != Observation::Pixels {
+            // sigma^2 of the view on every value of the vector.
+            let mut v = bytes_f32(&self.observe(i));
+            let sd = self.views[i].noise_var.sqrt() as f32;
+            if sd > 0.0 {
+                for x in v.iter_mut() {
+                    *x += sd * self.noise_rng.sample::<f32, _>(StandardNormal);
+                }
+            }
+            return Ok(f32_bytes(&v));
+        }
+        let renderer = self.renderer.as_mut().expect("pixel views imply a renderer");
         let v = &self.views[i];
         renderer.set_camera(MjvCamera::new_fixed(v.camera_id));
         renderer.sync_data(&mut self.data).map_err(|e| anyhow::anyhow!("render (scene update) failed: {e:?}"))?;
@@ -290,14 +380,19 @@ impl MultiViewEnv {
         Ok(f)
     }
 
-    /// The newest frame (HWC u8, noise applied) of the `i`-th rendered view.
+    /// The newest observation of the `i`-th view as actors send it: a frame (HWC u8, noise
+    /// applied), or a vector as f32 bytes.
     pub fn frame(&self, i: usize) -> &[u8] {
         &self.views[i].last_frame
     }
 
-    /// The frame stack of the `i`-th rendered view as CHW floats in [0,1].
+    /// The stack of the `i`-th view as the networks take it: CHW floats in [0,1] for
+    /// pixels, the stacked vectors (oldest first) otherwise.
     pub fn observation(&self, i: usize) -> Vec<f32> {
-        self.views[i].stack.to_chw(self.cfg.frame_size)
+        match self.cfg.observation {
+            Observation::Pixels => self.views[i].stack.to_chw(self.cfg.frame_size),
+            _ => bytes_f32(&self.views[i].stack.bytes()),
+        }
     }
 
     /// Hash of the physical state (time, qpos, qvel): equal across lockstep instances.
@@ -386,6 +481,40 @@ mod tests {
         assert!(pushed.distance > still.distance + 0.05, "{pushed:?} vs {still:?}");
         assert!(pushed.reward > still.reward + 0.5, "{pushed:?} vs {still:?}");
         assert!(pushed.time > 0.0 && (pushed.time - still.time).abs() < 1e-12);
+    }
+
+    #[test]
+    fn the_standard_hopper_has_gyms_observation_health_rules_and_reward() {
+        let mut c = cfg(Task::Hopper);
+        c.env.observation = Observation::State;
+        c.env.frame_stack = 1;
+        c.env.action_repeat = 1;
+        c.env.max_episode_steps = 1000;
+        let mut env = MultiViewEnv::new(&c, &[0]).unwrap();
+        assert_eq!(env.shape(), TaskShape { action_dim: 3, obs: ObsShape::Vector { dim: 11 } });
+        env.reset(1).unwrap();
+        // qpos[1:] (z with rootz's ref: the torso height, then the angle and three joints)
+        // and qvel (6), clipped to +-10; reset noise within +-5e-3.
+        let obs = env.observation(0);
+        assert_eq!(obs.len(), 11);
+        assert!((obs[0] - 1.25).abs() <= 0.0051, "z = {}", obs[0]);
+        assert!(obs[1..].iter().all(|x| x.abs() <= 0.0051), "{obs:?}");
+        // Standing still at first: reward ~ 1 (healthy) + x velocity - ctrl cost.
+        let out = env.step(&[0.0; 3]).unwrap();
+        assert!((out.reward - 1.0).abs() < 0.1 && !out.done(), "{out:?}");
+        assert!((out.time - 0.008).abs() < 1e-9, "frame skip 4 of 0.002 s");
+        // |angle| >= 0.2 is unhealthy (the stairs task allows 0.5).
+        env.reset(1).unwrap();
+        env.data.qpos_mut()[2] = 0.25;
+        env.data.forward();
+        assert!(env.step(&[0.0; 3]).unwrap().terminated);
+        // An episode of doing nothing falls within the time limit: it terminates.
+        env.reset(2).unwrap();
+        let mut steps = 0;
+        while !env.step(&[0.0; 3]).unwrap().done() {
+            steps += 1;
+        }
+        assert!(steps < 1000, "a passive hopper should fall");
     }
 
     #[test]

@@ -59,6 +59,14 @@ impl Scene {
                 front_rig: CameraRig { distance: 2.9, azimuth_deg: 0.0, elevation_deg: 8.0, lookat: [0.0, 0.0, -0.45] },
                 frame_skip: 4,
             },
+            // Flat ground, the standard model: the cameras of Hopper-Stairs.
+            Task::Hopper => Scene {
+                task,
+                obstacles: Vec::new(),
+                goal: None,
+                front_rig: CameraRig { distance: 2.7, azimuth_deg: 0.0, elevation_deg: 8.0, lookat: [0.0, 0.0, -0.45] },
+                frame_skip: 4,
+            },
             Task::AntMaze => Scene {
                 task,
                 obstacles: ant_maze_walls(),
@@ -116,6 +124,7 @@ impl Scene {
         let cameras: String = (0..4).map(|v| self.camera_xml(v, irrelevant[v])).collect();
         let (defaults, robot) = match self.task {
             Task::HopperStairs => hopper_body(&cameras),
+            Task::Hopper => standard_hopper_body(&cameras),
             Task::WalkerWall => walker_body(&cameras),
             Task::AntMaze => ant_body(&cameras),
         };
@@ -270,6 +279,27 @@ fn hopper_body(cameras: &str) -> (String, String) {
     (PLANAR_DEFAULTS.to_string(), body)
 }
 
+/// gymnasium's hopper.xml (Hopper-v4/v5) in local coordinates: the same joints and geoms,
+/// its defaults (every geom collides, condim 1, margin 0.001), and rootz with ref 1.25 so
+/// that qpos[1] is the torso's height as in gym's observation and health check.
+fn standard_hopper_body(cameras: &str) -> (String, String) {
+    let defaults = r#"  <default>
+    <joint armature="1" damping="1" limited="true"/>
+    <geom conaffinity="1" condim="1" contype="1" margin="0.001" friction="0.9" solimp="0.8 0.8 0.01" solref="0.02 1"/>
+  </default>
+"#;
+    // PLANAR_ROOT with rootz's ref.
+    let root = PLANAR_ROOT.replace(
+        r#"name="rootz" type="slide" axis="0 0 1" limited="false" armature="0" damping="0""#,
+        r#"name="rootz" type="slide" axis="0 0 1" limited="false" armature="0" damping="0" ref="1.25""#,
+    );
+    let body = format!(
+        "    <body name=\"torso\" pos=\"0 0 1.25\">\n{root}{cameras}{}    </body>\n",
+        planar_leg("", "0.9 0.7 0.3 1", "-0.13 0 0 0.26 0 0", 2.0)
+    );
+    (defaults.to_string(), body)
+}
+
 fn walker_body(cameras: &str) -> (String, String) {
     let body = format!(
         "    <body name=\"torso\" pos=\"0 0 1.25\">\n{PLANAR_ROOT}{cameras}{}{}    </body>\n",
@@ -329,7 +359,7 @@ fn ant_body(cameras: &str) -> (String, String) {
 
 fn actuators(task: Task) -> String {
     let (joints, gear): (Vec<String>, f64) = match task {
-        Task::HopperStairs => (["thigh", "leg", "foot"].map(String::from).to_vec(), 200.0),
+        Task::HopperStairs | Task::Hopper => (["thigh", "leg", "foot"].map(String::from).to_vec(), 200.0),
         Task::WalkerWall => (
             ["thigh_right", "leg_right", "foot_right", "thigh_left", "leg_left", "foot_left"]
                 .map(String::from)

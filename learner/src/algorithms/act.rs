@@ -1,0 +1,175 @@
+//! ACT-AVG, ACT-CNT, ACT-MJV (paper, section "Baselines", after Wiering & van Hasselt): one
+//! DDPG worker per camera; all actors step one world in lockstep, and the applied action
+//! combines the workers' actions a^(w) by the rule of `combine` (average, medoid, per-
+//! dimension majority of 10 bins). Every worker trains on its own camera's frames with the
+//! action that was applied. The rule is the only difference between the three.
+
+use std::collections::{BTreeMap, HashMap};
+
+use adrl_common::config::Config;
+use adrl_common::nets::FeatureSource;
+use adrl_common::protocol::Stage;
+use anyhow::{Result, bail};
+use rand::rngs::StdRng;
+use tch::Tensor;
+
+use super::{
+    ActorPlan, Bookkeeping, BuildContext, DIAGNOSTIC_BATCH, LockstepAction, LockstepStep, LockstepStored, LogWindow,
+    Method, MethodKind, TrainContext, load_workers, plans, workers_tensors,
+};
+use crate::combine::{self, Rule};
+use crate::replay::{Arrival, Replay};
+use crate::training::{Diagnostics, WorkerLearner};
+
+pub struct Act {
+    cfg: Config,
+    rule: Rule,
+    workers: Vec<WorkerLearner>,
+    /// One replay of lockstep steps: every view's frame, the applied action, the reward.
+    book: Bookkeeping,
+}
+
+impl MethodKind for Act {
+    fn actor_plan(_cfg: &Config, actor: usize) -> ActorPlan {
+        plans::camera_per_actor(actor, FeatureSource::Encoder)
+    }
+
+    fn build(ctx: &BuildContext) -> Result<Act> {
+        let (cfg, d) = (ctx.cfg, &ctx.cfg.ddpg);
+        let Some(rule) = combine::rule_of(cfg.run.algo) else {
+            bail!("{} is not an action-combination baseline", cfg.run.algo.name())
+        };
+        let spec = ctx.spec();
+        Ok(Act {
+            cfg: cfg.clone(),
+            rule,
+            workers: (0..ctx.views()).map(|_| WorkerLearner::new(&spec, ctx.device, d.actor_lr, d.critic_lr)).collect(),
+            book: Bookkeeping::new(vec![ctx.replay(ctx.views())]),
+        })
+    }
+}
+
+/// Store a lockstep step in a replay of all views (shared by the lockstep baselines).
+pub fn push_lockstep(replay: &mut Replay, step: &LockstepStep, reward_c: f64) {
+    replay.push(Arrival {
+        frames: &step.frames,
+        live_mask: step.live_mask,
+        flags: step.flags,
+        action: step.action,
+        reward: step.reward as f32,
+        reward_c: reward_c as f32,
+    });
+}
+
+/// a + eps N(0, 1), clipped to the action range.
+pub fn add_noise(a: &mut [f32], eps: f64, rng: &mut StdRng) {
+    for x in a.iter_mut() {
+        let n: f32 = rand::RngExt::sample(rng, rand_distr::StandardNormal);
+        *x = (*x + eps as f32 * n).clamp(-1.0, 1.0);
+    }
+}
+
+impl Method for Act {
+    fn stage(&self) -> Stage {
+        Stage::Lockstep
+    }
+
+    fn store_lockstep(&mut self, step: &LockstepStep) -> Result<LockstepStored> {
+        push_lockstep(&mut self.book.replays[0], step, step.reward);
+        Ok(LockstepStored::default())
+    }
+
+    fn lockstep_action(&mut self, step: &LockstepStep, rng: &mut StdRng) -> LockstepAction {
+        let reports = step.view_reports(self.workers.len(), self.book.replays[0].action_dim);
+        let mut action = (self.rule)(&reports.worker_actions, &step.live);
+        add_noise(&mut action, self.cfg.adrl.eps_init, rng);
+        LockstepAction { action, attention: Vec::new() }
+    }
+
+    fn train(&mut self, ctx: &mut TrainContext) -> Result<u64> {
+        let d = &self.cfg.ddpg;
+        let mut done = 0;
+        for _ in 0..self.book.clock.tick(d.updates_per_tick) {
+            let Some(batch) = lockstep_batch(&self.book.replays[0], &self.cfg, ctx) else { continue };
+            for (w, worker) in self.workers.iter_mut().enumerate() {
+                let l = worker.update_view(&batch, w, d.gamma, d.tau);
+                self.book.losses.insert(format!("worker{w}_critic"), l.critic);
+                self.book.losses.insert(format!("worker{w}_actor"), l.actor);
+            }
+            done += 1;
+        }
+        Ok(done)
+    }
+
+    fn worker_params(&self) -> Vec<(usize, Vec<f32>)> {
+        self.workers.iter().enumerate().map(|(w, l)| (w, l.net.flat_params())).collect()
+    }
+
+    fn params_per_worker(&self) -> usize {
+        self.workers[0].net.num_params()
+    }
+
+    fn checkpoint_tensors(&self) -> Vec<(String, Tensor)> {
+        workers_tensors(&self.workers)
+    }
+
+    fn load_checkpoint_tensors(&mut self, saved: &HashMap<String, Tensor>) -> Result<()> {
+        load_workers(&mut self.workers, saved)
+    }
+
+    fn bookkeeping(&self) -> Option<&Bookkeeping> {
+        Some(&self.book)
+    }
+
+    fn bookkeeping_mut(&mut self) -> Option<&mut Bookkeeping> {
+        Some(&mut self.book)
+    }
+
+    fn progress_label(&self) -> String {
+        self.cfg.run.algo.label().to_string()
+    }
+
+    fn log_window(&mut self) -> LogWindow {
+        self.book.window(self.cfg.adrl.eps_init, self.workers.len(), true)
+    }
+
+    fn diagnostics(&self, ctx: &mut TrainContext) -> BTreeMap<String, Diagnostics> {
+        let mut out = BTreeMap::new();
+        if let Some((b, mc)) = self.book.replays[0].sample_with_returns(DIAGNOSTIC_BATCH, None, ctx.rng, ctx.device) {
+            for (w, worker) in self.workers.iter().enumerate() {
+                out.insert(format!("worker{w}"), worker.diagnose(&b, w, &mc));
+            }
+        }
+        out
+    }
+
+    fn summary_fields(&self) -> serde_json::Map<String, serde_json::Value> {
+        lockstep_summary(&self.book.replays[0])
+    }
+
+    fn memory_note(&self) -> String {
+        format!("replay {} B per lockstep step", self.book.replays[0].bytes_per_arrival())
+    }
+
+    fn act_deterministic(&self, obs: &[Vec<f32>]) -> (Vec<f32>, Vec<f64>) {
+        let actions: Vec<Vec<f32>> =
+            self.workers.iter().zip(obs).map(|(w, o)| w.net.evaluate(o, FeatureSource::Encoder).1).collect();
+        ((self.rule)(&actions, &vec![true; actions.len()]), Vec::new())
+    }
+}
+
+/// A training batch of a lockstep replay once it holds `ddpg.warmup` steps.
+pub fn lockstep_batch(replay: &Replay, cfg: &Config, ctx: &mut TrainContext) -> Option<crate::replay::Batch> {
+    if replay.len() < cfg.ddpg.warmup {
+        return None;
+    }
+    replay.sample(cfg.ddpg.batch_size, None, ctx.rng, ctx.device)
+}
+
+/// summary.json fields of a method with one lockstep replay.
+pub fn lockstep_summary(replay: &Replay) -> serde_json::Map<String, serde_json::Value> {
+    let mut m = serde_json::Map::new();
+    m.insert("global_replay_size".into(), serde_json::json!(replay.len()));
+    m.insert("bytes_per_global_arrival".into(), serde_json::json!(replay.bytes_per_arrival()));
+    m
+}

@@ -1,0 +1,333 @@
+//! ADRL, the paper's method (section "Attention-based RL Framework"): N workers, one per
+//! camera, and a global actor-critic on the attention-weighted blend of their features.
+//!
+//! Training alternates two stages for M iterations (`crate::schedule`):
+//! - workers' stage (independent): every actor runs its own episodes with its own policy
+//!   and exploration eps^(w); worker w trains with DDPG on its own view's replay;
+//! - global stage (lockstep): all actors step one world with the global action a^c; the
+//!   learner pools the workers' features with the attention weights (eq:pool) over their
+//!   critics' values (eq:critic), penalises the reward by the workers' disagreement
+//!   (eq:delta0, eq:r_c), and trains the global network, the attention and the workers
+//!   (`GlobalLearner::update`). The deviation also sets each worker's eps^(w).
+
+use std::collections::{BTreeMap, HashMap};
+
+use adrl_common::config::{Config, GlobalStage};
+use adrl_common::nets::FeatureSource;
+use adrl_common::protocol::Stage;
+use anyhow::{Result, bail};
+use rand::rngs::StdRng;
+use serde::{Deserialize, Serialize};
+use tch::Tensor;
+
+use super::act::{add_noise, push_lockstep};
+use super::{
+    ActorPlan, BuildContext, LockstepAction, LockstepStep, LockstepStored, LogWindow, Method, MethodKind, Replies,
+    TickProgress, TrainContext, load_workers, plans, push_own_steps, workers_tensors,
+};
+use crate::attention::{ExplorationLevels, deviations, modified_reward};
+use crate::replay::Replay;
+use crate::schedule::{Schedule, SchedulePosition};
+use crate::training::{Diagnostics, GlobalLearner, Pooling, UpdateClock, WorkerLearner};
+
+pub struct Adrl {
+    cfg: Config,
+    workers: Vec<WorkerLearner>,
+    global: GlobalLearner,
+    /// Worker w's own episodes (workers' stage).
+    worker_replays: Vec<Replay>,
+    /// Lockstep steps with every view's frame, a^c, r and r^c (global stage).
+    global_replay: Replay,
+    schedule: Schedule,
+    state: AdrlState,
+    losses: BTreeMap<String, f64>,
+    attention_sum: Vec<f64>,
+    attention_count: u64,
+}
+
+/// What survives a checkpoint besides tensors.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+struct AdrlState {
+    position: SchedulePosition,
+    exploration: ExplorationLevels,
+    update_budget: f64,
+}
+
+impl MethodKind for Adrl {
+    fn actor_plan(cfg: &Config, actor: usize) -> ActorPlan {
+        plans::camera_per_actor(actor, feature_source(cfg.adrl.global_stage))
+    }
+
+    fn build(ctx: &BuildContext) -> Result<Adrl> {
+        let (cfg, d) = (ctx.cfg, &ctx.cfg.ddpg);
+        let spec = ctx.spec();
+        let views = ctx.views();
+        let schedule = Schedule::new(&cfg.adrl, cfg.run.total_steps, views);
+        Ok(Adrl {
+            cfg: cfg.clone(),
+            workers: (0..views).map(|_| WorkerLearner::new(&spec, ctx.device, d.actor_lr, d.critic_lr)).collect(),
+            global: GlobalLearner::new(
+                &spec,
+                views,
+                cfg.adrl.attention_init,
+                Pooling::Attention(cfg.adrl.global_stage),
+                ctx.device,
+                (d.actor_lr, d.critic_lr),
+            ),
+            worker_replays: (0..views).map(|_| ctx.replay(1)).collect(),
+            global_replay: ctx.replay(views),
+            state: AdrlState {
+                position: schedule.position(0),
+                exploration: ExplorationLevels::new(views, ctx.task.action_dim, &cfg.adrl),
+                update_budget: 0.0,
+            },
+            schedule,
+            losses: BTreeMap::new(),
+            attention_sum: vec![0.0; views],
+            attention_count: 0,
+        })
+    }
+}
+
+/// Which layers x^(w) comes from under each routing of the global stage.
+pub fn feature_source(stage: GlobalStage) -> FeatureSource {
+    match stage {
+        GlobalStage::Paper => FeatureSource::ActorHidden,
+        GlobalStage::Encoder => FeatureSource::Encoder,
+    }
+}
+
+impl Adrl {
+    fn stage_line(&self) -> String {
+        let pos = self.state.position;
+        if self.schedule.finished(&pos) {
+            return format!("schedule complete ({} iterations)", self.schedule.iterations);
+        }
+        let (w, g) = self.schedule.stage_steps(pos.iteration);
+        format!(
+            "iteration {}/{}: {} stage ({} environment steps, to step {}; M_w / M_c = {:.2})",
+            pos.iteration + 1,
+            self.schedule.iterations,
+            if pos.lockstep { "global (lockstep)" } else { "workers' (independent)" },
+            if pos.lockstep { g } else { w },
+            pos.stage_end,
+            self.schedule.ratio(pos.iteration)
+        )
+    }
+
+    /// One update per due tick: the joint update in the global stage, else each worker on
+    /// its own view.
+    fn update(&mut self, ctx: &mut TrainContext) -> bool {
+        let d = &self.cfg.ddpg;
+        if self.state.position.lockstep
+            && self.global_replay.len() >= d.warmup
+            && let Some(batch) = self.global_replay.sample(d.batch_size, None, ctx.rng, ctx.device)
+        {
+            let l = self.global.update(&mut self.workers, &batch, d.gamma, d.tau);
+            self.losses.insert("global_critic".into(), l.critic);
+            self.losses.insert("global_actor".into(), l.actor);
+            for (w, wl) in l.workers.iter().enumerate() {
+                self.losses.insert(format!("worker{w}_critic"), wl.critic);
+                self.losses.insert(format!("worker{w}_actor"), wl.actor);
+            }
+            return true;
+        }
+        let mut did = false;
+        for w in 0..self.workers.len() {
+            if self.worker_replays[w].len() < d.warmup {
+                continue;
+            }
+            if let Some(batch) = self.worker_replays[w].sample(d.batch_size, None, ctx.rng, ctx.device) {
+                let l = self.workers[w].update(&batch, d.gamma, d.tau);
+                self.losses.insert(format!("worker{w}_critic"), l.critic);
+                self.losses.insert(format!("worker{w}_actor"), l.actor);
+                did = true;
+            }
+        }
+        did
+    }
+}
+
+impl Method for Adrl {
+    fn stage(&self) -> Stage {
+        Schedule::stage(&self.state.position)
+    }
+
+    fn exploration(&self, actor: usize) -> f64 {
+        self.state.exploration.eps(actor)
+    }
+
+    fn store_own_episodes(&mut self, _stage: Stage, replies: &Replies) -> Result<()> {
+        push_own_steps(&mut self.worker_replays, replies);
+        Ok(())
+    }
+
+    fn store_lockstep(&mut self, step: &LockstepStep) -> Result<LockstepStored> {
+        let reward_c = if step.first {
+            0.0
+        } else {
+            // eq:delta0 on A_k (the workers' actions at the state where a^c_k was chosen),
+            // then eq:r_c; both over the views live at that state.
+            let deltas = deviations(step.prev_worker_actions, step.prev_live);
+            self.state.exploration.record(&deltas, step.prev_live);
+            modified_reward(step.reward, self.cfg.adrl.deviation_weight, &deltas, step.prev_live)
+        };
+        push_lockstep(&mut self.global_replay, step, reward_c);
+        Ok(LockstepStored { reward_c: Some(reward_c) })
+    }
+
+    fn lockstep_action(&mut self, step: &LockstepStep, rng: &mut StdRng) -> LockstepAction {
+        let r = step.view_reports(self.workers.len(), self.global_replay.action_dim);
+        let (mut action, p) = self.global.act(&r.features, &r.q_values, &step.live);
+        add_noise(&mut action, self.state.exploration.eps_global(), rng);
+        for (acc, pw) in self.attention_sum.iter_mut().zip(&p) {
+            *acc += pw;
+        }
+        self.attention_count += 1;
+        LockstepAction { action, attention: p }
+    }
+
+    fn after_tick(&mut self, tick: &TickProgress) -> Option<String> {
+        let pos = self.schedule.position(tick.env_steps);
+        if pos == self.state.position {
+            return None;
+        }
+        self.state.position = pos;
+        Some(self.stage_line())
+    }
+
+    fn schedule_position(&self) -> Option<SchedulePosition> {
+        Some(self.state.position)
+    }
+
+    fn schedule_done(&self) -> bool {
+        self.schedule.finished(&self.state.position)
+    }
+
+    fn train(&mut self, ctx: &mut TrainContext) -> Result<u64> {
+        let mut clock = UpdateClock { budget: self.state.update_budget };
+        let due = clock.tick(self.cfg.ddpg.updates_per_tick);
+        self.state.update_budget = clock.budget;
+        Ok((0..due).filter(|_| self.update(ctx)).count() as u64)
+    }
+
+    fn worker_params(&self) -> Vec<(usize, Vec<f32>)> {
+        self.workers.iter().enumerate().map(|(w, l)| (w, l.net.flat_params())).collect()
+    }
+
+    fn params_per_worker(&self) -> usize {
+        self.workers[0].net.num_params()
+    }
+
+    fn checkpoint_tensors(&self) -> Vec<(String, Tensor)> {
+        let mut v = workers_tensors(&self.workers);
+        v.extend(self.global.named_tensors("g"));
+        v
+    }
+
+    fn load_checkpoint_tensors(&mut self, saved: &HashMap<String, Tensor>) -> Result<()> {
+        load_workers(&mut self.workers, saved)?;
+        self.global.load_named("g", saved)
+    }
+
+    fn state(&self) -> serde_json::Value {
+        serde_json::to_value(&self.state).expect("state serialises")
+    }
+
+    fn load_state(&mut self, state: serde_json::Value) -> Result<()> {
+        self.state = serde_json::from_value(state).map_err(|e| anyhow::anyhow!("ADRL state: {e}"))?;
+        Ok(())
+    }
+
+    fn replays(&self) -> Vec<&Replay> {
+        self.worker_replays.iter().chain([&self.global_replay]).collect()
+    }
+
+    fn restore_replays(&mut self, mut replays: Vec<Replay>) -> Result<()> {
+        if replays.len() != self.worker_replays.len() + 1 {
+            bail!(
+                "the checkpoint holds {} replay memories, this run keeps {}",
+                replays.len(),
+                self.worker_replays.len() + 1
+            );
+        }
+        self.global_replay = replays.pop().expect("checked");
+        self.worker_replays = replays;
+        Ok(())
+    }
+
+    fn progress_label(&self) -> String {
+        let pos = self.state.position;
+        format!(
+            "it {}/{} {}",
+            (pos.iteration + 1).min(self.schedule.iterations),
+            self.schedule.iterations,
+            if pos.lockstep { "global" } else { "workers" }
+        )
+    }
+
+    fn log_window(&mut self) -> LogWindow {
+        // Empty when no lockstep step happened since the last window (no attention computed).
+        let attention = if self.attention_count == 0 {
+            Vec::new()
+        } else {
+            self.attention_sum.iter().map(|s| s / self.attention_count as f64).collect()
+        };
+        self.attention_sum.iter_mut().for_each(|a| *a = 0.0);
+        self.attention_count = 0;
+        LogWindow {
+            eps: (0..self.workers.len()).map(|w| self.state.exploration.eps(w)).collect(),
+            attention,
+            attention_g: self.global.net.g_values(),
+            losses: self.losses.clone(),
+            worker_replay: self.worker_replays.iter().map(|r| r.len()).collect(),
+            global_replay: self.global_replay.len(),
+        }
+    }
+
+    fn diagnostics(&self, ctx: &mut TrainContext) -> BTreeMap<String, Diagnostics> {
+        let mut out = BTreeMap::new();
+        let n = super::DIAGNOSTIC_BATCH;
+        if let Some((b, mc)) = self.global_replay.sample_with_returns(n, None, ctx.rng, ctx.device) {
+            out.insert("global".to_string(), self.global.diagnose(&self.workers, &b, &mc));
+        }
+        for (w, (worker, replay)) in self.workers.iter().zip(&self.worker_replays).enumerate() {
+            if let Some((b, mc)) = replay.sample_with_returns(n, None, ctx.rng, ctx.device) {
+                out.insert(format!("worker{w}"), worker.diagnose(&b, 0, &mc));
+            }
+        }
+        out
+    }
+
+    fn summary_fields(&self) -> serde_json::Map<String, serde_json::Value> {
+        let mut m = serde_json::Map::new();
+        m.insert("position".into(), serde_json::to_value(self.state.position).expect("serialises"));
+        let eps: Vec<f64> = (0..self.workers.len()).map(|w| self.state.exploration.eps(w)).collect();
+        m.insert("eps".into(), serde_json::json!(eps));
+        m.insert("attention_g".into(), serde_json::json!(self.global.net.g_values()));
+        m.insert(
+            "worker_replay_sizes".into(),
+            serde_json::json!(self.worker_replays.iter().map(|r| r.len()).collect::<Vec<_>>()),
+        );
+        m.insert("global_replay_size".into(), serde_json::json!(self.global_replay.len()));
+        m.insert("bytes_per_worker_arrival".into(), serde_json::json!(self.worker_replays[0].bytes_per_arrival()));
+        m.insert("bytes_per_global_arrival".into(), serde_json::json!(self.global_replay.bytes_per_arrival()));
+        m
+    }
+
+    fn memory_note(&self) -> String {
+        format!(
+            "replay {} B per worker step, {} B per lockstep step",
+            self.worker_replays[0].bytes_per_arrival(),
+            self.global_replay.bytes_per_arrival()
+        )
+    }
+
+    fn act_deterministic(&self, obs: &[Vec<f32>]) -> (Vec<f32>, Vec<f64>) {
+        let source = feature_source(self.cfg.adrl.global_stage);
+        let evals: Vec<_> = self.workers.iter().zip(obs).map(|(w, o)| w.net.evaluate(o, source)).collect();
+        let features: Vec<Vec<f32>> = evals.iter().map(|e| e.0.clone()).collect();
+        let f: Vec<f64> = evals.iter().map(|e| e.2 as f64).collect();
+        self.global.act(&features, &f, &vec![true; evals.len()])
+    }
+}

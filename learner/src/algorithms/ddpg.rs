@@ -1,0 +1,135 @@
+//! DDPG (Lillicrap et al. 2016): one actor-critic on the front camera, trained from a
+//! replay memory of its own exploratory episodes. With N actors feeding the same network
+//! and replay it is D3PG (`d3pg.rs`): the replay is kept as one ring per actor, sampled as
+//! one, so that frame stacks never mix two actors' episodes.
+
+use std::collections::{BTreeMap, HashMap};
+
+use adrl_common::config::Config;
+use adrl_common::nets::FeatureSource;
+use adrl_common::protocol::Stage;
+use anyhow::Result;
+use tch::Tensor;
+
+use super::{
+    ActorPlan, Bookkeeping, BuildContext, DIAGNOSTIC_BATCH, LogWindow, Method, MethodKind, Replies, TrainContext,
+    plans, push_own_steps,
+};
+use crate::replay::Replay;
+use crate::training::{Diagnostics, WorkerLearner};
+
+pub struct Ddpg {
+    cfg: Config,
+    learner: WorkerLearner,
+    /// One replay ring per actor, sampled as one memory.
+    book: Bookkeeping,
+}
+
+impl MethodKind for Ddpg {
+    fn actor_plan(cfg: &Config, actor: usize) -> ActorPlan {
+        plans::front_shared_network(cfg, actor)
+    }
+
+    fn build(ctx: &BuildContext) -> Result<Ddpg> {
+        let d = &ctx.cfg.ddpg;
+        Ok(Ddpg {
+            cfg: ctx.cfg.clone(),
+            learner: WorkerLearner::new(&ctx.spec(), ctx.device, d.actor_lr, d.critic_lr),
+            book: Bookkeeping::new((0..ctx.views()).map(|_| ctx.replay(1)).collect()),
+        })
+    }
+}
+
+impl Method for Ddpg {
+    fn stage(&self) -> Stage {
+        Stage::Independent
+    }
+
+    /// A fixed exploration level (the deviation-driven one is ADRL's).
+    fn exploration(&self, _actor: usize) -> f64 {
+        self.cfg.adrl.eps_init
+    }
+
+    fn store_own_episodes(&mut self, _stage: Stage, replies: &Replies) -> Result<()> {
+        push_own_steps(&mut self.book.replays, replies);
+        Ok(())
+    }
+
+    fn train(&mut self, ctx: &mut TrainContext) -> Result<u64> {
+        let d = &self.cfg.ddpg;
+        let mut done = 0;
+        for _ in 0..self.book.clock.tick(d.updates_per_tick) {
+            let stored: usize = self.book.replays.iter().map(|r| r.len()).sum();
+            if stored < d.warmup {
+                continue;
+            }
+            let Some(batch) = Replay::sample_union(&self.book.replays, d.batch_size, ctx.rng, ctx.device) else {
+                continue;
+            };
+            let l = self.learner.update(&batch, d.gamma, d.tau);
+            self.book.losses.insert("critic".into(), l.critic);
+            self.book.losses.insert("actor".into(), l.actor);
+            done += 1;
+        }
+        Ok(done)
+    }
+
+    fn worker_params(&self) -> Vec<(usize, Vec<f32>)> {
+        vec![(0, self.learner.net.flat_params())]
+    }
+
+    fn params_per_worker(&self) -> usize {
+        self.learner.net.num_params()
+    }
+
+    fn checkpoint_tensors(&self) -> Vec<(String, Tensor)> {
+        self.learner.named_tensors("w0")
+    }
+
+    fn load_checkpoint_tensors(&mut self, saved: &HashMap<String, Tensor>) -> Result<()> {
+        self.learner.load_named("w0", saved)
+    }
+
+    fn bookkeeping(&self) -> Option<&Bookkeeping> {
+        Some(&self.book)
+    }
+
+    fn bookkeeping_mut(&mut self) -> Option<&mut Bookkeeping> {
+        Some(&mut self.book)
+    }
+
+    fn progress_label(&self) -> String {
+        self.cfg.run.algo.label().to_string()
+    }
+
+    fn log_window(&mut self) -> LogWindow {
+        self.book.window(self.cfg.adrl.eps_init, self.book.replays.len(), false)
+    }
+
+    fn diagnostics(&self, ctx: &mut TrainContext) -> BTreeMap<String, Diagnostics> {
+        // On the fullest ring (every ring holds the same network's experience).
+        let ring = self.book.replays.iter().max_by_key(|r| r.len()).expect("one ring per actor");
+        let mut out = BTreeMap::new();
+        if let Some((b, mc)) = ring.sample_with_returns(DIAGNOSTIC_BATCH, None, ctx.rng, ctx.device) {
+            out.insert("net".to_string(), self.learner.diagnose(&b, 0, &mc));
+        }
+        out
+    }
+
+    fn summary_fields(&self) -> serde_json::Map<String, serde_json::Value> {
+        let r = &self.book.replays;
+        let mut m = serde_json::Map::new();
+        m.insert("eps".into(), serde_json::json!(vec![self.cfg.adrl.eps_init; r.len()]));
+        m.insert("worker_replay_sizes".into(), serde_json::json!(r.iter().map(|r| r.len()).collect::<Vec<_>>()));
+        m.insert("bytes_per_worker_arrival".into(), serde_json::json!(r[0].bytes_per_arrival()));
+        m
+    }
+
+    fn memory_note(&self) -> String {
+        format!("replay {} B per step", self.book.replays[0].bytes_per_arrival())
+    }
+
+    fn act_deterministic(&self, obs: &[Vec<f32>]) -> (Vec<f32>, Vec<f64>) {
+        (self.learner.net.evaluate(&obs[0], FeatureSource::Encoder).1, Vec::new())
+    }
+}

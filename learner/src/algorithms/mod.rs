@@ -1,0 +1,518 @@
+//! Every learning method behind one interface, and the registry that maps `run.algo` to
+//! its implementation.
+//!
+//! The runtime (`crate::runtime`) owns what all methods share: ticks, deadlines, liveness
+//! and masking, the iceoryx2 exchange, lockstep episodes (seeds, divergence checks),
+//! parameter-broadcast and checkpoint cadence, progress lines, metrics and summary. A
+//! [`Method`] owns the rest: which stage each tick is, what it stores from the actors'
+//! replies, how it picks the learner's actions (lockstep, central inference), how it trains,
+//! what it publishes, what it checkpoints and what its trained policy does in `adrl eval`.
+//!
+//! Adding a method: one file here implementing [`Method`] and [`MethodKind`], one variant
+//! of `config::Algo`, one line in [`REGISTRY`].
+
+pub mod a3c;
+pub mod act;
+pub mod adrl;
+pub mod d3pg;
+pub mod ddpg;
+pub mod ft_comb;
+pub mod ppo;
+
+use std::collections::{BTreeMap, HashMap};
+
+use adrl_common::config::{Algo, Config};
+use adrl_common::envs::TaskShape;
+use adrl_common::nets::{FeatureSource, NetSpec};
+use adrl_common::protocol::{Stage, StepHeader, flags};
+use anyhow::{Result, bail};
+use rand::rngs::StdRng;
+use tch::{Device, Tensor};
+
+use crate::replay::Replay;
+use crate::schedule::SchedulePosition;
+use crate::training::{Diagnostics, UpdateClock, WorkerLearner};
+
+/// What one actor process runs for a method.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ActorPlan {
+    /// The camera it renders (0 front, 1 left, 2 right, 3 top).
+    pub camera: usize,
+    /// The worker network whose copy it evaluates each step, fed on `params/<actor>`;
+    /// None when the learner picks its actions (central inference).
+    pub network: Option<usize>,
+    /// Which of that network's representations it reports as x^(w).
+    pub features: FeatureSource,
+}
+
+/// One actor's answer to a tick, checked by the runtime.
+pub struct Reply {
+    pub header: StepHeader,
+    /// The new observation as the actor sent it (an RGB frame).
+    pub frame: Vec<u8>,
+    /// x^(w) of the new state, from the actor's copy of its worker (empty under central
+    /// inference).
+    pub features: Vec<f32>,
+}
+
+impl Reply {
+    pub fn first(&self) -> bool {
+        self.header.flags & flags::FIRST != 0
+    }
+
+    /// a^(w) = mu^(w)(s^(w)) of the new state.
+    pub fn worker_action(&self, dim: usize) -> &[f32] {
+        &self.header.worker_action[..dim]
+    }
+
+    /// The action applied in the step that led here.
+    pub fn applied_action(&self, dim: usize) -> &[f32] {
+        &self.header.applied_action[..dim]
+    }
+}
+
+/// The replies of one tick by actor index.
+pub type Replies = BTreeMap<usize, Reply>;
+
+/// One step of the shared world in the lockstep stage, as the runtime assembled it.
+pub struct LockstepStep<'a> {
+    /// The episode's first state (a reset: no action, no reward).
+    pub first: bool,
+    pub replies: &'a Replies,
+    /// Views live at the new state (those that answered).
+    pub live: Vec<bool>,
+    /// Every view's frame side by side, zeros for dead views (the replay's layout).
+    pub frames: Vec<u8>,
+    pub live_mask: u8,
+    /// FIRST, or TERMINATED / TRUNCATED of the step.
+    pub flags: u32,
+    pub reward: f64,
+    /// The applied action that led to this state (zeros on the first).
+    pub action: &'a [f32],
+    /// A_k: the workers' actions at the previous state, where `action` was chosen, and which
+    /// views were live there (eq:delta0 is taken over them).
+    pub prev_worker_actions: &'a [Vec<f32>],
+    pub prev_live: &'a [bool],
+}
+
+impl LockstepStep<'_> {
+    pub fn done(&self) -> bool {
+        self.flags & (flags::TERMINATED | flags::TRUNCATED) != 0
+    }
+
+    /// x^(w), f_w and a^(w) of the new state per view (empty / 0 for dead views).
+    pub fn view_reports(&self, views: usize, dim: usize) -> ViewReports {
+        let features = (0..views).map(|w| self.replies.get(&w).map(|r| r.features.clone()).unwrap_or_default());
+        let q = (0..views).map(|w| self.replies.get(&w).map(|r| r.header.q_value as f64).unwrap_or(0.0));
+        let actions =
+            (0..views).map(|w| self.replies.get(&w).map(|r| r.worker_action(dim).to_vec()).unwrap_or_default());
+        ViewReports { features: features.collect(), q_values: q.collect(), worker_actions: actions.collect() }
+    }
+}
+
+/// What the actors' copies of the workers computed for one state.
+pub struct ViewReports {
+    pub features: Vec<Vec<f32>>,
+    pub q_values: Vec<f64>,
+    pub worker_actions: Vec<Vec<f32>>,
+}
+
+/// What storing a lockstep step produced, for the episode log.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct LockstepStored {
+    /// r^c (eq:r_c), for methods that train on it.
+    pub reward_c: Option<f64>,
+}
+
+/// The lockstep action for the next tick, and the attention weights behind it (ADRL).
+pub struct LockstepAction {
+    pub action: Vec<f32>,
+    pub attention: Vec<f64>,
+}
+
+/// Where the run is after a tick, for the method's schedule.
+#[derive(Debug, Clone, Copy)]
+pub struct TickProgress {
+    pub stage: Stage,
+    /// Environment steps taken so far (the budget's unit).
+    pub env_steps: u64,
+}
+
+/// What the runtime lends a method while it trains.
+pub struct TrainContext<'a> {
+    pub rng: &'a mut StdRng,
+    pub device: Device,
+}
+
+/// What a method builds its networks from.
+pub struct BuildContext<'a> {
+    pub cfg: &'a Config,
+    pub task: TaskShape,
+    pub device: Device,
+}
+
+impl BuildContext<'_> {
+    pub fn spec(&self) -> NetSpec {
+        NetSpec::new(self.cfg, &self.task)
+    }
+
+    pub fn views(&self) -> usize {
+        self.cfg.run.actors
+    }
+
+    /// A replay memory of `views` views at `ddpg.replay_capacity`.
+    pub fn replay(&self, views: usize) -> Replay {
+        Replay::new(views, self.task.obs, self.cfg.env.frame_stack, self.task.action_dim, self.cfg.ddpg.replay_capacity)
+            .with_discount(self.cfg.ddpg.gamma)
+    }
+}
+
+/// The window of the progress line and `metrics/train.jsonl`: what a method reports.
+#[derive(Debug, Clone, Default)]
+pub struct LogWindow {
+    /// Exploration level per actor (eps^(w); the baselines' fixed level).
+    pub eps: Vec<f64>,
+    /// Mean attention weight per view over the window (ADRL; empty otherwise or when no
+    /// lockstep step happened in it).
+    pub attention: Vec<f64>,
+    /// g_w of eq:pool (ADRL).
+    pub attention_g: Vec<f64>,
+    pub losses: BTreeMap<String, f64>,
+    pub worker_replay: Vec<usize>,
+    pub global_replay: usize,
+}
+
+/// One learning method: ADRL or a baseline. The runtime calls these per tick, in this
+/// order: `stage`, then (per stage) `exploration` / `directed_actions`; after the replies,
+/// `store_*`, `lockstep_action`, `after_tick`; then `train`.
+pub trait Method {
+    /// The stage of the coming tick.
+    fn stage(&self) -> Stage;
+
+    /// Independent stage: the exploration level eps of actor `actor` (a = mu(s) + eps N(0, 1)).
+    fn exploration(&self, _actor: usize) -> f64 {
+        0.0
+    }
+
+    /// Directed stage (central inference): actions for the addressed actors that are inside
+    /// an episode; the others start a new one.
+    fn directed_actions(&mut self, _addressed: &[usize], _rng: &mut StdRng) -> Vec<(usize, Vec<f32>)> {
+        Vec::new()
+    }
+
+    /// Store the replies of an independent or directed tick.
+    fn store_own_episodes(&mut self, _stage: Stage, _replies: &Replies) -> Result<()> {
+        bail!("this method has no independent or directed stage")
+    }
+
+    /// Store one step of the shared world (lockstep stage).
+    fn store_lockstep(&mut self, _step: &LockstepStep) -> Result<LockstepStored> {
+        bail!("this method has no lockstep stage")
+    }
+
+    /// The action every actor applies next, from the state `step` reported.
+    fn lockstep_action(&mut self, _step: &LockstepStep, _rng: &mut StdRng) -> LockstepAction {
+        unreachable!("this method has no lockstep stage")
+    }
+
+    /// An actor missed a tick (dead or masked): whatever episode of its the method tracks is gone.
+    fn actor_lost(&mut self, _actor: usize) {}
+
+    /// Count the tick in the method's schedule; Some(line) when the stage changed.
+    fn after_tick(&mut self, _tick: &TickProgress) -> Option<String> {
+        None
+    }
+
+    /// Where the method is in its schedule (ADRL), for the logs.
+    fn schedule_position(&self) -> Option<SchedulePosition> {
+        None
+    }
+
+    /// The method's own schedule is over (ADRL's M iterations); the run then ends.
+    fn schedule_done(&self) -> bool {
+        false
+    }
+
+    /// One tick's worth of training; returns the number of updates made.
+    fn train(&mut self, ctx: &mut TrainContext) -> Result<u64>;
+
+    /// Parameter blobs of the worker networks actors run: (worker index, flat parameters).
+    fn worker_params(&self) -> Vec<(usize, Vec<f32>)>;
+
+    /// Parameters in one worker blob (0 when no actor runs a network).
+    fn params_per_worker(&self) -> usize;
+
+    /// Every network, target network and optimiser state, by name (shares storage).
+    fn checkpoint_tensors(&self) -> Vec<(String, Tensor)>;
+
+    /// Load what `checkpoint_tensors` saved into this freshly built method.
+    fn load_checkpoint_tensors(&mut self, saved: &HashMap<String, Tensor>) -> Result<()>;
+
+    /// The replay memories, update clock and losses of a DDPG-style method (None for the
+    /// on-policy ones); the defaults below checkpoint and restore them.
+    fn bookkeeping(&self) -> Option<&Bookkeeping> {
+        None
+    }
+
+    fn bookkeeping_mut(&mut self) -> Option<&mut Bookkeeping> {
+        None
+    }
+
+    /// Non-tensor state for the checkpoint (schedule position, exploration levels).
+    fn state(&self) -> serde_json::Value {
+        self.bookkeeping().map_or(serde_json::Value::Null, |b| serde_json::json!({ "update_budget": b.clock.budget }))
+    }
+
+    fn load_state(&mut self, state: serde_json::Value) -> Result<()> {
+        if let Some(b) = self.bookkeeping_mut() {
+            b.clock.budget = state["update_budget"].as_f64().unwrap_or(0.0);
+        }
+        Ok(())
+    }
+
+    /// The replay memories, in a fixed order (checkpoints with `runtime.checkpoint_replay`).
+    fn replays(&self) -> Vec<&Replay> {
+        self.bookkeeping().map(|b| b.replays.iter().collect()).unwrap_or_default()
+    }
+
+    fn restore_replays(&mut self, replays: Vec<Replay>) -> Result<()> {
+        let kept = self.bookkeeping().map_or(0, |b| b.replays.len());
+        if replays.len() != kept {
+            bail!("the checkpoint holds {} replay memories, this run keeps {kept}", replays.len());
+        }
+        if let Some(b) = self.bookkeeping_mut() {
+            b.replays = replays;
+        }
+        Ok(())
+    }
+
+    /// The stage part of the progress line ("it 2/4 global", "DDPG").
+    fn progress_label(&self) -> String;
+
+    /// The log window since the last call (and start a new one).
+    fn log_window(&mut self) -> LogWindow;
+
+    /// `Diagnostics` of the method's networks by name ("global", "worker0", "net"), on a
+    /// fresh sample of finished episodes from their replays; empty where it has none.
+    fn diagnostics(&self, _ctx: &mut TrainContext) -> BTreeMap<String, Diagnostics> {
+        BTreeMap::new()
+    }
+
+    /// Extra fields of `summary.json` (replay sizes, exploration, schedule position).
+    fn summary_fields(&self) -> serde_json::Map<String, serde_json::Value> {
+        serde_json::Map::new()
+    }
+
+    /// A line for the learner's start-up message about its memory.
+    fn memory_note(&self) -> String {
+        "no replay".into()
+    }
+
+    /// The deterministic policy: an action from one observation per camera of
+    /// `ActorPlan`s (CHW floats in [0, 1]), and the attention weights where the method has
+    /// them.
+    fn act_deterministic(&self, obs: &[Vec<f32>]) -> (Vec<f32>, Vec<f64>);
+}
+
+/// What the DDPG-style methods keep besides their networks.
+pub struct Bookkeeping {
+    /// In a fixed order per method (ADRL: the workers' own, then the lockstep one).
+    pub replays: Vec<Replay>,
+    pub clock: UpdateClock,
+    /// The latest loss of each network, for the logs.
+    pub losses: BTreeMap<String, f64>,
+}
+
+impl Bookkeeping {
+    pub fn new(replays: Vec<Replay>) -> Bookkeeping {
+        Bookkeeping { replays, clock: UpdateClock::default(), losses: BTreeMap::new() }
+    }
+
+    /// A log window with a fixed exploration level for `actors` actors, the losses, and
+    /// the replay sizes (worker replays unless `lockstep`).
+    pub fn window(&self, eps: f64, actors: usize, lockstep: bool) -> LogWindow {
+        let sizes: Vec<usize> = self.replays.iter().map(|r| r.len()).collect();
+        LogWindow {
+            eps: vec![eps; actors],
+            losses: self.losses.clone(),
+            worker_replay: if lockstep { Vec::new() } else { sizes.clone() },
+            global_replay: if lockstep { sizes.iter().sum() } else { 0 },
+            ..Default::default()
+        }
+    }
+}
+
+/// The static side of a method: its actors, and how to build it.
+pub trait MethodKind: Method + Sized + 'static {
+    /// What actor `actor` of a run with this config runs.
+    fn actor_plan(cfg: &Config, actor: usize) -> ActorPlan;
+
+    fn build(ctx: &BuildContext) -> Result<Self>;
+}
+
+/// One line of the registry.
+pub struct Entry {
+    pub algo: Algo,
+    build: fn(&BuildContext) -> Result<Box<dyn Method>>,
+    plan: fn(&Config, usize) -> ActorPlan,
+}
+
+impl Entry {
+    const fn of<M: MethodKind>(algo: Algo) -> Entry {
+        Entry { algo, build: build_boxed::<M>, plan: M::actor_plan }
+    }
+}
+
+fn build_boxed<M: MethodKind>(ctx: &BuildContext) -> Result<Box<dyn Method>> {
+    Ok(Box::new(M::build(ctx)?))
+}
+
+/// `run.algo` -> implementation.
+pub const REGISTRY: &[Entry] = &[
+    Entry::of::<adrl::Adrl>(Algo::Adrl),
+    Entry::of::<ddpg::Ddpg>(Algo::Ddpg),
+    Entry::of::<d3pg::D3pg>(Algo::D3pg),
+    Entry::of::<ppo::Ppo>(Algo::Ppo),
+    Entry::of::<a3c::A3c>(Algo::A3c),
+    Entry::of::<act::Act>(Algo::ActAvg),
+    Entry::of::<act::Act>(Algo::ActCnt),
+    Entry::of::<act::Act>(Algo::ActMjv),
+    Entry::of::<ft_comb::FtComb>(Algo::FtComb),
+];
+
+fn entry(algo: Algo) -> &'static Entry {
+    REGISTRY.iter().find(|e| e.algo == algo).unwrap_or_else(|| panic!("{algo:?} is missing from the registry"))
+}
+
+/// Build the method of `cfg.run.algo` for a task of this shape.
+pub fn build(cfg: &Config, task: TaskShape, device: Device) -> Result<Box<dyn Method>> {
+    (entry(cfg.run.algo).build)(&BuildContext { cfg, task, device })
+}
+
+/// What actor `actor` runs under `cfg`.
+pub fn actor_plan(cfg: &Config, actor: usize) -> ActorPlan {
+    (entry(cfg.run.algo).plan)(cfg, actor)
+}
+
+/// The cameras of a run's actors in actor order (the policy's observations, in `adrl eval`).
+pub fn cameras(cfg: &Config) -> Vec<usize> {
+    (0..cfg.run.actors).map(|a| actor_plan(cfg, a).camera).collect()
+}
+
+/// The distinct cameras a method looks at (the single-view baselines: the front one).
+pub fn distinct_cameras(cfg: &Config) -> Vec<usize> {
+    let mut c = cameras(cfg);
+    c.dedup();
+    c
+}
+
+/// Store each actor's reply of an independent tick in that actor's replay.
+pub fn push_own_steps(replays: &mut [Replay], replies: &Replies) {
+    for (&w, r) in replies {
+        let dim = replays[w].action_dim;
+        replays[w].push(crate::replay::Arrival {
+            frames: &r.frame,
+            live_mask: 1,
+            flags: r.header.flags,
+            action: r.applied_action(dim),
+            reward: r.header.reward as f32,
+            reward_c: r.header.reward as f32,
+        });
+    }
+}
+
+/// Checkpoint names of a list of workers: `w0.`, `w1.`, ...
+pub fn workers_tensors(workers: &[WorkerLearner]) -> Vec<(String, Tensor)> {
+    workers.iter().enumerate().flat_map(|(w, l)| l.named_tensors(&format!("w{w}"))).collect()
+}
+
+pub fn load_workers(workers: &mut [WorkerLearner], saved: &HashMap<String, Tensor>) -> Result<()> {
+    for (w, l) in workers.iter_mut().enumerate() {
+        l.load_named(&format!("w{w}"), saved)?;
+    }
+    Ok(())
+}
+
+/// Plans shared by several methods.
+pub mod plans {
+    use super::*;
+
+    /// Camera w and worker w for actor w (ADRL, ACT-*, FT-COMB), reporting `features`.
+    pub fn camera_per_actor(actor: usize, features: FeatureSource) -> ActorPlan {
+        ActorPlan { camera: actor, network: Some(actor), features }
+    }
+
+    /// The front camera and the one shared network for every actor (DDPG, D3PG).
+    pub fn front_shared_network(_cfg: &Config, _actor: usize) -> ActorPlan {
+        ActorPlan { camera: 0, network: Some(0), features: FeatureSource::Encoder }
+    }
+
+    /// The front camera, actions from the learner (PPO, A3C).
+    pub fn front_central_inference(_cfg: &Config, _actor: usize) -> ActorPlan {
+        ActorPlan { camera: 0, network: None, features: FeatureSource::Encoder }
+    }
+}
+
+/// Copy saved tensors into named live ones (weights, targets, Adam moments); the `.steps`
+/// counters of Adam are loaded by the optimisers themselves.
+pub fn copy_saved(named: Vec<(String, Tensor)>, saved: &HashMap<String, Tensor>) -> Result<()> {
+    tch::no_grad(|| -> Result<()> {
+        for (n, mut t) in named {
+            if n.ends_with(".steps") {
+                continue;
+            }
+            let src = saved.get(&n).ok_or_else(|| anyhow::anyhow!("the checkpoint lacks '{n}'"))?;
+            if src.size() != t.size() {
+                bail!("the checkpoint's '{n}' has shape {:?}, the network {:?}", src.size(), t.size());
+            }
+            t.copy_(src);
+        }
+        Ok(())
+    })
+}
+
+/// Transitions sampled for each diagnostics window.
+pub const DIAGNOSTIC_BATCH: usize = 256;
+
+/// Whether `algo` gives its actors different cameras (ADRL and the multi-view baselines)
+/// rather than copies of the front one.
+pub fn multi_view(algo: Algo) -> bool {
+    let mut cfg = Config::default();
+    cfg.run.algo = algo;
+    cfg.run.actors = 2;
+    distinct_cameras(&cfg).len() > 1
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_algorithm_is_registered_once() {
+        for algo in Algo::ALL {
+            assert_eq!(REGISTRY.iter().filter(|e| e.algo == algo).count(), 1, "{algo:?}");
+        }
+        assert_eq!(REGISTRY.len(), Algo::ALL.len());
+    }
+
+    #[test]
+    fn actors_get_the_cameras_and_networks_of_their_method() {
+        let plans = |algo: Algo| {
+            let mut c = Config::default();
+            c.run.algo = algo;
+            (0..4).map(|a| actor_plan(&c, a)).collect::<Vec<_>>()
+        };
+        let cams = |algo| plans(algo).iter().map(|p| p.camera).collect::<Vec<_>>();
+        let nets = |algo| plans(algo).iter().map(|p| p.network).collect::<Vec<_>>();
+        for algo in [Algo::D3pg, Algo::Ppo, Algo::A3c] {
+            assert_eq!(cams(algo), vec![0, 0, 0, 0], "{algo:?}: front camera copies");
+        }
+        for algo in [Algo::Adrl, Algo::ActAvg, Algo::ActCnt, Algo::ActMjv, Algo::FtComb] {
+            assert_eq!(cams(algo), vec![0, 1, 2, 3], "{algo:?}: one camera per actor");
+            assert_eq!(nets(algo), vec![Some(0), Some(1), Some(2), Some(3)], "{algo:?}");
+        }
+        assert_eq!(nets(Algo::D3pg), vec![Some(0); 4], "one shared network");
+        assert_eq!(nets(Algo::Ppo), vec![None; 4], "central inference");
+        assert!(multi_view(Algo::Adrl) && !multi_view(Algo::D3pg) && !multi_view(Algo::Ddpg));
+    }
+}

@@ -1,0 +1,91 @@
+//! Episodes of a deterministic policy in one process: one MuJoCo world observed through
+//! every camera the policy uses. `adrl eval` runs the paper's protocol with it; the learner
+//! runs it every `eval.every_steps` environment steps during training.
+
+use adrl_common::envs::MultiViewEnv;
+use anyhow::Result;
+use serde::{Deserialize, Serialize};
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct EpisodeResult {
+    #[serde(rename = "return")]
+    pub ret: f64,
+    /// Simulated seconds until termination (or the time limit).
+    pub time: f64,
+    /// Metres moved forward (Ant-Maze: towards the goal) until then.
+    pub distance: f64,
+    pub length: u64,
+    pub terminated: bool,
+}
+
+/// What a batch of episodes showed besides the episodes themselves.
+#[derive(Debug, Clone, Default)]
+pub struct PolicyStats {
+    /// Mean attention weight of each view over all steps (empty without attention).
+    pub attention: Vec<f64>,
+    /// Fraction of action components at the bounds (|a| > 0.99).
+    pub saturated_actions: f64,
+}
+
+pub fn mean_std(v: &[f64]) -> (f64, f64) {
+    if v.is_empty() {
+        return (f64::NAN, f64::NAN);
+    }
+    let m = v.iter().sum::<f64>() / v.len() as f64;
+    let var = v.iter().map(|x| (x - m).powi(2)).sum::<f64>() / v.len() as f64;
+    (m, var.sqrt())
+}
+
+/// A deterministic policy: one observation stack per camera -> (action, attention weights).
+pub type PolicyFn<'a> = &'a dyn Fn(&[Vec<f32>]) -> (Vec<f32>, Vec<f64>);
+
+/// Play `episodes` episodes, reset with seeds `seed`, `seed + 1`, ...: each step the policy
+/// gets one observation stack per camera of `env` and returns (action, attention weights).
+/// `progress` is called after every episode with the results so far.
+pub fn play_episodes(
+    env: &mut MultiViewEnv,
+    episodes: usize,
+    seed: u64,
+    views: usize,
+    policy: PolicyFn,
+    mut progress: impl FnMut(&[EpisodeResult]),
+) -> Result<(Vec<EpisodeResult>, PolicyStats)> {
+    let mut results = Vec::with_capacity(episodes);
+    let mut attention_sum = vec![0.0; views];
+    let mut attention_n = 0usize;
+    let (mut saturated, mut components) = (0usize, 0usize);
+    for e in 0..episodes {
+        env.reset(seed + e as u64)?;
+        let mut ret = 0.0;
+        let mut length = 0;
+        loop {
+            let obs: Vec<Vec<f32>> = (0..views).map(|i| env.observation(i)).collect();
+            let (a, p) = policy(&obs);
+            if !p.is_empty() {
+                attention_sum.iter_mut().zip(&p).for_each(|(s, x)| *s += x);
+                attention_n += 1;
+            }
+            saturated += a.iter().filter(|x| x.abs() > 0.99).count();
+            components += a.len();
+            let out = env.step(&a)?;
+            ret += out.reward;
+            length += 1;
+            if out.done() {
+                results.push(EpisodeResult {
+                    ret,
+                    time: out.time,
+                    distance: out.distance,
+                    length,
+                    terminated: out.terminated,
+                });
+                break;
+            }
+        }
+        progress(&results);
+    }
+    let stats = PolicyStats {
+        attention: attention_sum.iter().map(|s| s / attention_n.max(1) as f64).filter(|_| attention_n > 0).collect(),
+        saturated_actions: saturated as f64 / components.max(1) as f64,
+    };
+    Ok((results, stats))
+}

@@ -1,0 +1,219 @@
+//! Who is there: each actor's slot (absent, joining, live), hellos and goodbyes, the
+//! tick's deadline, and the checks every received sample passes before anything trusts it.
+
+use std::collections::BTreeMap;
+use std::time::{Duration, Instant};
+
+use adrl_common::protocol::{self, Control, Rejected, flags};
+use anyhow::Result;
+use serde::{Deserialize, Serialize};
+
+use super::Learner;
+use super::report::ActorStats;
+use crate::algorithms::Reply;
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub enum SlotState {
+    Absent,
+    Joining,
+    Live,
+}
+
+pub struct Slot {
+    pub state: SlotState,
+    pub incarnation: u32,
+    pub last_seen: Instant,
+    /// Last answer of an incarnation that died; cleared when the actor rejoins.
+    pub lost_at: Option<Instant>,
+    pub ep_return: f64,
+    pub ep_len: u64,
+}
+
+impl Slot {
+    pub fn new(now: Instant) -> Slot {
+        Slot { state: SlotState::Absent, incarnation: 0, last_seen: now, lost_at: None, ep_return: 0.0, ep_len: 0 }
+    }
+}
+
+/// The learner's ends of the steps service.
+pub struct Io<'a> {
+    pub steps: &'a protocol::StepSubscriber,
+    pub listener: &'a iceoryx2::port::listener::Listener<iceoryx2::prelude::ipc::Service>,
+}
+
+/// Bit mask of the slots in `state`.
+pub fn mask_of(slots: &[Slot], pred: impl Fn(&Slot) -> bool) -> u32 {
+    slots.iter().enumerate().filter(|(_, s)| pred(s)).fold(0, |m, (w, _)| m | (1 << w))
+}
+
+impl Learner {
+    pub(super) fn live_mask(&self) -> u32 {
+        mask_of(&self.slots, |s| s.state == SlotState::Live)
+    }
+
+    /// Actors that said hello (live or joining).
+    pub(super) fn available_mask(&self) -> u32 {
+        mask_of(&self.slots, |s| s.state != SlotState::Absent)
+    }
+
+    /// Joining actors addressed by `c` are live from now on.
+    pub(super) fn admit(&mut self, c: &Control) {
+        for w in (0..self.views).filter(|w| c.expect_mask & (1 << w) != 0) {
+            if self.slots[w].state == SlotState::Joining {
+                self.slots[w].state = SlotState::Live;
+                self.counters.actors[w].joins += 1;
+                if let Some(t) = self.slots[w].lost_at.take() {
+                    let st = &mut self.counters.actors[w];
+                    st.last_rejoin_s = t.elapsed().as_secs_f64();
+                    eprintln!(
+                        "learner: actor {w} rejoined at tick {} ({:?} stage), {:.2} s after its last answer",
+                        c.tick, c.stage, st.last_rejoin_s
+                    );
+                }
+            }
+        }
+    }
+
+    /// Drain the steps service for up to `wait`; answers to `tick` go into `pending`.
+    pub(super) fn poll(
+        &mut self,
+        io: &mut Io,
+        wait: Duration,
+        mut pending: Option<(&Control, &mut BTreeMap<usize, Reply>)>,
+    ) -> Result<()> {
+        if !wait.is_zero() {
+            protocol::wait_event(io.listener, wait)?;
+        }
+        while let Some(sample) = io.steps.receive().map_err(|e| anyhow::anyhow!("iceoryx2: receive: {e:?}"))? {
+            let h = *sample.user_header();
+            if let Err(why) = h.check(sample.payload().len(), self.views, self.frame_len) {
+                let r = &mut self.counters.rejected;
+                match why {
+                    Rejected::WrongVersion => r.wrong_version += 1,
+                    Rejected::UnknownActor => r.unknown_actor += 1,
+                    Rejected::WrongSize => r.wrong_size += 1,
+                }
+                let total = r.wrong_version + r.unknown_actor + r.wrong_size;
+                if total.is_power_of_two() {
+                    eprintln!(
+                        "learner: rejected a step message ({why:?}: version {}, actor {}, {} bytes); {total} rejected so far",
+                        h.version,
+                        h.actor_id,
+                        sample.payload().len()
+                    );
+                }
+                continue;
+            }
+            let w = h.actor_id as usize;
+            if h.flags & flags::HELLO != 0 {
+                self.hello(w, h.incarnation);
+                continue;
+            }
+            if h.flags & flags::BYE != 0 {
+                if self.slots[w].incarnation == h.incarnation && self.slots[w].state != SlotState::Absent {
+                    eprintln!("learner: actor {w} said goodbye");
+                    self.slots[w].state = SlotState::Absent;
+                }
+                continue;
+            }
+            let slot = &mut self.slots[w];
+            match &mut pending {
+                Some((ctrl, replies))
+                    if h.tick == ctrl.tick
+                        && ctrl.expect_mask & (1 << w) != 0
+                        && slot.incarnation == h.incarnation
+                        && !replies.contains_key(&w) =>
+                {
+                    slot.last_seen = Instant::now();
+                    let (frame, features) = protocol::split_step_payload(&h, sample.payload());
+                    let st = &mut self.counters.actors[w];
+                    st.received += 1;
+                    st.param_version_seen = st.param_version_seen.max(h.param_version);
+                    // Transport only: a message sent while we were busy training waited in
+                    // the buffer, which is queueing, not transport.
+                    if h.sent_at_ns >= self.waiting_since_ns {
+                        self.latency.record(protocol::now_ns().saturating_sub(h.sent_at_ns));
+                    }
+                    self.control_latency.record(h.control_latency_ns);
+                    replies.insert(w, Reply { header: h, frame, features });
+                }
+                _ => self.counters.actors[w].stale += 1,
+            }
+        }
+        Ok(())
+    }
+
+    fn hello(&mut self, w: usize, incarnation: u32) {
+        let slot = &mut self.slots[w];
+        if slot.incarnation == incarnation && slot.state != SlotState::Absent {
+            return; // a repeated hello
+        }
+        if slot.state != SlotState::Absent && slot.incarnation != incarnation {
+            // A new process took the id before the deadline caught the old one's death.
+            let silent = slot.last_seen.elapsed().as_secs_f64();
+            self.counters.actors[w].deaths += 1;
+            self.counters.actors[w].last_detection_s = silent;
+            slot.lost_at = Some(slot.last_seen);
+            eprintln!(
+                "learner: actor {w} restarted (pid {} -> {incarnation}) {silent:.2} s after its last answer; its old episode is dropped",
+                slot.incarnation
+            );
+        }
+        if slot.lost_at.is_some() {
+            eprintln!("learner: actor {w} (pid {incarnation}) said hello; it joins at its next episode");
+        }
+        slot.state = SlotState::Joining;
+        slot.incarnation = incarnation;
+        slot.last_seen = Instant::now();
+        slot.ep_return = 0.0;
+        slot.ep_len = 0;
+    }
+
+    /// Wait for one answer per addressed actor; mask those that miss the deadline.
+    pub(super) fn collect(
+        &mut self,
+        io: &mut Io,
+        ctrl: &Control,
+        deadline: Duration,
+    ) -> Result<BTreeMap<usize, Reply>> {
+        let mut replies = BTreeMap::new();
+        self.waiting_since_ns = protocol::now_ns();
+        for w in 0..self.views {
+            if ctrl.expect_mask & (1 << w) != 0 {
+                self.counters.actors[w].expected += 1;
+            }
+        }
+        let t0 = Instant::now();
+        let expected = |r: &BTreeMap<usize, Reply>, slots: &[Slot]| {
+            (0..slots.len())
+                .filter(|w| {
+                    ctrl.expect_mask & (1 << w) != 0 && !r.contains_key(w) && slots[*w].state == SlotState::Live
+                })
+                .count()
+        };
+        while expected(&replies, &self.slots) > 0 && t0.elapsed() < deadline {
+            let left = deadline.saturating_sub(t0.elapsed()).min(Duration::from_millis(50));
+            self.poll(io, left, Some((ctrl, &mut replies)))?;
+        }
+        for w in 0..self.views {
+            if ctrl.expect_mask & (1 << w) != 0 && !replies.contains_key(&w) {
+                self.method.actor_lost(w);
+                let slot = &mut self.slots[w];
+                self.counters.actors[w].missed += 1;
+                if slot.state == SlotState::Live {
+                    let silent = slot.last_seen.elapsed().as_secs_f64();
+                    slot.state = SlotState::Absent;
+                    slot.lost_at = Some(slot.last_seen);
+                    let st: &mut ActorStats = &mut self.counters.actors[w];
+                    st.deaths += 1;
+                    st.last_detection_s = silent;
+                    eprintln!(
+                        "learner: actor {w} silent for {silent:.2} s at tick {} (runtime.actor_deadline_ms): its view is masked until it says hello",
+                        ctrl.tick
+                    );
+                }
+            }
+        }
+        Ok(replies)
+    }
+}

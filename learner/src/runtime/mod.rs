@@ -1,0 +1,471 @@
+//! The learner process: drives the actors tick by tick over iceoryx2, hands what they send
+//! to the method (`crate::algorithms`), lets it train, broadcasts parameters, and keeps
+//! metrics, checkpoints and a summary of everything it received.
+//!
+//! Nothing here depends on which method runs: the method says which stage each tick is
+//! (independent, lockstep, directed), and the runtime does what that stage needs.
+//! - `liveness`: slots, hellos, deadlines, checks on received samples;
+//! - `lockstep`: the shared world's episodes (reset seeds, divergence checks);
+//! - `report`: counters, summary, progress lines and metrics files.
+
+mod liveness;
+mod lockstep;
+mod report;
+
+use std::collections::VecDeque;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+use adrl_common::config::Config;
+use adrl_common::envs::MultiViewEnv;
+use adrl_common::protocol::{
+    self, Control, ControlKind, MAX_ACTION, PROTOCOL_VERSION, ParamPublisher, RunChannels, Stage, flags,
+};
+use anyhow::{Context, Result, bail};
+use rand::{SeedableRng, rngs::StdRng};
+use tch::Device;
+
+use crate::algorithms::{self, Method, Replies, TickProgress, TrainContext};
+use crate::checkpoint::{self, Compatibility};
+use crate::evaluation::{EpisodeResult, mean_std, play_episodes};
+use liveness::{Io, Slot};
+use lockstep::LockEpisode;
+pub use report::{ActorStats, LatencySummary, LearnerState, RejectCounts, RunCounters, Summary};
+use report::{LatencyStats, ProgressWindow};
+use std::io::Write;
+
+pub struct Learner {
+    cfg: Config,
+    run_id: String,
+    run_dir: PathBuf,
+    views: usize,
+    action_dim: usize,
+    frame_len: usize,
+    device: Device,
+    method: Box<dyn Method>,
+    counters: RunCounters,
+    slots: Vec<Slot>,
+    lock: Option<LockEpisode>,
+    /// Views addressed on the previous tick (logged when it changes).
+    last_live_count: u32,
+    /// When the current collect began (ns since the epoch), and the latencies measured.
+    waiting_since_ns: u64,
+    latency: LatencyStats,
+    control_latency: LatencyStats,
+    rng: StdRng,
+    /// Samples for diagnostics only, so that they leave training's random stream alone.
+    diag_rng: StdRng,
+    compat: Compatibility,
+    episodes_log: std::fs::File,
+    train_log: std::fs::File,
+    /// `eval.every_steps`: the world the learner evaluates in, built at the first evaluation.
+    eval_env: Option<MultiViewEnv>,
+    next_eval: u64,
+    recent_returns: VecDeque<f64>,
+    window: ProgressWindow,
+    started: Instant,
+}
+
+fn open_append(path: &Path) -> Result<std::fs::File> {
+    std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(path)
+        .with_context(|| format!("cannot open {}", path.display()))
+}
+
+/// The training device of `net.device`.
+pub fn device_of(cfg: &Config) -> Result<Device> {
+    Ok(match cfg.net.device.as_str() {
+        "cuda" if tch::Cuda::is_available() => Device::Cuda(0),
+        "cuda" => bail!("net.device = \"cuda\" but libtorch sees no CUDA device; set net.device = \"cpu\""),
+        _ => Device::Cpu,
+    })
+}
+
+impl Learner {
+    pub fn new(cfg: &Config, run_id: &str, run_dir: &Path, resume: bool) -> Result<Learner> {
+        let device = device_of(cfg)?;
+        tch::set_num_threads(cfg.net.learner_threads.max(1));
+        let views = cfg.run.actors;
+        let task = MultiViewEnv::new(cfg, &[])?.shape();
+        let action_dim = task.action_dim;
+        let mut method = algorithms::build(cfg, task, device)?;
+        let compat = Compatibility::of(cfg, action_dim);
+        let mut counters = RunCounters::new(views);
+        if resume {
+            let state: LearnerState = checkpoint::load(run_dir, &compat, method.as_mut(), true)?;
+            counters = state.counters;
+            counters.resumed_from_tick = Some(counters.tick);
+            method.load_state(state.method)?;
+            let at = method
+                .schedule_position()
+                .map(|p| {
+                    format!(
+                        " (iteration {}, {} stage)",
+                        p.iteration + 1,
+                        if p.lockstep { "global" } else { "workers'" }
+                    )
+                })
+                .unwrap_or_default();
+            eprintln!(
+                "learner: resumed {} at tick {}{at}, {} updates",
+                run_dir.display(),
+                counters.tick,
+                counters.updates
+            );
+        }
+        let next_eval = match cfg.eval.every_steps {
+            0 => u64::MAX,
+            k => (counters.env_steps / k + 1) * k,
+        };
+        let metrics = run_dir.join("metrics");
+        std::fs::create_dir_all(&metrics)?;
+        let now = Instant::now();
+        Ok(Learner {
+            cfg: cfg.clone(),
+            run_id: run_id.to_string(),
+            run_dir: run_dir.to_path_buf(),
+            views,
+            action_dim,
+            frame_len: task.obs.bytes(),
+            device,
+            method,
+            rng: StdRng::seed_from_u64(cfg.run.seed ^ 0x1ea2_4e12 ^ counters.tick),
+            diag_rng: StdRng::seed_from_u64(cfg.run.seed ^ 0xd1a9),
+            window: ProgressWindow::new(counters.tick, counters.updates),
+            counters,
+            slots: (0..views).map(|_| Slot::new(now)).collect(),
+            lock: None,
+            last_live_count: 0,
+            waiting_since_ns: u64::MAX,
+            latency: LatencyStats::default(),
+            control_latency: LatencyStats::default(),
+            compat,
+            episodes_log: open_append(&metrics.join("episodes.jsonl"))?,
+            train_log: open_append(&metrics.join("train.jsonl"))?,
+            eval_env: None,
+            next_eval,
+            recent_returns: Default::default(),
+            started: now,
+        })
+    }
+
+    /// Run until `run.total_steps`, the method's schedule ends, or `stop` is set (Ctrl-C).
+    pub fn run(&mut self, stop: Arc<AtomicBool>) -> Result<Summary> {
+        let chans = RunChannels::new(&self.run_id)?;
+        let node = chans.node("learner")?;
+        let steps = chans.steps_subscriber(&node)?;
+        let steps_event = chans.event(&node, "steps")?;
+        let listener =
+            steps_event.listener_builder().create().map_err(|e| anyhow::anyhow!("iceoryx2: listener: {e:?}"))?;
+        let control = chans.control_publisher(&node)?;
+        let control_event = chans.event(&node, "control")?;
+        let notifier =
+            control_event.notifier_builder().create().map_err(|e| anyhow::anyhow!("iceoryx2: notifier: {e:?}"))?;
+        // One publisher per actor that runs a worker network (none under central inference).
+        let nparams = self.method.params_per_worker();
+        let params: Vec<(usize, ParamPublisher)> = (0..self.views)
+            .filter_map(|a| algorithms::actor_plan(&self.cfg, a).network.map(|w| (a, w)))
+            .map(|(a, w)| Ok((w, chans.param_publisher(&node, a, nparams)?)))
+            .collect::<Result<_>>()?;
+        self.publish_params(&params)?;
+        eprintln!(
+            "learner: run {} | {} | {} actors on {} | {} params per worker | {}",
+            self.run_id,
+            self.cfg.run.algo.label(),
+            self.views,
+            self.cfg.env.task.name(),
+            nparams,
+            self.method.memory_note(),
+        );
+        let deadline = Duration::from_millis(self.cfg.runtime.actor_deadline_ms);
+        let mut last_wait_note = Instant::now();
+        let mut ctx = Io { steps: &steps, listener: &listener };
+
+        let send = |c: &Control| {
+            let c = Control { sent_at_ns: protocol::now_ns(), ..*c };
+            if let Err(e) = control.send_copy(c) {
+                eprintln!("learner: control message for tick {} not delivered to every actor: {e:?}", c.tick);
+            }
+            let _ = notifier.notify();
+        };
+        // The next tick's control goes out before training, so the actors step and render
+        // while the learner trains (its networks are one tick behind; DDPG is off-policy).
+        let mut inflight: Option<Control> = None;
+        while !self.should_stop(&stop) {
+            let ctrl = match inflight.take() {
+                Some(c) => c,
+                None => {
+                    self.poll(&mut ctx, Duration::ZERO, None)?;
+                    let Some(c) = self.next_control() else {
+                        if last_wait_note.elapsed() > Duration::from_secs(2) {
+                            eprintln!("learner: waiting for actors to say hello (none live)");
+                            last_wait_note = Instant::now();
+                        }
+                        self.poll(&mut ctx, Duration::from_millis(100), None)?;
+                        continue;
+                    };
+                    send(&c);
+                    c
+                }
+            };
+            let replies = self.collect(&mut ctx, &ctrl, deadline)?;
+            let progress = match ctrl.stage {
+                Stage::Independent | Stage::Directed => self.store_own_episodes(ctrl.stage, &replies)?,
+                Stage::Lockstep => self.store_lockstep(&ctrl, &replies)?,
+            };
+            if let Some(line) = self.method.after_tick(&progress) {
+                eprintln!("learner: {line}");
+                self.lock = None;
+            }
+            self.counters.tick += 1;
+            if !self.should_stop(&stop) {
+                self.poll(&mut ctx, Duration::ZERO, None)?;
+                inflight = self.next_control();
+                if let Some(c) = &inflight {
+                    send(c);
+                }
+            }
+            self.train(&params)?;
+            if self.counters.tick.is_multiple_of(self.cfg.run.log_every) {
+                self.log_progress()?;
+            }
+            if self.counters.env_steps >= self.next_eval {
+                self.evaluate_policy()?;
+            }
+            let every = self.cfg.runtime.checkpoint_every_ticks;
+            if every > 0 && self.counters.tick.is_multiple_of(every) {
+                self.checkpoint(false)?;
+            }
+        }
+        let finished = !stop.load(Ordering::SeqCst);
+        // The last, partial window too: a run's final losses and rates are in train.jsonl.
+        if !self.counters.tick.is_multiple_of(self.cfg.run.log_every) {
+            self.log_progress()?;
+        }
+        // Tell everyone to stop, a few times: a restarted actor may be connecting right now.
+        let bye = Control {
+            version: PROTOCOL_VERSION,
+            kind: ControlKind::Shutdown,
+            expect_mask: u32::MAX,
+            tick: self.counters.tick,
+            ..Default::default()
+        };
+        for _ in 0..3 {
+            let _ = control.send_copy(bye);
+            let _ = notifier.notify();
+            std::thread::sleep(Duration::from_millis(30));
+        }
+        self.checkpoint(finished)?;
+        let summary = self.summary(finished);
+        eprintln!(
+            "learner: {} after {} ticks, {} updates, {:.0} s; summary in {}",
+            if finished { "finished" } else { "stopped" },
+            self.counters.tick,
+            self.counters.updates,
+            summary.wall_seconds,
+            self.run_dir.join("summary.json").display()
+        );
+        Ok(summary)
+    }
+
+    fn should_stop(&self, stop: &AtomicBool) -> bool {
+        stop.load(Ordering::SeqCst)
+            || self.counters.env_steps >= self.cfg.run.total_steps
+            || self.method.schedule_done()
+    }
+
+    /// The first `ddpg.random_steps` environment steps act uniformly at random.
+    fn warming_up(&self) -> bool {
+        self.counters.env_steps < self.cfg.ddpg.random_steps
+    }
+
+    /// Of the available actors, those that may step on this tick without going past the
+    /// budget (each steps once, or resets, which costs nothing).
+    fn within_budget(&self, available: u32) -> u32 {
+        let left = self.cfg.run.total_steps.saturating_sub(self.counters.env_steps);
+        let mut mask = 0;
+        for w in (0..self.views).filter(|w| available & (1 << w) != 0).take(left as usize) {
+            mask |= 1 << w;
+        }
+        mask
+    }
+
+    /// The control message of this tick, or None if no actor is there to answer.
+    fn next_control(&mut self) -> Option<Control> {
+        let stage = self.method.stage();
+        let mut c = Control {
+            version: PROTOCOL_VERSION,
+            stage,
+            tick: self.counters.tick,
+            seed: self.cfg.run.seed,
+            ..Default::default()
+        };
+        let available = self.available_mask();
+        match stage {
+            Stage::Independent | Stage::Directed if self.within_budget(available) != available => {
+                eprintln!(
+                    "learner: {} environment steps left: {} of {} actors step on the last tick",
+                    self.cfg.run.total_steps.saturating_sub(self.counters.env_steps),
+                    self.within_budget(available).count_ones(),
+                    available.count_ones()
+                );
+            }
+            _ => {}
+        }
+        let available = if stage == Stage::Lockstep { available } else { self.within_budget(available) };
+        match stage {
+            Stage::Independent => {
+                self.lock = None;
+                c.kind = ControlKind::Step;
+                c.expect_mask = available;
+                for w in 0..self.views {
+                    c.eps[w] = self.method.exploration(w) as f32;
+                }
+                if self.warming_up() {
+                    c.random_mask = available;
+                }
+            }
+            Stage::Directed => {
+                self.lock = None;
+                c.kind = ControlKind::Step;
+                c.expect_mask = available;
+                let addressed: Vec<usize> = (0..self.views).filter(|w| available & (1 << w) != 0).collect();
+                let acted = self.method.directed_actions(&addressed, &mut self.rng);
+                for (w, a) in &acted {
+                    c.actions[*w][..self.action_dim].copy_from_slice(a);
+                }
+                // Whoever the policy could not act for has no episode the learner knows of
+                // (just joined, or a new learner): it starts one now.
+                for &w in &addressed {
+                    if !acted.iter().any(|(a, _)| *a == w) {
+                        c.reset_mask |= 1 << w;
+                    }
+                }
+            }
+            Stage::Lockstep => self.lockstep_control(&mut c, available),
+        }
+        if c.expect_mask == 0 {
+            // Everyone in the lockstep episode is gone: start a new one with whoever is here.
+            self.lock = None;
+            return None;
+        }
+        self.admit(&c);
+        let live = c.expect_mask.count_ones();
+        if live != self.last_live_count {
+            eprintln!("learner: {live}/{} views live from tick {}", self.views, c.tick);
+            self.last_live_count = live;
+        }
+        if c.kind == ControlKind::Reset {
+            self.lock = Some(LockEpisode::new(c.expect_mask, c.seed, self.views, self.action_dim));
+        }
+        Some(c)
+    }
+
+    /// Independent or directed tick: every actor in its own world. Episode returns are
+    /// kept per actor; the method stores the steps.
+    fn store_own_episodes(&mut self, stage: Stage, replies: &Replies) -> Result<TickProgress> {
+        self.method.store_own_episodes(stage, replies)?;
+        for (&w, r) in replies {
+            let h = &r.header;
+            self.counters.actors[w].stored += 1;
+            let slot = &mut self.slots[w];
+            if r.first() {
+                slot.ep_return = 0.0;
+                slot.ep_len = 0;
+                continue;
+            }
+            slot.ep_return += h.reward;
+            slot.ep_len += 1;
+            if h.flags & (flags::TERMINATED | flags::TRUNCATED) != 0 {
+                self.counters.actors[w].episodes += 1;
+                let (ret, len) = (slot.ep_return, slot.ep_len);
+                self.episode_done(&format!("worker{w}"), ret, None, len, h)?;
+            }
+        }
+        self.counters.env_steps += replies.values().filter(|r| !r.first()).count() as u64;
+        Ok(TickProgress { stage, env_steps: self.counters.env_steps })
+    }
+
+    fn train(&mut self, params: &[(usize, ParamPublisher)]) -> Result<()> {
+        let before = self.counters.updates;
+        let done = self.method.train(&mut TrainContext { rng: &mut self.rng, device: self.device })?;
+        self.counters.updates += done;
+        // A broadcast whenever the update count passes a multiple of runtime.param_every_updates.
+        let every = self.cfg.runtime.param_every_updates.max(1);
+        let crossed = self.counters.updates / every - before / every;
+        if crossed > 0 {
+            self.counters.param_version += crossed;
+            self.publish_params(params)?;
+        }
+        Ok(())
+    }
+
+    fn publish_params(&self, params: &[(usize, ParamPublisher)]) -> Result<()> {
+        // One blob per worker network: DDPG/D3PG send the same one to every actor.
+        let blobs = self.method.worker_params();
+        for (w, p) in params {
+            let blob = blobs.iter().find(|(i, _)| i == w).map(|(_, b)| b).context("no parameters for a worker")?;
+            protocol::send_params(p, *w, self.counters.param_version, blob)?;
+        }
+        Ok(())
+    }
+
+    /// `eval.during_training_episodes` episodes of the deterministic policy, in this process,
+    /// under the training views' conditions; one line in `metrics/eval.jsonl`.
+    fn evaluate_policy(&mut self) -> Result<()> {
+        let every = self.cfg.eval.every_steps;
+        self.next_eval = (self.counters.env_steps / every + 1) * every;
+        let cameras = algorithms::distinct_cameras(&self.cfg);
+        if self.eval_env.is_none() {
+            self.eval_env = Some(MultiViewEnv::new(&self.cfg, &cameras).context("building the evaluation world")?);
+        }
+        let env = self.eval_env.as_mut().expect("built");
+        let method = self.method.as_ref();
+        let policy = |obs: &[Vec<f32>]| {
+            let (a, p) = method.act_deterministic(obs);
+            (a.into_iter().map(|x| x.clamp(-1.0, 1.0)).collect(), p)
+        };
+        let n = self.cfg.eval.during_training_episodes;
+        let (episodes, stats) = play_episodes(env, n, self.cfg.eval.seed, cameras.len(), &policy, |_| {})?;
+        let col = |f: fn(&EpisodeResult) -> f64| mean_std(&episodes.iter().map(f).collect::<Vec<_>>());
+        let (ret, ret_sd) = col(|e| e.ret);
+        eprintln!(
+            "learner: evaluation at step {}: return {ret:.1} +- {ret_sd:.1} over {n} episodes (length {:.0}, {:.0}% of actions at the bounds)",
+            self.counters.env_steps,
+            col(|e| e.length as f64).0,
+            100.0 * stats.saturated_actions
+        );
+        let line = serde_json::json!({
+            "env_steps": self.counters.env_steps, "tick": self.counters.tick, "updates": self.counters.updates,
+            "episodes": n, "mean_return": ret, "std_return": ret_sd,
+            "returns": episodes.iter().map(|e| e.ret).collect::<Vec<_>>(),
+            "mean_length": col(|e| e.length as f64).0, "mean_time": col(|e| e.time).0,
+            "mean_distance": col(|e| e.distance).0, "saturated_actions": stats.saturated_actions,
+            "attention": stats.attention,
+        });
+        let mut log = open_append(&self.run_dir.join("metrics/eval.jsonl"))?;
+        writeln!(log, "{line}")?;
+        Ok(())
+    }
+
+    fn checkpoint(&mut self, finished: bool) -> Result<()> {
+        let state = LearnerState { counters: self.counters.clone(), method: self.method.state() };
+        checkpoint::save(
+            &self.run_dir,
+            &self.compat,
+            &state,
+            self.method.as_ref(),
+            self.cfg.runtime.checkpoint_replay,
+        )?;
+        let s = self.summary(finished);
+        std::fs::write(self.run_dir.join("summary.json"), serde_json::to_vec_pretty(&s)?)?;
+        Ok(())
+    }
+}
+
+// Ant-Maze has the widest action (8): every task's action fits the protocol's arrays.
+const _: () = assert!(MAX_ACTION >= 8);
