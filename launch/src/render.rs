@@ -22,11 +22,20 @@ pub struct RenderArgs {
     pub steps: usize,
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
+    /// "pixels" (the frames), or "keypoints": each camera's keypoints drawn over its frame
+    /// (robot red, landmarks blue), to check the projection by eye.
+    #[arg(long, default_value = "pixels")]
+    pub observation: String,
 }
 
 pub fn run(args: RenderArgs) -> Result<()> {
+    let keypoints = match args.observation.as_str() {
+        "pixels" => false,
+        "keypoints" => true,
+        other => anyhow::bail!("--observation {other}: use pixels or keypoints"),
+    };
     let tasks: Vec<Task> = if args.task == "all" {
-        Task::ALL.to_vec()
+        Task::PAPER.to_vec()
     } else {
         vec![Task::parse(&args.task).map_err(anyhow::Error::msg)?]
     };
@@ -53,15 +62,22 @@ pub fn run(args: RenderArgs) -> Result<()> {
                     break;
                 }
             }
+            let kind = if keypoints { "-keypoints" } else { "" };
+            let mut row = Vec::new();
             for (i, name) in CAMERA_NAMES.iter().enumerate() {
-                let path = args.out.join(format!("{}-{name}{suffix}.png", task.name()));
-                write_png(&path, env.frame(i), args.size, args.size)?;
+                let mut frame = env.frame(i).to_vec();
+                if keypoints {
+                    draw_keypoints(&mut frame, args.size, &env.keypoint_overlay(i));
+                }
+                let path = args.out.join(format!("{}-{name}{suffix}{kind}.png", task.name()));
+                write_png(&path, &frame, args.size, args.size)?;
                 println!("wrote {}", path.display());
+                row.push(frame);
             }
-            sheet_rows.push((0..MAX_VIEWS).map(|i| env.frame(i).to_vec()).collect());
+            sheet_rows.push(row);
         }
     }
-    let path = args.out.join("contact-sheet.png");
+    let path = args.out.join(if keypoints { "contact-sheet-keypoints.png" } else { "contact-sheet.png" });
     let (w, h, sheet) = contact_sheet(&sheet_rows, args.size, 2);
     write_png(&path, &sheet, w, h)?;
     println!(
@@ -70,6 +86,24 @@ pub fn run(args: RenderArgs) -> Result<()> {
         CAMERA_NAMES.join(", ")
     );
     Ok(())
+}
+
+/// Mark each visible keypoint (u, v in [0, 1)) with a small square: red for the robot's,
+/// blue for landmarks.
+fn draw_keypoints(frame: &mut [u8], side: usize, points: &[(f64, f64, bool)]) {
+    let r = (side / 42).max(1) as i64;
+    for &(u, v, robot) in points {
+        let colour = if robot { [230, 20, 20] } else { [20, 60, 230] };
+        let (cx, cy) = ((u * side as f64) as i64, (v * side as f64) as i64);
+        for y in cy - r..=cy + r {
+            for x in cx - r..=cx + r {
+                if (0..side as i64).contains(&x) && (0..side as i64).contains(&y) {
+                    let k = (y as usize * side + x as usize) * 3;
+                    frame[k..k + 3].copy_from_slice(&colour);
+                }
+            }
+        }
+    }
 }
 
 /// Tile square RGB frames into a grid with a white gap between them.

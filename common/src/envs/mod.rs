@@ -6,6 +6,7 @@
 //! bit-identical states and frames in every process: the lockstep stage relies on it.
 
 pub mod frames;
+pub mod keypoints;
 pub mod scene;
 
 use std::hash::Hasher;
@@ -85,6 +86,8 @@ pub struct MultiViewEnv {
     /// Cameras this instance renders, with the camera id and the noise variance of each.
     views: Vec<RenderedView>,
     torso: usize,
+    /// The points keypoint views project (empty for other observations).
+    keypoints: Vec<keypoints::PointSource>,
     action_dim: usize,
     steps: usize,
     start_x: f64,
@@ -131,9 +134,6 @@ impl MultiViewEnv {
         noise: [f64; MAX_VIEWS],
     ) -> Result<MultiViewEnv> {
         let ecfg = cfg.env.clone();
-        if ecfg.observation == Observation::Keypoints {
-            bail!("env.observation = \"keypoints\" is not available yet; use \"pixels\" or \"state\"");
-        }
         let scene = Scene::new(ecfg.task);
         let render_side = ecfg.frame_size * ecfg.render_scale;
         let xml = scene.mjcf(&irrelevant, render_side);
@@ -174,6 +174,10 @@ impl MultiViewEnv {
                 last_frame: Vec::new(),
             })
             .collect();
+        let keypoints = match ecfg.observation {
+            Observation::Keypoints => keypoints::keypoint_sources(&scene, &model),
+            _ => Vec::new(),
+        };
         let data = MjData::new(Box::new(model));
         Ok(MultiViewEnv {
             cfg: ecfg,
@@ -182,6 +186,7 @@ impl MultiViewEnv {
             renderer,
             views,
             torso,
+            keypoints,
             action_dim,
             steps: 0,
             start_x: 0.0,
@@ -206,7 +211,8 @@ impl MultiViewEnv {
     pub fn shape(&self) -> TaskShape {
         let obs = match self.cfg.observation {
             Observation::Pixels => ObsShape::Pixels { side: self.cfg.frame_size },
-            _ => ObsShape::Vector { dim: self.observe(0).len() / 4 },
+            Observation::Keypoints => ObsShape::Vector { dim: 3 * self.keypoints.len() },
+            Observation::State => ObsShape::Vector { dim: self.state_vector().len() },
         };
         TaskShape { action_dim: self.action_dim, obs }
     }
@@ -220,10 +226,32 @@ impl MultiViewEnv {
         qpos.chain(qvel).collect()
     }
 
-    /// The newest observation of the `i`-th view, as sent and stored (frame bytes, or
-    /// f32 bytes of a vector).
-    fn observe(&self, _i: usize) -> Vec<u8> {
-        f32_bytes(&self.state_vector())
+    /// The keypoint view of the `i`-th view's camera (`keypoints`), noise-free.
+    pub fn keypoint_view(&self, i: usize) -> Vec<f32> {
+        let mut no_noise = StdRng::seed_from_u64(0);
+        keypoints::observe(&self.data, self.views[i].camera_id, &self.keypoints, 0.0, &mut no_noise)
+    }
+
+    /// The keypoints' world positions now, in the order of the keypoint vector.
+    pub fn keypoint_positions(&self) -> Vec<[f64; 3]> {
+        self.keypoints.iter().map(|s| keypoints::world_point(&self.data, s)).collect()
+    }
+
+    /// The keypoints as camera `i` projects them now, for drawing: (u, v, is the robot's)
+    /// of the visible ones, whatever this instance observes.
+    pub fn keypoint_overlay(&self, i: usize) -> Vec<(f64, f64, bool)> {
+        keypoints::keypoint_sources(&self.scene, self.data.model())
+            .iter()
+            .filter_map(|s| {
+                let robot = matches!(s, keypoints::PointSource::Geom { .. });
+                self.project(i, keypoints::world_point(&self.data, s)).map(|(u, v)| (u, v, robot))
+            })
+            .collect()
+    }
+
+    /// How many of the keypoints are the robot's (they come first).
+    pub fn robot_keypoints(&self) -> usize {
+        self.keypoints.iter().filter(|s| matches!(s, keypoints::PointSource::Geom { .. })).count()
     }
 
     /// Seeded reset: small uniform noise on the joints, as in the gym versions of the robots.
@@ -358,16 +386,25 @@ impl MultiViewEnv {
     }
 
     fn render_index(&mut self, i: usize) -> Result<Vec<u8>> {
-        if self.cfg.observation != Observation::Pixels {
-            // sigma^2 of the view on every value of the vector.
-            let mut v = bytes_f32(&self.observe(i));
-            let sd = self.views[i].noise_var.sqrt() as f32;
-            if sd > 0.0 {
-                for x in v.iter_mut() {
-                    *x += sd * self.noise_rng.sample::<f32, _>(StandardNormal);
-                }
+        let v = &self.views[i];
+        match self.cfg.observation {
+            // sigma^2 of the view on the visible points' coordinates.
+            Observation::Keypoints => {
+                let k = keypoints::observe(&self.data, v.camera_id, &self.keypoints, v.noise_var, &mut self.noise_rng);
+                return Ok(f32_bytes(&k));
             }
-            return Ok(f32_bytes(&v));
+            // sigma^2 of the view on every value.
+            Observation::State => {
+                let mut s = self.state_vector();
+                let sd = v.noise_var.sqrt() as f32;
+                if sd > 0.0 {
+                    for x in s.iter_mut() {
+                        *x += sd * self.noise_rng.sample::<f32, _>(StandardNormal);
+                    }
+                }
+                return Ok(f32_bytes(&s));
+            }
+            Observation::Pixels => {}
         }
         let renderer = self.renderer.as_mut().expect("pixel views imply a renderer");
         let v = &self.views[i];
@@ -407,12 +444,33 @@ impl MultiViewEnv {
 
     /// Make every robot geom transparent (tests: what a camera sees without the robot).
     pub fn hide_robot(&mut self) {
+        self.hide_robot_except(None);
+    }
+
+    /// Make every robot geom but `keep` transparent.
+    pub fn hide_robot_except(&mut self, keep: Option<usize>) {
         // SAFETY: only colours change; the layout the renderer and data rely on stays.
         let model = unsafe { self.data.model_mut() };
         let floor_and_scene = model.body_geomnum()[0] as usize;
-        for rgba in model.geom_rgba_mut().iter_mut().skip(floor_and_scene) {
-            rgba[3] = 0.0;
+        for (g, rgba) in model.geom_rgba_mut().iter_mut().enumerate().skip(floor_and_scene) {
+            if Some(g) != keep {
+                rgba[3] = 0.0;
+            }
         }
+    }
+
+    /// Where the `i`-th view's camera projects a world point (`keypoints::project`).
+    pub fn project(&self, i: usize, p: [f64; 3]) -> Option<(f64, f64)> {
+        keypoints::project(&self.data, self.views[i].camera_id, p)
+    }
+
+    /// The centre of geom `g` now, and the robot's geoms (ids).
+    pub fn geom_center(&self, g: usize) -> [f64; 3] {
+        self.data.geom_xpos()[g]
+    }
+
+    pub fn robot_geoms(&self) -> std::ops::Range<usize> {
+        self.data.model().body_geomnum()[0] as usize..self.data.model().ngeom() as usize
     }
 }
 
@@ -580,6 +638,98 @@ mod render_tests {
             assert!(mean_abs_diff(&front, &front_hidden) > 0.5, "{task:?}: front camera does not see the robot");
             assert_eq!(away, away_hidden, "{task:?}: the irrelevant camera sees the robot");
         }
+    }
+
+    #[test]
+    fn keypoint_projections_land_on_the_pixels_mujoco_renders() {
+        // Each robot geom alone on an empty robot: the centroid of the pixels it changes
+        // must sit where its centre projects, in every camera (84x84; within 1.5 pixels:
+        // a capsule's silhouette centroid is its centre's projection up to perspective).
+        let side = 84;
+        let mut c = cfg(Task::HopperStairs);
+        c.env.frame_size = side;
+        let probe = MultiViewEnv::new(&c, &[]).unwrap();
+        let mut checked = 0;
+        for g in probe.robot_geoms() {
+            let mut only = MultiViewEnv::new(&c, &[0, 1, 2, 3]).unwrap();
+            only.hide_robot_except(Some(g));
+            only.reset(4).unwrap();
+            let mut none = MultiViewEnv::new(&c, &[0, 1, 2, 3]).unwrap();
+            none.hide_robot();
+            none.reset(4).unwrap();
+            for view in 0..4 {
+                let (a, b) = (only.frame(view), none.frame(view));
+                let (mut sx, mut sy, mut n) = (0.0, 0.0, 0.0);
+                for y in 0..side {
+                    for x in 0..side {
+                        let k = (y * side + x) * 3;
+                        if (0..3).any(|ch| a[k + ch] != b[k + ch]) {
+                            sx += x as f64 + 0.5;
+                            sy += y as f64 + 0.5;
+                            n += 1.0;
+                        }
+                    }
+                }
+                let Some((u, v)) = only.project(view, only.geom_center(g)) else { continue };
+                if n < 4.0 {
+                    continue; // too small (or hidden behind the frame's edge) to measure
+                }
+                let (cx, cy) = (sx / n, sy / n);
+                let err = ((cx - u * side as f64).powi(2) + (cy - v * side as f64).powi(2)).sqrt();
+                assert!(err < 1.5, "geom {g} camera {view}: rendered at ({cx:.1}, {cy:.1}), projected at ({:.1}, {:.1})", u * side as f64, v * side as f64);
+                checked += 1;
+            }
+        }
+        assert!(checked >= 12, "only {checked} geom/camera pairs measured");
+    }
+
+    #[test]
+    fn keypoint_views_differ_by_camera_and_an_irrelevant_camera_sees_nothing() {
+        for task in Task::PAPER {
+            let mut c = cfg(task);
+            c.run.actors = 4;
+            c.env.observation = Observation::Keypoints;
+            c.env.irrelevant_views = 1; // the top camera turned away
+            let mut env = MultiViewEnv::new(&c, &[0, 1, 2, 3]).unwrap();
+            env.reset(3).unwrap();
+            let views: Vec<Vec<f32>> = (0..4).map(|i| env.keypoint_view(i)).collect();
+            let n = env.robot_keypoints();
+            assert!(n >= 8, "{task:?}: {n} robot points");
+            for (i, v) in views.iter().enumerate().take(3) {
+                let robot_visible = (0..n).filter(|k| v[3 * k + 2] == 1.0).count();
+                assert_eq!(robot_visible, n, "{task:?}: camera {i} sees {robot_visible} of {n} robot points");
+                assert!(v.chunks(3).all(|p| p[2] == 1.0 || (p[0], p[1]) == (0.0, 0.0)), "invisible points are zeros");
+            }
+            assert!(views[3].iter().all(|&x| x == 0.0), "{task:?}: the irrelevant camera sees a point");
+            for i in 0..3 {
+                for j in i + 1..3 {
+                    let d: f32 = views[i].iter().zip(&views[j]).map(|(a, b)| (a - b).abs()).sum();
+                    assert!(d > 0.1, "{task:?}: cameras {i} and {j} see the same keypoints");
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn keypoint_noise_moves_only_visible_coordinates() {
+        let mut c = cfg(Task::HopperStairs);
+        c.env.observation = Observation::Keypoints;
+        c.env.env_noise_var = 0.01;
+        let mut env = MultiViewEnv::new(&c, &[0]).unwrap();
+        env.reset(5).unwrap();
+        let clean = env.keypoint_view(0);
+        let noisy = bytes_f32(env.frame(0));
+        let mut diffs = Vec::new();
+        for (p, q) in clean.chunks(3).zip(noisy.chunks(3)) {
+            assert_eq!(p[2], q[2], "visibility is never noisy");
+            if p[2] == 0.0 {
+                assert_eq!((q[0], q[1]), (0.0, 0.0));
+            } else {
+                diffs.extend([(q[0] - p[0]) as f64, (q[1] - p[1]) as f64]);
+            }
+        }
+        let var = diffs.iter().map(|d| d * d).sum::<f64>() / diffs.len() as f64;
+        assert!(diffs.len() >= 20 && (var - 0.01).abs() < 0.006, "variance {var} over {} coordinates", diffs.len());
     }
 
     #[test]
