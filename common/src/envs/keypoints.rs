@@ -123,13 +123,7 @@ pub fn project(data: &Data, cam: usize, p: [f64; 3]) -> Option<(f64, f64)> {
 
 /// The keypoint view of camera `cam`: (u, v, visible) per source, with N(0, noise_var) on
 /// the coordinates of visible points.
-pub fn observe(
-    data: &Data,
-    cam: usize,
-    sources: &[PointSource],
-    noise_var: f64,
-    rng: &mut impl rand::Rng,
-) -> Vec<f32> {
+pub fn observe(data: &Data, cam: usize, sources: &[PointSource], noise_var: f64, rng: &mut impl rand::Rng) -> Vec<f32> {
     let sd = noise_var.sqrt();
     let mut out = Vec::with_capacity(3 * sources.len());
     for s in sources {

@@ -676,7 +676,12 @@ mod render_tests {
                 }
                 let (cx, cy) = (sx / n, sy / n);
                 let err = ((cx - u * side as f64).powi(2) + (cy - v * side as f64).powi(2)).sqrt();
-                assert!(err < 1.5, "geom {g} camera {view}: rendered at ({cx:.1}, {cy:.1}), projected at ({:.1}, {:.1})", u * side as f64, v * side as f64);
+                assert!(
+                    err < 1.5,
+                    "geom {g} camera {view}: rendered at ({cx:.1}, {cy:.1}), projected at ({:.1}, {:.1})",
+                    u * side as f64,
+                    v * side as f64
+                );
                 checked += 1;
             }
         }
