@@ -50,7 +50,7 @@ pub fn run(cfg: &Config, run_id: &str, id: usize, stop: Arc<AtomicBool>) -> Resu
     let mut env = MultiViewEnv::new(cfg, &[camera]).with_context(|| format!("actor {id}: building the environment"))?;
     let dim = env.action_dim();
     // None under central inference: the learner picks this actor's actions.
-    let mut net = plan.network.map(|_| WorkerNet::new(&NetSpec::new(cfg, &env.shape()), Device::Cpu));
+    let mut net = plan.network.map(|_| WorkerNet::new(&NetSpec::new(cfg, &env.shape()), 1, Device::Cpu));
     let mut param_version = 0u64;
 
     let chans = RunChannels::new(run_id)?;
@@ -111,7 +111,7 @@ pub fn run(cfg: &Config, run_id: &str, id: usize, stop: Arc<AtomicBool>) -> Resu
         if let Some((v, blob)) = protocol::receive_params(&params)?
             && let Some(net) = net.as_mut()
         {
-            net.load_flat_params(&blob).with_context(|| format!("actor {id}: parameters version {v}"))?;
+            net.load_member_params(0, &blob).with_context(|| format!("actor {id}: parameters version {v}"))?;
             param_version = v;
         }
         // Until the learner addresses us, say hello now and then: subscribers connect
@@ -154,7 +154,7 @@ pub fn run(cfg: &Config, run_id: &str, id: usize, stop: Arc<AtomicBool>) -> Resu
             if let Some((v, blob)) = protocol::receive_params(&params)?
                 && let Some(net) = net.as_mut()
             {
-                net.load_flat_params(&blob)?;
+                net.load_member_params(0, &blob)?;
                 param_version = v;
             }
             let reset_seed = match (c.kind, c.stage, &episode) {

@@ -159,7 +159,13 @@ impl Mlp {
         let mut layers = Vec::new();
         let mut d = input;
         for (i, &h) in hidden.iter().enumerate() {
-            layers.push(nn::linear(p / format!("fc{i}"), d, h, Default::default()));
+            let init = fan_in_uniform(d);
+            layers.push(nn::linear(
+                p / format!("fc{i}"),
+                d,
+                h,
+                nn::LinearConfig { ws_init: init, bs_init: Some(init), bias: true },
+            ));
             d = h;
         }
         // Small last layer, as in DDPG, so initial actions and values start near zero.
@@ -217,42 +223,212 @@ pub enum FeatureSource {
     ActorHidden,
 }
 
-/// One worker w: encoder + actor mu^(w) + critic Q^(w).
+/// PyTorch's default initialisation of a linear layer (and of a convolution, with fan_in =
+/// c_in k^2): weights and biases U(-1/sqrt(fan_in), 1/sqrt(fan_in)), as in the reference
+/// DDPG/TD3 implementations (tch's nn::linear draws weights sqrt(6) times wider).
+fn fan_in_uniform(fan_in: i64) -> nn::Init {
+    let b = 1.0 / (fan_in as f64).sqrt();
+    nn::Init::Uniform { lo: -b, up: b }
+}
+
+/// N independent linear layers applied at once (stacked weights, one batched matmul):
+/// [N, B, in] -> [N, B, out]. Initialised per member as tch's `nn::linear`.
+#[derive(Debug)]
+pub struct EnsembleLinear {
+    /// [N, in, out]
+    pub ws: Tensor,
+    /// [N, 1, out]
+    pub bs: Tensor,
+}
+
+impl EnsembleLinear {
+    pub fn new(p: &nn::Path, n: i64, input: i64, output: i64) -> EnsembleLinear {
+        let init = fan_in_uniform(input);
+        EnsembleLinear { ws: p.var("weight", &[n, input, output], init), bs: p.var("bias", &[n, 1, output], init) }
+    }
+
+    /// The small output layer of DDPG, so that initial actions and values start near zero.
+    pub fn small(p: &nn::Path, n: i64, input: i64, output: i64) -> EnsembleLinear {
+        let init = nn::Init::Uniform { lo: -3e-3, up: 3e-3 };
+        EnsembleLinear { ws: p.var("weight", &[n, input, output], init), bs: p.var("bias", &[n, 1, output], init) }
+    }
+
+    pub fn forward(&self, x: &Tensor) -> Tensor {
+        self.bs.baddbmm(x, &self.ws, 1.0, 1.0)
+    }
+}
+
+/// N MLPs at once: ReLU between the layers, a linear (small) output layer.
+#[derive(Debug)]
+pub struct EnsembleMlp {
+    layers: Vec<EnsembleLinear>,
+}
+
+impl EnsembleMlp {
+    pub fn new(p: &nn::Path, n: i64, input: i64, hidden: &[i64], output: i64) -> EnsembleMlp {
+        let mut layers = Vec::new();
+        let mut d = input;
+        for (i, &h) in hidden.iter().enumerate() {
+            layers.push(EnsembleLinear::new(&(p / format!("fc{i}")), n, d, h));
+            d = h;
+        }
+        layers.push(EnsembleLinear::small(&(p / "out"), n, d, output));
+        EnsembleMlp { layers }
+    }
+
+    pub fn forward(&self, x: &Tensor) -> Tensor {
+        self.head(&self.hidden(x))
+    }
+
+    /// The hidden layers' output (after the last ReLU).
+    pub fn hidden(&self, x: &Tensor) -> Tensor {
+        let mut x = x.shallow_clone();
+        for l in &self.layers[..self.layers.len() - 1] {
+            x = l.forward(&x).relu();
+        }
+        x
+    }
+
+    pub fn head(&self, h: &Tensor) -> Tensor {
+        self.layers.last().expect("an output layer").forward(h)
+    }
+
+    pub fn hidden_dim(&self) -> i64 {
+        self.layers.last().expect("an output layer").ws.size()[1]
+    }
+}
+
+/// N view-dependent encoders at once: convolutions (each member's own) or stacked linear
+/// layers, then the optional bottleneck (linear + LayerNorm + tanh), batched over members.
+#[derive(Debug)]
+pub struct EnsembleEncoder {
+    input: NetInput,
+    /// Conv weights [N, filters, c_in, k, k] and biases [N, filters], with their strides.
+    convs: Vec<(Tensor, Tensor, i64)>,
+    layers: Vec<EnsembleLinear>,
+    bottleneck: Option<(EnsembleLinear, Tensor, Tensor)>,
+}
+
+impl EnsembleEncoder {
+    pub fn new(p: &nn::Path, spec: &NetSpec, n: i64) -> EnsembleEncoder {
+        let mut convs = Vec::new();
+        let mut layers = Vec::new();
+        match spec.input {
+            NetInput::Pixels { channels, .. } => {
+                let (f, k) = (spec.conv_filters, spec.conv_kernel);
+                let mut c_in = channels;
+                for (i, &stride) in spec.conv_strides.iter().enumerate() {
+                    let q = p / format!("conv{i}");
+                    // [N, filters, ...]: member first like every variable (a member's blob is
+                    // its slice).
+                    let w = q.var("weight", &[n, f, c_in, k, k], fan_in_uniform(c_in * k * k));
+                    let b = q.var("bias", &[n, f], fan_in_uniform(c_in * k * k));
+                    convs.push((w, b, stride));
+                    c_in = f;
+                }
+            }
+            NetInput::Vector { dim } => {
+                let mut d = dim;
+                for (i, &h) in spec.vector_encoder.iter().enumerate() {
+                    layers.push(EnsembleLinear::new(&(p / format!("fc{i}")), n, d, h));
+                    d = h;
+                }
+            }
+        }
+        let bottleneck = (spec.bottleneck > 0).then(|| {
+            let q = p / "bottleneck_norm";
+            (
+                EnsembleLinear::new(&(p / "bottleneck"), n, spec.encoder_flat(), spec.bottleneck),
+                q.var("weight", &[n, 1, spec.bottleneck], nn::Init::Const(1.0)),
+                q.var("bias", &[n, 1, spec.bottleneck], nn::Init::Const(0.0)),
+            )
+        });
+        EnsembleEncoder { input: spec.input, convs, layers, bottleneck }
+    }
+
+    /// Each member's own observations ([B, ...] each, N of them) -> z [N, B, feature_dim].
+    pub fn forward(&self, obs: &[Tensor]) -> Tensor {
+        let mut x = match self.input {
+            NetInput::Pixels { .. } => {
+                // One convolution per member on its own batch (kept in the replay's
+                // channels-last layout): measured faster here than one grouped convolution
+                // over [B, N*C, H, W] (oneDNN on this CPU); the linear layers after it are
+                // batched.
+                let outs: Vec<Tensor> = obs
+                    .iter()
+                    .enumerate()
+                    .map(|(m, o)| {
+                        let mut x = o.shallow_clone();
+                        let m = m as i64;
+                        for (w, bias, stride) in &self.convs {
+                            x = x.conv2d(&w.get(m), Some(&bias.get(m)), [*stride, *stride], [0, 0], [1, 1], 1).relu();
+                        }
+                        x.flatten(1, -1)
+                    })
+                    .collect();
+                Tensor::stack(&outs, 0)
+            }
+            NetInput::Vector { .. } => Tensor::stack(obs, 0),
+        };
+        for l in &self.layers {
+            x = l.forward(&x).relu();
+        }
+        match &self.bottleneck {
+            Some((lin, w, b)) => {
+                let h = lin.forward(&x);
+                let f = h.size()[2];
+                (h.layer_norm([f], None::<Tensor>, None::<Tensor>, 1e-5, false) * w + b).tanh()
+            }
+            None => x,
+        }
+    }
+}
+
+/// N workers, each its own encoder + actor mu^(w) + critic Q^(w), with their parameters
+/// stacked along a leading member dimension so that all N run in the same kernels (an
+/// actor process runs one: N = 1). The encoder belongs to the critic's store (the critic
+/// loss trains it; the actor sees detached features), so there are two stores: `critic`
+/// (encoders + Q) and `actor` (mu). A member's parameter blob is its slice of every
+/// variable, in `named_variables` order: exactly the variables of an N = 1 network.
 pub struct WorkerNet {
     pub spec: NetSpec,
+    pub members: usize,
     pub critic_vs: nn::VarStore,
     pub actor_vs: nn::VarStore,
-    /// Every variable of each store in one buffer (`flatten_variables`): the parameter blob
-    /// is these two side by side.
+    /// Every variable of each store in one buffer (`flatten_variables`).
     pub critic_flat: Tensor,
     pub actor_flat: Tensor,
-    pub encoder: Encoder,
-    pub critic: Mlp,
-    pub actor: Mlp,
+    pub encoder: EnsembleEncoder,
+    pub critic: EnsembleMlp,
+    pub actor: EnsembleMlp,
 }
 
 impl WorkerNet {
-    pub fn new(spec: &NetSpec, device: Device) -> WorkerNet {
+    pub fn new(spec: &NetSpec, members: usize, device: Device) -> WorkerNet {
+        let n = members as i64;
         let critic_vs = nn::VarStore::new(device);
         let actor_vs = nn::VarStore::new(device);
         let feat = spec.feature_dim();
-        let encoder = Encoder::new(&(critic_vs.root() / "enc"), spec);
-        let critic = Mlp::new(&(critic_vs.root() / "q"), feat + spec.action_dim, &spec.fc, 1);
-        let actor = Mlp::new(&(actor_vs.root() / "mu"), feat, &spec.fc, spec.action_dim);
+        let encoder = EnsembleEncoder::new(&(critic_vs.root() / "enc"), spec, n);
+        let critic = EnsembleMlp::new(&(critic_vs.root() / "q"), n, feat + spec.action_dim, &spec.fc, 1);
+        let actor = EnsembleMlp::new(&(actor_vs.root() / "mu"), n, feat, &spec.fc, spec.action_dim);
         let (critic_flat, actor_flat) = (flatten_variables(&critic_vs), flatten_variables(&actor_vs));
-        WorkerNet { spec: spec.clone(), critic_vs, actor_vs, critic_flat, actor_flat, encoder, critic, actor }
+        WorkerNet { spec: spec.clone(), members, critic_vs, actor_vs, critic_flat, actor_flat, encoder, critic, actor }
     }
 
-    pub fn features(&self, obs: &Tensor) -> Tensor {
+    /// Each member's observations ([B, ...], N of them) -> z [N, B, F].
+    pub fn features(&self, obs: &[Tensor]) -> Tensor {
         self.encoder.forward(obs)
     }
 
-    pub fn act(&self, features: &Tensor) -> Tensor {
-        policy(&self.actor, features)
+    /// mu^(w)(z) in [-1, 1]: [N, B, A].
+    pub fn act(&self, z: &Tensor) -> Tensor {
+        self.actor.forward(z).tanh()
     }
 
-    pub fn q(&self, features: &Tensor, action: &Tensor) -> Tensor {
-        value(&self.critic, features, action)
+    /// Q^(w)(z, a): [N, B, 1].
+    pub fn q(&self, z: &Tensor, action: &Tensor) -> Tensor {
+        self.critic.forward(&Tensor::cat(&[z, action], 2))
     }
 
     /// Size of x^(w) from `source`.
@@ -263,11 +439,15 @@ impl WorkerNet {
         }
     }
 
-    /// What an actor needs each step: (x^(w) from `source`, a^(w) = mu^(w)(s),
-    /// f_w = Q^(w)(s, a^(w))), from one observation stack (`NetSpec::input_len` floats).
-    pub fn evaluate(&self, obs: &[f32], source: FeatureSource) -> (Vec<f32>, Vec<f32>, f32) {
+    /// What an actor needs each step, for each member from its own observation stack
+    /// (`NetSpec::input_len` floats): (x^(w) from `source`, a^(w) = mu^(w)(s),
+    /// f_w = Q^(w)(s, a^(w))).
+    pub fn evaluate_members(&self, obs: &[Vec<f32>], source: FeatureSource) -> Vec<(Vec<f32>, Vec<f32>, f32)> {
+        let n = self.members as i64;
+        let flat: Vec<f32> = obs.iter().flat_map(|o| o.iter().copied()).collect();
         tch::no_grad(|| {
-            let z = self.features(&self.spec.input_tensor(obs, 1, self.device()));
+            let input = self.spec.input_tensor(&flat, n, self.device());
+            let z = self.features(&(0..n).map(|m| input.narrow(0, m, 1)).collect::<Vec<_>>());
             let h = self.actor.hidden(&z);
             let a = self.actor.head(&h).tanh();
             let f = self.q(&z, &a);
@@ -275,8 +455,17 @@ impl WorkerNet {
                 FeatureSource::Encoder => z,
                 FeatureSource::ActorHidden => h,
             };
-            (to_vec(&x), to_vec(&a), f.double_value(&[0, 0]) as f32)
+            let (x, a, f) = (to_vec(&x), to_vec(&a), to_vec(&f));
+            let (dx, da) = (x.len() / self.members, a.len() / self.members);
+            (0..self.members)
+                .map(|m| (x[m * dx..(m + 1) * dx].to_vec(), a[m * da..(m + 1) * da].to_vec(), f[m]))
+                .collect()
         })
+    }
+
+    /// `evaluate_members` of a one-member network (an actor's copy).
+    pub fn evaluate(&self, obs: &[f32], source: FeatureSource) -> (Vec<f32>, Vec<f32>, f32) {
+        self.evaluate_members(&[obs.to_vec()], source).remove(0)
     }
 
     pub fn device(&self) -> Device {
@@ -290,37 +479,62 @@ impl WorkerNet {
         v
     }
 
+    /// Parameters of one member (the blob an actor loads).
     pub fn num_params(&self) -> usize {
-        self.named_variables().iter().map(|(_, t)| t.numel()).sum()
+        (self.critic_flat.numel() + self.actor_flat.numel()) / self.members
     }
 
-    /// All parameters as one f32 vector, in `named_variables` order (the blob layout).
-    pub fn flat_params(&self) -> Vec<f32> {
-        let mut out = to_vec(&self.critic_flat);
-        out.extend(to_vec(&self.actor_flat));
-        out
+    /// Member `m`'s parameters as one f32 vector (its slice of every variable, in order).
+    pub fn member_params(&self, m: usize) -> Vec<f32> {
+        if self.members == 1 {
+            let mut out = to_vec(&self.critic_flat);
+            out.extend(to_vec(&self.actor_flat));
+            return out;
+        }
+        let slices: Vec<Tensor> =
+            self.named_variables().iter().map(|(_, t)| t.select(0, m as i64).reshape([-1])).collect();
+        to_vec(&Tensor::cat(&slices, 0))
     }
 
-    pub fn load_flat_params(&mut self, flat: &[f32]) -> Result<()> {
-        let (nc, na) = (self.critic_flat.numel(), self.actor_flat.numel());
-        if nc + na != flat.len() {
+    /// Load a blob into member `m`.
+    pub fn load_member_params(&mut self, m: usize, flat: &[f32]) -> Result<()> {
+        let per = self.num_params();
+        if per != flat.len() {
             bail!(
-                "parameter blob has {} floats, this network needs {}: actor and learner configs differ",
-                flat.len(),
-                nc + na
+                "parameter blob has {} floats, this network needs {per}: actor and learner configs differ",
+                flat.len()
             );
         }
+        let device = self.device();
         tch::no_grad(|| {
-            let device = self.device();
-            self.critic_flat.copy_(&Tensor::from_slice(&flat[..nc]).to_device(device));
-            self.actor_flat.copy_(&Tensor::from_slice(&flat[nc..]).to_device(device));
+            if self.members == 1 {
+                let nc = self.critic_flat.numel();
+                self.critic_flat.copy_(&Tensor::from_slice(&flat[..nc]).to_device(device));
+                self.actor_flat.copy_(&Tensor::from_slice(&flat[nc..]).to_device(device));
+                return;
+            }
+            let mut off = 0;
+            for (_, t) in self.named_variables() {
+                let mut dst = t.select(0, m as i64);
+                let k = dst.numel();
+                dst.copy_(&Tensor::from_slice(&flat[off..off + k]).view(dst.size().as_slice()).to_device(device));
+                off += k;
+            }
         });
         Ok(())
     }
 
-    /// Conv weights only (the view-dependent layers).
-    pub fn conv_variables(&self) -> Vec<(String, Tensor)> {
-        sorted_variables(&self.critic_vs, "critic/").into_iter().filter(|(n, _)| n.contains("enc.conv")).collect()
+    /// Copy every member's parameters from a network of the same shape (targets).
+    pub fn copy_from(&mut self, other: &WorkerNet) {
+        tch::no_grad(|| {
+            self.critic_flat.copy_(&other.critic_flat);
+            self.actor_flat.copy_(&other.actor_flat);
+        });
+    }
+
+    /// The encoders' variables (the view-dependent layers).
+    pub fn encoder_variables(&self) -> Vec<(String, Tensor)> {
+        sorted_variables(&self.critic_vs, "critic/").into_iter().filter(|(n, _)| n.contains("enc.")).collect()
     }
 }
 
@@ -522,7 +736,7 @@ mod tests {
         let mut cfg = Config::default();
         cfg.env.frame_size = 84;
         let task = TaskShape { action_dim: 3, obs: ObsShape::Pixels { side: 84 } };
-        let net = WorkerNet::new(&NetSpec::new(&cfg, &task), Device::Cpu);
+        let net = WorkerNet::new(&NetSpec::new(&cfg, &task), 1, Device::Cpu);
         // 84 -> 41 -> 39 -> 37; 32*37*37 = 43808 features feed FC 600 in both heads
         // (26.3M weights each): the paper's sizes make a 53M-parameter worker.
         assert_eq!(net.spec.feature_dim(), 43_808);
@@ -532,21 +746,58 @@ mod tests {
 
     #[test]
     fn flat_params_round_trip_between_two_networks() {
-        let a = WorkerNet::new(&spec(), Device::Cpu);
-        let mut b = WorkerNet::new(&spec(), Device::Cpu);
+        let a = WorkerNet::new(&spec(), 1, Device::Cpu);
+        let mut b = WorkerNet::new(&spec(), 1, Device::Cpu);
         let obs = vec![0.5f32; 6 * 24 * 24];
         let e = FeatureSource::Encoder;
         assert_ne!(a.evaluate(&obs, e).2, b.evaluate(&obs, e).2);
-        b.load_flat_params(&a.flat_params()).unwrap();
+        b.load_member_params(0, &a.member_params(0)).unwrap();
         assert_eq!(a.evaluate(&obs, e), b.evaluate(&obs, e));
-        assert!(b.load_flat_params(&[0.0; 3]).unwrap_err().to_string().contains("configs differ"));
+        assert!(b.load_member_params(0, &[0.0; 3]).unwrap_err().to_string().contains("configs differ"));
+    }
+
+    fn vector_spec() -> NetSpec {
+        NetSpec { input: NetInput::Vector { dim: 10 }, vector_encoder: vec![12], ..spec() }
+    }
+
+    #[test]
+    fn every_member_of_an_ensemble_computes_what_a_one_member_network_with_its_parameters_does() {
+        // Grouped convolutions and batched matmuls must keep the members apart: member m of
+        // a 3-member network equals a 1-member network loaded with member m's blob.
+        for spec in [spec(), vector_spec()] {
+            let group = WorkerNet::new(&spec, 3, Device::Cpu);
+            let obs: Vec<Vec<f32>> = (0..3)
+                .map(|m| (0..spec.input_len()).map(|i| ((i * 7 + m * 13) % 17) as f32 / 17.0).collect())
+                .collect();
+            for source in [FeatureSource::Encoder, FeatureSource::ActorHidden] {
+                let together = group.evaluate_members(&obs, source);
+                for m in 0..3 {
+                    let mut one = WorkerNet::new(&spec, 1, Device::Cpu);
+                    assert_eq!(one.num_params(), group.num_params());
+                    one.load_member_params(m, &group.member_params(m)).unwrap_or_else(|e| panic!("{e}"));
+                    let alone = one.evaluate(&obs[m], source);
+                    for (x, y) in together[m].0.iter().zip(&alone.0).chain(together[m].1.iter().zip(&alone.1)) {
+                        assert!((x - y).abs() < 1e-5, "member {m}: {x} vs {y}");
+                    }
+                    assert!((together[m].2 - alone.2).abs() < 1e-5);
+                }
+                // ... and members differ (independent initialisations).
+                assert_ne!(together[0].1, together[1].1);
+            }
+            // Loading a blob into one member leaves the others alone.
+            let mut g2 = WorkerNet::new(&spec, 3, Device::Cpu);
+            let before = g2.member_params(2);
+            g2.load_member_params(1, &group.member_params(0)).unwrap();
+            assert_eq!(g2.member_params(1), group.member_params(0));
+            assert_eq!(g2.member_params(2), before);
+        }
     }
 
     #[test]
     fn adam_moves_parameters_downhill() {
-        let net = WorkerNet::new(&spec(), Device::Cpu);
+        let net = WorkerNet::new(&spec(), 1, Device::Cpu);
         let mut opt = Adam::new(&net.actor_flat, sorted_variables(&net.actor_vs, ""), 1e-2);
-        let x = Tensor::ones([4, 16], (Kind::Float, Device::Cpu));
+        let x = Tensor::ones([1, 4, 16], (Kind::Float, Device::Cpu));
         let loss = || (net.act(&x) - 0.5).square().mean(Kind::Float).double_value(&[]);
         let before = loss();
         for _ in 0..50 {

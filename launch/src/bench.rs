@@ -12,7 +12,7 @@ use adrl_common::config::{Config, Task};
 use adrl_common::envs::{MultiViewEnv, ObsShape, TaskShape};
 use adrl_common::nets::NetSpec;
 use adrl_learner::replay::{Arrival, Replay};
-use adrl_learner::training::WorkerLearner;
+use adrl_learner::training::{GroupBatch, Workers};
 use anyhow::Result;
 use serde::Serialize;
 
@@ -81,10 +81,142 @@ fn steps_per_s(env: &mut MultiViewEnv, steps: usize) -> Result<f64> {
     Ok(steps as f64 / t0.elapsed().as_secs_f64())
 }
 
+/// The learner's cost at `cfg`'s network, for 4 workers (the default's views) on batches of
+/// `ddpg.batch_size` from their own replays: one update of all four batched into the same
+/// kernels against four updates one after another (same run), and the batched update split
+/// into its parts. Returns the batched update's median time (ms) and the rows.
+fn learner_rows(
+    label: &str,
+    cfg: &Config,
+    spec: &NetSpec,
+    reps: usize,
+    scale: usize,
+    paper: bool,
+) -> Result<(f64, Vec<Measurement>)> {
+    use adrl_learner::algorithms::{TrainContext, own_batches};
+    let views = 4;
+    let side = cfg.env.frame_size;
+    let obs = ObsShape::Pixels { side };
+    let mut replays: Vec<Replay> = (0..views).map(|_| Replay::new(1, obs, cfg.env.frame_stack, 3, 512)).collect();
+    for (w, r) in replays.iter_mut().enumerate() {
+        let frame: Vec<u8> = (0..side * side * 3).map(|i| ((i * 7 + w * 31) % 251) as u8).collect();
+        for k in 0..512 {
+            r.push(Arrival {
+                frames: &frame,
+                live_mask: 1,
+                flags: if k % 50 == 0 { 1 } else { 0 },
+                action: &[0.1, 0.2, 0.3],
+                reward: 1.0,
+                reward_c: 1.0,
+            });
+        }
+    }
+    let d = &cfg.ddpg;
+    let mut rng = <rand::rngs::StdRng as rand::SeedableRng>::seed_from_u64(1);
+    let mut group = Workers::new(spec, views, tch::Device::Cpu, d.actor_lr, d.critic_lr);
+    let mut singles: Vec<Workers> =
+        (0..views).map(|_| Workers::new(spec, 1, tch::Device::Cpu, d.actor_lr, d.critic_lr)).collect();
+    let n = if paper { 2 } else { 5 * scale };
+    let mut ctx = TrainContext { rng: &mut rng, device: tch::Device::Cpu };
+    let (batch, _, _) = own_batches(&replays, d.batch_size, 1, false, &mut ctx).expect("filled replays");
+    let one: Vec<GroupBatch> = (0..views)
+        .map(|m| GroupBatch {
+            obs: vec![batch.obs[m].shallow_clone()],
+            next_obs: vec![batch.next_obs[m].shallow_clone()],
+            action: batch.action.narrow(0, m as i64, 1),
+            reward: batch.reward.narrow(0, m as i64, 1),
+            terminated: batch.terminated.narrow(0, m as i64, 1),
+            live: batch.live.narrow(0, m as i64, 1),
+            both_live: batch.both_live.narrow(0, m as i64, 1),
+        })
+        .collect();
+    let mut rows = Vec::new();
+    let per = |f: &mut dyn FnMut()| {
+        let t0 = Instant::now();
+        for _ in 0..n {
+            f();
+        }
+        t0.elapsed().as_secs_f64() * 1e3 / n as f64
+    };
+    let batched = measure("learner", &format!("{label}: 4 workers, one update each, batched"), "ms", reps, || {
+        Ok(per(&mut || {
+            group.update(&batch, d.gamma, d.tau, None);
+        }))
+    })?;
+    let sequential =
+        measure("learner", &format!("{label}: 4 workers, one update each, one after another"), "ms", reps, || {
+            Ok(per(&mut || {
+                for (s, b) in singles.iter_mut().zip(&one) {
+                    s.update(b, d.gamma, d.tau, None);
+                }
+            }))
+        })?;
+    println!(
+        "{:<10} {:<44} {:>12.2} {:<14}",
+        "learner",
+        "  batched vs one after another",
+        sequential.median / batched.median,
+        "x"
+    );
+    // The batched update's parts, as `Workers::update` runs them.
+    let (mut fwd, mut bwd, mut opt, mut target, mut blobs, mut sample) = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0);
+    for _ in 0..n {
+        let t = Instant::now();
+        let _ = own_batches(&replays, d.batch_size, 1, false, &mut ctx);
+        sample += t.elapsed().as_secs_f64();
+        let t = Instant::now();
+        group.critic_opt.zero_grad();
+        let e = group.encode(&batch);
+        let lc = group.critic_losses(&batch, &e, d.gamma).sum(tch::Kind::Float);
+        fwd += t.elapsed().as_secs_f64();
+        let t = Instant::now();
+        lc.backward();
+        bwd += t.elapsed().as_secs_f64();
+        let t = Instant::now();
+        group.critic_opt.step();
+        group.actor_opt.zero_grad();
+        opt += t.elapsed().as_secs_f64();
+        let t = Instant::now();
+        let la = group.actor_losses(&batch, &e).sum(tch::Kind::Float);
+        fwd += t.elapsed().as_secs_f64();
+        let t = Instant::now();
+        la.backward();
+        bwd += t.elapsed().as_secs_f64();
+        let t = Instant::now();
+        group.actor_opt.step();
+        opt += t.elapsed().as_secs_f64();
+        let t = Instant::now();
+        group.soft_update(d.tau);
+        target += t.elapsed().as_secs_f64();
+        let t = Instant::now();
+        for m in 0..views {
+            std::hint::black_box(group.params_of(m));
+        }
+        blobs += t.elapsed().as_secs_f64();
+    }
+    let ms = |x: f64| x * 1e3 / n as f64;
+    for (part, v) in [
+        ("replay sample (4 batches)", sample),
+        ("forward (encoders, critic and actor losses)", fwd),
+        ("backward", bwd),
+        ("optimiser (Adam, both stores)", opt),
+        ("target update", target),
+        ("parameter copy (4 blobs, once per broadcast)", blobs),
+    ] {
+        rows.push(summarise("learner", &format!("{label}: batched update, {part}"), "ms", vec![ms(v)]));
+    }
+    let ups = 1e3 / batched.median;
+    rows.push(summarise("learner", &format!("{label}: batched 4-worker updates"), "updates/s", vec![ups]));
+    let median = batched.median;
+    rows.insert(0, sequential);
+    rows.insert(0, batched);
+    Ok((median, rows))
+}
+
 /// Floats in one worker's parameter blob for `cfg` (Hopper-Stairs action size).
 fn net_cost_floats(cfg: &Config) -> usize {
     let task = TaskShape { action_dim: 3, obs: ObsShape::Pixels { side: cfg.env.frame_size } };
-    adrl_common::nets::WorkerNet::new(&NetSpec::new(cfg, &task), tch::Device::Cpu).num_params()
+    adrl_common::nets::WorkerNet::new(&NetSpec::new(cfg, &task), 1, tch::Device::Cpu).num_params()
 }
 
 pub fn run(args: BenchArgs) -> Result<()> {
@@ -100,7 +232,7 @@ pub fn run(args: BenchArgs) -> Result<()> {
     );
 
     let mut physics_rate = std::collections::BTreeMap::new();
-    for task in Task::ALL {
+    for task in Task::PAPER {
         let cfg = cfg_for(task, 84);
         let mut env = MultiViewEnv::new(&cfg, &[])?;
         let substeps = (env.scene().frame_skip * cfg.env.action_repeat) as f64;
@@ -120,7 +252,7 @@ pub fn run(args: BenchArgs) -> Result<()> {
         out.push(m);
     }
     let mut render_rate = std::collections::BTreeMap::new();
-    for task in Task::ALL {
+    for task in Task::PAPER {
         for views in [1usize, 2, 4] {
             let cfg = cfg_for(task, 84);
             let v: Vec<usize> = (0..views).collect();
@@ -146,7 +278,7 @@ pub fn run(args: BenchArgs) -> Result<()> {
 
     // Renders/s at the default config's frame size, for the limit below (physics removed).
     let default_frame = default.env.frame_size;
-    for task in Task::ALL {
+    for task in Task::PAPER {
         let cfg = cfg_for(task, default_frame);
         let mut env = MultiViewEnv::new(&cfg, &[0])?;
         let m = measure(
@@ -169,7 +301,7 @@ pub fn run(args: BenchArgs) -> Result<()> {
     for (label, cfg) in nets {
         let side = cfg.env.frame_size;
         let spec = NetSpec::new(&cfg, &TaskShape { action_dim: 3, obs: ObsShape::Pixels { side } });
-        let mut learner = WorkerLearner::new(&spec, tch::Device::Cpu, 1e-4, 1e-3);
+        let learner = Workers::new(&spec, 1, tch::Device::Cpu, 1e-4, 1e-3);
         let obs = vec![0.5f32; spec.input_len()];
         let fwd = measure("network", &format!("{label} act+value forward, batch 1"), "ms", reps, || {
             let n = 50 * scale;
@@ -179,31 +311,11 @@ pub fn run(args: BenchArgs) -> Result<()> {
             }
             Ok(t0.elapsed().as_secs_f64() * 1e3 / n as f64)
         })?;
-        let mut replay = Replay::new(1, ObsShape::Pixels { side }, cfg.env.frame_stack, 3, 512);
-        let frame = vec![100u8; side * side * 3];
-        for k in 0..512 {
-            replay.push(Arrival {
-                frames: &frame,
-                live_mask: 1,
-                flags: if k % 50 == 0 { 1 } else { 0 },
-                action: &[0.1, 0.2, 0.3],
-                reward: 1.0,
-                reward_c: 1.0,
-            });
-        }
-        let mut rng = <rand::rngs::StdRng as rand::SeedableRng>::seed_from_u64(1);
-        let train = measure("network", &format!("{label} DDPG train step, batch 32"), "ms", reps, || {
-            let n = if args.paper_net && label.starts_with("paper") { 2 } else { 10 * scale };
-            let t0 = Instant::now();
-            for _ in 0..n {
-                let b = replay.sample(32, None, &mut rng, tch::Device::Cpu).expect("batch");
-                learner.update(&b, 0.99, 0.005);
-            }
-            Ok(t0.elapsed().as_secs_f64() * 1e3 / n as f64)
-        })?;
-        net_cost.push((label, fwd.median, train.median));
+        let (train, rows) =
+            learner_rows(label, &cfg, &spec, reps, scale, args.paper_net && label.starts_with("paper"))?;
+        out.extend(rows);
+        net_cost.push((label, fwd.median, train));
         out.push(fwd);
-        out.push(train);
     }
 
     // Transport alone: echo actors, 84x84 frames, iceoryx2 and Unix sockets side by side.
@@ -214,25 +326,28 @@ pub fn run(args: BenchArgs) -> Result<()> {
         out.extend(crate::transport_bench::run(n, 84 * 84 * 3, 200 * scale, blob)?);
     }
 
-    // The limit of the default config: one 4-view tick costs 4 x (physics + render + actor
-    // forward) + the learner's share of training (updates_per_tick x 4 worker updates), all
-    // on one core; with both cores at best twice that.
-    let (_, fwd_ms, train_ms) = net_cost[0];
-    for task in Task::ALL {
-        let per_actor_ms = 1e3 / physics_rate[&task] + 1e3 / render_rate[&task] + fwd_ms;
-        let learner_ms = default.ddpg.updates_per_tick * 4.0 * train_ms;
-        let acting = 1e3 / (4.0 * per_actor_ms);
-        let training = 1e3 / (4.0 * per_actor_ms + learner_ms);
+    // The limit of the default config on this machine's two cores, from the parts: a
+    // 4-view tick costs 4 x (physics + render + actor forward) of actor time, which the
+    // actors spread over both cores, and updates_per_tick batched 4-worker updates of
+    // learner time on one thread, overlapped with the actors' next tick. So a tick takes at
+    // least the learner's share, at least the actors' on two cores, and at least all of it
+    // on two cores.
+    let (_, fwd_ms, update_ms) = net_cost[0];
+    for task in Task::PAPER {
+        let acting_ms = 4.0 * (1e3 / physics_rate[&task] + 1e3 / render_rate[&task] + fwd_ms);
+        let learner_ms = default.ddpg.updates_per_tick * update_ms;
+        let acting = 1e3 / (acting_ms / 2.0);
+        let training = 1e3 / learner_ms.max(acting_ms / 2.0).max((acting_ms + learner_ms) / 2.0);
         for (what, v) in [("acting only", acting), ("acting + training", training)] {
             let m = Measurement {
                 section: "limit".into(),
-                name: format!("{} 4-view ticks, one core, {what}", task.name()),
+                name: format!("{} 4-view ticks, two cores, {what}", task.name()),
                 unit: "ticks/s".into(),
                 median: v,
                 min: v,
                 max: v,
             };
-            println!("{:<10} {:<44} {:>12.1} {:<14} (at best x2 on two cores)", m.section, m.name, m.median, m.unit);
+            println!("{:<10} {:<44} {:>12.1} {:<14}", m.section, m.name, m.median, m.unit);
             out.push(m);
         }
     }
@@ -244,14 +359,23 @@ pub fn run(args: BenchArgs) -> Result<()> {
             .map(|m| (m.name.clone(), m.median))
             .collect();
         let sys = system(&args, &limits)?;
-        if args.peer {
+        // --quick runs the peer too, in its short form.
+        if args.peer || args.quick {
             out.extend(peer(&args, &sys)?);
         }
         out.extend(sys);
     }
+    let ratios = ratios(&out);
+    for (k, v) in &ratios {
+        match v {
+            Some(v) => println!("{:<10} {:<44} {:>12.2} {:<14}", "ratio", k, v, "x"),
+            None => println!("{:<10} {:<44} {:>12} {:<14}", "ratio", k, "-", "(not measured)"),
+        }
+    }
 
     std::fs::create_dir_all(&args.out)?;
-    std::fs::write(args.out.join("bench.json"), serde_json::to_vec_pretty(&out)?)?;
+    let json = serde_json::json!({ "measurements": out, "ratios": ratios });
+    std::fs::write(args.out.join("bench.json"), serde_json::to_vec_pretty(&json)?)?;
     let mut md =
         String::from("| section | what | median | unit | min | max (transport: p99) |\n|---|---|---:|---|---:|---:|\n");
     for m in &out {
@@ -260,17 +384,38 @@ pub fn run(args: BenchArgs) -> Result<()> {
             m.section, m.name, m.median, m.unit, m.min, m.max
         ));
     }
+    md.push_str("\n| ratio (same run) | value |\n|---|---:|\n");
+    for (k, v) in &ratios {
+        md.push_str(&format!("| {k} | {} |\n", v.map_or("-".to_string(), |v| format!("{v:.2}"))));
+    }
     std::fs::write(args.out.join("bench.md"), md)?;
     println!("wrote {} and {}", args.out.join("bench.json").display(), args.out.join("bench.md").display());
     Ok(())
 }
 
+/// The system against the Python peer and against the two-core limit of its parts, for 4
+/// views on Hopper-Stairs in the workers' (independent) stage, each measured in this run:
+/// None where a side was not measured.
+fn ratios(out: &[Measurement]) -> std::collections::BTreeMap<String, Option<f64>> {
+    let find =
+        |section: &str, name: &str| out.iter().find(|m| m.section == section && m.name == name).map(|m| m.median);
+    let mut r = std::collections::BTreeMap::new();
+    for (key, what) in [("training", "acting + training"), ("acting", "acting only")] {
+        let ours = find("system", &format!("4 actor(s), independent, {what}"));
+        let peer = find("peer", &format!("python 4 actors, {what}"));
+        let limit = find("limit", &format!("hopper-stairs 4-view ticks, two cores, {what}"));
+        r.insert(format!("{key}_vs_peer"), ours.zip(peer).map(|(a, b)| a / b));
+        r.insert(format!("{key}_vs_limit"), ours.zip(limit).map(|(a, b)| a / b));
+    }
+    r
+}
+
 /// Whole trainings through the supervisor (real processes, Hopper-Stairs, default config):
 /// ticks/s in each stage with and without training, and learner updates/s, for 1, 2 and 4
-/// actors. The stages alternate every 2 episodes; each progress line of `train.jsonl`
+/// actors. The stages alternate every 100 ticks; each progress line of `train.jsonl`
 /// (50 ticks) is one sample, so the spread is over those lines.
 fn system(args: &BenchArgs, limits: &std::collections::BTreeMap<String, f64>) -> Result<Vec<Measurement>> {
-    let ticks = if args.quick { 300 } else { 800 };
+    let ticks: u64 = if args.quick { 300 } else { 800 };
     let runs = args.out.join("system-runs");
     let _ = std::fs::remove_dir_all(&runs);
     let exe = std::env::current_exe()?;
@@ -278,13 +423,15 @@ fn system(args: &BenchArgs, limits: &std::collections::BTreeMap<String, f64>) ->
     for actors in [1usize, 2, 4] {
         for training in [false, true] {
             let id = format!("bench-{actors}-{}", if training { "train" } else { "act" });
+            // The stages alternate every 100 ticks or so: with M_w / M_c = 1 an iteration of
+            // B environment steps has B / (N + 1) ticks in each stage.
+            let steps = ticks * (actors as u64 + 1) / 2;
             let sets = [
                 format!("run.out_dir=\"{}\"", runs.display()),
-                format!("run.total_steps={ticks}"),
+                format!("run.total_steps={steps}"),
                 "run.log_every=50".into(),
                 "runtime.checkpoint_every_ticks=0".into(),
-                "adrl.iterations=1000".into(),
-                "adrl.episodes_per_iteration=4".into(),
+                format!("adrl.iterations={}", (ticks / 200).max(1)),
                 "adrl.stage_ratio_first=1.0".into(),
                 "adrl.stage_ratio_last=1.0".into(),
                 format!(

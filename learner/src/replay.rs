@@ -56,6 +56,22 @@ pub struct Batch {
     pub next_live: Tensor,
 }
 
+impl Batch {
+    /// Another handle on the same tensors.
+    pub fn shallow_clone(&self) -> Batch {
+        Batch {
+            obs: self.obs.shallow_clone(),
+            next_obs: self.next_obs.shallow_clone(),
+            action: self.action.shallow_clone(),
+            reward: self.reward.shallow_clone(),
+            reward_c: self.reward_c.shallow_clone(),
+            terminated: self.terminated.shallow_clone(),
+            live: self.live.shallow_clone(),
+            next_live: self.next_live.shallow_clone(),
+        }
+    }
+}
+
 /// What arrives with one step, for `Replay::push`.
 pub struct Arrival<'a> {
     /// Concatenated frames of all views (dead views: zeros).
@@ -255,17 +271,49 @@ impl Replay {
     fn gather(&self, ages: &[usize], views: &[usize], device: Device) -> Tensor {
         let fl = self.frame_len;
         let mut bytes = Vec::with_capacity(ages.len() * views.len() * self.stack * fl);
-        for &k in ages {
-            let stack = self.stack_ages(k);
-            for &v in views {
-                for &a in &stack {
-                    let s = self.slot(a);
-                    let off = (s * self.views + v) * fl;
-                    bytes.extend_from_slice(&self.frames[off..off + fl]);
+        let frame = |a: usize, v: usize| {
+            let off = (self.slot(a) * self.views + v) * fl;
+            &self.frames[off..off + fl]
+        };
+        match self.obs {
+            ObsShape::Pixels { side } => {
+                // Straight into the network's channels-last layout: per pixel, the stack's
+                // frames' RGB side by side (channel = frame * 3 + colour).
+                let st = self.stack;
+                for &k in ages {
+                    let stack = self.stack_ages(k);
+                    for &v in views {
+                        let frames: Vec<&[u8]> = stack.iter().map(|&a| frame(a, v)).collect();
+                        let start = bytes.len();
+                        bytes.resize(start + side * side * 3 * st, 0);
+                        let out = &mut bytes[start..];
+                        for (j, f) in frames.iter().enumerate() {
+                            for (dst, src) in out.chunks_exact_mut(3 * st).zip(f.chunks_exact(3)) {
+                                dst[3 * j..3 * j + 3].copy_from_slice(src);
+                            }
+                        }
+                    }
                 }
+                let (b, nv, st, side) = (ages.len() as i64, views.len() as i64, st as i64, side as i64);
+                Tensor::from_slice(&bytes)
+                    .to_device(device)
+                    .view([b, nv, side, side, st * 3])
+                    .permute([0, 1, 4, 2, 3])
+                    .to_kind(Kind::Float)
+                    / 255.0
+            }
+            ObsShape::Vector { .. } => {
+                for &k in ages {
+                    let stack = self.stack_ages(k);
+                    for &v in views {
+                        for &a in &stack {
+                            bytes.extend_from_slice(frame(a, v));
+                        }
+                    }
+                }
+                obs_to_tensor(&bytes, ages.len(), views.len(), self.stack, self.obs, device)
             }
         }
-        obs_to_tensor(&bytes, ages.len(), views.len(), self.stack, self.obs, device)
     }
 }
 

@@ -1,14 +1,15 @@
 //! DDPG for the workers and the global network, and the joint update of the global stage.
 //!
-//! Workers' stage: each worker w trains on its own view's replay (critic trains encoder + Q,
-//! actor trains mu on detached features). Global stage: one mini-batch of lockstep steps
-//! trains, in one backward pass per loss kind,
-//! - every worker's critic and actor on its own view (so only its own loss reaches its
-//!   conv layers: the global path sees detached features x^(w)), and
-//! - the global critic Q^c on x_k (eq:pool) with the modified reward r^c (eq:r_c); its
-//!   gradient also reaches the attention parameters g and, through f_w (eq:critic), the
-//!   workers' critic FC layers;
-//! - the global actor mu^c on detached x_k.
+//! The N workers of a method are one `Workers` learner: their networks are stacked (see
+//! `WorkerNet`), so one update runs all of them in the same batched kernels, each on its own
+//! batch (the workers' stage: its own replay; the lockstep methods: its own camera of a
+//! shared batch). Each worker's loss reaches only its own parameters.
+//!
+//! Workers' stage: every worker's critic trains its encoder and Q on its own view; its actor
+//! trains mu on the detached features of that same pass. Global stage (`GlobalLearner::
+//! update`): one mini-batch of lockstep steps trains the workers on their own views and the
+//! global actor-critic on the pooled state x_k (eq:pool) with r^c (eq:r_c), routed as
+//! `GlobalStage` says.
 
 use std::collections::HashMap;
 
@@ -21,7 +22,8 @@ use tch::{Device, Kind, Tensor, nn};
 use crate::attention::{attention_weights, pooled_state};
 use crate::replay::Batch;
 
-pub struct WorkerLearner {
+/// N workers' networks, target networks and optimisers (N = 1 for DDPG and D3PG).
+pub struct Workers {
     pub net: WorkerNet,
     pub target: WorkerNet,
     pub critic_opt: Adam,
@@ -34,62 +36,141 @@ pub struct Losses {
     pub actor: f64,
 }
 
-impl WorkerLearner {
-    pub fn new(spec: &NetSpec, device: Device, actor_lr: f64, critic_lr: f64) -> WorkerLearner {
-        let net = WorkerNet::new(spec, device);
-        let mut target = WorkerNet::new(spec, device);
-        target.load_flat_params(&net.flat_params()).expect("same spec");
+/// A batch for N workers at once, member first: worker w's observations, actions, rewards
+/// and masks (where its view was live) at index w.
+pub struct GroupBatch {
+    /// Each worker's observations [B, ...] (N of them; pixel batches keep the replay's
+    /// channels-last layout).
+    pub obs: Vec<Tensor>,
+    pub next_obs: Vec<Tensor>,
+    /// [N, B, A]
+    pub action: Tensor,
+    /// [N, B, 1]
+    pub reward: Tensor,
+    pub terminated: Tensor,
+    /// [N, B, 1]: the view live in s (actor loss), and in both s and s' (critic loss).
+    pub live: Tensor,
+    pub both_live: Tensor,
+}
+
+impl GroupBatch {
+    /// The views of one lockstep batch ([B, V, ...]), one per worker, with `reward` (r or
+    /// r^c, [B, 1]) and the applied action for every worker.
+    pub fn of_views(b: &Batch, reward: &Tensor) -> GroupBatch {
+        let v = b.obs.size()[1];
+        let per_view = |t: &Tensor| t.unsqueeze(0).expand([v, -1, -1], false);
+        let live = b.live.transpose(0, 1).unsqueeze(2).to_kind(Kind::Float);
+        let next_live = b.next_live.transpose(0, 1).unsqueeze(2).to_kind(Kind::Float);
+        GroupBatch {
+            obs: views_of(&b.obs),
+            next_obs: views_of(&b.next_obs),
+            action: per_view(&b.action),
+            reward: per_view(reward),
+            terminated: per_view(&b.terminated),
+            both_live: &live * next_live,
+            live,
+        }
+    }
+
+    /// One batch per worker, each of that worker's own (one-view) replay.
+    pub fn of_own(batches: &[Batch]) -> GroupBatch {
+        let cat = |f: fn(&Batch) -> &Tensor| Tensor::stack(&batches.iter().map(f).collect::<Vec<_>>(), 0);
+        let live = cat(|b| &b.live).to_kind(Kind::Float);
+        let next_live = cat(|b| &b.next_live).to_kind(Kind::Float);
+        GroupBatch {
+            obs: batches.iter().map(|b| b.obs.select(1, 0)).collect(),
+            next_obs: batches.iter().map(|b| b.next_obs.select(1, 0)).collect(),
+            action: cat(|b| &b.action),
+            reward: cat(|b| &b.reward),
+            terminated: cat(|b| &b.terminated),
+            both_live: &live * next_live,
+            live,
+        }
+    }
+}
+
+/// The views of a batch's observations [B, V, ...] as V tensors [B, ...].
+pub fn views_of(obs: &Tensor) -> Vec<Tensor> {
+    (0..obs.size()[1]).map(|v| obs.select(1, v)).collect()
+}
+
+/// The encoders' passes over a group batch: online (with gradient, for the critic loss)
+/// and the targets' on the next states. Every loss of an update reuses them, so each
+/// encoder runs once per batch and network.
+pub struct Encoded {
+    /// z(s) [N, B, F] with the gradient to the encoders.
+    pub z: Tensor,
+    pub detached: Tensor,
+    /// The targets' z(s'), no gradient.
+    pub z_next: Tensor,
+}
+
+/// Mean over each member's batch where `mask` is 1: [N, B, 1] -> [N].
+fn masked_means(values: &Tensor, mask: &Tensor) -> Tensor {
+    (values * mask).sum_dim_intlist([1, 2].as_slice(), false, Kind::Float)
+        / mask.sum_dim_intlist([1, 2].as_slice(), false, Kind::Float).clamp_min(1.0)
+}
+
+impl Workers {
+    pub fn new(spec: &NetSpec, members: usize, device: Device, actor_lr: f64, critic_lr: f64) -> Workers {
+        let net = WorkerNet::new(spec, members, device);
+        let mut target = WorkerNet::new(spec, members, device);
+        target.copy_from(&net);
         let critic_opt = Adam::new(&net.critic_flat, sorted_variables(&net.critic_vs, ""), critic_lr);
         let actor_opt = Adam::new(&net.actor_flat, sorted_variables(&net.actor_vs, ""), actor_lr);
-        WorkerLearner { net, target, critic_opt, actor_opt }
+        Workers { net, target, critic_opt, actor_opt }
     }
 
-    /// The encoder's passes over one view of a batch: online (with gradient, for the
-    /// critic loss) and the target network's on the next states. Every loss of an update
-    /// reuses them, so the encoder runs once per batch and network.
-    fn encode(&self, v: &ViewBatch) -> EncodedView {
-        let z = self.net.features(&v.obs);
-        let z_next = tch::no_grad(|| self.target.features(&v.next_obs));
-        EncodedView { detached: z.detach(), z, z_next }
+    pub fn members(&self) -> usize {
+        self.net.members
     }
 
-    /// Masked mean of squared TD errors: y = r + gamma (1 - terminated) Q'(s', mu'(s')).
-    fn critic_loss(&self, v: &ViewBatch, e: &EncodedView, gamma: f64) -> Tensor {
-        let q = self.net.q(&e.z, v.action);
+    pub fn encode(&self, b: &GroupBatch) -> Encoded {
+        let z = self.net.features(&b.obs);
+        let z_next = tch::no_grad(|| self.target.features(&b.next_obs));
+        Encoded { detached: z.detach(), z, z_next }
+    }
+
+    /// Per member, the masked mean of squared TD errors: y = r + gamma (1 - terminated)
+    /// Q'(s', mu'(s')). [N]
+    pub fn critic_losses(&self, b: &GroupBatch, e: &Encoded, gamma: f64) -> Tensor {
+        let q = self.net.q(&e.z, &b.action);
         let y: Tensor = tch::no_grad(|| {
             let qn = self.target.q(&e.z_next, &self.target.act(&e.z_next));
-            v.reward + (1.0 - v.terminated) * qn * gamma
+            &b.reward + (1.0 - &b.terminated) * qn * gamma
         });
-        masked_mean(&(q - y).square(), &v.both_live)
+        masked_means(&(q - y).square(), &b.both_live)
     }
 
-    /// -Q(s, mu(s)) on the detached features of the critic's pass: the actor loss trains mu
-    /// only (the encoder belongs to the critic).
-    fn actor_loss(&self, v: &ViewBatch, e: &EncodedView) -> Tensor {
+    /// Per member, -Q(s, mu(s)) on the detached features of the critic's pass: the actor
+    /// loss trains mu only (the encoder belongs to the critic). [N]
+    pub fn actor_losses(&self, b: &GroupBatch, e: &Encoded) -> Tensor {
         let q = self.net.q(&e.detached, &self.net.act(&e.detached));
-        -masked_mean(&q, &v.live)
+        -masked_means(&q, &b.live)
     }
 
-    /// One DDPG update on a batch of this worker's view (the batch's only view, index 0).
-    pub fn update(&mut self, b: &Batch, gamma: f64, tau: f64) -> Losses {
-        self.update_view(b, 0, gamma, tau)
-    }
-
-    /// One DDPG update on view `view` of a (lockstep) batch: the ACT baselines train each
-    /// worker on its own camera's frames with the combined action that was applied.
-    pub fn update_view(&mut self, b: &Batch, view: usize, gamma: f64, tau: f64) -> Losses {
-        let v = ViewBatch::of(b, view, &b.reward);
+    /// One DDPG update of every worker on its part of the batch; `active` (default: all)
+    /// leaves out workers without data (their losses count zero).
+    pub fn update(&mut self, b: &GroupBatch, gamma: f64, tau: f64, active: Option<&[bool]>) -> Vec<Losses> {
+        let weight = active.map(|a| {
+            Tensor::from_slice(&a.iter().map(|&x| if x { 1f32 } else { 0.0 }).collect::<Vec<_>>())
+                .to_device(self.net.device())
+        });
+        let weighted = |l: &Tensor| match &weight {
+            Some(w) => (l * w).sum(Kind::Float),
+            None => l.sum(Kind::Float),
+        };
         self.critic_opt.zero_grad();
-        let e = self.encode(&v);
-        let lc = self.critic_loss(&v, &e, gamma);
-        lc.backward();
+        let e = self.encode(b);
+        let lc = self.critic_losses(b, &e, gamma);
+        weighted(&lc).backward();
         self.critic_opt.step();
         self.actor_opt.zero_grad();
-        let la = self.actor_loss(&v, &e);
-        la.backward();
+        let la = self.actor_losses(b, &e);
+        weighted(&la).backward();
         self.actor_opt.step();
         self.soft_update(tau);
-        Losses { critic: lc.double_value(&[]), actor: la.double_value(&[]) }
+        losses_of(&lc, &la)
     }
 
     pub fn soft_update(&mut self, tau: f64) {
@@ -97,15 +178,22 @@ impl WorkerLearner {
         soft_update(&self.target.actor_flat, &self.net.actor_flat, tau);
     }
 
-    /// `Diagnostics` of this worker on view `view` of a batch with returns `mc`.
-    pub fn diagnose(&self, b: &Batch, view: usize, mc: &Tensor) -> Diagnostics {
+    /// `Diagnostics` of every worker on a group batch with returns `mc` [N, B, 1].
+    pub fn diagnose(&self, b: &GroupBatch, mc: &Tensor) -> Vec<Diagnostics> {
         tch::no_grad(|| {
-            let z = self.net.features(&b.obs.select(1, view as i64));
-            Diagnostics::of(&self.net.q(&z, &b.action), mc, &self.net.actor.forward(&z))
+            let z = self.net.features(&b.obs);
+            let q = self.net.q(&z, &b.action);
+            let pre = self.net.actor.forward(&z);
+            (0..self.members() as i64).map(|m| Diagnostics::of(&q.get(m), &mc.get(m), &pre.get(m))).collect()
         })
     }
 
-    /// Network, target network and both Adam states under `prefix` (checkpoints).
+    /// Worker `m`'s parameter blob (what an actor running it loads).
+    pub fn params_of(&self, m: usize) -> Vec<f32> {
+        self.net.member_params(m)
+    }
+
+    /// Networks, targets and both Adam states under `prefix` (checkpoints).
     pub fn named_tensors(&self, prefix: &str) -> Vec<(String, Tensor)> {
         checkpoint_names(
             prefix,
@@ -119,6 +207,12 @@ impl WorkerLearner {
         crate::algorithms::copy_saved(self.named_tensors(prefix), saved)?;
         load_optimisers(prefix, [&mut self.critic_opt, &mut self.actor_opt], saved)
     }
+}
+
+/// Per-member losses [N] as numbers.
+fn losses_of(critic: &Tensor, actor: &Tensor) -> Vec<Losses> {
+    let (c, a) = (adrl_common::nets::to_vec(critic), adrl_common::nets::to_vec(actor));
+    c.into_iter().zip(a).map(|(critic, actor)| Losses { critic: critic as f64, actor: actor as f64 }).collect()
 }
 
 /// What makes a myopic critic or a saturated actor visible in any run: on stored
@@ -187,48 +281,6 @@ fn load_optimisers(
 ) -> anyhow::Result<()> {
     critic_opt.load_state(&format!("{prefix}.critic_opt"), saved)?;
     actor_opt.load_state(&format!("{prefix}.actor_opt"), saved)
-}
-
-/// Encoder outputs of one view of a batch (see `WorkerLearner::encode`).
-pub struct EncodedView {
-    /// z(s) with the gradient to the encoder.
-    pub z: Tensor,
-    pub detached: Tensor,
-    /// The target network's z(s'), no gradient.
-    pub z_next: Tensor,
-}
-
-/// One view's slice of a batch, with the masks of where that view was live.
-pub struct ViewBatch<'a> {
-    pub obs: Tensor,
-    pub next_obs: Tensor,
-    pub action: &'a Tensor,
-    pub reward: &'a Tensor,
-    pub terminated: &'a Tensor,
-    /// [B, 1]: view live in s (actor loss) and in both s and s' (critic loss).
-    pub live: Tensor,
-    pub both_live: Tensor,
-}
-
-impl<'a> ViewBatch<'a> {
-    pub fn of(b: &'a Batch, view: usize, reward: &'a Tensor) -> ViewBatch<'a> {
-        let v = view as i64;
-        let live = b.live.select(1, v).to_kind(Kind::Float).unsqueeze(1);
-        let both_live = &live * b.next_live.select(1, v).to_kind(Kind::Float).unsqueeze(1);
-        ViewBatch {
-            obs: b.obs.select(1, v),
-            next_obs: b.next_obs.select(1, v),
-            action: &b.action,
-            reward,
-            terminated: &b.terminated,
-            live,
-            both_live,
-        }
-    }
-}
-
-fn masked_mean(values: &Tensor, mask: &Tensor) -> Tensor {
-    (values * mask).sum(Kind::Float) / mask.sum(Kind::Float).clamp_min(1.0)
 }
 
 /// How the global network sees the views.
@@ -340,11 +392,20 @@ impl GlobalLearner {
         }
     }
 
-    /// x^(w) of worker `net` from its encoder output `z` (detached), and f_w (eq:critic).
-    /// Paper routing: x^(w) = the actor's hidden FC layers on z, with their gradient;
-    /// encoder routing: x^(w) = z. f_w = Q^(w)(z, a^(w)) keeps the gradient to the critic's
-    /// FC layers when `grad`, with a^(w) detached. The encoder never gets a gradient here.
-    fn worker_view(net: &WorkerNet, z: &Tensor, stage: GlobalStage, grad: bool) -> (Tensor, Tensor) {
+    /// eq:pool over the workers' encoder outputs z [N, B, F] (detached): x_k = sum_w
+    /// p^(w) x^(w) with p = softmax(g_w f_w) over the views `live` ([B, N]) marks, f_w =
+    /// Q^(w)(z, a^(w)) (eq:critic) with a^(w) detached. Paper routing: x^(w) = the actors'
+    /// hidden FC layers on z; encoder routing: x^(w) = z. With `grad`, x^(w) and f_w keep
+    /// their gradients to the workers' FC layers; the encoders never get one here.
+    /// Returns (x_k [B, D], p [B, N]).
+    pub fn pool(
+        net: &WorkerNet,
+        z: &Tensor,
+        live: &Tensor,
+        g: &Tensor,
+        stage: GlobalStage,
+        grad: bool,
+    ) -> (Tensor, Tensor) {
         let run = || {
             let h = net.actor.hidden(z);
             let a = net.actor.head(&h).tanh().detach();
@@ -355,25 +416,9 @@ impl GlobalLearner {
             };
             (x, f)
         };
-        if grad { run() } else { tch::no_grad(run) }
-    }
-
-    /// eq:pool over per-view encoder outputs: x_k = sum_w p^(w) x^(w) with
-    /// p = softmax(g_w f_w) over the live views. Returns (x_k, p).
-    pub fn pool(
-        workers: &[&WorkerNet],
-        z: &[Tensor],
-        live: &Tensor,
-        g: &Tensor,
-        stage: GlobalStage,
-        grad: bool,
-    ) -> (Tensor, Tensor) {
-        let (xs, fs): (Vec<Tensor>, Vec<Tensor>) =
-            workers.iter().zip(z).map(|(net, z)| Self::worker_view(net, z, stage, grad)).unzip();
-        let x = Tensor::stack(&xs, 1);
-        let f = Tensor::cat(&fs, 1);
-        let p = attention_weights(g, &f, live);
-        (pooled_state(&p, &x), p)
+        let (x, f) = if grad { run() } else { tch::no_grad(run) };
+        let p = attention_weights(g, &f.squeeze_dim(2).transpose(0, 1), live);
+        (pooled_state(&p, &x.transpose(0, 1)), p)
     }
 
     /// The joint update of the global stage on one batch of lockstep steps (all views),
@@ -386,150 +431,104 @@ impl GlobalLearner {
     ///    Adam step on both phases' gradients; encoder routing: detached).
     ///
     /// The workers' own losses use r^c under the paper routing and r under the encoder one.
-    pub fn update(&mut self, workers: &mut [WorkerLearner], b: &Batch, gamma: f64, tau: f64) -> GlobalLosses {
+    pub fn update(&mut self, workers: &mut Workers, b: &Batch, gamma: f64, tau: f64) -> GlobalLosses {
         let stage = self.stage().expect("the joint update pools with attention");
-        let views = workers.len();
+        let views = workers.members();
         let worker_reward = match stage {
             GlobalStage::Paper => &b.reward_c,
             GlobalStage::Encoder => &b.reward,
         };
-        let per_view: Vec<ViewBatch> = (0..views).map(|v| ViewBatch::of(b, v, worker_reward)).collect();
-        for w in workers.iter_mut() {
-            w.critic_opt.zero_grad();
-            w.actor_opt.zero_grad();
-        }
+        let gb = GroupBatch::of_views(b, worker_reward);
+        workers.critic_opt.zero_grad();
+        workers.actor_opt.zero_grad();
         self.critic_opt.zero_grad();
         self.actor_opt.zero_grad();
-        let encoded: Vec<EncodedView> = workers.iter().zip(&per_view).map(|(w, v)| w.encode(v)).collect();
-        let z: Vec<Tensor> = encoded.iter().map(|e| e.detached.shallow_clone()).collect();
-        let z_next: Vec<Tensor> = encoded.iter().map(|e| e.z_next.shallow_clone()).collect();
+        let e = workers.encode(&gb);
 
         // Phase 1: critics.
-        let mut worker_critic = Vec::new();
-        let mut total = Tensor::zeros([], (Kind::Float, b.obs.device()));
-        for ((w, vb), e) in workers.iter().zip(&per_view).zip(&encoded) {
-            let l = w.critic_loss(vb, e, gamma);
-            worker_critic.push(l.double_value(&[]));
-            total += l;
-        }
-        let online: Vec<&WorkerNet> = workers.iter().map(|w| &w.net).collect();
-        let (x, p) = Self::pool(&online, &z, &b.live, &self.net.g, stage, true);
+        let lc = workers.critic_losses(&gb, &e, gamma);
+        let (x, p) = Self::pool(&workers.net, &e.detached, &b.live, &self.net.g, stage, true);
         let qc = value(&self.net.critic, &x, &b.action);
         let y: Tensor = tch::no_grad(|| {
-            let targets: Vec<&WorkerNet> = workers.iter().map(|w| &w.target).collect();
-            let (xn, _) = Self::pool(&targets, &z_next, &b.next_live, &self.target.g, stage, false);
+            let (xn, _) = Self::pool(&workers.target, &e.z_next, &b.next_live, &self.target.g, stage, false);
             let an = policy(&self.target.actor, &xn);
             &b.reward_c + (1.0 - &b.terminated) * value(&self.target.critic, &xn, &an) * gamma
         });
         let lgc = (qc - y).square().mean(Kind::Float);
-        let global_critic = lgc.double_value(&[]);
-        (total + lgc).backward();
-        for w in workers.iter_mut() {
-            w.critic_opt.step();
-        }
+        (lc.sum(Kind::Float) + &lgc).backward();
+        workers.critic_opt.step();
         self.critic_opt.step();
 
         // Phase 2: actors. The workers' actor gradients of phase 1 stay and add up.
-        let mut worker_actor = Vec::new();
-        let mut total = Tensor::zeros([], (Kind::Float, b.obs.device()));
-        for ((w, vb), e) in workers.iter().zip(&per_view).zip(&encoded) {
-            let l = w.actor_loss(vb, e);
-            worker_actor.push(l.double_value(&[]));
-            total += l;
-        }
+        let la = workers.actor_losses(&gb, &e);
         let xa = match stage {
-            GlobalStage::Paper => {
-                let online: Vec<&WorkerNet> = workers.iter().map(|w| &w.net).collect();
-                Self::pool(&online, &z, &b.live, &self.net.g, stage, true).0
-            }
+            GlobalStage::Paper => Self::pool(&workers.net, &e.detached, &b.live, &self.net.g, stage, true).0,
             GlobalStage::Encoder => x.detach(),
         };
         let lga = -value(&self.net.critic, &xa, &policy(&self.net.actor, &xa)).mean(Kind::Float);
-        let global_actor = lga.double_value(&[]);
-        (total + lga).backward();
-        for w in workers.iter_mut() {
-            w.actor_opt.step();
-            w.soft_update(tau);
-        }
+        (la.sum(Kind::Float) + &lga).backward();
+        workers.actor_opt.step();
+        workers.soft_update(tau);
         self.actor_opt.step();
         soft_update(&self.target.critic_flat, &self.net.critic_flat, tau);
         soft_update(&self.target.actor_flat, &self.net.actor_flat, tau);
-        let attention: Vec<f64> =
-            (0..views).map(|v| p.select(1, v as i64).mean(Kind::Float).double_value(&[])).collect();
+        let attention = adrl_common::nets::to_vec(&p.mean_dim(0, false, Kind::Float));
         GlobalLosses {
-            critic: global_critic,
-            actor: global_actor,
-            workers: worker_critic
-                .into_iter()
-                .zip(worker_actor)
-                .map(|(critic, actor)| Losses { critic, actor })
-                .collect(),
-            attention,
+            critic: lgc.double_value(&[]),
+            actor: lga.double_value(&[]),
+            workers: losses_of(&lc, &la),
+            attention: attention.into_iter().take(views).map(f64::from).collect(),
         }
     }
 
     /// `Diagnostics` of the global network (ADRL's pooled state, FT-COMB's concatenation).
-    pub fn diagnose(&self, workers: &[WorkerLearner], b: &Batch, mc: &Tensor) -> Diagnostics {
+    pub fn diagnose(&self, workers: &Workers, b: &Batch, mc: &Tensor) -> Diagnostics {
         tch::no_grad(|| {
-            let nets: Vec<&WorkerNet> = workers.iter().map(|w| &w.net).collect();
             let x = match self.stage() {
                 Some(stage) => {
-                    let z: Vec<Tensor> =
-                        nets.iter().enumerate().map(|(v, n)| n.features(&b.obs.select(1, v as i64))).collect();
-                    Self::pool(&nets, &z, &b.live, &self.net.g, stage, false).0
+                    let z = workers.net.features(&views_of(&b.obs));
+                    Self::pool(&workers.net, &z, &b.live, &self.net.g, stage, false).0
                 }
-                None => Self::concat(&nets, &b.obs, &b.live),
+                None => Self::concat(&workers.net, &views_of(&b.obs), &b.live),
             };
             Diagnostics::of(&value(&self.net.critic, &x, &b.action), mc, &self.net.actor.forward(&x))
         })
     }
 
-    /// FT-COMB's state: the views' features side by side, zeros for dead views. The
-    /// features keep their gradient: this network's critic loss trains the encoders.
-    pub fn concat(workers: &[&WorkerNet], obs: &Tensor, live: &Tensor) -> Tensor {
-        let xs: Vec<Tensor> = workers
-            .iter()
-            .enumerate()
-            .map(|(w, net)| {
-                let m = live.select(1, w as i64).to_kind(Kind::Float).unsqueeze(1);
-                net.features(&obs.select(1, w as i64)) * m
-            })
-            .collect();
-        Tensor::cat(&xs, 1)
+    /// FT-COMB's state: the views' features side by side ([B, N * F]), zeros for dead
+    /// views (`live` [B, N]). The features keep their gradient: this network's critic loss
+    /// trains the encoders. `obs`: [N, B, ...].
+    pub fn concat(net: &WorkerNet, obs: &[Tensor], live: &Tensor) -> Tensor {
+        let z = net.features(obs);
+        let mask = live.transpose(0, 1).unsqueeze(2).to_kind(Kind::Float);
+        let b = z.size()[1];
+        (z * mask).transpose(0, 1).reshape([b, -1])
     }
 
     /// FT-COMB: one DDPG update of the network on the concatenated features; the critic
     /// loss trains Q, and through the features every view's encoder.
-    pub fn update_concat(&mut self, workers: &mut [WorkerLearner], b: &Batch, gamma: f64, tau: f64) -> Losses {
-        for w in workers.iter_mut() {
-            w.critic_opt.zero_grad();
-        }
+    pub fn update_concat(&mut self, workers: &mut Workers, b: &Batch, gamma: f64, tau: f64) -> Losses {
+        workers.critic_opt.zero_grad();
         self.critic_opt.zero_grad();
-        let online: Vec<&WorkerNet> = workers.iter().map(|w| &w.net).collect();
-        let x = Self::concat(&online, &b.obs, &b.live);
+        let x = Self::concat(&workers.net, &views_of(&b.obs), &b.live);
         let q = value(&self.net.critic, &x, &b.action);
         let y: Tensor = tch::no_grad(|| {
-            let targets: Vec<&WorkerNet> = workers.iter().map(|w| &w.target).collect();
-            let xn = Self::concat(&targets, &b.next_obs, &b.next_live);
+            let xn = Self::concat(&workers.target, &views_of(&b.next_obs), &b.next_live);
             let an = policy(&self.target.actor, &xn);
             &b.reward + (1.0 - &b.terminated) * value(&self.target.critic, &xn, &an) * gamma
         });
         let lc = (q - y).square().mean(Kind::Float);
         lc.backward();
-        // Only the encoders have gradients in the workers' critic stores (their own Q heads
-        // are unused: Adam leaves parameters without gradient in place).
-        for w in workers.iter_mut() {
-            w.critic_opt.step();
-        }
+        // Only the encoders have gradients in the workers' critic store (their own Q heads
+        // are unused and never move: their gradients, hence Adam's moments, stay zero).
+        workers.critic_opt.step();
         self.critic_opt.step();
         self.actor_opt.zero_grad();
         let xd = x.detach();
         let la = -value(&self.net.critic, &xd, &policy(&self.net.actor, &xd)).mean(Kind::Float);
         la.backward();
         self.actor_opt.step();
-        for w in workers.iter_mut() {
-            soft_update(&w.target.critic_flat, &w.net.critic_flat, tau);
-        }
+        soft_update(&workers.target.critic_flat, &workers.net.critic_flat, tau);
         soft_update(&self.target.critic_flat, &self.net.critic_flat, tau);
         soft_update(&self.target.actor_flat, &self.net.actor_flat, tau);
         Losses { critic: lc.double_value(&[]), actor: la.double_value(&[]) }
@@ -610,7 +609,7 @@ mod tests {
         r
     }
 
-    /// Sum of |grad| over a worker's variables whose name contains `part`.
+    /// Sum of |grad| over the variables whose name contains `part`.
     fn grad_sum(net: &WorkerNet, part: &str) -> f64 {
         net.named_variables()
             .iter()
@@ -619,162 +618,166 @@ mod tests {
             .sum()
     }
 
-    /// Backward of the global critic's and actor's objectives alone, from fresh networks;
-    /// returns the workers (with their gradients) and the global learner.
-    fn global_gradients(stage: GlobalStage) -> (Vec<WorkerLearner>, GlobalLearner) {
-        let views = 3;
-        let workers: Vec<WorkerLearner> =
-            (0..views).map(|_| WorkerLearner::new(&spec(), Device::Cpu, 1e-3, 1e-3)).collect();
-        let global = GlobalLearner::new(&spec(), views, 0.1, Pooling::Attention(stage), Device::Cpu, (1e-3, 1e-3));
-        let mut rng = rand::rngs::StdRng::seed_from_u64(5);
-        let b = lockstep_replay(views).sample(8, None, &mut rng, Device::Cpu).unwrap();
-        for w in &workers {
-            for (_, mut t) in w.net.named_variables() {
-                t.zero_grad();
-            }
-        }
-        let online: Vec<&WorkerNet> = workers.iter().map(|w| &w.net).collect();
-        // The encoder's output as the joint update gets it: detached.
-        let z: Vec<Tensor> = (0..views).map(|v| online[v].features(&b.obs.select(1, v as i64)).detach()).collect();
-        let (x, _) = GlobalLearner::pool(&online, &z, &b.live, &global.net.g, stage, true);
-        let critic = value(&global.net.critic, &x, &b.action).mean(Kind::Float);
-        let actor = value(&global.net.critic, &x, &policy(&global.net.actor, &x)).mean(Kind::Float);
-        (critic + actor).backward();
-        (workers, global)
-    }
-
     #[test]
     fn the_global_losses_never_reach_the_encoders_and_reach_the_workers_fc_layers_as_routed() {
         for stage in [GlobalStage::Paper, GlobalStage::Encoder] {
-            let (workers, global) = global_gradients(stage);
-            for w in &workers {
-                assert_eq!(grad_sum(&w.net, "enc."), 0.0, "{stage:?}: an encoder got a global gradient");
-                assert!(grad_sum(&w.net, "critic/q.") > 0.0, "{stage:?}: f_w must carry the gradient to Q^(w)'s FC");
-                let actor_fc = grad_sum(&w.net, "actor/mu.");
-                match stage {
-                    GlobalStage::Paper => assert!(actor_fc > 0.0, "x^(w) must carry the gradient to mu^(w)'s FC"),
-                    GlobalStage::Encoder => assert_eq!(actor_fc, 0.0, "x^(w) is the detached encoder output"),
-                }
+            let views = 3;
+            let workers = Workers::new(&spec(), views, Device::Cpu, 1e-3, 1e-3);
+            let global = GlobalLearner::new(&spec(), views, 0.1, Pooling::Attention(stage), Device::Cpu, (1e-3, 1e-3));
+            let mut rng = rand::rngs::StdRng::seed_from_u64(5);
+            let b = lockstep_replay(views).sample(8, None, &mut rng, Device::Cpu).unwrap();
+            // The encoders' output as the joint update gets it: detached.
+            let z = workers.net.features(&views_of(&b.obs)).detach();
+            let (x, _) = GlobalLearner::pool(&workers.net, &z, &b.live, &global.net.g, stage, true);
+            let critic = value(&global.net.critic, &x, &b.action).mean(Kind::Float);
+            let actor = value(&global.net.critic, &x, &policy(&global.net.actor, &x)).mean(Kind::Float);
+            (critic + actor).backward();
+            assert_eq!(grad_sum(&workers.net, "enc."), 0.0, "{stage:?}: an encoder got a global gradient");
+            assert!(grad_sum(&workers.net, "critic/q.") > 0.0, "{stage:?}: f_w must carry the gradient to Q^(w)'s FC");
+            let actor_fc = grad_sum(&workers.net, "actor/mu.");
+            match stage {
+                GlobalStage::Paper => assert!(actor_fc > 0.0, "x^(w) must carry the gradient to mu^(w)'s FC"),
+                GlobalStage::Encoder => assert_eq!(actor_fc, 0.0, "x^(w) is the detached encoder output"),
             }
             assert!(global.net.g.grad().abs().sum(Kind::Float).double_value(&[]) > 0.0, "g must be trained");
         }
     }
 
-    fn copies(of: &[WorkerLearner]) -> Vec<WorkerLearner> {
-        of.iter()
-            .map(|a| {
-                let mut c = WorkerLearner::new(&spec(), Device::Cpu, 1e-3, 1e-3);
-                c.net.load_flat_params(&a.net.flat_params()).unwrap();
-                c.target.load_flat_params(&a.target.flat_params()).unwrap();
-                c
-            })
-            .collect()
+    /// A copy of every member's networks and targets.
+    fn copy(of: &Workers) -> Workers {
+        let mut c = Workers::new(&spec(), of.members(), Device::Cpu, 1e-3, 1e-3);
+        c.net.copy_from(&of.net);
+        c.target.copy_from(&of.target);
+        c
     }
 
-    /// Variables of a worker by name.
-    fn weights(w: &WorkerLearner) -> Vec<(String, Vec<f32>)> {
-        w.net.named_variables().iter().map(|(n, t)| (n.clone(), adrl_common::nets::to_vec(t))).collect()
+    /// Adam's first moments (after one step: 0.1 * the gradient) of variables named `part`.
+    fn moments(w: &Workers, part: &str) -> Vec<f32> {
+        let mut m = w.critic_opt.state("c");
+        m.extend(w.actor_opt.state("a"));
+        m.iter()
+            .filter(|(k, _)| k.contains(".m.") && k.contains(part))
+            .flat_map(|(_, t)| adrl_common::nets::to_vec(t))
+            .collect()
     }
 
     #[test]
     fn a_joint_update_moves_encoders_only_by_their_own_loss_and_fc_layers_by_the_global_one() {
-        // Same start, two runs: the joint update, and each worker's own DDPG update on its
-        // view alone (with the reward the routing gives the workers). The encoders must end
+        // Same start, two runs: the joint update, and the workers' own DDPG update on their
+        // views alone (with the reward the routing gives the workers). The encoders must end
         // identical: the global losses add nothing to them. The FC layers the global losses
-        // reach must differ (paper routing: actor and critic FC; encoder routing: critic FC,
-        // through f_w).
+        // reach get another gradient (paper routing: actor and critic FC; encoder routing:
+        // critic FC, through f_w); Adam's first step is about lr * sign(gradient) whatever
+        // its size, so the gradients are compared through Adam's first moments.
         for stage in [GlobalStage::Paper, GlobalStage::Encoder] {
             let views = 2;
-            let mut joint: Vec<WorkerLearner> =
-                (0..views).map(|_| WorkerLearner::new(&spec(), Device::Cpu, 1e-3, 1e-3)).collect();
+            let mut joint = Workers::new(&spec(), views, Device::Cpu, 1e-3, 1e-3);
             let mut g = GlobalLearner::new(&spec(), views, 0.1, Pooling::Attention(stage), Device::Cpu, (1e-3, 1e-3));
             // Copies, not seeds: other tests draw from libtorch's global generator concurrently.
-            let mut alone = copies(&joint);
+            let mut alone = copy(&joint);
             let mut rng = rand::rngs::StdRng::seed_from_u64(6);
             let b = lockstep_replay(views).sample(8, None, &mut rng, Device::Cpu).unwrap();
             g.update(&mut joint, &b, 0.99, 0.01);
             let reward = if stage == GlobalStage::Paper { &b.reward_c } else { &b.reward };
-            for (v, w) in alone.iter_mut().enumerate() {
-                let vb = ViewBatch::of(&b, v, reward);
-                w.critic_opt.zero_grad();
-                w.actor_opt.zero_grad();
-                let e = w.encode(&vb);
-                w.critic_loss(&vb, &e, 0.99).backward();
-                w.critic_opt.step();
-                w.actor_opt.zero_grad();
-                w.actor_loss(&vb, &e).backward();
-                w.actor_opt.step();
+            alone.update(&GroupBatch::of_views(&b, reward), 0.99, 0.01, None);
+            for ((n, x), (_, y)) in joint.net.encoder_variables().iter().zip(alone.net.encoder_variables()) {
+                let diff = (x - y).abs().max().double_value(&[]);
+                assert!(diff < 1e-7, "{stage:?}: {n} differs by {diff}");
             }
-            for (a, b) in joint.iter().zip(&alone) {
-                for ((n, x), (_, y)) in weights(a).iter().zip(weights(b)) {
-                    let diff = x.iter().zip(&y).map(|(p, q)| (p - q).abs()).fold(0f32, f32::max);
-                    if n.contains("enc.") {
-                        assert!(diff < 1e-7, "{stage:?}: {n} differs by {diff}");
-                    }
-                }
-                // Adam's first step moves a weight by about lr * sign(gradient) whatever its
-                // size, so compare the gradients themselves: the first moments (0.1 g).
-                let moments = |w: &WorkerLearner, part: &str| -> Vec<f32> {
-                    let mut m = w.critic_opt.state("c");
-                    m.extend(w.actor_opt.state("a"));
-                    m.iter()
-                        .filter(|(k, _)| k.contains(".m.") && k.contains(part))
-                        .flat_map(|(_, t)| adrl_common::nets::to_vec(t))
-                        .collect()
-                };
-                let moved = |part: &str| {
-                    moments(a, part).iter().zip(moments(b, part)).map(|(p, q)| (p - q).abs()).fold(0f32, f32::max)
-                };
-                let (critic_fc, actor_fc) = (moved("q.fc"), moved("mu.fc"));
-                assert!(critic_fc > 0.0, "{stage:?}: the critic FC layers got no global gradient");
-                if stage == GlobalStage::Paper {
-                    assert!(actor_fc > 0.0, "{stage:?}: the actor FC layers got no global gradient");
-                }
+            let moved = |part: &str| {
+                moments(&joint, part).iter().zip(moments(&alone, part)).map(|(p, q)| (p - q).abs()).fold(0f32, f32::max)
+            };
+            assert!(moved("q.fc") > 0.0, "{stage:?}: the critic FC layers got no global gradient");
+            if stage == GlobalStage::Paper {
+                assert!(moved("mu.fc") > 0.0, "{stage:?}: the actor FC layers got no global gradient");
             }
+        }
+    }
+
+    #[test]
+    fn a_group_update_equals_each_worker_updated_alone() {
+        // Batching the workers into one update must not couple them: two workers updated
+        // together end where each ends when updated as a one-member group on its own view.
+        let views = 2;
+        let mut together = Workers::new(&spec(), views, Device::Cpu, 1e-3, 1e-3);
+        let mut rng = rand::rngs::StdRng::seed_from_u64(9);
+        let b = lockstep_replay(views).sample(8, None, &mut rng, Device::Cpu).unwrap();
+        let singles: Vec<Workers> = (0..views)
+            .map(|m| {
+                let mut one = Workers::new(&spec(), 1, Device::Cpu, 1e-3, 1e-3);
+                one.net.load_member_params(0, &together.net.member_params(m)).unwrap();
+                one.target.load_member_params(0, &together.target.member_params(m)).unwrap();
+                one
+            })
+            .collect();
+        together.update(&GroupBatch::of_views(&b, &b.reward), 0.99, 0.01, None);
+        for (m, mut one) in singles.into_iter().enumerate() {
+            let gb = GroupBatch::of_views(&b, &b.reward);
+            let own = GroupBatch {
+                obs: vec![gb.obs[m].shallow_clone()],
+                next_obs: vec![gb.next_obs[m].shallow_clone()],
+                action: gb.action.narrow(0, m as i64, 1),
+                reward: gb.reward.narrow(0, m as i64, 1),
+                terminated: gb.terminated.narrow(0, m as i64, 1),
+                live: gb.live.narrow(0, m as i64, 1),
+                both_live: gb.both_live.narrow(0, m as i64, 1),
+            };
+            one.update(&own, 0.99, 0.01, None);
+            let (a, b) = (together.net.member_params(m), one.net.member_params(0));
+            let diff = a.iter().zip(&b).map(|(x, y)| (x - y).abs()).fold(0f32, f32::max);
+            assert!(diff < 1e-5, "worker {m} differs by {diff} when updated in a group");
         }
     }
 
     #[test]
     fn ft_comb_concatenates_every_views_features_and_trains_the_encoders() {
         let views = 3;
-        let mut workers: Vec<WorkerLearner> =
-            (0..views).map(|_| WorkerLearner::new(&spec(), Device::Cpu, 1e-3, 1e-3)).collect();
+        let mut workers = Workers::new(&spec(), views, Device::Cpu, 1e-3, 1e-3);
         let mut ft = GlobalLearner::new(&spec(), views, 0.0, Pooling::Concat, Device::Cpu, (1e-3, 1e-3));
         let mut rng = rand::rngs::StdRng::seed_from_u64(8);
         let b = lockstep_replay(views).sample(8, None, &mut rng, Device::Cpu).unwrap();
-        let online: Vec<&WorkerNet> = workers.iter().map(|w| &w.net).collect();
-        let x = GlobalLearner::concat(&online, &b.obs, &b.live);
+        let obs = views_of(&b.obs);
+        let x = GlobalLearner::concat(&workers.net, &obs, &b.live);
         let f = spec().feature_dim();
         assert_eq!(x.size(), vec![8, views as i64 * f]);
         // View 1's block is worker 1's features of view 1.
-        let own = workers[1].net.features(&b.obs.select(1, 1));
+        let own = workers.net.features(&obs).get(1);
         assert!((x.narrow(1, f, f) - own).abs().max().double_value(&[]) < 1e-6);
         // A dead view contributes zeros.
         let dead = b.live.copy();
         let _ = dead.select(1, 2).fill_(0);
-        let xd = GlobalLearner::concat(&online, &b.obs, &dead);
+        let xd = GlobalLearner::concat(&workers.net, &obs, &dead);
         assert_eq!(xd.narrow(1, 2 * f, f).abs().sum(Kind::Float).double_value(&[]), 0.0);
         // The acting path gives the same layout: features side by side.
         let feats: Vec<Vec<f32>> = (0..views).map(|v| vec![0.1 * v as f32; f as usize]).collect();
         let (a, p) = ft.act(&feats, &[0.0; 3], &[true; 3]);
         assert_eq!((a.len(), p.len()), (2, 3));
-        let conv_before: Vec<f32> =
-            workers[0].net.conv_variables().iter().flat_map(|(_, t)| adrl_common::nets::to_vec(t)).collect();
+        let enc = |w: &Workers| -> Vec<f32> {
+            w.net.encoder_variables().iter().flat_map(|(_, t)| adrl_common::nets::to_vec(t)).collect()
+        };
+        let heads = |w: &Workers| -> Vec<f32> {
+            w.net
+                .named_variables()
+                .iter()
+                .filter(|(n, _)| n.contains("q."))
+                .flat_map(|(_, t)| adrl_common::nets::to_vec(t))
+                .collect()
+        };
+        let (enc_before, heads_before) = (enc(&workers), heads(&workers));
         ft.update_concat(&mut workers, &b, 0.99, 0.01);
-        let conv_after: Vec<f32> =
-            workers[0].net.conv_variables().iter().flat_map(|(_, t)| adrl_common::nets::to_vec(t)).collect();
-        assert_ne!(conv_before, conv_after, "FT-COMB's critic loss must train the encoders");
+        assert_ne!(enc_before, enc(&workers), "FT-COMB's critic loss must train the encoders");
+        assert_eq!(heads_before, heads(&workers), "the workers' own Q heads are not FT-COMB's and must not move");
     }
 
     #[test]
     fn worker_ddpg_update_reduces_the_critic_loss_on_a_fixed_batch() {
-        let mut w = WorkerLearner::new(&spec(), Device::Cpu, 1e-3, 1e-3);
+        let mut w = Workers::new(&spec(), 1, Device::Cpu, 1e-3, 1e-3);
         let mut rng = rand::rngs::StdRng::seed_from_u64(7);
-        let b = lockstep_replay(1).sample(16, None, &mut rng, Device::Cpu).unwrap();
-        let first = w.update(&b, 0.9, 0.0).critic;
+        let b = GroupBatch::of_own(&[lockstep_replay(1).sample(16, None, &mut rng, Device::Cpu).unwrap()]);
+        let first = w.update(&b, 0.9, 0.0, None)[0].critic;
         let mut last = first;
         for _ in 0..60 {
-            last = w.update(&b, 0.9, 0.0).critic;
+            last = w.update(&b, 0.9, 0.0, None)[0].critic;
         }
         assert!(last < first * 0.5, "{first} -> {last}");
     }

@@ -15,16 +15,17 @@ use tch::Tensor;
 
 use super::{
     ActorPlan, Bookkeeping, BuildContext, DIAGNOSTIC_BATCH, LockstepAction, LockstepStep, LockstepStored, LogWindow,
-    Method, MethodKind, TrainContext, load_workers, plans, workers_tensors,
+    Method, MethodKind, TrainContext, plans,
 };
 use crate::combine::{self, Rule};
 use crate::replay::{Arrival, Replay};
-use crate::training::{Diagnostics, WorkerLearner};
+use crate::training::{Diagnostics, GroupBatch, Workers};
 
 pub struct Act {
     cfg: Config,
     rule: Rule,
-    workers: Vec<WorkerLearner>,
+    /// One worker per camera.
+    workers: Workers,
     /// One replay of lockstep steps: every view's frame, the applied action, the reward.
     book: Bookkeeping,
 }
@@ -43,7 +44,7 @@ impl MethodKind for Act {
         Ok(Act {
             cfg: cfg.clone(),
             rule,
-            workers: (0..ctx.views()).map(|_| WorkerLearner::new(&spec, ctx.device, d.actor_lr, d.critic_lr)).collect(),
+            workers: Workers::new(&spec, ctx.views(), ctx.device, d.actor_lr, d.critic_lr),
             book: Bookkeeping::new(vec![ctx.replay(ctx.views())]),
         })
     }
@@ -80,7 +81,7 @@ impl Method for Act {
     }
 
     fn lockstep_action(&mut self, step: &LockstepStep, rng: &mut StdRng) -> LockstepAction {
-        let reports = step.view_reports(self.workers.len(), self.book.replays[0].action_dim);
+        let reports = step.view_reports(self.workers.members(), self.book.replays[0].action_dim);
         let mut action = (self.rule)(&reports.worker_actions, &step.live);
         add_noise(&mut action, self.cfg.adrl.eps_init, rng);
         LockstepAction { action, attention: Vec::new() }
@@ -91,8 +92,8 @@ impl Method for Act {
         let mut done = 0;
         for _ in 0..self.book.clock.tick(d.updates_per_tick) {
             let Some(batch) = lockstep_batch(&self.book.replays[0], &self.cfg, ctx) else { continue };
-            for (w, worker) in self.workers.iter_mut().enumerate() {
-                let l = worker.update_view(&batch, w, d.gamma, d.tau);
+            let losses = self.workers.update(&GroupBatch::of_views(&batch, &batch.reward), d.gamma, d.tau, None);
+            for (w, l) in losses.iter().enumerate() {
                 self.book.losses.insert(format!("worker{w}_critic"), l.critic);
                 self.book.losses.insert(format!("worker{w}_actor"), l.actor);
             }
@@ -102,19 +103,19 @@ impl Method for Act {
     }
 
     fn worker_params(&self) -> Vec<(usize, Vec<f32>)> {
-        self.workers.iter().enumerate().map(|(w, l)| (w, l.net.flat_params())).collect()
+        (0..self.workers.members()).map(|w| (w, self.workers.params_of(w))).collect()
     }
 
     fn params_per_worker(&self) -> usize {
-        self.workers[0].net.num_params()
+        self.workers.net.num_params()
     }
 
     fn checkpoint_tensors(&self) -> Vec<(String, Tensor)> {
-        workers_tensors(&self.workers)
+        self.workers.named_tensors("workers")
     }
 
     fn load_checkpoint_tensors(&mut self, saved: &HashMap<String, Tensor>) -> Result<()> {
-        load_workers(&mut self.workers, saved)
+        self.workers.load_named("workers", saved)
     }
 
     fn bookkeeping(&self) -> Option<&Bookkeeping> {
@@ -130,14 +131,18 @@ impl Method for Act {
     }
 
     fn log_window(&mut self) -> LogWindow {
-        self.book.window(self.cfg.adrl.eps_init, self.workers.len(), true)
+        self.book.window(self.cfg.adrl.eps_init, self.workers.members(), true)
     }
 
     fn diagnostics(&self, ctx: &mut TrainContext) -> BTreeMap<String, Diagnostics> {
         let mut out = BTreeMap::new();
         if let Some((b, mc)) = self.book.replays[0].sample_with_returns(DIAGNOSTIC_BATCH, None, ctx.rng, ctx.device) {
-            for (w, worker) in self.workers.iter().enumerate() {
-                out.insert(format!("worker{w}"), worker.diagnose(&b, w, &mc));
+            let n = self.workers.members() as i64;
+            let gb = GroupBatch::of_views(&b, &b.reward);
+            for (w, d) in
+                self.workers.diagnose(&gb, &mc.unsqueeze(0).expand([n, -1, -1], false)).into_iter().enumerate()
+            {
+                out.insert(format!("worker{w}"), d);
             }
         }
         out
@@ -153,7 +158,7 @@ impl Method for Act {
 
     fn act_deterministic(&self, obs: &[Vec<f32>]) -> (Vec<f32>, Vec<f64>) {
         let actions: Vec<Vec<f32>> =
-            self.workers.iter().zip(obs).map(|(w, o)| w.net.evaluate(o, FeatureSource::Encoder).1).collect();
+            self.workers.net.evaluate_members(obs, FeatureSource::Encoder).into_iter().map(|e| e.1).collect();
         ((self.rule)(&actions, &vec![true; actions.len()]), Vec::new())
     }
 }

@@ -23,16 +23,17 @@ use tch::Tensor;
 use super::act::{add_noise, push_lockstep};
 use super::{
     ActorPlan, BuildContext, LockstepAction, LockstepStep, LockstepStored, LogWindow, Method, MethodKind, Replies,
-    TickProgress, TrainContext, load_workers, plans, push_own_steps, workers_tensors,
+    TickProgress, TrainContext, own_batches, plans, push_own_steps,
 };
 use crate::attention::{ExplorationLevels, deviations, modified_reward};
 use crate::replay::Replay;
 use crate::schedule::{Schedule, SchedulePosition};
-use crate::training::{Diagnostics, GlobalLearner, Pooling, UpdateClock, WorkerLearner};
+use crate::training::{Diagnostics, GlobalLearner, Pooling, UpdateClock, Workers};
 
 pub struct Adrl {
     cfg: Config,
-    workers: Vec<WorkerLearner>,
+    /// One worker per camera, updated together.
+    workers: Workers,
     global: GlobalLearner,
     /// Worker w's own episodes (workers' stage).
     worker_replays: Vec<Replay>,
@@ -65,7 +66,7 @@ impl MethodKind for Adrl {
         let schedule = Schedule::new(&cfg.adrl, cfg.run.total_steps, views);
         Ok(Adrl {
             cfg: cfg.clone(),
-            workers: (0..views).map(|_| WorkerLearner::new(&spec, ctx.device, d.actor_lr, d.critic_lr)).collect(),
+            workers: Workers::new(&spec, views, ctx.device, d.actor_lr, d.critic_lr),
             global: GlobalLearner::new(
                 &spec,
                 views,
@@ -132,19 +133,16 @@ impl Adrl {
             }
             return true;
         }
-        let mut did = false;
-        for w in 0..self.workers.len() {
-            if self.worker_replays[w].len() < d.warmup {
-                continue;
-            }
-            if let Some(batch) = self.worker_replays[w].sample(d.batch_size, None, ctx.rng, ctx.device) {
-                let l = self.workers[w].update(&batch, d.gamma, d.tau);
-                self.losses.insert(format!("worker{w}_critic"), l.critic);
-                self.losses.insert(format!("worker{w}_actor"), l.actor);
-                did = true;
-            }
+        // Every worker on a batch of its own replay, all in one update.
+        let Some((batch, active, _)) = own_batches(&self.worker_replays, d.batch_size, d.warmup, false, ctx) else {
+            return false;
+        };
+        let losses = self.workers.update(&batch, d.gamma, d.tau, Some(&active));
+        for (w, l) in losses.iter().enumerate().filter(|(w, _)| active[*w]) {
+            self.losses.insert(format!("worker{w}_critic"), l.critic);
+            self.losses.insert(format!("worker{w}_actor"), l.actor);
         }
-        did
+        true
     }
 }
 
@@ -177,7 +175,7 @@ impl Method for Adrl {
     }
 
     fn lockstep_action(&mut self, step: &LockstepStep, rng: &mut StdRng) -> LockstepAction {
-        let r = step.view_reports(self.workers.len(), self.global_replay.action_dim);
+        let r = step.view_reports(self.workers.members(), self.global_replay.action_dim);
         let (mut action, p) = self.global.act(&r.features, &r.q_values, &step.live);
         add_noise(&mut action, self.state.exploration.eps_global(), rng);
         for (acc, pw) in self.attention_sum.iter_mut().zip(&p) {
@@ -212,21 +210,21 @@ impl Method for Adrl {
     }
 
     fn worker_params(&self) -> Vec<(usize, Vec<f32>)> {
-        self.workers.iter().enumerate().map(|(w, l)| (w, l.net.flat_params())).collect()
+        (0..self.workers.members()).map(|w| (w, self.workers.params_of(w))).collect()
     }
 
     fn params_per_worker(&self) -> usize {
-        self.workers[0].net.num_params()
+        self.workers.net.num_params()
     }
 
     fn checkpoint_tensors(&self) -> Vec<(String, Tensor)> {
-        let mut v = workers_tensors(&self.workers);
+        let mut v = self.workers.named_tensors("workers");
         v.extend(self.global.named_tensors("g"));
         v
     }
 
     fn load_checkpoint_tensors(&mut self, saved: &HashMap<String, Tensor>) -> Result<()> {
-        load_workers(&mut self.workers, saved)?;
+        self.workers.load_named("workers", saved)?;
         self.global.load_named("g", saved)
     }
 
@@ -276,7 +274,7 @@ impl Method for Adrl {
         self.attention_sum.iter_mut().for_each(|a| *a = 0.0);
         self.attention_count = 0;
         LogWindow {
-            eps: (0..self.workers.len()).map(|w| self.state.exploration.eps(w)).collect(),
+            eps: (0..self.workers.members()).map(|w| self.state.exploration.eps(w)).collect(),
             attention,
             attention_g: self.global.net.g_values(),
             losses: self.losses.clone(),
@@ -291,9 +289,9 @@ impl Method for Adrl {
         if let Some((b, mc)) = self.global_replay.sample_with_returns(n, None, ctx.rng, ctx.device) {
             out.insert("global".to_string(), self.global.diagnose(&self.workers, &b, &mc));
         }
-        for (w, (worker, replay)) in self.workers.iter().zip(&self.worker_replays).enumerate() {
-            if let Some((b, mc)) = replay.sample_with_returns(n, None, ctx.rng, ctx.device) {
-                out.insert(format!("worker{w}"), worker.diagnose(&b, 0, &mc));
+        if let Some((b, active, Some(mc))) = own_batches(&self.worker_replays, n, 2, true, ctx) {
+            for (w, d) in self.workers.diagnose(&b, &mc).into_iter().enumerate().filter(|(w, _)| active[*w]) {
+                out.insert(format!("worker{w}"), d);
             }
         }
         out
@@ -302,7 +300,7 @@ impl Method for Adrl {
     fn summary_fields(&self) -> serde_json::Map<String, serde_json::Value> {
         let mut m = serde_json::Map::new();
         m.insert("position".into(), serde_json::to_value(self.state.position).expect("serialises"));
-        let eps: Vec<f64> = (0..self.workers.len()).map(|w| self.state.exploration.eps(w)).collect();
+        let eps: Vec<f64> = (0..self.workers.members()).map(|w| self.state.exploration.eps(w)).collect();
         m.insert("eps".into(), serde_json::json!(eps));
         m.insert("attention_g".into(), serde_json::json!(self.global.net.g_values()));
         m.insert(
@@ -325,7 +323,7 @@ impl Method for Adrl {
 
     fn act_deterministic(&self, obs: &[Vec<f32>]) -> (Vec<f32>, Vec<f64>) {
         let source = feature_source(self.cfg.adrl.global_stage);
-        let evals: Vec<_> = self.workers.iter().zip(obs).map(|(w, o)| w.net.evaluate(o, source)).collect();
+        let evals = self.workers.net.evaluate_members(obs, source);
         let features: Vec<Vec<f32>> = evals.iter().map(|e| e.0.clone()).collect();
         let f: Vec<f64> = evals.iter().map(|e| e.2 as f64).collect();
         self.global.act(&features, &f, &vec![true; evals.len()])

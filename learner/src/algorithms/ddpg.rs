@@ -16,11 +16,12 @@ use super::{
     plans, push_own_steps,
 };
 use crate::replay::Replay;
-use crate::training::{Diagnostics, WorkerLearner};
+use crate::training::{Diagnostics, GroupBatch, Workers};
 
 pub struct Ddpg {
     cfg: Config,
-    learner: WorkerLearner,
+    /// The one network (a one-member group).
+    learner: Workers,
     /// One replay ring per actor, sampled as one memory.
     book: Bookkeeping,
 }
@@ -34,7 +35,7 @@ impl MethodKind for Ddpg {
         let d = &ctx.cfg.ddpg;
         Ok(Ddpg {
             cfg: ctx.cfg.clone(),
-            learner: WorkerLearner::new(&ctx.spec(), ctx.device, d.actor_lr, d.critic_lr),
+            learner: Workers::new(&ctx.spec(), 1, ctx.device, d.actor_lr, d.critic_lr),
             book: Bookkeeping::new((0..ctx.views()).map(|_| ctx.replay(1)).collect()),
         })
     }
@@ -66,7 +67,7 @@ impl Method for Ddpg {
             let Some(batch) = Replay::sample_union(&self.book.replays, d.batch_size, ctx.rng, ctx.device) else {
                 continue;
             };
-            let l = self.learner.update(&batch, d.gamma, d.tau);
+            let l = self.learner.update(&GroupBatch::of_own(&[batch]), d.gamma, d.tau, None)[0];
             self.book.losses.insert("critic".into(), l.critic);
             self.book.losses.insert("actor".into(), l.actor);
             done += 1;
@@ -75,7 +76,7 @@ impl Method for Ddpg {
     }
 
     fn worker_params(&self) -> Vec<(usize, Vec<f32>)> {
-        vec![(0, self.learner.net.flat_params())]
+        vec![(0, self.learner.params_of(0))]
     }
 
     fn params_per_worker(&self) -> usize {
@@ -83,11 +84,11 @@ impl Method for Ddpg {
     }
 
     fn checkpoint_tensors(&self) -> Vec<(String, Tensor)> {
-        self.learner.named_tensors("w0")
+        self.learner.named_tensors("workers")
     }
 
     fn load_checkpoint_tensors(&mut self, saved: &HashMap<String, Tensor>) -> Result<()> {
-        self.learner.load_named("w0", saved)
+        self.learner.load_named("workers", saved)
     }
 
     fn bookkeeping(&self) -> Option<&Bookkeeping> {
@@ -111,7 +112,7 @@ impl Method for Ddpg {
         let ring = self.book.replays.iter().max_by_key(|r| r.len()).expect("one ring per actor");
         let mut out = BTreeMap::new();
         if let Some((b, mc)) = ring.sample_with_returns(DIAGNOSTIC_BATCH, None, ctx.rng, ctx.device) {
-            out.insert("net".to_string(), self.learner.diagnose(&b, 0, &mc));
+            out.insert("net".to_string(), self.learner.diagnose(&GroupBatch::of_own(&[b]), &mc.unsqueeze(0))[0]);
         }
         out
     }

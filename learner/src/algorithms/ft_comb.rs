@@ -15,14 +15,14 @@ use tch::Tensor;
 use super::act::{add_noise, lockstep_batch, lockstep_summary, push_lockstep};
 use super::{
     ActorPlan, Bookkeeping, BuildContext, DIAGNOSTIC_BATCH, LockstepAction, LockstepStep, LockstepStored, LogWindow,
-    Method, MethodKind, TrainContext, load_workers, plans, workers_tensors,
+    Method, MethodKind, TrainContext, plans,
 };
-use crate::training::{Diagnostics, GlobalLearner, Pooling, WorkerLearner};
+use crate::training::{Diagnostics, GlobalLearner, Pooling, Workers};
 
 pub struct FtComb {
     cfg: Config,
     /// The views' encoders (their actor/critic heads are unused).
-    encoders: Vec<WorkerLearner>,
+    encoders: Workers,
     net: GlobalLearner,
     /// One replay of lockstep steps.
     book: Bookkeeping,
@@ -39,7 +39,7 @@ impl MethodKind for FtComb {
         let views = ctx.views();
         Ok(FtComb {
             cfg: cfg.clone(),
-            encoders: (0..views).map(|_| WorkerLearner::new(&spec, ctx.device, d.actor_lr, d.critic_lr)).collect(),
+            encoders: Workers::new(&spec, views, ctx.device, d.actor_lr, d.critic_lr),
             net: GlobalLearner::new(
                 &spec,
                 views,
@@ -64,7 +64,7 @@ impl Method for FtComb {
     }
 
     fn lockstep_action(&mut self, step: &LockstepStep, rng: &mut StdRng) -> LockstepAction {
-        let r = step.view_reports(self.encoders.len(), self.book.replays[0].action_dim);
+        let r = step.view_reports(self.encoders.members(), self.book.replays[0].action_dim);
         let (mut action, _) = self.net.act(&r.features, &r.q_values, &step.live);
         add_noise(&mut action, self.cfg.adrl.eps_init, rng);
         LockstepAction { action, attention: Vec::new() }
@@ -84,21 +84,21 @@ impl Method for FtComb {
     }
 
     fn worker_params(&self) -> Vec<(usize, Vec<f32>)> {
-        self.encoders.iter().enumerate().map(|(w, l)| (w, l.net.flat_params())).collect()
+        (0..self.encoders.members()).map(|w| (w, self.encoders.params_of(w))).collect()
     }
 
     fn params_per_worker(&self) -> usize {
-        self.encoders[0].net.num_params()
+        self.encoders.net.num_params()
     }
 
     fn checkpoint_tensors(&self) -> Vec<(String, Tensor)> {
-        let mut v = workers_tensors(&self.encoders);
+        let mut v = self.encoders.named_tensors("workers");
         v.extend(self.net.named_tensors("g"));
         v
     }
 
     fn load_checkpoint_tensors(&mut self, saved: &HashMap<String, Tensor>) -> Result<()> {
-        load_workers(&mut self.encoders, saved)?;
+        self.encoders.load_named("workers", saved)?;
         self.net.load_named("g", saved)
     }
 
@@ -115,7 +115,7 @@ impl Method for FtComb {
     }
 
     fn log_window(&mut self) -> LogWindow {
-        self.book.window(self.cfg.adrl.eps_init, self.encoders.len(), true)
+        self.book.window(self.cfg.adrl.eps_init, self.encoders.members(), true)
     }
 
     fn diagnostics(&self, ctx: &mut TrainContext) -> BTreeMap<String, Diagnostics> {
@@ -135,8 +135,7 @@ impl Method for FtComb {
     }
 
     fn act_deterministic(&self, obs: &[Vec<f32>]) -> (Vec<f32>, Vec<f64>) {
-        let evals: Vec<_> =
-            self.encoders.iter().zip(obs).map(|(w, o)| w.net.evaluate(o, FeatureSource::Encoder)).collect();
+        let evals: Vec<_> = self.encoders.net.evaluate_members(obs, FeatureSource::Encoder);
         let features: Vec<Vec<f32>> = evals.iter().map(|e| e.0.clone()).collect();
         let f: Vec<f64> = evals.iter().map(|e| e.2 as f64).collect();
         (self.net.act(&features, &f, &vec![true; evals.len()]).0, Vec::new())

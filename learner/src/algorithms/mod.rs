@@ -31,7 +31,7 @@ use tch::{Device, Tensor};
 
 use crate::replay::Replay;
 use crate::schedule::SchedulePosition;
-use crate::training::{Diagnostics, UpdateClock, WorkerLearner};
+use crate::training::{Diagnostics, GroupBatch, UpdateClock};
 
 /// What one actor process runs for a method.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -421,16 +421,39 @@ pub fn push_own_steps(replays: &mut [Replay], replies: &Replies) {
     }
 }
 
-/// Checkpoint names of a list of workers: `w0.`, `w1.`, ...
-pub fn workers_tensors(workers: &[WorkerLearner]) -> Vec<(String, Tensor)> {
-    workers.iter().enumerate().flat_map(|(w, l)| l.named_tensors(&format!("w{w}"))).collect()
-}
-
-pub fn load_workers(workers: &mut [WorkerLearner], saved: &HashMap<String, Tensor>) -> Result<()> {
-    for (w, l) in workers.iter_mut().enumerate() {
-        l.load_named(&format!("w{w}"), saved)?;
+/// One batch per worker from its own replay, as one group batch; `active` marks the
+/// workers whose replay has `warmup` arrivals (the others ride along with a copy of
+/// another's batch and count zero). None before any replay is ready. With `returns`, only
+/// transitions of finished episodes, and their discounted returns [N, B, 1].
+pub fn own_batches(
+    replays: &[Replay],
+    n: usize,
+    warmup: usize,
+    returns: bool,
+    ctx: &mut TrainContext,
+) -> Option<(GroupBatch, Vec<bool>, Option<Tensor>)> {
+    let mut drawn: Vec<Option<(crate::replay::Batch, Option<Tensor>)>> = replays
+        .iter()
+        .map(|r| {
+            if r.len() < warmup {
+                return None;
+            }
+            if returns {
+                r.sample_with_returns(n, None, ctx.rng, ctx.device).map(|(b, g)| (b, Some(g)))
+            } else {
+                r.sample(n, None, ctx.rng, ctx.device).map(|b| (b, None))
+            }
+        })
+        .collect();
+    let active: Vec<bool> = drawn.iter().map(|d| d.is_some()).collect();
+    let stand_in =
+        drawn.iter().flatten().next().map(|(b, g)| (b.shallow_clone(), g.as_ref().map(|g| g.shallow_clone())))?;
+    for d in drawn.iter_mut().filter(|d| d.is_none()) {
+        *d = Some((stand_in.0.shallow_clone(), stand_in.1.as_ref().map(|g| g.shallow_clone())));
     }
-    Ok(())
+    let (batches, mc): (Vec<crate::replay::Batch>, Vec<Option<Tensor>>) = drawn.into_iter().flatten().unzip();
+    let mc = returns.then(|| Tensor::stack(&mc.into_iter().flatten().collect::<Vec<_>>(), 0));
+    Some((GroupBatch::of_own(&batches), active, mc))
 }
 
 /// Plans shared by several methods.
