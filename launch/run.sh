@@ -10,6 +10,5 @@ actors="${1:-4}"
 [[ "$actors" =~ ^[0-9]+$ ]] || { echo "usage: launch/run.sh N [adrl train options]   (N = number of views, 1-4)" >&2; exit 2; }
 shift || true
 . launch/setup.sh
-echo "[run.sh] building (first time: ~10 minutes, mostly libtorch bindings)" >&2
-cargo build --release --quiet -p adrl
+adrl_build -p adrl
 exec ./target/release/adrl train --actors "$actors" "$@"

@@ -75,6 +75,17 @@ export LD_LIBRARY_PATH="$LIBTORCH/lib:$MUJOCO_DYNAMIC_LINK_DIR${LD_LIBRARY_PATH:
 # Fewer malloc trims: measured ~30% faster large train steps with libtorch.
 export GLIBC_TUNABLES="${GLIBC_TUNABLES:-glibc.malloc.mmap_max=0:glibc.malloc.trim_threshold=17179869184}"
 export ADRL_ROOT
+
+# `cargo build` with visible progress the first time (libtorch's bindings take minutes and a
+# quiet build looks stuck), quiet once the tree has been built.
+adrl_build() {
+  if [ -x "$ADRL_ROOT/target/release/adrl" ]; then
+    cargo build --release --quiet "$@"
+  else
+    printf '[setup] first build: about 7 minutes on 2 cores (most of it compiling the libtorch bindings, torch-sys); cargo shows each crate as it compiles\n' >&2
+    cargo build --release "$@"
+  fi
+}
 [[ "$_adrl_opts" == *e* ]] || set +e
 [[ "$_adrl_opts" == *u* ]] || set +u
 [ "$_adrl_pipefail" = 1 ] || set +o pipefail

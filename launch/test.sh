@@ -7,9 +7,14 @@ cd "$(dirname "${BASH_SOURCE[0]}")/.."
 echo "[test.sh] cargo fmt --check" >&2
 cargo fmt --all -- --check
 echo "[test.sh] cargo clippy (warnings are errors)" >&2
-cargo clippy --release --all-targets --quiet -- -D warnings
+if [ -x target/release/adrl ]; then
+  cargo clippy --release --all-targets --quiet -- -D warnings
+else
+  echo "[test.sh] first build: about 7 minutes on 2 cores (most of it the libtorch bindings); cargo lists each crate" >&2
+  cargo clippy --release --all-targets -- -D warnings
+fi
 echo "[test.sh] building the adrl binary the system tests start" >&2
-cargo build --release --quiet -p adrl
+adrl_build -p adrl
 echo "[test.sh] cargo test" >&2
 # One test at a time: the system tests start 2-5 processes each on a 2-core machine.
 cargo test --release --workspace "$@" -- --test-threads=1

@@ -32,6 +32,17 @@ fn config_errors_are_one_line_and_create_no_run() {
         ("env.task=\"cartpole\"", "cartpole"),
         ("net.device=\"tpu\"", "net.device"),
         ("nonsense", "section.key=value"),
+        // Zero, negative and non-finite deadlines, intervals, rates and sizes.
+        ("runtime.actor_deadline_ms=0", "runtime.actor_deadline_ms"),
+        ("runtime.learner_deadline_ms=0", "runtime.learner_deadline_ms"),
+        ("runtime.param_every_updates=0", "runtime.param_every_updates"),
+        ("run.total_steps=0", "run.total_steps"),
+        ("ddpg.updates_per_tick=-0.5", "ddpg.updates_per_tick"),
+        ("ddpg.critic_lr=nan", "ddpg.critic_lr"),
+        ("ddpg.tau=inf", "ddpg.tau"),
+        ("adrl.stage_ratio_last=0.0", "adrl.stage_ratio_last"),
+        ("env.env_noise_var=-0.01", "env.env_noise_var"),
+        ("eval.during_training_episodes=0", "eval.during_training_episodes"),
     ] {
         fails_with(&["train", "--set", &set_out, "--set", set], needle);
     }

@@ -117,6 +117,11 @@ fn an_experiment_trains_evaluates_reports_and_reuses_its_runs() {
         assert!(report.contains(needle), "report lacks {needle}:\n{report}");
     }
     assert!(out.join("reports/tiny/training-hopper-stairs.png").exists());
+    // Every table renders (heading, header, delimiter, rows): Table 1 per task, its raw
+    // twin, the budgets, the irrelevant views, the attention.
+    let tables = check_markdown_tables(&report);
+    assert!(tables >= 5, "{tables} tables in:\n{report}");
+    assert!(report.contains("ADRL - method") && report.contains("["), "no intervals or comparisons:\n{report}");
     assert!(out.join("adrl-n2-hopper-stairs-s1/eval/noise0.01-irrelevant1.json").exists());
     assert!(!out.join("act-avg-n2-hopper-stairs-s1/eval/noise0.01-irrelevant1.json").exists());
     // Started again: nothing is trained or evaluated twice.

@@ -171,3 +171,32 @@ fn a_killed_learner_is_restarted_from_its_checkpoint_and_the_actors_rejoin() {
     assert!(s["tick"].as_u64().unwrap() > from);
     assert!(!text.contains("actor 0 exited") && !text.contains("actor 1 exited (exit status: 3"), "{text}");
 }
+
+#[test]
+fn a_learner_killed_before_its_first_checkpoint_starts_over_and_the_run_goes_on() {
+    let run_id = "fault-kill-learner-early";
+    let out = scratch(run_id);
+    let run = LiveRun::start(train_command(2, run_id, &overrides(&out, &["runtime.checkpoint_every_ticks=100000"])));
+    let (at, _) = run.wait_for("(tick 20)", 0, MINUTE).expect("progress");
+    assert!(!out.join(run_id).join("checkpoint/COMPLETE").exists(), "a checkpoint exists already");
+    let pgrep = std::process::Command::new("pgrep")
+        .args(["-f", &format!("learner --run-dir {}", out.join(run_id).display())])
+        .output()
+        .unwrap();
+    let pid: u32 = String::from_utf8_lossy(&pgrep.stdout).lines().next().expect("learner pid").trim().parse().unwrap();
+    sigkill(pid);
+    let (i, line) = run
+        .wait_for("restarting it from the start", at, MINUTE)
+        .unwrap_or_else(|| panic!("not restarted:\n{}", run.text()));
+    assert!(line.contains("killed by signal 9"), "{line}");
+    run.wait_for("2/2 views live", i, MINUTE).unwrap_or_else(|| panic!("actors did not rejoin:\n{}", run.text()));
+    let (k, _) = run.wait_for("(tick 20)", i, MINUTE).unwrap_or_else(|| panic!("no progress after:\n{}", run.text()));
+    assert!(k > i);
+    let run_dir = out.join(run_id);
+    let (status, text) = run.stop();
+    assert!(status.success(), "{text}");
+    assert!(!text.contains("learner exit 1"), "{text}");
+    let s = summary(&run_dir);
+    assert_eq!(s["resumed_from_tick"], serde_json::Value::Null, "started over, not resumed: {s}");
+    assert!(s["tick"].as_u64().unwrap() >= 20);
+}

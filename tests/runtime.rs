@@ -34,6 +34,43 @@ fn four_actors_both_modes_every_step_received_lockstep_identical_params_everywhe
     assert!(train.contains("global_critic"), "no global update logged");
     assert!(run_dir.join("checkpoint/COMPLETE").exists());
     assert!(shm_left(run_id).is_empty(), "shared memory left: {:?}", shm_left(run_id));
+    check_tensorboard_files(&run_dir);
+}
+
+/// The run's TensorBoard event files read back: CRCs, the file version, the training
+/// scalars and the episode returns, at increasing environment steps. Where Python's
+/// `tensorboard` package is installed, its own reader must see the same tags.
+fn check_tensorboard_files(run_dir: &std::path::Path) {
+    let files: Vec<std::path::PathBuf> =
+        std::fs::read_dir(run_dir.join("tb")).expect("a tb/ folder").flatten().map(|e| e.path()).collect();
+    assert_eq!(files.len(), 1, "{files:?}");
+    let (versioned, scalars) = adrl_learner::tensorboard::read_scalars(&files[0]).unwrap();
+    assert!(versioned, "the first event names the file version");
+    for tag in ["train/ticks_per_s", "train/mean_return", "train/losses/global_critic", "episode/return_global"] {
+        assert!(
+            scalars.iter().any(|(t, _, _)| t == tag),
+            "no {tag} in {:?}",
+            scalars.iter().map(|s| &s.0).collect::<Vec<_>>()
+        );
+    }
+    let returns: Vec<i64> = scalars.iter().filter(|(t, _, _)| t == "episode/return_workers").map(|s| s.1).collect();
+    assert!(returns.len() >= 4 && returns.windows(2).all(|w| w[0] <= w[1]), "{returns:?}");
+    let python = std::process::Command::new("python3")
+        .args([
+            "-c",
+            "import sys\nfrom tensorboard.backend.event_processing.event_accumulator import EventAccumulator as E\n\
+             a = E(sys.argv[1]); a.Reload(); print(len(a.Scalars('train/mean_return')))",
+            files[0].to_str().unwrap(),
+        ])
+        .output();
+    match python {
+        Ok(o) if o.status.success() => {
+            let n: usize = String::from_utf8_lossy(&o.stdout).trim().parse().unwrap();
+            let ours = scalars.iter().filter(|(t, _, _)| t == "train/mean_return").count();
+            assert_eq!(n, ours, "tensorboard's reader sees another number of points");
+        }
+        _ => println!("(the tensorboard Python package is not installed: checked with our own reader only)"),
+    }
 }
 
 #[test]

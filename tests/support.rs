@@ -180,3 +180,52 @@ impl LiveRun {
         (status, self.text())
     }
 }
+
+/// Every markdown table of `md` renders: a heading or a paragraph before it, then a header
+/// row, a delimiter row (`|---|...`) and at least one row, every row with the header's
+/// number of cells. Returns the number of tables.
+pub fn check_markdown_tables(md: &str) -> usize {
+    let lines: Vec<&str> = md.lines().collect();
+    let cells = |l: &str| l.trim().trim_matches('|').split('|').count();
+    let mut tables = 0;
+    let mut i = 0;
+    while i < lines.len() {
+        if !lines[i].trim_start().starts_with('|') {
+            i += 1;
+            continue;
+        }
+        let start = i;
+        while i < lines.len() && lines[i].trim_start().starts_with('|') {
+            i += 1;
+        }
+        let table = &lines[start..i];
+        let before = lines[..start].iter().rev().find(|l| !l.trim().is_empty());
+        assert!(
+            before.is_some_and(|l| !l.trim_start().starts_with('|')),
+            "a table without a heading or text before it at line {}",
+            start + 1
+        );
+        assert!(
+            start == 0 || lines[start - 1].trim().is_empty(),
+            "no blank line before the table at line {}",
+            start + 1
+        );
+        assert!(table.len() >= 3, "table at line {} has no rows:\n{}", start + 1, table.join("\n"));
+        let delim = table[1].trim().trim_matches('|');
+        assert!(
+            delim.split('|').all(|c| {
+                let c = c.trim();
+                !c.is_empty() && c.chars().all(|ch| ch == '-' || ch == ':')
+            }),
+            "the second line of the table at line {} is not a delimiter: {}",
+            start + 1,
+            table[1]
+        );
+        let n = cells(table[0]);
+        for (k, row) in table.iter().enumerate() {
+            assert_eq!(cells(row), n, "row {k} of the table at line {} has another number of cells: {row}", start + 1);
+        }
+        tables += 1;
+    }
+    tables
+}

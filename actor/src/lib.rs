@@ -77,9 +77,27 @@ pub fn run(cfg: &Config, run_id: &str, id: usize, stop: Arc<AtomicBool>) -> Resu
         action_dim: dim as u32,
         ..Default::default()
     };
+    // A send waits (up to the publisher's 1 s) while the learner's buffer is full: it is
+    // busy training (a paper-sized update takes seconds). A wait that ends in delivery is
+    // only worth a note, once; a step that is really dropped is an error. A hello that finds
+    // no room is dropped quietly: the learner has it, or will get the next one.
+    let slow_noted = std::cell::Cell::new(false);
     let send = |h: StepHeader, frame: &[u8], features: &[f32]| -> Result<()> {
-        if let Err(e) = protocol::send_step(&publisher, h, frame, features) {
-            eprintln!("actor {id}: step {} not delivered: {e:#}", h.tick);
+        let t0 = Instant::now();
+        let marker = h.flags & (flags::HELLO | flags::BYE) != 0;
+        match protocol::send_step(&publisher, h, frame, features) {
+            Ok(_) if t0.elapsed() > Duration::from_millis(200) && !slow_noted.replace(true) => eprintln!(
+                "actor {id}: the learner is slow to read (busy training): step {} waited {:.1} s for room, then went through",
+                h.tick,
+                t0.elapsed().as_secs_f64()
+            ),
+            Ok(_) => {}
+            Err(_) if marker => {}
+            Err(e) => eprintln!(
+                "actor {id}: step {} dropped: the learner read nothing for {:.1} s ({e:#})",
+                h.tick,
+                t0.elapsed().as_secs_f64()
+            ),
         }
         let _ = notifier.notify();
         Ok(())
@@ -117,9 +135,16 @@ pub fn run(cfg: &Config, run_id: &str, id: usize, stop: Arc<AtomicBool>) -> Resu
         // Until the learner addresses us, say hello now and then: subscribers connect
         // lazily, so the first hello can be lost. A learner silent for a second may have been
         // restarted and not know us: say hello again.
-        if (!joined || last_control.elapsed() > Duration::from_secs(1))
-            && last_hello.elapsed() > Duration::from_millis(300)
-        {
+        // Every 0.3 s until it joins; after that, while the learner is silent (busy or
+        // restarted), every 0.3 s up to 5 s apart, growing with the silence, so that a
+        // learner deep in a long update finds a few hellos, not a full buffer.
+        let silence = last_control.elapsed();
+        let hello_every = if joined {
+            (silence / 4).clamp(Duration::from_millis(300), Duration::from_secs(5))
+        } else {
+            Duration::from_millis(300)
+        };
+        if (!joined || silence > Duration::from_secs(1)) && last_hello.elapsed() > hello_every {
             marker(flags::HELLO, param_version)?;
             last_hello = Instant::now();
         }

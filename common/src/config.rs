@@ -539,28 +539,69 @@ impl Config {
 
     /// Range checks serde cannot express. Each message says which key and what is allowed.
     pub fn validate(&self) -> Result<(), String> {
-        let e = &self.env;
-        let n = &self.net;
-        let d = &self.ddpg;
-        let a = &self.adrl;
-        let checks: [(bool, String); 22] = [
-            (self.run.actors >= 1, "run.actors must be at least 1".into()),
+        let (r, e, n, d, a) = (&self.run, &self.env, &self.net, &self.ddpg, &self.adrl);
+        let (p, a3, ev, rt) = (&self.ppo, &self.a3c, &self.eval, &self.runtime);
+        // Every count, size, interval, deadline and rate: (key, value, what it must be).
+        let mut v = Checks::default();
+        v.at_least("run.actors", r.actors, 1);
+        v.at_least("run.total_steps", r.total_steps, 1);
+        v.at_least("run.log_every", r.log_every, 1);
+        v.within("env.frame_size", e.frame_size, 8, 512);
+        v.within("env.render_scale", e.render_scale, 1, 8);
+        v.within("env.frame_stack", e.frame_stack, 1, 16);
+        v.at_least("env.action_repeat", e.action_repeat, 1);
+        v.at_least("env.max_episode_steps", e.max_episode_steps, 1);
+        v.non_negative("env.env_noise_var", e.env_noise_var);
+        v.non_negative("env.perturbed_view_var", e.perturbed_view_var);
+        v.at_least("net.conv_filters", n.conv_filters, 1);
+        v.at_least("net.conv_kernel", n.conv_kernel, 1);
+        v.at_least("net.bottleneck", n.bottleneck, 0);
+        v.at_least("net.learner_threads", n.learner_threads, 1);
+        v.positive("ddpg.actor_lr", d.actor_lr);
+        v.positive("ddpg.critic_lr", d.critic_lr);
+        v.in_unit("ddpg.gamma", d.gamma);
+        v.in_unit("ddpg.tau", d.tau);
+        v.at_least("ddpg.batch_size", d.batch_size, 1);
+        v.non_negative("ddpg.updates_per_tick", d.updates_per_tick);
+        v.at_least("adrl.iterations", a.iterations, 1);
+        v.positive("adrl.stage_ratio_first", a.stage_ratio_first);
+        v.positive("adrl.stage_ratio_last", a.stage_ratio_last);
+        v.non_negative("adrl.deviation_weight", a.deviation_weight);
+        v.finite("adrl.attention_init", a.attention_init);
+        v.at_least("adrl.eps_window", a.eps_window, 1);
+        v.non_negative("adrl.eps_scale", a.eps_scale);
+        v.non_negative("adrl.eps_min", a.eps_min);
+        v.non_negative("adrl.eps_max", a.eps_max);
+        v.non_negative("adrl.eps_init", a.eps_init);
+        v.at_least("ppo.rollout_steps", p.rollout_steps, 1);
+        v.at_least("ppo.epochs", p.epochs, 1);
+        v.at_least("ppo.minibatch_size", p.minibatch_size, 1);
+        v.positive("ppo.lr", p.lr);
+        v.positive("ppo.clip", p.clip);
+        v.non_negative("ppo.gae_lambda", p.gae_lambda);
+        v.non_negative("ppo.value_coef", p.value_coef);
+        v.non_negative("ppo.entropy_coef", p.entropy_coef);
+        v.finite("ppo.init_log_std", p.init_log_std);
+        v.positive("ppo.max_grad_norm", p.max_grad_norm);
+        v.at_least("a3c.n_steps", a3.n_steps, 1);
+        v.positive("a3c.lr", a3.lr);
+        v.non_negative("a3c.value_coef", a3.value_coef);
+        v.non_negative("a3c.entropy_coef", a3.entropy_coef);
+        v.finite("a3c.init_log_std", a3.init_log_std);
+        v.positive("a3c.max_grad_norm", a3.max_grad_norm);
+        v.at_least("eval.episodes", ev.episodes, 1);
+        v.non_negative("eval.env_noise_var", ev.env_noise_var);
+        v.at_least("eval.during_training_episodes", ev.during_training_episodes, 1);
+        v.at_least("runtime.param_every_updates", rt.param_every_updates, 1);
+        v.at_least("runtime.actor_deadline_ms", rt.actor_deadline_ms, 1);
+        v.at_least("runtime.learner_deadline_ms", rt.learner_deadline_ms, 1);
+        if let Some(msg) = v.first {
+            return Err(msg);
+        }
+        let checks: [(bool, String); 10] = [
             (
-                self.run.actors <= MAX_VIEWS,
-                format!(
-                    "run.actors = {} but a task has only {MAX_VIEWS} cameras; use 1 to {MAX_VIEWS}",
-                    self.run.actors
-                ),
-            ),
-            (self.run.log_every >= 1, "run.log_every must be at least 1".into()),
-            (e.frame_size >= 8 && e.frame_size <= 512, format!("env.frame_size = {} must be in 8..=512", e.frame_size)),
-            (e.render_scale >= 1 && e.render_scale <= 8, "env.render_scale must be in 1..=8".into()),
-            (e.frame_stack >= 1 && e.frame_stack <= 16, "env.frame_stack must be in 1..=16".into()),
-            (e.action_repeat >= 1, "env.action_repeat must be at least 1".into()),
-            (e.max_episode_steps >= 1, "env.max_episode_steps must be at least 1".into()),
-            (
-                e.env_noise_var >= 0.0 && e.perturbed_view_var >= 0.0,
-                "env.env_noise_var and env.perturbed_view_var are variances: use values >= 0".into(),
+                r.actors <= MAX_VIEWS,
+                format!("run.actors = {} but a task has only {MAX_VIEWS} cameras; use 1 to {MAX_VIEWS}", r.actors),
             ),
             (
                 e.perturbed_view.is_none_or(|v| v < MAX_VIEWS),
@@ -574,64 +615,38 @@ impl Config {
                 !n.conv_strides.is_empty() && n.conv_strides.iter().all(|&s| s >= 1),
                 "net.conv_strides needs >= 1 layer, each stride >= 1".into(),
             ),
-            (n.conv_filters >= 1 && n.conv_kernel >= 1, "net.conv_filters and net.conv_kernel must be >= 1".into()),
             (
-                n.bottleneck >= 0 && !n.fc.is_empty() && n.fc.iter().all(|&u| u >= 1),
-                "net.fc needs >= 1 layer of >= 1 unit; net.bottleneck >= 0".into(),
+                !n.fc.is_empty() && n.fc.iter().all(|&u| u >= 1) && n.vector_encoder.iter().all(|&u| u >= 1),
+                "net.fc needs >= 1 layer, and every layer of net.fc and net.vector_encoder >= 1 unit".into(),
             ),
             (n.device == "cpu" || n.device == "cuda", format!("net.device = '{}': use \"cpu\" or \"cuda\"", n.device)),
-            (d.actor_lr > 0.0 && d.critic_lr > 0.0, "ddpg.actor_lr and ddpg.critic_lr must be > 0".into()),
-            (d.gamma > 0.0 && d.gamma <= 1.0, "ddpg.gamma must be in (0, 1]".into()),
-            (d.tau > 0.0 && d.tau <= 1.0, "ddpg.tau must be in (0, 1]".into()),
             (
-                d.batch_size >= 1 && d.replay_capacity >= d.batch_size,
-                "ddpg.batch_size must be >= 1 and <= ddpg.replay_capacity".into(),
-            ),
-            (a.iterations >= 1, "adrl.iterations must be at least 1".into()),
-            (
-                a.stage_ratio_first > 0.0 && a.stage_ratio_last > 0.0 && a.eps_window >= 1,
-                "adrl.stage_ratio_first/last must be > 0 and adrl.eps_window >= 1".into(),
+                d.replay_capacity >= d.batch_size,
+                format!(
+                    "ddpg.replay_capacity = {} must hold at least one batch (ddpg.batch_size = {})",
+                    d.replay_capacity, d.batch_size
+                ),
             ),
             (
-                a.eps_min >= 0.0 && a.eps_min <= a.eps_max && a.deviation_weight >= 0.0 && d.updates_per_tick >= 0.0,
-                "need 0 <= adrl.eps_min <= adrl.eps_max, adrl.deviation_weight >= 0, ddpg.updates_per_tick >= 0".into(),
+                a.eps_min <= a.eps_max,
+                format!("adrl.eps_min = {} must not exceed adrl.eps_max = {}", a.eps_min, a.eps_max),
             ),
+            (
+                r.algo != Algo::Ddpg || r.actors == 1,
+                format!(
+                    "run.algo = \"ddpg\" is one worker on the front view: set run.actors = 1 (d3pg runs {} copies)",
+                    r.actors
+                ),
+            ),
+            (p.gae_lambda <= 1.0, format!("ppo.gae_lambda = {} must be in [0, 1]", p.gae_lambda)),
         ];
         for (ok, msg) in checks {
             if !ok {
                 return Err(msg);
             }
         }
-        let (p, a3) = (&self.ppo, &self.a3c);
-        let algo_checks: [(bool, String); 5] = [
-            (
-                self.run.algo != Algo::Ddpg || self.run.actors == 1,
-                format!(
-                    "run.algo = \"ddpg\" is one worker on the front view: set run.actors = 1 (d3pg runs {} copies)",
-                    self.run.actors
-                ),
-            ),
-            (
-                p.rollout_steps >= 1 && p.epochs >= 1 && p.minibatch_size >= 1 && p.lr > 0.0 && p.clip > 0.0,
-                "ppo.rollout_steps, ppo.epochs, ppo.minibatch_size must be >= 1; ppo.lr and ppo.clip > 0".into(),
-            ),
-            (
-                (0.0..=1.0).contains(&p.gae_lambda) && p.max_grad_norm > 0.0 && a3.max_grad_norm > 0.0,
-                "ppo.gae_lambda must be in [0, 1]; ppo/a3c.max_grad_norm > 0".into(),
-            ),
-            (a3.n_steps >= 1 && a3.lr > 0.0, "a3c.n_steps must be >= 1 and a3c.lr > 0".into()),
-            (
-                self.eval.episodes >= 1 && self.eval.env_noise_var >= 0.0,
-                "eval.episodes must be >= 1 and eval.env_noise_var >= 0".into(),
-            ),
-        ];
-        for (ok, msg) in algo_checks {
-            if !ok {
-                return Err(msg);
-            }
-        }
         // The encoder must leave at least one pixel.
-        if self.conv_output_side() < 1 {
+        if e.observation == Observation::Pixels && self.conv_output_side() < 1 {
             return Err(format!(
                 "net.conv_strides {:?} with kernel {} shrink a {}x{} frame to nothing; use a larger env.frame_size or smaller strides",
                 n.conv_strides, n.conv_kernel, e.frame_size, e.frame_size
@@ -655,6 +670,57 @@ impl Config {
             return None;
         }
         Some(self.env.perturbed_view.unwrap_or((self.run.seed as usize * 7919) % self.run.actors.max(1)))
+    }
+}
+
+/// Range checks of config values; keeps the first failure, a line naming the key.
+#[derive(Default)]
+struct Checks {
+    first: Option<String>,
+}
+
+impl Checks {
+    fn fail(&mut self, msg: String) {
+        if self.first.is_none() {
+            self.first = Some(msg);
+        }
+    }
+
+    fn at_least<T: PartialOrd + std::fmt::Display>(&mut self, key: &str, v: T, min: T) {
+        if v < min {
+            self.fail(format!("{key} = {v}: must be at least {min}"));
+        }
+    }
+
+    fn within<T: PartialOrd + std::fmt::Display>(&mut self, key: &str, v: T, lo: T, hi: T) {
+        if v < lo || v > hi {
+            self.fail(format!("{key} = {v}: must be in {lo}..={hi}"));
+        }
+    }
+
+    fn finite(&mut self, key: &str, v: f64) {
+        if !v.is_finite() {
+            self.fail(format!("{key} = {v}: must be a finite number"));
+        }
+    }
+
+    fn positive(&mut self, key: &str, v: f64) {
+        if !(v.is_finite() && v > 0.0) {
+            self.fail(format!("{key} = {v}: must be a finite number > 0"));
+        }
+    }
+
+    fn non_negative(&mut self, key: &str, v: f64) {
+        if !(v.is_finite() && v >= 0.0) {
+            self.fail(format!("{key} = {v}: must be a finite number >= 0"));
+        }
+    }
+
+    /// (0, 1].
+    fn in_unit(&mut self, key: &str, v: f64) {
+        if !(v.is_finite() && v > 0.0 && v <= 1.0) {
+            self.fail(format!("{key} = {v}: must be in (0, 1]"));
+        }
     }
 }
 
@@ -746,6 +812,31 @@ mod tests {
         ] {
             let err = Config::from_toml(text, "x").unwrap_err().to_string();
             assert!(err.contains(key), "{text}: {err}");
+        }
+    }
+
+    #[test]
+    fn zero_negative_and_non_finite_sizes_rates_and_deadlines_are_refused_by_key() {
+        for (set, key) in [
+            ("runtime.actor_deadline_ms=0", "runtime.actor_deadline_ms"),
+            ("runtime.learner_deadline_ms=0", "runtime.learner_deadline_ms"),
+            ("runtime.param_every_updates=0", "runtime.param_every_updates"),
+            ("run.total_steps=0", "run.total_steps"),
+            ("ddpg.actor_lr=nan", "ddpg.actor_lr"),
+            ("ddpg.critic_lr=inf", "ddpg.critic_lr"),
+            ("ddpg.updates_per_tick=-1.0", "ddpg.updates_per_tick"),
+            ("ddpg.tau=0.0", "ddpg.tau"),
+            ("adrl.stage_ratio_first=inf", "adrl.stage_ratio_first"),
+            ("adrl.eps_scale=-0.5", "adrl.eps_scale"),
+            ("env.env_noise_var=nan", "env.env_noise_var"),
+            ("ppo.lr=0.0", "ppo.lr"),
+            ("a3c.max_grad_norm=-1.0", "a3c.max_grad_norm"),
+            ("eval.during_training_episodes=0", "eval.during_training_episodes"),
+            ("net.learner_threads=0", "net.learner_threads"),
+            ("net.vector_encoder=[0]", "net.vector_encoder"),
+        ] {
+            let err = Config::load(None, &[set.to_string()]).unwrap_err().to_string();
+            assert!(err.contains(key) && err.lines().count() == 1, "{set}: {err}");
         }
     }
 

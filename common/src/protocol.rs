@@ -210,6 +210,7 @@ impl RunChannels {
         let mut config = Config::default();
         config.global.prefix = FileName::new(iox_prefix(run_id).as_bytes()).map_err(ioerr("prefix"))?;
         config.global.set_root_path(&Path::new(IOX_ROOT.as_bytes()).map_err(ioerr("root path"))?);
+        install_global_config(&config, run_id)?;
         Ok(RunChannels { run_id: run_id.to_string(), config })
     }
 
@@ -352,6 +353,26 @@ impl RunChannels {
             .open_or_create()
             .map_err(ioerr("event service"))
     }
+}
+
+/// Make the run's config iceoryx2's process-wide one too. iceoryx2 falls back on it where a
+/// call has no node config (cleaning up after a dead node), and when none is set it looks
+/// for a file and warns that it uses defaults: the run's own settings are the right ones
+/// there, and nothing to warn about. It is set from a file (the only way iceoryx2 offers),
+/// written under `IOX_ROOT` once per run.
+fn install_global_config(config: &Config, run_id: &str) -> Result<()> {
+    let path = format!("{IOX_ROOT}{}config.toml", iox_prefix(run_id));
+    if !std::path::Path::new(&path).exists() {
+        std::fs::create_dir_all(IOX_ROOT).with_context(|| format!("cannot create {IOX_ROOT}"))?;
+        let text = toml::to_string(config).map_err(|e| anyhow!("iceoryx2 config: {e}"))?;
+        // Written to a temporary name and renamed: another process of the run may read it.
+        let tmp = format!("{path}.{}", std::process::id());
+        std::fs::write(&tmp, text).with_context(|| format!("cannot write {tmp}"))?;
+        std::fs::rename(&tmp, &path).with_context(|| format!("cannot write {path}"))?;
+    }
+    let file = FilePath::new(path.as_bytes()).map_err(ioerr("config path"))?;
+    Config::setup_global_config_from_file(&file).map_err(ioerr("global config"))?;
+    Ok(())
 }
 
 /// Send a step message: header + frame bytes + features (f32 little endian).

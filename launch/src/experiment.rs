@@ -45,6 +45,11 @@ pub struct Experiment {
     /// The scenario Table 1 reads (default noise0.01).
     #[serde(default)]
     pub table1_scenario: Option<String>,
+    /// Train every method once per scenario, under that scenario's noise and irrelevant
+    /// views, and evaluate it under the same (the paper's Table 2); otherwise every run
+    /// trains clean and is evaluated under every scenario that applies to it.
+    #[serde(default)]
+    pub train_under_scenarios: bool,
 }
 
 #[derive(Debug, Clone, Deserialize)]
@@ -87,14 +92,35 @@ pub struct PlannedRun {
 }
 
 impl Experiment {
+    /// Load an experiment file. Its relative `config` and `out_dir` are the repository's
+    /// paths (the file's folder's nearest ancestor with `configs/` and `Cargo.toml`; the
+    /// file's own folder if there is none), so it runs from any working folder.
     pub fn load(path: &Path) -> Result<Experiment> {
         let text =
             std::fs::read_to_string(path).with_context(|| format!("cannot read experiment file {}", path.display()))?;
-        let e: Experiment = toml::from_str(&text).map_err(|err| {
+        let mut e: Experiment = toml::from_str(&text).map_err(|err| {
             anyhow::anyhow!("experiment file {}: {} (see configs/experiments/)", path.display(), err.message().trim())
         })?;
         if e.methods.is_empty() || e.tasks.is_empty() || e.seeds.is_empty() || e.scenarios.is_empty() {
             bail!("experiment file {}: methods, tasks, seeds and scenarios must not be empty", path.display());
+        }
+        let base = repository_of(path);
+        if let Some(c) = &e.config
+            && c.is_relative()
+        {
+            e.config = Some(base.join(c));
+        }
+        if e.out_dir.is_relative() {
+            e.out_dir = base.join(&e.out_dir);
+        }
+        if let Some(c) = &e.config
+            && !c.exists()
+        {
+            bail!(
+                "experiment file {}: config {} does not exist; give it relative to the repository root",
+                path.display(),
+                c.display()
+            );
         }
         Ok(e)
     }
@@ -102,44 +128,80 @@ impl Experiment {
     /// Every run, with its resolved config (so a bad override fails before anything runs).
     pub fn plan(&self) -> Result<Vec<PlannedRun>> {
         let mut out = Vec::new();
+        // Under train_under_scenarios, each scenario is one more variant of every method.
+        let variants: Vec<Option<&ScenarioSpec>> =
+            if self.train_under_scenarios { self.scenarios.iter().map(Some).collect() } else { vec![None] };
         for m in &self.methods {
-            for &task in &self.tasks {
-                for &seed in &self.seeds {
-                    let mut ov = vec![
-                        format!("run.out_dir=\"{}\"", self.out_dir.display()),
-                        format!("run.algo=\"{}\"", m.algo.name()),
-                        format!("env.task=\"{}\"", task.name()),
-                        format!("run.seed={seed}"),
-                    ];
-                    let actors = m.actors.or((m.algo == Algo::Ddpg).then_some(1));
-                    if let Some(n) = actors {
-                        ov.push(format!("run.actors={n}"));
+            for &variant in &variants {
+                for &task in &self.tasks {
+                    for &seed in &self.seeds {
+                        if let Some(p) = self.planned(m, variant, task, seed)? {
+                            out.push(p);
+                        }
                     }
-                    ov.extend(self.set.iter().cloned());
-                    ov.extend(m.set.iter().cloned());
-                    let config = Config::load(self.config.as_deref(), &ov).with_context(|| {
-                        format!("experiment {}: method {} on {}", self.name, m.algo.name(), task.name())
-                    })?;
-                    let n = config.run.actors;
-                    let run_id = format!("{}-n{n}-{}-s{seed}", m.algo.name(), task.name());
-                    let scenarios = self
-                        .scenarios
-                        .iter()
-                        .filter(|s| s.algos.as_ref().is_none_or(|a| a.contains(&m.algo)))
-                        .filter(|s| s.actors.is_none_or(|k| k == n))
-                        .map(|s| Scenario {
-                            env_noise_var: s.env_noise_var,
-                            perturbed_view_var: s.perturbed_view_var,
-                            perturbed_view: s.perturbed_view,
-                            irrelevant_views: s.irrelevant_views,
-                        })
-                        .collect();
-                    out.push(PlannedRun { dir: self.out_dir.join(&run_id), run_id, overrides: ov, config, scenarios });
                 }
             }
         }
         Ok(out)
     }
+
+    /// One run of the plan; None where a scenario-trained variant does not apply to the method.
+    fn planned(&self, m: &Method, variant: Option<&ScenarioSpec>, task: Task, seed: u64) -> Result<Option<PlannedRun>> {
+        let mut ov = vec![
+            format!("run.out_dir=\"{}\"", self.out_dir.display()),
+            format!("run.algo=\"{}\"", m.algo.name()),
+            format!("env.task=\"{}\"", task.name()),
+            format!("run.seed={seed}"),
+        ];
+        let actors = m.actors.or((m.algo == Algo::Ddpg).then_some(1));
+        if let Some(n) = actors {
+            ov.push(format!("run.actors={n}"));
+        }
+        ov.extend(self.set.iter().cloned());
+        ov.extend(m.set.iter().cloned());
+        if let Some(s) = variant {
+            ov.extend([
+                format!("env.env_noise_var={}", s.env_noise_var),
+                format!("env.perturbed_view_var={}", s.perturbed_view_var),
+                format!("env.irrelevant_views={}", s.irrelevant_views),
+            ]);
+            if let Some(v) = s.perturbed_view {
+                ov.push(format!("env.perturbed_view={v}"));
+            }
+        }
+        let config = Config::load(self.config.as_deref(), &ov)
+            .with_context(|| format!("experiment {}: method {} on {}", self.name, m.algo.name(), task.name()))?;
+        let n = config.run.actors;
+        let applies =
+            |s: &&ScenarioSpec| s.algos.as_ref().is_none_or(|a| a.contains(&m.algo)) && s.actors.is_none_or(|k| k == n);
+        let as_scenario = |s: &ScenarioSpec| Scenario {
+            env_noise_var: s.env_noise_var,
+            perturbed_view_var: s.perturbed_view_var,
+            perturbed_view: s.perturbed_view,
+            irrelevant_views: s.irrelevant_views,
+        };
+        let (run_id, scenarios) = match variant {
+            Some(s) if !applies(&s) => return Ok(None),
+            Some(s) => (
+                format!("{}-n{n}-{}-s{seed}-trained-{}", m.algo.name(), task.name(), as_scenario(s).name()),
+                vec![as_scenario(s)],
+            ),
+            None => (
+                format!("{}-n{n}-{}-s{seed}", m.algo.name(), task.name()),
+                self.scenarios.iter().filter(applies).map(as_scenario).collect(),
+            ),
+        };
+        Ok(Some(PlannedRun { dir: self.out_dir.join(&run_id), run_id, overrides: ov, config, scenarios }))
+    }
+}
+
+/// The folder an experiment file's relative paths start from (see `Experiment::load`).
+fn repository_of(file: &Path) -> PathBuf {
+    let dir = std::fs::canonicalize(file).ok().and_then(|f| f.parent().map(Path::to_path_buf)).unwrap_or_default();
+    dir.ancestors()
+        .find(|d| d.join("configs").is_dir() && d.join("Cargo.toml").is_file())
+        .map(Path::to_path_buf)
+        .unwrap_or(dir)
 }
 
 fn finished(dir: &Path) -> bool {
@@ -260,11 +322,9 @@ mod tests {
             if path.extension().is_none_or(|x| x != "toml") {
                 continue;
             }
-            let mut e = Experiment::load(&path).unwrap_or_else(|err| panic!("{err:#}"));
-            // Base configs are named relative to the repository root.
-            if let Some(c) = &e.config {
-                e.config = Some(dir.join("../..").join(c));
-            }
+            // Base configs and out_dir are the repository's, wherever this runs from.
+            let e = Experiment::load(&path).unwrap_or_else(|err| panic!("{err:#}"));
+            assert!(e.out_dir.is_absolute() && e.out_dir.starts_with(dir.join("../..").canonicalize().unwrap()));
             let plan = e.plan().unwrap_or_else(|err| panic!("{}: {err:#}", path.display()));
             assert!(!plan.is_empty());
             assert!(plan.iter().all(|p| !p.scenarios.is_empty()), "{}: a run without evaluation", path.display());

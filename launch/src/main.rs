@@ -10,6 +10,7 @@ mod experiment;
 mod plot;
 mod render;
 mod report;
+mod stats;
 pub mod supervisor;
 mod transport_bench;
 
@@ -171,6 +172,18 @@ fn run(cli: Cli) -> Result<i32> {
 
 fn main() {
     let cli = Cli::parse();
+    // A command whose output goes into a pipe that closes (`adrl experiment --dry-run |
+    // head`) ends quietly, as Unix tools do. Not the processes of a training: the supervisor
+    // must stop its children in order, whatever happens to its stdout.
+    if !matches!(
+        cli.command,
+        Command::Train(_) | Command::Learner { .. } | Command::Actor { .. } | Command::Experiment(_)
+    ) {
+        // SAFETY: restoring the default disposition of one signal before any thread starts.
+        unsafe {
+            libc::signal(libc::SIGPIPE, libc::SIG_DFL);
+        }
+    }
     match run(cli) {
         Ok(code) => std::process::exit(code),
         Err(e) => {

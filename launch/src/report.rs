@@ -19,6 +19,7 @@ use adrl_common::config::{Algo, Config, Task};
 use anyhow::{Context, Result, bail};
 
 use crate::eval::{EpisodeResult, EvalResult, mean_std};
+use crate::stats::{Seeds, fmt_difference};
 
 #[derive(clap::Args, Debug)]
 pub struct ReportArgs {
@@ -139,6 +140,25 @@ pub struct Cell {
     pub raw_distance: (f64, f64),
     pub episodes: usize,
     pub seeds: usize,
+    /// The normalised values per seed (for intervals and comparisons).
+    pub time_by_seed: Seeds,
+    pub distance_by_seed: Seeds,
+}
+
+impl Cell {
+    /// "mean / std [95% CI]" of the normalised time and distance.
+    fn time_text(&self) -> String {
+        with_ci(self.time, &self.time_by_seed)
+    }
+
+    fn distance_text(&self) -> String {
+        with_ci(self.distance, &self.distance_by_seed)
+    }
+}
+
+fn with_ci(ms: (f64, f64), seeds: &Seeds) -> String {
+    let (lo, hi) = crate::stats::mean_ci(seeds);
+    format!("{} [{lo:.2}, {hi:.2}]", pair(ms))
 }
 
 /// The paper's normalisation: every episode's time and distance divided by the maximum
@@ -153,6 +173,9 @@ pub fn normalised_cells(rows: &[(String, Vec<&EvalResult>)]) -> Vec<(String, Cel
             let eps: Vec<&EpisodeResult> = rs.iter().flat_map(|r| r.episodes.iter()).collect();
             let t: Vec<f64> = eps.iter().map(|e| e.time).collect();
             let d: Vec<f64> = eps.iter().map(|e| e.distance).collect();
+            let by_seed = |f: fn(&EpisodeResult) -> f64, m: f64| -> Seeds {
+                rs.iter().map(|r| r.episodes.iter().map(|e| norm(f(e), m)).collect()).collect()
+            };
             let cell = Cell {
                 time: mean_std(&t.iter().map(|&x| norm(x, max_t)).collect::<Vec<_>>()),
                 distance: mean_std(&d.iter().map(|&x| norm(x, max_d)).collect::<Vec<_>>()),
@@ -160,6 +183,8 @@ pub fn normalised_cells(rows: &[(String, Vec<&EvalResult>)]) -> Vec<(String, Cel
                 raw_distance: mean_std(&d),
                 episodes: eps.len(),
                 seeds: rs.len(),
+                time_by_seed: by_seed(|e| e.time, max_t),
+                distance_by_seed: by_seed(|e| e.distance, max_d),
             };
             (name.clone(), cell)
         })
@@ -226,13 +251,18 @@ pub fn write_report(runs: &[RunInfo], out: &Path, table1_scenario: &str) -> Resu
     writeln!(md, "## Table 1: methods x tasks (evaluation scenario `{table1_scenario}`)\n")?;
     writeln!(
         md,
-        "Mean / standard deviation over all evaluation episodes of all seeds of the time and the distance \
-         moved before termination, each divided by the maximum over all episodes of the task's column.\n"
+        "Per task: mean / standard deviation over all evaluation episodes of all seeds of the time and the \
+         distance moved before termination, each divided by the maximum over all episodes of the task's \
+         table (the paper's normalisation), with the 95% confidence interval of the mean in brackets. \
+         The last columns give ADRL's mean minus the method's, with its 95% interval; `*` marks a \
+         difference whose interval excludes 0 (significant at 5%). Intervals come from a hierarchical \
+         bootstrap over seeds, then episodes within a seed ({} replicates): episodes of one seed share its \
+         policy, so the seeds are the unit of replication.\n",
+        crate::stats::REPLICATES
     )?;
     let mut methods: Vec<(Algo, usize)> = runs.iter().map(|r| (r.algo, r.actors)).collect();
     methods.sort_by_key(|&(a, n)| method_key(a, n));
     methods.dedup();
-    let mut per_task: BTreeMap<Task, BTreeMap<String, Cell>> = BTreeMap::new();
     for &task in &tasks {
         let rows: Vec<(String, Vec<&EvalResult>)> = methods
             .iter()
@@ -246,44 +276,37 @@ pub fn write_report(runs: &[RunInfo], out: &Path, table1_scenario: &str) -> Resu
             })
             .filter(|(_, rs)| !rs.is_empty())
             .collect();
-        per_task.insert(task, normalised_cells(&rows).into_iter().collect());
-    }
-    let header: Vec<String> =
-        tasks.iter().flat_map(|t| [format!("{} time", t.name()), format!("{} distance", t.name())]).collect();
-    writeln!(md, "| Method | {} | seeds |", header.join(" | "))?;
-    writeln!(md, "|---|{}---|", "---|".repeat(header.len()))?;
-    let mut raw = String::new();
-    let raw_header: Vec<String> =
-        tasks.iter().flat_map(|t| [format!("{} time (s)", t.name()), format!("{} distance (m)", t.name())]).collect();
-    writeln!(raw, "| Method | {} |", raw_header.join(" | "))?;
-    writeln!(raw, "|---|{}", "---|".repeat(header.len()))?;
-    for &(a, n) in &methods {
-        let label = method_label(a, n);
-        if per_task.values().all(|c| !c.contains_key(&label)) {
+        if rows.is_empty() {
             continue;
         }
-        let mut cells = Vec::new();
-        let mut raw_cells = Vec::new();
-        let mut seeds = Vec::new();
-        for t in &tasks {
-            match per_task[t].get(&label) {
-                Some(c) => {
-                    cells.push(pair(c.time));
-                    cells.push(pair(c.distance));
-                    raw_cells.push(pair(c.raw_time));
-                    raw_cells.push(pair(c.raw_distance));
-                    seeds.push(c.seeds.to_string());
-                }
-                None => {
-                    cells.extend(["-".to_string(), "-".to_string()]);
-                    raw_cells.extend(["-".to_string(), "-".to_string()]);
-                }
-            }
+        let cells = normalised_cells(&rows);
+        let adrl = cells.iter().find(|(l, _)| l == Algo::Adrl.label()).map(|(_, c)| c.clone());
+        writeln!(md, "### {}\n", task.name())?;
+        writeln!(
+            md,
+            "| Method | time | distance | ADRL - method, time | ADRL - method, distance | seeds | episodes |\n|---|---|---|---|---|---|---|"
+        )?;
+        let mut raw = String::from("| Method | time (s) | distance (m) |\n|---|---|---|\n");
+        for (label, c) in &cells {
+            let (dt, dd) = match &adrl {
+                Some(a) if label != Algo::Adrl.label() => (
+                    fmt_difference(&a.time_by_seed, &c.time_by_seed),
+                    fmt_difference(&a.distance_by_seed, &c.distance_by_seed),
+                ),
+                _ => ("-".to_string(), "-".to_string()),
+            };
+            writeln!(
+                md,
+                "| **{label}** | {} | {} | {dt} | {dd} | {} | {} |",
+                c.time_text(),
+                c.distance_text(),
+                c.seeds,
+                c.episodes
+            )?;
+            writeln!(raw, "| **{label}** | {} | {} |", pair(c.raw_time), pair(c.raw_distance))?;
         }
-        writeln!(md, "| **{label}** | {} | {} |", cells.join(" | "), seeds.join(", "))?;
-        writeln!(raw, "| **{label}** | {} |", raw_cells.join(" | "))?;
+        writeln!(md, "\nThe same in seconds and metres (mean / std):\n\n{raw}")?;
     }
-    writeln!(md, "\nThe same in seconds and metres (mean / std):\n\n{raw}")?;
     writeln!(md, "{}", budget_table(runs, &methods))?;
 
     // Table 2 (and the sections after it) only where the runs have something to show.
@@ -307,18 +330,32 @@ pub fn write_report(runs: &[RunInfo], out: &Path, table1_scenario: &str) -> Resu
         let named: Vec<(String, Vec<&EvalResult>)> =
             rows.iter().enumerate().map(|(i, row)| (i.to_string(), row.2.clone())).collect();
         let cells = normalised_cells(&named);
-        writeln!(t2, "{} (normalised over the rows of this table):\n", task.name())?;
-        writeln!(t2, "| Method | sigma_E^2 | sigma_P^2 | N_w | time | distance | time (s) | distance (m) | seeds |")?;
-        writeln!(t2, "|---|---|---|---|---|---|---|---|---|")?;
-        for (Table2Row(key, label, _), (_, c)) in rows.iter().zip(&cells) {
+        writeln!(t2, "### {} (normalised over the rows of this table)\n", task.name())?;
+        writeln!(
+            t2,
+            "| Method | sigma_E^2 | sigma_P^2 | N_w | time | distance | time (s) | distance (m) | ADRL - ACT-AVG, time | ADRL - ACT-AVG, distance | seeds |"
+        )?;
+        writeln!(t2, "|---|---|---|---|---|---|---|---|---|---|---|")?;
+        for (i, (Table2Row(key, label, _), (_, c))) in rows.iter().zip(&cells).enumerate() {
             let sp = if key.1 > 0.0 { format!("{}", key.1) } else { "---".into() };
+            // ADRL's row of a scenario is compared with ACT-AVG's at the same noise and N_w.
+            let rival = rows.iter().zip(&cells).enumerate().find(|(j, (r, _))| {
+                *j != i && (r.0.0, r.0.1, r.0.2) == (key.0, key.1, key.2) && r.1 == Algo::ActAvg.label()
+            });
+            let (dt, dd) = match rival {
+                Some((_, (_, (_, other)))) if label == Algo::Adrl.label() => (
+                    fmt_difference(&c.time_by_seed, &other.time_by_seed),
+                    fmt_difference(&c.distance_by_seed, &other.distance_by_seed),
+                ),
+                _ => ("-".into(), "-".into()),
+            };
             writeln!(
-                md,
-                "| **{label}** | {} | {sp} | {} | {} | {} | {} | {} | {} |",
+                t2,
+                "| **{label}** | {} | {sp} | {} | {} | {} | {} | {} | {dt} | {dd} | {} |",
                 key.0,
                 key.2,
-                pair(c.time),
-                pair(c.distance),
+                c.time_text(),
+                c.distance_text(),
                 pair(c.raw_time),
                 pair(c.raw_distance),
                 c.seeds
@@ -328,7 +365,11 @@ pub fn write_report(runs: &[RunInfo], out: &Path, table1_scenario: &str) -> Resu
     }
 
     if !t2.is_empty() {
-        writeln!(md, "## Table 2: noise scenarios, ADRL vs ACT-AVG\n\n{t2}")?;
+        writeln!(
+            md,
+            "## Table 2: noise scenarios, ADRL vs ACT-AVG\n\nMean / std [95% CI] as in Table 1; the \
+             differences compare ADRL with ACT-AVG under the same scenario and N_w (`*`: significant at 5%).\n\n{t2}"
+        )?;
     }
 
     // Irrelevant views.
@@ -340,36 +381,46 @@ pub fn write_report(runs: &[RunInfo], out: &Path, table1_scenario: &str) -> Resu
     let mut irrelevant_series = Vec::new();
     for &task in &tasks {
         // One series per view count: N_w = 1 and N_w = 4 runs do not average together.
-        let mut by_n: BTreeMap<usize, BTreeMap<usize, Vec<f64>>> = BTreeMap::new();
+        // k irrelevant views -> one group of episodes per seed.
+        let mut by_n: BTreeMap<usize, BTreeMap<usize, Vec<&Vec<EpisodeResult>>>> = BTreeMap::new();
         for r in runs.iter().filter(|r| r.task == task && r.algo == Algo::Adrl) {
             for e in r.evals.iter().filter(|e| table1_with_irrelevant(&e.scenario)) {
-                // Per episode: reward per step, the paper's "average reward".
-                by_n.entry(r.actors)
-                    .or_default()
-                    .entry(e.scenario.irrelevant_views)
-                    .or_default()
-                    .extend(e.episodes.iter().map(|x| x.ret / x.length.max(1) as f64));
+                by_n.entry(r.actors).or_default().entry(e.scenario.irrelevant_views).or_default().push(&e.episodes);
             }
         }
         for (n, by_k) in by_n.iter().filter(|(_, by_k)| by_k.len() >= 2) {
+            writeln!(iv, "### {}, {}\n", task.name(), method_label(Algo::Adrl, *n))?;
             writeln!(
                 iv,
-                "{}, {}:\n\n| irrelevant views | average reward per step (mean / std over episodes) | change vs 0 |",
-                task.name(),
-                method_label(Algo::Adrl, *n)
+                "| irrelevant views | return [95% CI] | change vs 0 | time (s) | distance (m) | reward per step | seeds |"
             )?;
-            writeln!(iv, "|---|---|---|")?;
-            let base = by_k.get(&0).map(|v| mean_std(v).0);
-            for (k, v) in by_k {
-                let (m, s) = mean_std(v);
+            writeln!(iv, "|---|---|---|---|---|---|---|")?;
+            let seeds_of = |k: &usize, f: fn(&EpisodeResult) -> f64| -> Seeds {
+                by_k[k].iter().map(|eps| eps.iter().map(f).collect()).collect()
+            };
+            let all = |s: &Seeds| s.iter().flatten().copied().collect::<Vec<f64>>();
+            let base = by_k.contains_key(&0).then(|| mean_std(&all(&seeds_of(&0, |e| e.ret))).0);
+            for k in by_k.keys() {
+                let ret = seeds_of(k, |e| e.ret);
+                let (m, sd) = mean_std(&all(&ret));
+                let (lo, hi) = crate::stats::mean_ci(&ret);
                 let change =
                     base.map(|b| format!("{:+.0}%", 100.0 * (m - b) / b.abs().max(1e-9))).unwrap_or("-".into());
-                writeln!(iv, "| {k} | {m:.3} / {s:.3} | {change} |")?;
+                let per_step = mean_std(&all(&seeds_of(k, |e| e.ret / e.length.max(1) as f64)));
+                writeln!(
+                    iv,
+                    "| {k} | {m:.1} / {sd:.1} [{lo:.1}, {hi:.1}] | {change} | {} | {} | {:.3} / {:.3} | {} |",
+                    pair(mean_std(&all(&seeds_of(k, |e| e.time)))),
+                    pair(mean_std(&all(&seeds_of(k, |e| e.distance)))),
+                    per_step.0,
+                    per_step.1,
+                    ret.len()
+                )?;
             }
             writeln!(iv)?;
             irrelevant_series.push((
                 format!("{} {}", task.name(), method_label(Algo::Adrl, *n)),
-                by_k.iter().map(|(k, v)| (*k as f64, mean_std(v).0)).collect::<Vec<_>>(),
+                by_k.keys().map(|k| (*k as f64, mean_std(&all(&seeds_of(k, |e| e.ret))).0)).collect::<Vec<_>>(),
             ));
         }
     }
@@ -377,15 +428,21 @@ pub fn write_report(runs: &[RunInfo], out: &Path, table1_scenario: &str) -> Resu
         let path = out.join("irrelevant-views.png");
         crate::plot::line_chart_xy(
             &path,
-            "ADRL: average reward with irrelevant views",
+            "ADRL: evaluation return with irrelevant views",
             "irrelevant views",
-            "average reward per step",
+            "mean return",
             &irrelevant_series,
         )?;
         writeln!(iv, "![irrelevant views](irrelevant-views.png)\n")?;
     }
     if !iv.is_empty() {
-        writeln!(md, "## Irrelevant views: ADRL's average evaluation reward\n\n{iv}")?;
+        writeln!(
+            md,
+            "## Irrelevant views: ADRL evaluated with cameras turned away\n\nADRL trained with all its cameras, \
+             evaluated with the last k of them turned away from the robot: the return (mean / std over episodes, \
+             95% CI over seeds x episodes), its change against k = 0, time and distance before termination, and \
+             the paper's average reward per step.\n\n{iv}"
+        )?;
     }
 
     // Attention weights per scenario (ADRL with 4 views): does a degraded view lose weight?
@@ -400,7 +457,7 @@ pub fn write_report(runs: &[RunInfo], out: &Path, table1_scenario: &str) -> Resu
         if by_scenario.is_empty() {
             continue;
         }
-        writeln!(att, "{} (mean over seeds; views front, left, right, top):\n", task.name())?;
+        writeln!(att, "### {} (mean over seeds; views front, left, right, top)\n", task.name())?;
         writeln!(att, "| scenario | p(front) | p(left) | p(right) | p(top) | seeds |\n|---|---|---|---|---|---|")?;
         for (name, ws) in &by_scenario {
             let mean: Vec<String> =

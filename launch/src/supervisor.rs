@@ -114,6 +114,17 @@ impl Drop for RunLock {
     }
 }
 
+/// "exit 2", "killed by signal 9 (SIGKILL)".
+fn describe(status: &ExitStatus) -> String {
+    match (status.code(), status.signal()) {
+        (Some(c), _) => format!("exit {c}"),
+        (None, Some(9)) => "killed by signal 9 (SIGKILL)".into(),
+        (None, Some(15)) => "killed by signal 15 (SIGTERM)".into(),
+        (None, Some(s)) => format!("killed by signal {s}"),
+        (None, None) => "ended".into(),
+    }
+}
+
 /// Remove the iceoryx2 files of runs whose supervisor is gone (killed, machine crash).
 pub fn clean_stale_runs() -> usize {
     let reg_dir = PathBuf::from(IOX_ROOT).join("runs");
@@ -269,17 +280,23 @@ pub fn train(args: TrainArgs) -> Result<i32> {
             // Restart a learner that was killed (no exit code), never one that exited with an
             // error: that error (bad config, corrupt checkpoint) would only repeat.
             let killed = status.code().is_none();
-            let can_resume = run_dir.join("checkpoint/COMPLETE").exists();
-            if !killed || !can_resume || learner_restarts >= MAX_LEARNER_RESTARTS {
+            if !killed || learner_restarts >= MAX_LEARNER_RESTARTS {
                 break Some(status);
             }
             // The actors keep running and say hello to the new learner; it resumes from the
-            // last checkpoint (at most runtime.checkpoint_every_ticks of training lost).
+            // last checkpoint (at most runtime.checkpoint_every_ticks of training lost), or,
+            // killed before its first one, starts over (less than that interval lost).
             learner_restarts += 1;
+            let can_resume = run_dir.join("checkpoint/COMPLETE").exists();
+            let from = if can_resume { "from the last checkpoint" } else { "from the start (no checkpoint yet)" };
             println!(
-                "[adrl] the learner died ({status}); restarting it from the last checkpoint ({learner_restarts}/{MAX_LEARNER_RESTARTS})"
+                "[adrl] the learner was {}; restarting it {from} ({learner_restarts}/{MAX_LEARNER_RESTARTS})",
+                describe(&status)
             );
-            let args = vec!["learner".to_string(), "--run-dir".into(), dir.clone(), "--resume".into()];
+            let mut args = vec!["learner".to_string(), "--run-dir".into(), dir.clone()];
+            if can_resume {
+                args.push("--resume".into());
+            }
             learner = spawn("learner", &args, &logs.join("learner.log"), out.clone())?;
         }
         for w in 0..actors.len() {
@@ -344,10 +361,11 @@ pub fn train(args: TrainArgs) -> Result<i32> {
     let stopped = stop.load(Ordering::SeqCst);
     // A Ctrl-C that came before the learner installed its handler ends it by the signal:
     // nothing was trained yet, so that is a clean stop too.
-    let code = match learner_status {
-        Some(s) if stopped && s.signal() == Some(libc::SIGINT) => 0,
-        Some(s) => s.code().unwrap_or(1),
-        None => 1,
+    let (code, how) = match learner_status {
+        Some(s) if stopped && s.signal() == Some(libc::SIGINT) => (0, "learner exit 0".to_string()),
+        // A learner killed by a signal ends the run the shell's way: 128 + the signal.
+        Some(s) => (s.code().unwrap_or(128 + s.signal().unwrap_or(0)), format!("learner {}", describe(&s))),
+        None => (1, "learner did not stop".to_string()),
     };
     match crate::plot::plot_run(&run_dir, &run_dir.join("plots")) {
         Ok(files) => {
@@ -356,7 +374,7 @@ pub fn train(args: TrainArgs) -> Result<i32> {
         Err(e) => println!("[adrl] no plots ({e:#})"),
     }
     println!(
-        "[adrl] {} (learner exit {code}, {restarts} actor restarts, {removed} iceoryx2 files cleaned); results in {}",
+        "[adrl] {} ({how}, {restarts} actor restarts, {removed} iceoryx2 files cleaned); results in {}",
         if stopped {
             "stopped"
         } else if code == 0 {

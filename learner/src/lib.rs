@@ -12,4 +12,5 @@ pub mod policy;
 pub mod replay;
 pub mod runtime;
 pub mod schedule;
+pub mod tensorboard;
 pub mod training;

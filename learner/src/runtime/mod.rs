@@ -60,6 +60,8 @@ pub struct Learner {
     compat: Compatibility,
     episodes_log: std::fs::File,
     train_log: std::fs::File,
+    /// The same scalars as TensorBoard event files under `tb/`.
+    tensorboard: crate::tensorboard::EventWriter,
     /// `eval.every_steps`: the world the learner evaluates in, built at the first evaluation.
     eval_env: Option<MultiViewEnv>,
     next_eval: u64,
@@ -146,6 +148,7 @@ impl Learner {
             compat,
             episodes_log: open_append(&metrics.join("episodes.jsonl"))?,
             train_log: open_append(&metrics.join("train.jsonl"))?,
+            tensorboard: crate::tensorboard::EventWriter::create(&run_dir.join("tb"))?,
             eval_env: None,
             next_eval,
             recent_returns: Default::default(),
@@ -449,6 +452,10 @@ impl Learner {
         });
         let mut log = open_append(&self.run_dir.join("metrics/eval.jsonl"))?;
         writeln!(log, "{line}")?;
+        let step = self.counters.env_steps;
+        self.tensorboard.scalar("eval/mean_return", step, ret)?;
+        self.tensorboard.scalar("eval/mean_length", step, col(|e| e.length as f64).0)?;
+        self.tensorboard.flush()?;
         Ok(())
     }
 

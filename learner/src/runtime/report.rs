@@ -175,6 +175,9 @@ impl Learner {
             "time": h.time, "distance": h.distance, "terminated": h.flags & flags::TERMINATED != 0,
         });
         writeln!(self.episodes_log, "{line}")?;
+        let kind = if who == "global" { "global" } else { "workers" };
+        self.tensorboard.scalar(&format!("episode/return_{kind}"), self.counters.env_steps, ret)?;
+        self.tensorboard.scalar(&format!("episode/length_{kind}"), self.counters.env_steps, len as f64)?;
         Ok(())
     }
 
@@ -220,6 +223,16 @@ impl Learner {
             "diagnostics": diagnostics,
         });
         writeln!(self.train_log, "{line}")?;
+        // TensorBoard: the same line's numbers, against environment steps.
+        let step = self.counters.env_steps;
+        let mut scalars = line.clone();
+        if let Some(m) = scalars.as_object_mut() {
+            for k in ["tick", "env_steps", "iteration", "lockstep"] {
+                m.remove(k);
+            }
+        }
+        self.tensorboard.json("train", step, &scalars)?;
+        self.tensorboard.flush()?;
         self.window = ProgressWindow::new(self.counters.tick, self.counters.updates);
         Ok(())
     }
