@@ -15,7 +15,7 @@ fn probe(task: &str, seed: u64) -> String {
 
 #[test]
 fn determinism_across_two_processes_for_every_task() {
-    for task in ["hopper-stairs", "walker-wall", "ant-maze"] {
+    for task in ["hopper-stairs", "walker-wall", "ant-maze", "hopper", "car-track"] {
         let a = probe(task, 7);
         let b = probe(task, 7);
         assert_eq!(a, b, "{task}: two processes disagree");

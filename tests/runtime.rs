@@ -4,9 +4,30 @@ use adrl_system_tests::*;
 
 #[test]
 fn four_actors_both_modes_every_step_received_lockstep_identical_params_everywhere() {
-    let out = scratch("runtime-4");
-    let run_id = "systest-runtime-4";
-    let o = run_to_end(train_command(4, run_id, &tiny_overrides(&out)));
+    let run_dir = four_actor_run("runtime-4", &[]);
+    check_tensorboard_files(&run_dir);
+}
+
+#[test]
+fn keypoint_views_run_both_stages_with_four_actors_and_end_cleanly() {
+    four_actor_run("runtime-keypoints", &["env.observation=\"keypoints\"", "net.vector_encoder=[32]"]);
+}
+
+#[test]
+fn car_track_runs_both_stages_with_four_actors_and_ends_cleanly() {
+    four_actor_run("runtime-car", &["env.task=\"car-track\""]);
+}
+
+/// A short 4-actor ADRL run through both stages, checked for every step received and
+/// stored, broadcast parameters used, identical lockstep worlds, a finished schedule, and
+/// no shared memory left; returns the run folder.
+fn four_actor_run(name: &str, extra: &[&str]) -> std::path::PathBuf {
+    let out = scratch(name);
+    let run_id = format!("systest-{name}");
+    let run_id = run_id.as_str();
+    let mut overrides = tiny_overrides(&out);
+    overrides.extend(extra.iter().map(|s| s.to_string()));
+    let o = run_to_end(train_command(4, run_id, &overrides));
     assert!(o.status.success(), "training failed");
     let run_dir = out.join(run_id);
     let s = summary(&run_dir);
@@ -34,7 +55,7 @@ fn four_actors_both_modes_every_step_received_lockstep_identical_params_everywhe
     assert!(train.contains("global_critic"), "no global update logged");
     assert!(run_dir.join("checkpoint/COMPLETE").exists());
     assert!(shm_left(run_id).is_empty(), "shared memory left: {:?}", shm_left(run_id));
-    check_tensorboard_files(&run_dir);
+    run_dir
 }
 
 /// The run's TensorBoard event files read back: CRCs, the file version, the training

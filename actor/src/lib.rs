@@ -117,7 +117,7 @@ pub fn run(cfg: &Config, run_id: &str, id: usize, stop: Arc<AtomicBool>) -> Resu
     marker(flags::HELLO, param_version)?;
     eprintln!(
         "actor {id}: up (pid {incarnation}, camera {}, {})",
-        adrl_common::envs::CAMERA_NAMES[camera],
+        adrl_common::envs::camera_names(cfg.env.task)[camera],
         net.as_ref().map_or("actions from the learner".to_string(), |n| format!("{} params", n.num_params()))
     );
 

@@ -115,12 +115,14 @@ pub enum Task {
     /// The standard flat-ground hopper with gymnasium's Hopper-v4/v5 rules: the DDPG
     /// correctness anchor (`configs/anchor-hopper-ddpg.toml`).
     Hopper,
+    /// A car on six generated closed tracks: the paper's TORCS experiment in MuJoCo.
+    CarTrack,
 }
 
 impl Task {
-    pub const ALL: [Task; 4] = [Task::HopperStairs, Task::WalkerWall, Task::AntMaze, Task::Hopper];
+    pub const ALL: [Task; 5] = [Task::HopperStairs, Task::WalkerWall, Task::AntMaze, Task::Hopper, Task::CarTrack];
     /// The paper's multi-view tasks (rendered in `adrl render --task all`).
-    pub const PAPER: [Task; 3] = [Task::HopperStairs, Task::WalkerWall, Task::AntMaze];
+    pub const PAPER: [Task; 4] = [Task::HopperStairs, Task::WalkerWall, Task::AntMaze, Task::CarTrack];
 
     pub fn name(self) -> &'static str {
         match self {
@@ -128,6 +130,7 @@ impl Task {
             Task::WalkerWall => "walker-wall",
             Task::AntMaze => "ant-maze",
             Task::Hopper => "hopper",
+            Task::CarTrack => "car-track",
         }
     }
 
@@ -219,6 +222,9 @@ pub struct EnvConfig {
     pub perturbed_view: Option<usize>,
     /// How many cameras are turned away from the robot (irrelevant views), last first.
     pub irrelevant_views: usize,
+    /// Car-Track: the track of every episode (0-4 train, 5 is the held-out test track);
+    /// absent: each episode drives one of the five training tracks, chosen by its seed.
+    pub track: Option<usize>,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -335,6 +341,25 @@ pub struct EvalConfig {
     pub every_steps: u64,
     /// ... with this many episodes each time.
     pub during_training_episodes: usize,
+    /// Car-Track: the track every evaluation drives (default: the held-out test track 5,
+    /// as the paper tested on a track it did not train on).
+    pub track: Option<usize>,
+}
+
+impl EvalConfig {
+    /// Car-Track: the track evaluations drive.
+    pub fn track(&self) -> usize {
+        self.track.unwrap_or(crate::envs::car::TEST_TRACK)
+    }
+
+    /// The environment settings of an evaluation: training's, on the evaluation track.
+    pub fn env(&self, env: &EnvConfig) -> EnvConfig {
+        let mut e = env.clone();
+        if e.task == Task::CarTrack {
+            e.track = Some(self.track());
+        }
+        e
+    }
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -380,6 +405,7 @@ impl Default for EnvConfig {
             perturbed_view_var: 0.0,
             perturbed_view: None,
             irrelevant_views: 0,
+            track: None,
         }
     }
 }
@@ -465,7 +491,14 @@ impl Default for A3cConfig {
 
 impl Default for EvalConfig {
     fn default() -> Self {
-        EvalConfig { episodes: 100, env_noise_var: 0.01, seed: 1_000_000, every_steps: 0, during_training_episodes: 10 }
+        EvalConfig {
+            episodes: 100,
+            env_noise_var: 0.01,
+            seed: 1_000_000,
+            every_steps: 0,
+            during_training_episodes: 10,
+            track: None,
+        }
     }
 }
 
@@ -598,7 +631,7 @@ impl Config {
         if let Some(msg) = v.first {
             return Err(msg);
         }
-        let checks: [(bool, String); 10] = [
+        let checks: [(bool, String); 12] = [
             (
                 r.actors <= MAX_VIEWS,
                 format!("run.actors = {} but a task has only {MAX_VIEWS} cameras; use 1 to {MAX_VIEWS}", r.actors),
@@ -610,6 +643,14 @@ impl Config {
             (
                 e.irrelevant_views < MAX_VIEWS,
                 format!("env.irrelevant_views must leave one relevant camera: use 0..{}", MAX_VIEWS - 1),
+            ),
+            (
+                e.track.is_none_or(|t| t < crate::envs::car::TRACKS),
+                format!("env.track must be a track index 0..{} (5 is the test track)", crate::envs::car::TRACKS),
+            ),
+            (
+                ev.track.is_none_or(|t| t < crate::envs::car::TRACKS),
+                format!("eval.track must be a track index 0..{} (5 is the test track)", crate::envs::car::TRACKS),
             ),
             (
                 !n.conv_strides.is_empty() && n.conv_strides.iter().all(|&s| s >= 1),
@@ -834,6 +875,8 @@ mod tests {
             ("eval.during_training_episodes=0", "eval.during_training_episodes"),
             ("net.learner_threads=0", "net.learner_threads"),
             ("net.vector_encoder=[0]", "net.vector_encoder"),
+            ("env.track=6", "env.track"),
+            ("eval.track=9", "eval.track"),
         ] {
             let err = Config::load(None, &[set.to_string()]).unwrap_err().to_string();
             assert!(err.contains(key) && err.lines().count() == 1, "{set}: {err}");
@@ -852,5 +895,16 @@ mod tests {
     fn encoder_that_shrinks_the_frame_to_nothing_is_rejected() {
         let err = Config::from_toml("[env]\nframe_size = 8\n[net]\nconv_strides = [2, 2, 2]\n", "x").unwrap_err();
         assert!(err.to_string().contains("shrink"), "{err}");
+    }
+
+    #[test]
+    fn car_track_evaluates_on_the_test_track_unless_told_otherwise() {
+        let c = Config::load(None, &["env.task=car-track".into()]).unwrap();
+        assert_eq!(c.env.track, None, "training cycles over the five training tracks");
+        assert_eq!(c.eval.env(&c.env).track, Some(crate::envs::car::TEST_TRACK));
+        let c = Config::load(None, &["env.task=car-track".into(), "eval.track=2".into()]).unwrap();
+        assert_eq!(c.eval.env(&c.env).track, Some(2));
+        let hopper = Config::load(None, &[]).unwrap();
+        assert_eq!(hopper.eval.env(&hopper.env), hopper.env, "other tasks have no tracks");
     }
 }

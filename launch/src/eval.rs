@@ -6,8 +6,8 @@
 
 use std::path::{Path, PathBuf};
 
-use adrl_common::config::MAX_VIEWS;
-use adrl_common::envs::MultiViewEnv;
+use adrl_common::config::{MAX_VIEWS, Task};
+use adrl_common::envs::{MultiViewEnv, car};
 use adrl_learner::evaluation::play_episodes;
 pub use adrl_learner::evaluation::{EpisodeResult, mean_std};
 use adrl_learner::policy::TrainedPolicy;
@@ -33,6 +33,9 @@ pub struct EvalArgs {
     /// Cameras turned away from the robot after training, last first (0-3).
     #[arg(long, default_value_t = 0)]
     pub irrelevant_views: usize,
+    /// Car-Track: the track to drive (default: the run's eval.track, the test track 5).
+    #[arg(long)]
+    pub track: Option<usize>,
 }
 
 /// The conditions of one evaluation.
@@ -46,6 +49,9 @@ pub struct Scenario {
     pub perturbed_view: Option<usize>,
     #[serde(default)]
     pub irrelevant_views: usize,
+    /// Car-Track: a track other than the run's evaluation track.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub track: Option<usize>,
 }
 
 impl Scenario {
@@ -60,6 +66,9 @@ impl Scenario {
         }
         if self.irrelevant_views > 0 {
             n += &format!("-irrelevant{}", self.irrelevant_views);
+        }
+        if let Some(t) = self.track {
+            n += &format!("-track{t}");
         }
         n
     }
@@ -117,6 +126,16 @@ pub fn evaluate(
     cfg.env.perturbed_view_var = scenario.perturbed_view_var;
     cfg.env.perturbed_view = scenario.perturbed_view;
     cfg.env.irrelevant_views = scenario.irrelevant_views;
+    if let Some(t) = scenario.track {
+        if cfg.env.task != Task::CarTrack {
+            bail!("--track {t}: only car-track has tracks; this run trained on {}", cfg.env.task.name());
+        }
+        if t >= car::TRACKS {
+            bail!("--track {t}: car-track has tracks 0..{} (5 is the test track)", car::TRACKS);
+        }
+        cfg.eval.track = Some(t);
+    }
+    cfg.env = cfg.eval.env(&cfg.env);
     let n = episodes.unwrap_or(cfg.eval.episodes);
     let mut env = MultiViewEnv::new(&cfg, &cameras).context("building the evaluation environment")?;
     let name = run_dir.file_name().and_then(|s| s.to_str()).unwrap_or("run").to_string();
@@ -168,6 +187,7 @@ pub fn run(args: EvalArgs) -> Result<()> {
         perturbed_view_var: args.perturbed_var,
         perturbed_view: args.perturbed_view,
         irrelevant_views: args.irrelevant_views,
+        track: args.track,
     };
     if scenario.env_noise_var < 0.0 || scenario.perturbed_view_var < 0.0 {
         bail!("--env-noise and --perturbed-var are variances: use values >= 0");

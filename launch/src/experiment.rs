@@ -179,6 +179,7 @@ impl Experiment {
             perturbed_view_var: s.perturbed_view_var,
             perturbed_view: s.perturbed_view,
             irrelevant_views: s.irrelevant_views,
+            track: None,
         };
         let (run_id, scenarios) = match variant {
             Some(s) if !applies(&s) => return Ok(None),

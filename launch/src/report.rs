@@ -457,8 +457,10 @@ pub fn write_report(runs: &[RunInfo], out: &Path, table1_scenario: &str) -> Resu
         if by_scenario.is_empty() {
             continue;
         }
-        writeln!(att, "### {} (mean over seeds; views front, left, right, top)\n", task.name())?;
-        writeln!(att, "| scenario | p(front) | p(left) | p(right) | p(top) | seeds |\n|---|---|---|---|---|---|")?;
+        let names = adrl_common::envs::camera_names(task);
+        writeln!(att, "### {} (mean over seeds; views {})\n", task.name(), names.join(", "))?;
+        let heads: Vec<String> = names.iter().map(|n| format!("p({n})")).collect();
+        writeln!(att, "| scenario | {} | seeds |\n|---|---|---|---|---|---|", heads.join(" | "))?;
         for (name, ws) in &by_scenario {
             let mean: Vec<String> =
                 (0..4).map(|v| format!("{:.3}", ws.iter().map(|w| w[v]).sum::<f64>() / ws.len() as f64)).collect();
@@ -546,6 +548,7 @@ mod tests {
                 perturbed_view_var: 0.0,
                 perturbed_view: None,
                 irrelevant_views: 0,
+                track: None,
             },
             episodes: times
                 .iter()

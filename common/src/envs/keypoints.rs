@@ -30,8 +30,19 @@ use crate::config::Task;
 pub enum PointSource {
     /// One end of a capsule geom (+1 or -1 along its axis), or a geom's centre (0).
     Geom { geom: usize, end: f64 },
+    /// A corner of a box geom (the signs of its half sizes).
+    BoxCorner { geom: usize, signs: [f64; 3] },
     /// A fixed point of the scene.
     Fixed([f64; 3]),
+    /// Car-Track: the road's edge (`side` +1 left, -1 right) `metres` ahead of the car.
+    TrackAhead { metres: f64, side: f64 },
+}
+
+impl PointSource {
+    /// Whether the point is on the robot (or the car), rather than a landmark.
+    pub fn on_robot(&self) -> bool {
+        matches!(self, PointSource::Geom { .. } | PointSource::BoxCorner { .. })
+    }
 }
 
 /// The simulation state of a task (what `MultiViewEnv` owns).
@@ -44,6 +55,23 @@ const MARKERS_X: std::ops::RangeInclusive<i32> = -2..=14;
 /// then the landmarks.
 pub fn keypoint_sources(scene: &Scene, model: &MjModel) -> Vec<PointSource> {
     let mut out = Vec::new();
+    if scene.task == Task::CarTrack {
+        // The chassis's eight corners, then both road edges every 5 m up to 50 m ahead.
+        let chassis = model.name_to_id(MjtObjBase::mjOBJ_GEOM, "chassis").expect("the car's chassis");
+        for sx in [-1.0, 1.0] {
+            for sy in [-1.0, 1.0] {
+                for sz in [-1.0, 1.0] {
+                    out.push(PointSource::BoxCorner { geom: chassis, signs: [sx, sy, sz] });
+                }
+            }
+        }
+        for k in 1..=10 {
+            for side in [1.0, -1.0] {
+                out.push(PointSource::TrackAhead { metres: 5.0 * k as f64, side });
+            }
+        }
+        return out;
+    }
     let bodies = model.geom_bodyid();
     let types = model.geom_type();
     for g in 0..bodies.len() {
@@ -85,9 +113,22 @@ pub fn keypoint_sources(scene: &Scene, model: &MjModel) -> Vec<PointSource> {
 }
 
 /// The world position of a keypoint in the current state.
-pub fn world_point(data: &Data, source: &PointSource) -> [f64; 3] {
+pub fn world_point(data: &Data, source: &PointSource, ahead: &dyn Fn(f64, f64) -> [f64; 2]) -> [f64; 3] {
     match *source {
         PointSource::Fixed(p) => p,
+        PointSource::TrackAhead { metres, side } => {
+            let p = ahead(metres, side);
+            [p[0], p[1], 0.0]
+        }
+        PointSource::BoxCorner { geom, signs } => {
+            let (c, m, h) = (data.geom_xpos()[geom], data.geom_xmat()[geom], data.model().geom_size()[geom]);
+            let l = [signs[0] * h[0], signs[1] * h[1], signs[2] * h[2]];
+            [
+                c[0] + m[0] * l[0] + m[1] * l[1] + m[2] * l[2],
+                c[1] + m[3] * l[0] + m[4] * l[1] + m[5] * l[2],
+                c[2] + m[6] * l[0] + m[7] * l[1] + m[8] * l[2],
+            ]
+        }
         PointSource::Geom { geom, end } => {
             let c = data.geom_xpos()[geom];
             if end == 0.0 {
@@ -121,13 +162,13 @@ pub fn project(data: &Data, cam: usize, p: [f64; 3]) -> Option<(f64, f64)> {
     ((0.0..1.0).contains(&u) && (0.0..1.0).contains(&v)).then_some((u, v))
 }
 
-/// The keypoint view of camera `cam`: (u, v, visible) per source, with N(0, noise_var) on
+/// The keypoint view of camera `cam`: (u, v, visible) per world point, with N(0, noise_var) on
 /// the coordinates of visible points.
-pub fn observe(data: &Data, cam: usize, sources: &[PointSource], noise_var: f64, rng: &mut impl rand::Rng) -> Vec<f32> {
+pub fn observe(data: &Data, cam: usize, points: &[[f64; 3]], noise_var: f64, rng: &mut impl rand::Rng) -> Vec<f32> {
     let sd = noise_var.sqrt();
-    let mut out = Vec::with_capacity(3 * sources.len());
-    for s in sources {
-        match project(data, cam, world_point(data, s)) {
+    let mut out = Vec::with_capacity(3 * points.len());
+    for &p in points {
+        match project(data, cam, p) {
             Some((u, v)) => {
                 let (nu, nv): (f64, f64) =
                     if sd > 0.0 { (rng.sample(StandardNormal), rng.sample(StandardNormal)) } else { (0.0, 0.0) };

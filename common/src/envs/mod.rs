@@ -5,6 +5,7 @@
 //! `adrl render` and the tests render all four. Same seed and same actions give
 //! bit-identical states and frames in every process: the lockstep stage relies on it.
 
+pub mod car;
 pub mod frames;
 pub mod keypoints;
 pub mod scene;
@@ -19,7 +20,7 @@ use rand_distr::StandardNormal;
 
 use crate::config::{Config, EnvConfig, MAX_VIEWS, Observation, Task};
 use frames::{FrameStack, add_pixel_noise, downsample_rgb};
-pub use scene::{CAMERA_NAMES, Scene};
+pub use scene::{CAMERA_NAMES, Scene, camera_names};
 
 /// The shape of one view's observation at one step, as actors send it and replays store
 /// it; stacks of `env.frame_stack` of them feed the networks.
@@ -88,11 +89,22 @@ pub struct MultiViewEnv {
     torso: usize,
     /// The points keypoint views project (empty for other observations).
     keypoints: Vec<keypoints::PointSource>,
+    /// Car-Track: where the car is on which track.
+    car: Option<CarState>,
     action_dim: usize,
     steps: usize,
     start_x: f64,
     start_goal_dist: f64,
     noise_rng: StdRng,
+}
+
+/// The car's place in its episode.
+#[derive(Debug, Clone, Copy)]
+struct CarState {
+    track: usize,
+    pos: car::TrackPosition,
+    /// Metres driven along the track since the reset (through laps, backwards negative).
+    progress: f64,
 }
 
 /// One camera this instance observes through: its stack of observations (frames, or
@@ -137,16 +149,29 @@ impl MultiViewEnv {
         let scene = Scene::new(ecfg.task);
         let render_side = ecfg.frame_size * ecfg.render_scale;
         let xml = scene.mjcf(&irrelevant, render_side);
-        let model = MjModel::from_xml_string(&xml)
-            .map_err(|e| anyhow::anyhow!("MuJoCo rejected the {} model: {e:?}", ecfg.task.name()))?;
+        let rejected = |e| anyhow::anyhow!("MuJoCo rejected the {} model: {e:?}", ecfg.task.name());
+        let model = if ecfg.task == Task::CarTrack {
+            // The track images come through MuJoCo's virtual file system, with the model.
+            let mut vfs = mujoco_rs::wrappers::mj_auxiliary::MjVfs::new();
+            let vfs_err = |e| anyhow::anyhow!("MuJoCo's virtual file system: {e:?}");
+            vfs.add_from_buffer("car-track.xml", xml.as_bytes()).map_err(vfs_err)?;
+            for (i, (png, _)) in car::all_textures().iter().enumerate() {
+                vfs.add_from_buffer(format!("track{i}.png"), png).map_err(vfs_err)?;
+            }
+            MjModel::from_xml_vfs("car-track.xml", &vfs).map_err(rejected)?
+        } else {
+            MjModel::from_xml_string(&xml).map_err(rejected)?
+        };
         let torso = model.body("torso").context("model has no body 'torso'")?.id;
-        let action_dim = model.nu() as usize;
+        // The car's three actions drive eight actuators (steering, drive, brakes).
+        let action_dim = if ecfg.task == Task::CarTrack { 3 } else { model.nu() as usize };
         let mut camera_ids = Vec::new();
         for &v in views {
             if v >= MAX_VIEWS {
                 bail!("view {v} does not exist: a task has cameras 0..{MAX_VIEWS} (front, left, right, top)");
             }
-            camera_ids.push(model.name_to_id(MjtObjBase::mjOBJ_CAMERA, CAMERA_NAMES[v]).context("camera missing")?);
+            camera_ids
+                .push(model.name_to_id(MjtObjBase::mjOBJ_CAMERA, scene.camera_names()[v]).context("camera missing")?);
         }
         let renderer = if views.is_empty() || ecfg.observation != Observation::Pixels {
             None
@@ -187,6 +212,7 @@ impl MultiViewEnv {
             views,
             torso,
             keypoints,
+            car: None,
             action_dim,
             steps: 0,
             start_x: 0.0,
@@ -220,21 +246,54 @@ impl MultiViewEnv {
     /// Proprioception: qpos without the root's horizontal position, then qvel clipped to
     /// +-10 (gymnasium's Hopper observation, the same rule for every robot).
     pub fn state_vector(&self) -> Vec<f32> {
-        let skip = if self.cfg.task == Task::AntMaze { 2 } else { 1 };
+        let skip = if matches!(self.cfg.task, Task::AntMaze | Task::CarTrack) { 2 } else { 1 };
         let qpos = self.data.qpos().iter().skip(skip).map(|&q| q as f32);
         let qvel = self.data.qvel().iter().map(|&v| v.clamp(-10.0, 10.0) as f32);
-        qpos.chain(qvel).collect()
+        let mut v: Vec<f32> = qpos.chain(qvel).collect();
+        // The car's state is nothing without the road: where it is across it, how it is
+        // turned against it, and how the road bends ahead.
+        if let Some(c) = &self.car {
+            let t = &car::all_tracks()[c.track];
+            let tg = t.tangent[c.pos.index];
+            let h = self.heading();
+            let ahead = t.tangent[(c.pos.index + 40) % t.tangent.len()];
+            v.extend([
+                (c.pos.lateral / (t.width / 2.0)) as f32,
+                (tg[0] * h[1] - tg[1] * h[0]) as f32,
+                (tg[0] * h[0] + tg[1] * h[1]) as f32,
+                (tg[0] * ahead[1] - tg[1] * ahead[0]) as f32,
+            ]);
+        } else if self.cfg.task == Task::CarTrack {
+            v.extend([0.0; 4]);
+        }
+        v
+    }
+
+    /// The car's heading in the ground plane (the chassis's forward axis), unit length.
+    fn heading(&self) -> [f64; 2] {
+        let m = self.data.xmat()[self.torso];
+        let n = (m[0] * m[0] + m[3] * m[3]).sqrt().max(1e-9);
+        [m[0] / n, m[3] / n]
     }
 
     /// The keypoint view of the `i`-th view's camera (`keypoints`), noise-free.
     pub fn keypoint_view(&self, i: usize) -> Vec<f32> {
         let mut no_noise = StdRng::seed_from_u64(0);
-        keypoints::observe(&self.data, self.views[i].camera_id, &self.keypoints, 0.0, &mut no_noise)
+        keypoints::observe(&self.data, self.views[i].camera_id, &self.keypoint_positions(), 0.0, &mut no_noise)
+    }
+
+    /// The world position of a keypoint now.
+    fn keypoint_position(&self, s: &keypoints::PointSource) -> [f64; 3] {
+        let ahead = |metres: f64, side: f64| match &self.car {
+            Some(c) => car::all_tracks()[c.track].point_ahead(c.pos.index, metres, side),
+            None => [0.0, 0.0],
+        };
+        keypoints::world_point(&self.data, s, &ahead)
     }
 
     /// The keypoints' world positions now, in the order of the keypoint vector.
     pub fn keypoint_positions(&self) -> Vec<[f64; 3]> {
-        self.keypoints.iter().map(|s| keypoints::world_point(&self.data, s)).collect()
+        self.keypoints.iter().map(|s| self.keypoint_position(s)).collect()
     }
 
     /// The keypoints as camera `i` projects them now, for drawing: (u, v, is the robot's)
@@ -242,16 +301,13 @@ impl MultiViewEnv {
     pub fn keypoint_overlay(&self, i: usize) -> Vec<(f64, f64, bool)> {
         keypoints::keypoint_sources(&self.scene, self.data.model())
             .iter()
-            .filter_map(|s| {
-                let robot = matches!(s, keypoints::PointSource::Geom { .. });
-                self.project(i, keypoints::world_point(&self.data, s)).map(|(u, v)| (u, v, robot))
-            })
+            .filter_map(|s| self.project(i, self.keypoint_position(s)).map(|(u, v)| (u, v, s.on_robot())))
             .collect()
     }
 
     /// How many of the keypoints are the robot's (they come first).
     pub fn robot_keypoints(&self) -> usize {
-        self.keypoints.iter().filter(|s| matches!(s, keypoints::PointSource::Geom { .. })).count()
+        self.keypoints.iter().filter(|s| s.on_robot()).count()
     }
 
     /// Seeded reset: small uniform noise on the joints, as in the gym versions of the robots.
@@ -273,6 +329,9 @@ impl MultiViewEnv {
                 *v += 0.005 * n;
             }
         }
+        if self.cfg.task == Task::CarTrack {
+            self.place_car(seed, &mut rng);
+        }
         self.data.forward();
         self.steps = 0;
         self.start_x = self.torso_pos()[0];
@@ -287,13 +346,47 @@ impl MultiViewEnv {
         Ok(())
     }
 
+    /// The car at the start of its episode's track: on the centre line at arc 0, facing
+    /// along it, with small seeded noise on its place and heading.
+    fn place_car(&mut self, seed: u64, rng: &mut StdRng) {
+        let track = car::track_of_episode(self.cfg.track, seed);
+        let t = &car::all_tracks()[track];
+        let (c, tg) = (t.center[0], t.tangent[0]);
+        let lateral: f64 = rng.random_range(-0.3..0.3);
+        let yaw = tg[1].atan2(tg[0]) + rng.random_range(-0.03..0.03);
+        let (x, y) = (c[0] - tg[1] * lateral, c[1] + tg[0] * lateral);
+        let q = self.data.qpos_mut();
+        q[0] = x;
+        q[1] = y;
+        q[2] = 0.46;
+        q[3..7].copy_from_slice(&[(yaw / 2.0).cos(), 0.0, 0.0, (yaw / 2.0).sin()]);
+        for v in self.data.qvel_mut() {
+            *v = 0.0;
+        }
+        let pos = t.locate([x, y], None);
+        self.car = Some(CarState { track, pos, progress: 0.0 });
+    }
+
+    /// The wheels' spin rates (fl, fr, rl, rr).
+    fn wheel_spins(&self) -> [f64; 4] {
+        let m = self.data.model();
+        let qvel = self.data.qvel();
+        ["spin_fl", "spin_fr", "spin_rl", "spin_rr"].map(|j| {
+            let id = m.name_to_id(MjtObjBase::mjOBJ_JOINT, j).expect("the car's wheels");
+            qvel[m.jnt_dofadr()[id] as usize]
+        })
+    }
+
     /// One agent step: the action held for `action_repeat` x `frame_skip` physics steps.
     pub fn step(&mut self, action: &[f32]) -> Result<StepOutcome> {
         if action.len() != self.action_dim {
             bail!("action has {} dimensions, {} needs {}", action.len(), self.cfg.task.name(), self.action_dim);
         }
-        for (c, &a) in self.data.ctrl_mut().iter_mut().zip(action) {
-            *c = (a as f64).clamp(-1.0, 1.0);
+        let car = self.cfg.task == Task::CarTrack;
+        if !car {
+            for (c, &a) in self.data.ctrl_mut().iter_mut().zip(action) {
+                *c = (a as f64).clamp(-1.0, 1.0);
+            }
         }
         let ctrl_cost: f64 = action.iter().map(|&a| (a as f64).clamp(-1.0, 1.0).powi(2)).sum();
         let mut reward = 0.0;
@@ -302,6 +395,11 @@ impl MultiViewEnv {
             let before = self.torso_pos();
             let dist_before = self.goal_distance();
             for _ in 0..self.scene.frame_skip {
+                if car {
+                    // Braking follows the wheels' spin: the controls change every physics step.
+                    let ctrl = car::controls(action, self.wheel_spins());
+                    self.data.ctrl_mut().copy_from_slice(&ctrl);
+                }
                 self.data.step();
             }
             let dt = self.scene.frame_skip as f64 * self.data.model_opt().timestep;
@@ -323,7 +421,28 @@ impl MultiViewEnv {
     }
 
     /// Reward of one frame-skip block, whether the robot is healthy, whether it reached the goal.
-    fn block_reward(&self, before: [f64; 3], dist_before: f64, dt: f64, ctrl_cost: f64) -> (f64, bool, bool) {
+    fn block_reward(&mut self, before: [f64; 3], dist_before: f64, dt: f64, ctrl_cost: f64) -> (f64, bool, bool) {
+        if let Some(c) = self.car {
+            // Car-Track: Lillicrap et al.'s reward (car::reward); off the road or facing
+            // backwards ends the episode.
+            let t = &car::all_tracks()[c.track];
+            let p = self.torso_pos();
+            let pos = t.locate([p[0], p[1]], Some(c.pos.index));
+            let mut delta = pos.arc - c.pos.arc;
+            if delta < -t.length / 2.0 {
+                delta += t.length;
+            } else if delta > t.length / 2.0 {
+                delta -= t.length;
+            }
+            let v = [(p[0] - before[0]) / dt, (p[1] - before[1]) / dt];
+            let r = car::reward(v, &pos, t);
+            let (h, tg) = (self.heading(), t.tangent[pos.index]);
+            let on_road = pos.lateral.abs() <= t.width / 2.0;
+            let forwards = h[0] * tg[0] + h[1] * tg[1] >= 0.0;
+            self.car = Some(CarState { track: c.track, pos, progress: c.progress + delta });
+            let _ = ctrl_cost;
+            return (r, on_road && forwards, false);
+        }
         let p = self.torso_pos();
         let vx = (p[0] - before[0]) / dt;
         let qpos = self.data.qpos();
@@ -350,6 +469,7 @@ impl MultiViewEnv {
                 let healthy = height > 0.8 && height < 2.0 && angle.abs() < 1.0 && qpos.iter().all(|q| q.is_finite());
                 (vx + 1.0 - 1e-3 * ctrl_cost, healthy, false)
             }
+            Task::CarTrack => unreachable!("the car's reward is above"),
             Task::AntMaze => {
                 // Progress towards the goal, forward velocity, distance from the walls.
                 let dist = self.goal_distance();
@@ -379,6 +499,9 @@ impl MultiViewEnv {
     }
 
     fn distance(&self) -> f64 {
+        if let Some(c) = &self.car {
+            return c.progress;
+        }
         match self.scene.goal {
             Some(_) => self.start_goal_dist - self.goal_distance(),
             None => self.torso_pos()[0] - self.start_x,
@@ -390,7 +513,8 @@ impl MultiViewEnv {
         match self.cfg.observation {
             // sigma^2 of the view on the visible points' coordinates.
             Observation::Keypoints => {
-                let k = keypoints::observe(&self.data, v.camera_id, &self.keypoints, v.noise_var, &mut self.noise_rng);
+                let (cam, var, points) = (v.camera_id, v.noise_var, self.keypoint_positions());
+                let k = keypoints::observe(&self.data, cam, &points, var, &mut self.noise_rng);
                 return Ok(f32_bytes(&k));
             }
             // sigma^2 of the view on every value.
@@ -488,7 +612,7 @@ mod tests {
 
     #[test]
     fn every_task_builds_with_the_papers_action_dims() {
-        for (task, dim) in [(Task::AntMaze, 8), (Task::HopperStairs, 3), (Task::WalkerWall, 6)] {
+        for (task, dim) in [(Task::AntMaze, 8), (Task::HopperStairs, 3), (Task::WalkerWall, 6), (Task::CarTrack, 3)] {
             let env = MultiViewEnv::new(&cfg(task), &[]).unwrap();
             assert_eq!(env.action_dim(), dim, "{task:?}");
         }
@@ -575,6 +699,56 @@ mod tests {
         assert!(steps < 1000, "a passive hopper should fall");
     }
 
+    fn drive(env: &mut MultiViewEnv, action: [f32; 3], steps: usize) -> (f64, StepOutcome) {
+        let mut ret = 0.0;
+        let mut last = None;
+        for _ in 0..steps {
+            let out = env.step(&action).unwrap();
+            ret += out.reward;
+            let done = out.done();
+            last = Some(out);
+            if done {
+                break;
+            }
+        }
+        (ret, last.expect("a step"))
+    }
+
+    #[test]
+    fn the_car_earns_by_driving_along_the_track_and_ends_off_the_road_or_facing_backwards() {
+        let mut c = cfg(Task::CarTrack);
+        c.env.max_episode_steps = 1000;
+        c.env.track = Some(1);
+        let mut env = MultiViewEnv::new(&c, &[]).unwrap();
+        // Along the track (full throttle, a little steering into the curve: the tracks turn
+        // left), standing still (full brake), and across the road.
+        env.reset(1).unwrap();
+        let (along, out) = drive(&mut env, [1.0, -1.0, 0.15], 25);
+        assert!(out.distance > 5.0 && !out.done(), "{out:?}");
+        env.reset(1).unwrap();
+        let (still, out) = drive(&mut env, [-1.0, 1.0, 0.0], 25);
+        assert!(out.distance.abs() < 0.2 && !out.done(), "{out:?}");
+        env.reset(1).unwrap();
+        let yaw = env.data.qpos()[6].atan2(env.data.qpos()[3]) * 2.0 + std::f64::consts::FRAC_PI_2;
+        env.data.qpos_mut()[3..7].copy_from_slice(&[(yaw / 2.0).cos(), 0.0, 0.0, (yaw / 2.0).sin()]);
+        env.data.forward();
+        let (across, out) = drive(&mut env, [1.0, -1.0, 0.0], 60);
+        assert!(out.terminated, "driving across the road must leave it: {out:?}");
+        println!("along {along:.2} | still {still:.2} | across {across:.2}");
+        assert!(along > still + 1.0 && along > across + 1.0, "along {along} still {still} across {across}");
+        // Facing backwards ends the episode at once.
+        env.reset(2).unwrap();
+        let yaw = env.data.qpos()[6].atan2(env.data.qpos()[3]) * 2.0 + std::f64::consts::PI;
+        env.data.qpos_mut()[3..7].copy_from_slice(&[(yaw / 2.0).cos(), 0.0, 0.0, (yaw / 2.0).sin()]);
+        env.data.forward();
+        assert!(env.step(&[-1.0, -1.0, 0.0]).unwrap().terminated);
+        // Far off the road ends it too.
+        env.reset(3).unwrap();
+        env.data.qpos_mut()[0] += 30.0;
+        env.data.forward();
+        assert!(env.step(&[-1.0, -1.0, 0.0]).unwrap().terminated);
+    }
+
     #[test]
     fn terrain_matches_the_stairs() {
         let s = Scene::new(Task::HopperStairs);
@@ -626,16 +800,23 @@ mod render_tests {
             c.run.actors = 4;
             c.env.irrelevant_views = 1; // camera 3 (top) turned away
             let render = |hide: bool| {
-                let mut env = MultiViewEnv::new(&c, &[0, 3]).unwrap();
+                let mut env = MultiViewEnv::new(&c, &[0, 1, 3]).unwrap();
                 if hide {
                     env.hide_robot();
                 }
                 env.reset(3).unwrap();
-                (env.frame(0).to_vec(), env.frame(1).to_vec())
+                (env.frame(0).to_vec(), env.frame(1).to_vec(), env.frame(2).to_vec())
             };
-            let (front, away) = render(false);
-            let (front_hidden, away_hidden) = render(true);
-            assert!(mean_abs_diff(&front, &front_hidden) > 0.5, "{task:?}: front camera does not see the robot");
+            let (front, left, away) = render(false);
+            let (front_hidden, left_hidden, away_hidden) = render(true);
+            let front_sees = mean_abs_diff(&front, &front_hidden) > 0.5;
+            if task == Task::CarTrack {
+                // Like TORCS's inside-car view, the driver's camera does not show the car.
+                assert!(!front_sees, "the driver's camera shows the car");
+            } else {
+                assert!(front_sees, "{task:?}: front camera does not see the robot");
+            }
+            assert!(mean_abs_diff(&left, &left_hidden) > 0.5, "{task:?}: camera 1 does not see the robot");
             assert_eq!(away, away_hidden, "{task:?}: the irrelevant camera sees the robot");
         }
     }
@@ -702,7 +883,9 @@ mod render_tests {
             assert!(n >= 8, "{task:?}: {n} robot points");
             for (i, v) in views.iter().enumerate().take(3) {
                 let robot_visible = (0..n).filter(|k| v[3 * k + 2] == 1.0).count();
-                assert_eq!(robot_visible, n, "{task:?}: camera {i} sees {robot_visible} of {n} robot points");
+                // The driver's camera sits on the car's nose: the car is behind it.
+                let want = if task == Task::CarTrack && i == 0 { 0 } else { n };
+                assert_eq!(robot_visible, want, "{task:?}: camera {i} sees {robot_visible} of {n} robot points");
                 assert!(v.chunks(3).all(|p| p[2] == 1.0 || (p[0], p[1]) == (0.0, 0.0)), "invisible points are zeros");
             }
             assert!(views[3].iter().all(|&x| x == 0.0), "{task:?}: the irrelevant camera sees a point");

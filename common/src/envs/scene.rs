@@ -28,6 +28,14 @@ pub struct CameraRig {
 /// The four cameras of a task in view order: front, left, right, top.
 pub const CAMERA_NAMES: [&str; 4] = ["front", "left", "right", "top"];
 
+/// The names of a task's four cameras (Car-Track has TORCS-like views of its own).
+pub fn camera_names(task: Task) -> [&'static str; 4] {
+    match task {
+        Task::CarTrack => super::car::CAR_CAMERAS,
+        _ => CAMERA_NAMES,
+    }
+}
+
 /// Angle between the front camera and the left/right/top cameras (paper: 30 degrees).
 pub const VIEW_ANGLE_DEG: f64 = 30.0;
 
@@ -67,6 +75,14 @@ impl Scene {
                 front_rig: CameraRig { distance: 2.7, azimuth_deg: 0.0, elevation_deg: 8.0, lookat: [0.0, 0.0, -0.45] },
                 frame_skip: 4,
             },
+            // The car's cameras are fixed to it (`car::mjcf`); the rig is unused.
+            Task::CarTrack => Scene {
+                task,
+                obstacles: Vec::new(),
+                goal: None,
+                front_rig: CameraRig { distance: 0.0, azimuth_deg: 0.0, elevation_deg: 0.0, lookat: [0.0; 3] },
+                frame_skip: 5,
+            },
             Task::AntMaze => Scene {
                 task,
                 obstacles: ant_maze_walls(),
@@ -80,6 +96,11 @@ impl Scene {
                 frame_skip: 2,
             },
         }
+    }
+
+    /// The names of the task's four cameras in view order (the model's camera names).
+    pub fn camera_names(&self) -> [&'static str; 4] {
+        camera_names(self.task)
     }
 
     /// Rig of camera `view` (0 front, 1 left, 2 right, 3 top); `irrelevant` turns it away.
@@ -117,6 +138,9 @@ impl Scene {
 
     /// The MJCF text with the given cameras turned away from the robot.
     pub fn mjcf(&self, irrelevant: &[bool; 4], offscreen_size: usize) -> String {
+        if self.task == Task::CarTrack {
+            return super::car::mjcf(irrelevant, offscreen_size);
+        }
         let mut x = String::new();
         let name = self.task.name();
         let timestep = if self.task == Task::AntMaze { 0.01 } else { 0.002 };
@@ -127,6 +151,7 @@ impl Scene {
             Task::Hopper => standard_hopper_body(&cameras),
             Task::WalkerWall => walker_body(&cameras),
             Task::AntMaze => ant_body(&cameras),
+            Task::CarTrack => unreachable!("the car's model is car::mjcf"),
         };
         // No shadows, no multisampling, no reflections: ~20x cheaper on llvmpipe.
         writeln!(
@@ -367,6 +392,7 @@ fn actuators(task: Task) -> String {
             100.0,
         ),
         Task::AntMaze => ((1..=4).flat_map(|n| [format!("hip_{n}"), format!("ankle_{n}")]).collect(), 150.0),
+        Task::CarTrack => unreachable!("the car's actuators are car::mjcf's"),
     };
     let mut s = String::from("  <actuator>\n");
     for j in joints {

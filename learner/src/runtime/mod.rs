@@ -424,7 +424,10 @@ impl Learner {
         self.next_eval = (self.counters.env_steps / every + 1) * every;
         let cameras = algorithms::distinct_cameras(&self.cfg);
         if self.eval_env.is_none() {
-            self.eval_env = Some(MultiViewEnv::new(&self.cfg, &cameras).context("building the evaluation world")?);
+            // Car-Track evaluates on the held-out test track (eval.track), as the paper did.
+            let mut cfg = self.cfg.clone();
+            cfg.env = cfg.eval.env(&cfg.env);
+            self.eval_env = Some(MultiViewEnv::new(&cfg, &cameras).context("building the evaluation world")?);
         }
         let env = self.eval_env.as_mut().expect("built");
         let method = self.method.as_ref();

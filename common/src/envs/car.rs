@@ -1,0 +1,432 @@
+//! Car-Track: the paper's TORCS experiment as a MuJoCo driving task.
+//!
+//! TORCS as the paper used it (its `scr_server` robot and images handed to another
+//! process) is not installable here, so this builds what the paper describes in MuJoCo,
+//! rendered and stepped like the other tasks:
+//! - a car: a chassis on a free joint, two steerable front wheels (position servos) and two
+//!   driven rear wheels, with mass, tyre friction and torque limits that let it slide off
+//!   the road when it corners too fast; the three actions are the paper's: acceleration,
+//!   braking and steering (each in [-1, 1]; acceleration and braking use (a + 1) / 2);
+//! - six closed tracks generated from fixed seeds, with different lengths, curvature
+//!   profiles and widths, drawn as textures (grey road, white edge lines, a dashed centre
+//!   line) on the same flat ground: tracks 0-4 for training (one per episode, chosen from
+//!   the reset seed) and track 5 held out for testing (the paper: five training tracks and
+//!   Wheel 2);
+//! - the reward of Lillicrap et al.'s TORCS runs, per frame-skip block:
+//!   r = 0.1 (v_l - |v_t| - |v_l| |d| / (w / 2)), with v_l and v_t the car's speed along and
+//!   across the track's axis (m/s), d its distance from the road's centre line and w the
+//!   road's width. The episode ends when the car leaves the road (|d| > w / 2) or faces
+//!   backwards (its heading more than 90 degrees from the track's direction); "time" and
+//!   "distance" are how long and how far along the track it drove until then;
+//! - four cameras like TORCS's predefined views, on the car: `driver` (from the driver's
+//!   seat, forward: it does not show the car, like TORCS's inside-car view), `chase` (behind
+//!   and above), `chase-high` (further behind, higher up) and `top` (above the car, looking
+//!   down ahead of it).
+//!
+//! Plugging in a real SCR-enabled TORCS would take another `MultiViewEnv` backend that
+//! speaks the scr_server UDP protocol for the state and actions and grabs each camera's
+//! image from a patched TORCS build (as the paper's group did); everything above the
+//! environment stays as it is.
+
+use std::fmt::Write;
+
+use rand::{RngExt, SeedableRng, rngs::StdRng};
+
+/// Tracks in the world: 0-4 train, 5 tests.
+pub const TRACKS: usize = 6;
+pub const TEST_TRACK: usize = 5;
+pub const TRAINING_TRACKS: usize = 5;
+/// Distance between the tracks' centres along x: they never overlap.
+const TRACK_SPACING: f64 = 400.0;
+/// Texture resolution: metres per pixel of the track images.
+const METRES_PER_PIXEL: f64 = 0.2;
+/// Steering range of the front wheels (rad) for an action of +-1.
+pub const MAX_STEER: f64 = 0.5;
+
+/// The camera names of the car, in view order.
+pub const CAR_CAMERAS: [&str; 4] = ["driver", "chase", "chase-high", "top"];
+
+/// One closed track: its centre line sampled every ~0.5 m, in world coordinates.
+#[derive(Debug, Clone)]
+pub struct Track {
+    pub index: usize,
+    pub center: Vec<[f64; 2]>,
+    /// Unit tangent (driving direction) at each sample.
+    pub tangent: Vec<[f64; 2]>,
+    /// Arc length from sample 0 to each sample.
+    pub arc: Vec<f64>,
+    pub length: f64,
+    pub width: f64,
+    /// The world point the track is drawn around.
+    pub origin: [f64; 2],
+}
+
+/// Where the car is relative to a track.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TrackPosition {
+    /// Nearest centre-line sample.
+    pub index: usize,
+    /// Signed distance from the centre line (positive: left of the driving direction).
+    pub lateral: f64,
+    /// Arc length of the nearest sample.
+    pub arc: f64,
+}
+
+impl Track {
+    /// Track `index` (0..TRACKS), generated from a fixed seed: a closed polar curve
+    /// r(theta) = R0 (1 + sum_k a_k cos(k theta + phi_k)), k = 2..5, which never crosses itself
+    /// (r stays positive), resampled to even spacing.
+    pub fn new(index: usize) -> Track {
+        let mut rng = StdRng::seed_from_u64(0x7ac0_0000 + index as u64 * 7919);
+        let r0: f64 = rng.random_range(32.0..60.0);
+        let width: f64 = rng.random_range(8.0..12.0);
+        // Harmonics 2-5: ovals, straights, hairpins and S-bends; r stays above R0 / 2.
+        let terms: Vec<(f64, f64, f64)> = (2..=5)
+            .map(|k| {
+                (
+                    k as f64,
+                    rng.random_range(0.03..0.25) / (k as f64 - 1.0),
+                    rng.random_range(0.0..std::f64::consts::TAU),
+                )
+            })
+            .collect();
+        let origin = [index as f64 * TRACK_SPACING, 0.0];
+        // Dense polar samples, then even arc-length resampling.
+        let dense: Vec<[f64; 2]> = (0..8000)
+            .map(|i| {
+                let th = i as f64 / 8000.0 * std::f64::consts::TAU;
+                let r = r0 * (1.0 + terms.iter().map(|&(k, a, ph)| a * (k * th + ph).cos()).sum::<f64>());
+                [origin[0] + r * th.cos(), origin[1] + r * th.sin()]
+            })
+            .collect();
+        let mut cum = vec![0.0];
+        for i in 1..=dense.len() {
+            let (a, b) = (dense[i - 1], dense[i % dense.len()]);
+            cum.push(cum[i - 1] + ((b[0] - a[0]).powi(2) + (b[1] - a[1]).powi(2)).sqrt());
+        }
+        let length = *cum.last().expect("samples");
+        let n = (length / 0.5).round() as usize;
+        let mut center = Vec::with_capacity(n);
+        let mut j = 0;
+        for i in 0..n {
+            let s = i as f64 * length / n as f64;
+            while cum[j + 1] < s {
+                j += 1;
+            }
+            let t = (s - cum[j]) / (cum[j + 1] - cum[j]).max(1e-12);
+            let (a, b) = (dense[j], dense[(j + 1) % dense.len()]);
+            center.push([a[0] + t * (b[0] - a[0]), a[1] + t * (b[1] - a[1])]);
+        }
+        let tangent = (0..n)
+            .map(|i| {
+                let (a, b) = (center[(i + n - 1) % n], center[(i + 1) % n]);
+                let (dx, dy) = (b[0] - a[0], b[1] - a[1]);
+                let l = (dx * dx + dy * dy).sqrt().max(1e-12);
+                [dx / l, dy / l]
+            })
+            .collect();
+        let arc = (0..n).map(|i| i as f64 * length / n as f64).collect();
+        Track { index, center, tangent, arc, length, width, origin }
+    }
+
+    /// The nearest centre-line sample to `p`, searched around `hint` (the previous step's)
+    /// and everywhere when `hint` is None.
+    pub fn locate(&self, p: [f64; 2], hint: Option<usize>) -> TrackPosition {
+        let n = self.center.len();
+        let d2 = |i: usize| (self.center[i][0] - p[0]).powi(2) + (self.center[i][1] - p[1]).powi(2);
+        let index = match hint {
+            Some(h) => {
+                (0..121).map(|k| (h + n + k - 60) % n).min_by(|&a, &b| d2(a).total_cmp(&d2(b))).expect("samples")
+            }
+            None => (0..n).min_by(|&a, &b| d2(a).total_cmp(&d2(b))).expect("samples"),
+        };
+        let t = self.tangent[index];
+        let (dx, dy) = (p[0] - self.center[index][0], p[1] - self.center[index][1]);
+        // Left of the driving direction is positive: the cross product t x (p - c).
+        TrackPosition { index, lateral: t[0] * dy - t[1] * dx, arc: self.arc[index] }
+    }
+
+    /// The point `ahead` metres further along the centre line from sample `index`, moved
+    /// `side` half-widths to the left (+1: left edge, -1: right edge).
+    pub fn point_ahead(&self, index: usize, ahead: f64, side: f64) -> [f64; 2] {
+        let n = self.center.len();
+        let k = (index + (ahead / (self.length / n as f64)).round() as usize) % n;
+        let (c, t) = (self.center[k], self.tangent[k]);
+        let off = side * self.width / 2.0;
+        [c[0] - t[1] * off, c[1] + t[0] * off]
+    }
+
+    /// The track's image seen from above (grass, grey road, white edge lines, a dashed
+    /// centre line) as PNG bytes, and the world rectangle it covers: [x0, y0, x1, y1]. Row 0
+    /// is the rectangle's top edge (largest y), column 0 its left edge (smallest x).
+    pub fn texture_png(&self) -> (Vec<u8>, [f64; 4]) {
+        let margin = self.width + 4.0;
+        let (mut x0, mut y0, mut x1, mut y1) = (f64::INFINITY, f64::INFINITY, f64::NEG_INFINITY, f64::NEG_INFINITY);
+        for c in &self.center {
+            x0 = x0.min(c[0] - margin);
+            y0 = y0.min(c[1] - margin);
+            x1 = x1.max(c[0] + margin);
+            y1 = y1.max(c[1] + margin);
+        }
+        let (w, h) = (((x1 - x0) / METRES_PER_PIXEL).ceil() as usize, ((y1 - y0) / METRES_PER_PIXEL).ceil() as usize);
+        let (x1, y1) = (x0 + w as f64 * METRES_PER_PIXEL, y0 + h as f64 * METRES_PER_PIXEL);
+        let mut img = vec![0u8; w * h * 3];
+        for px in img.chunks_exact_mut(3) {
+            px.copy_from_slice(&[70, 110, 60]);
+        }
+        let stamp = |img: &mut Vec<u8>, p: [f64; 2], radius: f64, colour: [u8; 3]| {
+            let (cx, cy) = ((p[0] - x0) / METRES_PER_PIXEL, (y1 - p[1]) / METRES_PER_PIXEL);
+            let r = radius / METRES_PER_PIXEL;
+            for y in (cy - r).floor().max(0.0) as usize..((cy + r).ceil() as usize).min(h) {
+                for x in (cx - r).floor().max(0.0) as usize..((cx + r).ceil() as usize).min(w) {
+                    if (x as f64 + 0.5 - cx).powi(2) + (y as f64 + 0.5 - cy).powi(2) <= r * r {
+                        img[(y * w + x) * 3..(y * w + x) * 3 + 3].copy_from_slice(&colour);
+                    }
+                }
+            }
+        };
+        let half = self.width / 2.0;
+        for c in &self.center {
+            stamp(&mut img, *c, half, [85, 85, 90]);
+        }
+        for (i, (c, t)) in self.center.iter().zip(&self.tangent).enumerate() {
+            for side in [-1.0, 1.0] {
+                let off = side * (half - 0.35);
+                stamp(&mut img, [c[0] - t[1] * off, c[1] + t[0] * off], 0.18, [235, 235, 235]);
+            }
+            // Dashes of 3 m every 6 m.
+            if (self.arc[i] % 6.0) < 3.0 {
+                stamp(&mut img, *c, 0.12, [230, 200, 60]);
+            }
+        }
+        let mut png = Vec::new();
+        {
+            let mut enc = png::Encoder::new(&mut png, w as u32, h as u32);
+            enc.set_color(png::ColorType::Rgb);
+            enc.set_depth(png::BitDepth::Eight);
+            enc.write_header().expect("png header").write_image_data(&img).expect("png data");
+        }
+        (png, [x0, y0, x1, y1])
+    }
+}
+
+/// The six tracks, generated once per process.
+pub fn all_tracks() -> &'static [Track] {
+    static TRACKS_ONCE: std::sync::OnceLock<Vec<Track>> = std::sync::OnceLock::new();
+    TRACKS_ONCE.get_or_init(|| (0..TRACKS).map(Track::new).collect())
+}
+
+/// The tracks' textures (PNG bytes) and the world rectangles they cover, rendered once
+/// per process.
+pub fn all_textures() -> &'static [(Vec<u8>, [f64; 4])] {
+    static TEXTURES: std::sync::OnceLock<Vec<(Vec<u8>, [f64; 4])>> = std::sync::OnceLock::new();
+    TEXTURES.get_or_init(|| all_tracks().iter().map(|t| t.texture_png()).collect())
+}
+
+/// The track of an episode: the configured one, or one of the training tracks chosen by
+/// the reset seed.
+pub fn track_of_episode(configured: Option<usize>, reset_seed: u64) -> usize {
+    configured.unwrap_or((reset_seed.wrapping_mul(0x9e37_79b9_7f4a_7c15) >> 33) as usize % TRAINING_TRACKS)
+}
+
+/// The MJCF of the car on the six tracks (textures named `track<i>.png`, to be supplied
+/// through MuJoCo's virtual file system), with the cameras turned away where `irrelevant`.
+pub fn mjcf(irrelevant: &[bool; 4], offscreen_size: usize) -> String {
+    let tracks = all_tracks();
+    let mut x = String::new();
+    let off = offscreen_size.max(64);
+    writeln!(
+        x,
+        r#"<mujoco model="car-track">
+  <compiler angle="radian"/>
+  <option timestep="0.004" integrator="implicitfast"/>
+  <visual>
+    <quality shadowsize="0" offsamples="0"/>
+    <global offwidth="{off}" offheight="{off}"/>
+    <headlight ambient="0.5 0.5 0.5" diffuse="0.5 0.5 0.5" specular="0 0 0"/>
+    <map znear="0.01" zfar="20"/>
+  </visual>
+  <!-- The clipping planes are relative to the extent: 0.1 m to 200 m, whatever the world's size. -->
+  <statistic extent="10" center="0 0 0"/>
+  <asset>
+    <texture name="sky" type="skybox" builtin="gradient" rgb1="0.55 0.7 0.9" rgb2="0.1 0.15 0.25" width="32" height="32"/>"#
+    )
+    .unwrap();
+    for t in tracks {
+        writeln!(
+            x,
+            r#"    <texture name="track{0}" type="2d" file="track{0}.png"/>
+    <material name="track{0}" texture="track{0}" texrepeat="1 1" texuniform="false" reflectance="0"/>"#,
+            t.index
+        )
+        .unwrap();
+    }
+    writeln!(
+        x,
+        r#"  </asset>
+  <worldbody>
+    <light directional="true" castshadow="false" pos="0 0 50" dir="0.2 0.3 -1" diffuse="0.4 0.4 0.4"/>
+    <geom name="floor" type="plane" size="3000 3000 0.1" rgba="0.27 0.43 0.24 1" condim="3" friction="1 0.005 0.0001"/>"#
+    )
+    .unwrap();
+    for (t, (_, r)) in tracks.iter().zip(all_textures()) {
+        // Visual only, its top face a hair above the ground; the wheels touch the plane.
+        writeln!(
+            x,
+            r#"    <geom name="road{}" type="box" pos="{:.3} {:.3} -0.004" size="{:.3} {:.3} 0.005" material="track{}" contype="0" conaffinity="0"/>"#,
+            t.index,
+            (r[0] + r[2]) / 2.0,
+            (r[1] + r[3]) / 2.0,
+            (r[2] - r[0]) / 2.0,
+            (r[3] - r[1]) / 2.0,
+            t.index
+        )
+        .unwrap();
+    }
+    let cameras: String = (0..4).map(|v| camera_xml(v, irrelevant[v])).collect();
+    let wheel = |name: &str, pos: &str, steer: bool| {
+        let tyre = format!(
+            r#"<body name="tyre_{name}">
+          <joint name="spin_{name}" type="hinge" axis="0 1 0" damping="0.3" armature="0.05"/>
+          <geom name="wheel_{name}" type="cylinder" size="0.3 0.12" euler="1.5708 0 0" mass="15" friction="1.1 0.01 0.001" rgba="0.1 0.1 0.1 1" contype="4" conaffinity="1"/>
+        </body>"#
+        );
+        if steer {
+            format!(
+                r#"      <body name="wheel_{name}" pos="{pos}">
+        <joint name="steer_{name}" type="hinge" axis="0 0 1" range="-{MAX_STEER} {MAX_STEER}" limited="true" damping="30" armature="0.2"/>
+        <inertial pos="0 0 0" mass="2" diaginertia="0.02 0.02 0.02"/>
+        {tyre}
+      </body>
+"#
+            )
+        } else {
+            format!("      <body name=\"wheel_{name}\" pos=\"{pos}\">\n        {tyre}\n      </body>\n")
+        }
+    };
+    // Collision bits: the wheels (4) and the body (2) touch the ground (1), never each other.
+    write!(
+        x,
+        r#"    <body name="torso" pos="0 0 0.46">
+      <freejoint name="root"/>
+      <geom name="chassis" type="box" size="1.0 0.5 0.14" mass="300" rgba="0.85 0.2 0.2 1" contype="2" conaffinity="1"/>
+      <geom name="cabin" type="box" pos="-0.15 0 0.24" size="0.5 0.42 0.11" mass="20" rgba="0.2 0.25 0.35 1" contype="2" conaffinity="1"/>
+{cameras}{}{}{}{}    </body>
+  </worldbody>
+  <actuator>
+    <position name="steer_fl" joint="steer_fl" kp="600" ctrlrange="-{MAX_STEER} {MAX_STEER}"/>
+    <position name="steer_fr" joint="steer_fr" kp="600" ctrlrange="-{MAX_STEER} {MAX_STEER}"/>
+    <motor name="drive_rl" joint="spin_rl" gear="220" ctrlrange="-1 1"/>
+    <motor name="drive_rr" joint="spin_rr" gear="220" ctrlrange="-1 1"/>
+    <motor name="brake_fl" joint="spin_fl" gear="350" ctrlrange="-1 1"/>
+    <motor name="brake_fr" joint="spin_fr" gear="350" ctrlrange="-1 1"/>
+    <motor name="brake_rl" joint="spin_rl" gear="350" ctrlrange="-1 1"/>
+    <motor name="brake_rr" joint="spin_rr" gear="350" ctrlrange="-1 1"/>
+  </actuator>
+</mujoco>
+"#,
+        wheel("fl", "0.75 0.62 -0.16", true),
+        wheel("fr", "0.75 -0.62 -0.16", true),
+        wheel("rl", "-0.75 0.62 -0.16", false),
+        wheel("rr", "-0.75 -0.62 -0.16", false),
+    )
+    .unwrap();
+    x
+}
+
+/// A camera fixed to the car (it turns with it): position and the point it looks at, in
+/// the car's frame (x forward, y left, z up). An irrelevant camera looks up at the sky.
+fn camera_xml(view: usize, irrelevant: bool) -> String {
+    let (pos, at): ([f64; 3], [f64; 3]) = match view {
+        0 => ([1.05, 0.0, 0.42], [10.0, 0.0, 0.0]),
+        1 => ([-6.0, 0.0, 2.4], [4.0, 0.0, 0.0]),
+        2 => ([-11.0, 0.0, 5.0], [6.0, 0.0, 0.0]),
+        _ => ([-2.0, 0.0, 14.0], [6.0, 0.0, 0.0]),
+    };
+    let mut fwd = [at[0] - pos[0], at[1] - pos[1], at[2] - pos[2]];
+    if irrelevant {
+        fwd = [-0.3, 0.2, 1.0];
+    }
+    let n = (fwd[0] * fwd[0] + fwd[1] * fwd[1] + fwd[2] * fwd[2]).sqrt();
+    let f = [fwd[0] / n, fwd[1] / n, fwd[2] / n];
+    // right = f x z, up = right x f.
+    let r = [f[1], -f[0], 0.0];
+    let rn = (r[0] * r[0] + r[1] * r[1]).sqrt().max(1e-9);
+    let r = [r[0] / rn, r[1] / rn, 0.0];
+    let u = [r[1] * f[2] - r[2] * f[1], r[2] * f[0] - r[0] * f[2], r[0] * f[1] - r[1] * f[0]];
+    format!(
+        "      <camera name=\"{}\" mode=\"fixed\" fovy=\"60\" pos=\"{:.3} {:.3} {:.3}\" xyaxes=\"{:.5} {:.5} {:.5} {:.5} {:.5} {:.5}\"/>\n",
+        CAR_CAMERAS[view], pos[0], pos[1], pos[2], r[0], r[1], r[2], u[0], u[1], u[2]
+    )
+}
+
+/// The controls of one physics step from the car's action (acceleration, braking,
+/// steering, each in [-1, 1]) and its wheels' spin rates (fl, fr, rl, rr; rad/s):
+/// [steer_fl, steer_fr, drive_rl, drive_rr, brake_fl, brake_fr, brake_rl, brake_rr].
+/// Braking opposes each wheel's spin (a smooth sign, so that a stopped car stays put).
+pub fn controls(action: &[f32], spin: [f64; 4]) -> [f64; 8] {
+    let a = |i: usize| (action[i] as f64).clamp(-1.0, 1.0);
+    let (accel, brake, steer) = ((a(0) + 1.0) / 2.0, (a(1) + 1.0) / 2.0, a(2) * MAX_STEER);
+    let b = |w: f64| -brake * (w / 2.0).tanh();
+    [steer, steer, accel, accel, b(spin[0]), b(spin[1]), b(spin[2]), b(spin[3])]
+}
+
+/// Reward of one frame-skip block (see the module's documentation) from the car's
+/// velocity (world xy), its position on the track, and the track.
+pub fn reward(velocity: [f64; 2], pos: &TrackPosition, track: &Track) -> f64 {
+    let t = track.tangent[pos.index];
+    let along = velocity[0] * t[0] + velocity[1] * t[1];
+    let across = -velocity[0] * t[1] + velocity[1] * t[0];
+    0.1 * (along - across.abs() - along.abs() * pos.lateral.abs() / (track.width / 2.0))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn six_distinct_closed_tracks() {
+        let tracks: Vec<Track> = (0..TRACKS).map(Track::new).collect();
+        for t in &tracks {
+            // Closed and evenly sampled: the last sample is one spacing from the first.
+            let n = t.center.len();
+            let (a, b) = (t.center[n - 1], t.center[0]);
+            let gap = ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2)).sqrt();
+            assert!((gap - t.length / n as f64).abs() < 0.05, "track {}: gap {gap}", t.index);
+            assert!((8.0..12.0).contains(&t.width));
+        }
+        for i in 0..TRACKS {
+            for j in i + 1..TRACKS {
+                let (a, b) = (&tracks[i], &tracks[j]);
+                assert!(
+                    (a.length - b.length).abs() > 1.0 || (a.width - b.width).abs() > 0.1,
+                    "tracks {i} and {j} alike"
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn locating_gives_signed_lateral_distance_and_arc() {
+        let t = Track::new(2);
+        let k = t.center.len() / 3;
+        let (c, tg) = (t.center[k], t.tangent[k]);
+        // 2 m to the left of the driving direction.
+        let p = [c[0] - tg[1] * 2.0, c[1] + tg[0] * 2.0];
+        let pos = t.locate(p, None);
+        assert!((pos.lateral - 2.0).abs() < 0.1 && (pos.arc - t.arc[k]).abs() < 1.0, "{pos:?}");
+        assert_eq!(t.locate(p, Some(k + 10)).index, pos.index, "the local search finds it too");
+        // Driving along the track pays, across it or beside the road costs.
+        let along = reward([tg[0] * 10.0, tg[1] * 10.0], &t.locate(c, None), &t);
+        let across = reward([-tg[1] * 10.0, tg[0] * 10.0], &t.locate(c, None), &t);
+        let off = reward([tg[0] * 10.0, tg[1] * 10.0], &pos, &t);
+        assert!(along > 0.9 && across < -0.9 && off < along, "{along} {across} {off}");
+    }
+
+    #[test]
+    fn track_assignment_uses_training_tracks_unless_one_is_configured() {
+        let used: std::collections::BTreeSet<usize> = (0..200).map(|s| track_of_episode(None, s)).collect();
+        assert_eq!(used, (0..TRAINING_TRACKS).collect());
+        assert_eq!(track_of_episode(Some(TEST_TRACK), 7), TEST_TRACK);
+    }
+}
