@@ -1,4 +1,5 @@
-//! `adrl plot`: learning curves and attention weights of a run, as PNG, from its metrics.
+//! `adrl plot`: learning curves and attention weights of a run, as PNG, from its metrics;
+//! with several runs (seeds), their in-training evaluations side by side and in a table.
 
 use std::path::{Path, PathBuf};
 
@@ -7,10 +8,12 @@ use plotters::prelude::*;
 
 #[derive(clap::Args, Debug)]
 pub struct PlotArgs {
-    /// The run folder (runs/<id>).
-    #[arg(long)]
-    pub run: PathBuf,
-    /// Where to write the PNGs (default: the run's plots/ folder).
+    /// The run folder (runs/<id>). Given more than once (seeds of one config): their
+    /// `metrics/eval.jsonl` curves in one figure, `evaluation-runs.png`, and a table,
+    /// `evaluation.md`, in --out.
+    #[arg(long, required = true)]
+    pub run: Vec<PathBuf>,
+    /// Where to write the PNGs (default: the run's plots/ folder; needed for several runs).
     #[arg(long)]
     pub out: Option<PathBuf>,
 }
@@ -102,6 +105,8 @@ pub fn plot_run(run: &Path, out: &Path) -> Result<Vec<PathBuf>> {
 
     let train = read_jsonl(&run.join("metrics/train.jsonl"))?;
     let views = train.iter().filter_map(|t| t["attention"].as_array().map(|a| a.len())).max().unwrap_or(0);
+    let names = adrl_common::config::Config::load(Some(&run.join("config.toml")), &[])
+        .map_or(adrl_common::envs::CAMERA_NAMES, |c| adrl_common::envs::camera_names(c.env.task));
     let attention: Vec<(String, Vec<(f64, f64)>)> = (0..views)
         .map(|v| {
             let s = train
@@ -110,7 +115,7 @@ pub fn plot_run(run: &Path, out: &Path) -> Result<Vec<PathBuf>> {
                 .filter(|t| t["attention"].as_array().is_some_and(|a| a.iter().any(|x| x.as_f64() != Some(0.0))))
                 .filter_map(|t| Some((step_of(t), t["attention"].get(v)?.as_f64()?)))
                 .collect();
-            (format!("view {v} ({})", adrl_common::envs::CAMERA_NAMES.get(v).unwrap_or(&"?")), s)
+            (format!("view {v} ({})", names.get(v).unwrap_or(&"?")), s)
         })
         .collect();
     if attention.iter().any(|(_, s)| !s.is_empty()) {
@@ -164,9 +169,96 @@ fn plot_diagnostics(train: &[serde_json::Value], out: &Path) -> Result<Vec<PathB
     Ok(vec![qp, sp])
 }
 
+/// One in-training evaluation: environment step, mean return, the episodes' returns,
+/// mean episode length and distance moved.
+#[derive(Clone)]
+struct EvalPoint {
+    step: f64,
+    mean: f64,
+    returns: Vec<f64>,
+    length: f64,
+    distance: f64,
+}
+type EvalCurve = Vec<EvalPoint>;
+
+fn eval_curve(run: &Path) -> Result<EvalCurve> {
+    let lines = read_jsonl(&run.join("metrics/eval.jsonl"))
+        .with_context(|| format!("{}: no in-training evaluations (set eval.every_steps)", run.display()))?;
+    Ok(lines
+        .iter()
+        .filter_map(|e| {
+            let returns = e["returns"].as_array().map(|r| r.iter().filter_map(|x| x.as_f64()).collect());
+            Some(EvalPoint {
+                step: step_of(e),
+                mean: e["mean_return"].as_f64()?,
+                returns: returns.unwrap_or_default(),
+                length: e["mean_length"].as_f64().unwrap_or(f64::NAN),
+                distance: e["mean_distance"].as_f64().unwrap_or(f64::NAN),
+            })
+        })
+        .collect())
+}
+
+/// Several runs' evaluation curves: each run, and the mean over runs at the steps all of
+/// them reached; the table gives every step and, for the last common one, mean, std over
+/// runs and the 95% interval of the mean (bootstrap over runs x episodes).
+pub fn plot_runs(runs: &[PathBuf], out: &Path) -> Result<Vec<PathBuf>> {
+    std::fs::create_dir_all(out)?;
+    let curves: Vec<(String, EvalCurve)> = runs
+        .iter()
+        .map(|r| Ok((r.file_name().and_then(|s| s.to_str()).unwrap_or("run").to_string(), eval_curve(r)?)))
+        .collect::<Result<_>>()?;
+    let mut common: Vec<f64> = curves[0].1.iter().map(|p| p.step).collect();
+    common.retain(|s| curves.iter().all(|(_, c)| c.iter().any(|p| p.step == *s)));
+    let at = |c: &EvalCurve, s: f64| c.iter().find(|p| p.step == s).expect("common step").clone();
+    let mean: Vec<(f64, f64)> = common
+        .iter()
+        .map(|&s| (s, curves.iter().map(|(_, c)| at(c, s).mean).sum::<f64>() / curves.len() as f64))
+        .collect();
+    let mut series: Vec<(String, Vec<(f64, f64)>)> =
+        curves.iter().map(|(n, c)| (n.clone(), c.iter().map(|p| (p.step, p.mean)).collect())).collect();
+    series.push((format!("mean of {} runs", curves.len()), mean.clone()));
+    let png = out.join("evaluation-runs.png");
+    line_chart(&png, "Evaluation return during training (deterministic policy)", "return", &series)?;
+
+    let mut md = String::from("| environment step | ");
+    md += &curves.iter().map(|(n, _)| n.as_str()).collect::<Vec<_>>().join(" | ");
+    md += " | mean | std |\n|---|";
+    md += &"---|".repeat(curves.len() + 2);
+    md += "\n";
+    for &s in &common {
+        let v: Vec<f64> = curves.iter().map(|(_, c)| at(c, s).mean).collect();
+        let (m, sd) = crate::eval::mean_std(&v);
+        let cells: Vec<String> = v.iter().map(|x| format!("{x:.1}")).collect();
+        md += &format!("| {s:.0} | {} | {m:.1} | {sd:.1} |\n", cells.join(" | "));
+    }
+    if let Some(&last) = common.last() {
+        let points: Vec<EvalPoint> = curves.iter().map(|(_, c)| at(c, last)).collect();
+        let seeds: crate::stats::Seeds = points.iter().map(|p| p.returns.clone()).collect();
+        let (lo, hi) = crate::stats::mean_ci(&seeds);
+        let v: Vec<f64> = points.iter().map(|p| p.mean).collect();
+        let (m, sd) = crate::eval::mean_std(&v);
+        let avg = |f: fn(&EvalPoint) -> f64| points.iter().map(f).sum::<f64>() / points.len() as f64;
+        md += &format!(
+            "\nAt {last:.0} environment steps: mean return {m:.1}, std over runs {sd:.1}, 95% interval of the mean [{lo:.1}, {hi:.1}] ({} runs x {} episodes, bootstrap over runs then episodes); mean episode length {:.0} steps, distance moved {:.2}.\n",
+            curves.len(),
+            seeds.iter().map(Vec::len).min().unwrap_or(0),
+            avg(|p| p.length),
+            avg(|p| p.distance),
+        );
+    }
+    let table = out.join("evaluation.md");
+    std::fs::write(&table, md).with_context(|| format!("cannot write {}", table.display()))?;
+    Ok(vec![png, table])
+}
+
 pub fn run(args: PlotArgs) -> Result<()> {
-    let out = args.out.unwrap_or_else(|| args.run.join("plots"));
-    for p in plot_run(&args.run, &out)? {
+    let written = match (args.run.as_slice(), args.out) {
+        ([one], out) => plot_run(one, &out.unwrap_or_else(|| one.join("plots")))?,
+        (many, Some(out)) => plot_runs(many, &out)?,
+        (_, None) => bail!("several --run folders need --out DIR for the figure and table"),
+    };
+    for p in written {
         println!("wrote {}", p.display());
     }
     Ok(())

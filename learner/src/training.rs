@@ -770,6 +770,41 @@ mod tests {
     }
 
     #[test]
+    fn the_critic_converges_to_the_discounted_return_of_a_constant_reward() {
+        // Reward 1 on every step of one endless episode: whatever the state and action,
+        // Q = 1 / (1 - gamma) = 10 at gamma 0.9. The actor is frozen (lr 0) so that its
+        // search for the critic's maximum (DDPG's overestimation) does not enter: this
+        // checks the Bellman backup, the target network and Adam alone.
+        let spec = NetSpec {
+            input: adrl_common::nets::NetInput::Vector { dim: 3 },
+            conv_strides: vec![],
+            conv_filters: 0,
+            conv_kernel: 0,
+            bottleneck: 0,
+            vector_encoder: vec![],
+            fc: vec![32, 32],
+            action_dim: 2,
+        };
+        let mut r = Replay::new(1, adrl_common::envs::ObsShape::Vector { dim: 3 }, 1, 2, 512);
+        let mut rng = rand::rngs::StdRng::seed_from_u64(11);
+        for k in 0..400 {
+            let t = k as f32 * 0.1;
+            let state = adrl_common::envs::f32_bytes(&[t.sin(), t.cos(), (0.3 * t).sin()]);
+            let a: Vec<f32> = (0..2).map(|_| rand::RngExt::random_range(&mut rng, -1.0..1.0)).collect();
+            let f = if k == 0 { flags::FIRST } else { 0 };
+            r.push(Arrival { frames: &state, live_mask: 1, flags: f, action: &a, reward: 1.0, reward_c: 1.0 });
+        }
+        let mut w = Workers::new(&spec, 1, Device::Cpu, 0.0, 1e-3);
+        for _ in 0..4000 {
+            let b = GroupBatch::of_own(&[r.sample(64, None, &mut rng, Device::Cpu).unwrap()]);
+            w.update(&b, 0.9, 0.05, None);
+        }
+        let b = GroupBatch::of_own(&[r.sample(256, None, &mut rng, Device::Cpu).unwrap()]);
+        let q = tch::no_grad(|| w.net.q(&w.net.features(&b.obs), &b.action)).mean(Kind::Float).double_value(&[]);
+        assert!((q - 10.0).abs() < 0.5, "Q = {q}, the discounted return is 10");
+    }
+
+    #[test]
     fn worker_ddpg_update_reduces_the_critic_loss_on_a_fixed_batch() {
         let mut w = Workers::new(&spec(), 1, Device::Cpu, 1e-3, 1e-3);
         let mut rng = rand::rngs::StdRng::seed_from_u64(7);
