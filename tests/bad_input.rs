@@ -72,6 +72,20 @@ fn eval_report_and_experiment_refuse_bad_input_in_one_line() {
     fails_with(&["experiment", "/nonexistent.toml"], "cannot read experiment file");
 }
 
+#[test]
+fn output_into_a_closed_pipe_ends_quietly() {
+    // `adrl experiment F --dry-run | head -1`: the reader leaves after one line.
+    let file = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/experiments/table1-keypoints.toml");
+    let o = Command::new("sh")
+        .arg("-c")
+        .arg(format!("'{}' experiment '{}' --dry-run | head -1", adrl_bin().display(), file.display()))
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(String::from_utf8_lossy(&o.stdout).starts_with("[experiment] table1-keypoints"));
+    assert!(!err.contains("panicked") && !err.contains("Broken pipe"), "{err}");
+}
+
 /// A finished short run to corrupt.
 fn short_run(name: &str) -> std::path::PathBuf {
     let out = scratch(name);

@@ -131,10 +131,12 @@ impl Experiment {
         // Under train_under_scenarios, each scenario is one more variant of every method.
         let variants: Vec<Option<&ScenarioSpec>> =
             if self.train_under_scenarios { self.scenarios.iter().map(Some).collect() } else { vec![None] };
-        for m in &self.methods {
-            for &variant in &variants {
-                for &task in &self.tasks {
-                    for &seed in &self.seeds {
+        // Seeds outermost: an experiment stopped part-way (they take hours here) has one seed
+        // of every method and task before it has a second seed of any.
+        for &seed in &self.seeds {
+            for m in &self.methods {
+                for &variant in &variants {
+                    for &task in &self.tasks {
                         if let Some(p) = self.planned(m, variant, task, seed)? {
                             out.push(p);
                         }
@@ -329,6 +331,8 @@ mod tests {
             let plan = e.plan().unwrap_or_else(|err| panic!("{}: {err:#}", path.display()));
             assert!(!plan.is_empty());
             assert!(plan.iter().all(|p| !p.scenarios.is_empty()), "{}: a run without evaluation", path.display());
+            let seeds: Vec<u64> = plan.iter().map(|p| p.config.run.seed).collect();
+            assert!(seeds.is_sorted(), "{}: every method's first seed runs before any second seed", path.display());
             n += 1;
         }
         assert!(n >= 6, "expected the paper-scale and CPU variants of three experiments, found {n}");

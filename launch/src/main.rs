@@ -175,10 +175,9 @@ fn main() {
     // A command whose output goes into a pipe that closes (`adrl experiment --dry-run |
     // head`) ends quietly, as Unix tools do. Not the processes of a training: the supervisor
     // must stop its children in order, whatever happens to its stdout.
-    if !matches!(
-        cli.command,
-        Command::Train(_) | Command::Learner { .. } | Command::Actor { .. } | Command::Experiment(_)
-    ) {
+    if !matches!(&cli.command, Command::Train(_) | Command::Learner { .. } | Command::Actor { .. })
+        && !matches!(&cli.command, Command::Experiment(e) if !e.dry_run)
+    {
         // SAFETY: restoring the default disposition of one signal before any thread starts.
         unsafe {
             libc::signal(libc::SIGPIPE, libc::SIG_DFL);
