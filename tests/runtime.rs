@@ -135,6 +135,8 @@ fn ctrl_c_mid_run_checkpoints_cleans_shared_memory_and_resumes() {
     // The replay is not checkpointed (runtime.checkpoint_replay = false): it refills past
     // warm-up, then training continues from the restored update count.
     assert!(s2["updates"].as_u64() > s["updates"].as_u64(), "{s2}");
+    let log = std::fs::read_to_string(run_dir.join("logs/learner.log")).unwrap();
+    assert!(log.contains("the checkpoint holds no replay"), "the refill is not announced:\n{log}");
     for a in s2["actors"].as_array().unwrap() {
         assert_eq!(a["received"], a["expected"], "a step was lost across the stop and resume: {a}");
     }

@@ -118,6 +118,15 @@ impl Learner {
                 counters.tick,
                 counters.updates
             );
+            let replays = method.replays();
+            if !replays.is_empty() && replays.iter().all(|r| r.is_empty()) {
+                // Say it: the learning curve shows a pause here otherwise unexplained.
+                eprintln!(
+                    "learner: the checkpoint holds no replay (runtime.checkpoint_replay = false): it refills, and \
+                     updates wait until ddpg.warmup = {} steps are stored again",
+                    cfg.ddpg.warmup
+                );
+            }
         }
         let next_eval = match cfg.eval.every_steps {
             0 => u64::MAX,
