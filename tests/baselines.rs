@@ -59,6 +59,7 @@ fn every_baseline_trains_through_the_real_processes_and_its_policy_evaluates() {
             assert!(a["received"].as_u64().unwrap() >= least, "{algo}: {a}");
             assert_eq!(a["received"], a["stored"], "{algo} lost data: {a}");
             assert_eq!(a["missed"], 0, "{algo}: {a}");
+            assert_eq!(a["episode_breaks"], 0, "{algo}: a stored step joined two episodes: {a}");
         }
         if algo == "ddpg" || algo == "d3pg" || algo.starts_with("act") || algo == "ft-comb" {
             assert!(s["param_version"].as_u64().unwrap() >= 2, "{algo}: no parameters broadcast: {s}");

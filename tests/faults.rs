@@ -25,6 +25,8 @@ fn overrides(out: &std::path::Path, extra: &[&str]) -> Vec<String> {
 fn assert_nothing_received_was_lost(s: &serde_json::Value) {
     for (w, a) in s["actors"].as_array().unwrap().iter().enumerate() {
         assert_eq!(a["stored"], a["received"], "actor {w}: a received step was not stored: {a}");
+        // A restarted actor or learner never continues an episode its replay did not start.
+        assert_eq!(a["episode_breaks"], 0, "actor {w}: a stored step joined two episodes: {a}");
     }
 }
 

@@ -41,6 +41,8 @@ fn four_actor_run(name: &str, extra: &[&str]) -> std::path::PathBuf {
         assert_eq!(rec, exp, "actor {w}: received {rec} of {exp} steps");
         assert_eq!(stored, rec, "actor {w}: stored {stored} of {rec} received");
         assert_eq!(a["missed"], 0, "actor {w} missed ticks");
+        // Each workers' stage starts new episodes: none continues the global stage's.
+        assert_eq!(a["episode_breaks"], 0, "actor {w}: a stored step joined two episodes: {a}");
         assert!(a["param_version_seen"].as_u64().unwrap() >= 2, "actor {w} never used broadcast parameters: {a}");
     }
     assert!(s["lockstep_steps"].as_u64().unwrap() > 20, "lockstep stage did not run: {s}");

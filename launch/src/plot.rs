@@ -189,7 +189,8 @@ fn eval_curve(run: &Path) -> Result<EvalCurve> {
         .filter_map(|e| {
             let returns = e["returns"].as_array().map(|r| r.iter().filter_map(|x| x.as_f64()).collect());
             Some(EvalPoint {
-                step: step_of(e),
+                // Where the evaluation was due (runs of several seeds share those steps).
+                step: e["due_step"].as_f64().unwrap_or_else(|| step_of(e)),
                 mean: e["mean_return"].as_f64()?,
                 returns: returns.unwrap_or_default(),
                 length: e["mean_length"].as_f64().unwrap_or(f64::NAN),

@@ -570,15 +570,16 @@ mod tests {
         let b2 = result(&[4.0], &[-1.5]);
         let rows = vec![("A".to_string(), vec![&a]), ("B".to_string(), vec![&b1, &b2])];
         let cells = normalised_cells(&rows);
-        // max time 8, max |distance| 6.
+        // max time 8, max |distance| 6; standard deviations are the sample ones (n - 1).
         let (_, ca) = &cells[0];
-        assert!((ca.time.0 - 0.375).abs() < 1e-12 && (ca.time.1 - 0.125).abs() < 1e-12, "{ca:?}");
+        let sqrt2 = 2f64.sqrt();
+        assert!((ca.time.0 - 0.375).abs() < 1e-12 && (ca.time.1 - 0.125 * sqrt2).abs() < 1e-12, "{ca:?}");
         assert!((ca.distance.0 - 1.0 / 3.0).abs() < 1e-12);
         let (_, cb) = &cells[1];
-        assert!((cb.time.0 - 0.75).abs() < 1e-12 && (cb.time.1 - 0.25).abs() < 1e-12);
+        assert!((cb.time.0 - 0.75).abs() < 1e-12 && (cb.time.1 - 0.25 * sqrt2).abs() < 1e-12);
         assert!((cb.distance.0 - (1.0 - 0.25) / 2.0).abs() < 1e-12);
         assert_eq!((cb.episodes, cb.seeds), (2, 2));
-        assert_eq!(cb.raw_time, (6.0, 2.0));
+        assert!((cb.raw_time.0 - 6.0).abs() < 1e-12 && (cb.raw_time.1 - 2.0 * sqrt2).abs() < 1e-12);
         // The best episode of all is exactly 1.
         let best = normalised_cells(&[("B".to_string(), vec![&b1])]);
         assert_eq!(best[0].1.time, (1.0, 0.0));

@@ -29,14 +29,21 @@ fn replicate(groups: &Seeds, rng: &mut StdRng) -> f64 {
 }
 
 fn interval(mut v: Vec<f64>) -> (f64, f64) {
-    v.sort_by(|a, b| a.partial_cmp(b).expect("finite"));
+    v.sort_by(f64::total_cmp);
     let at = |q: f64| v[((v.len() - 1) as f64 * q).round() as usize];
     (at(0.025), at(0.975))
 }
 
+/// The seeds that have episodes: a seed without any (an old evaluation file) must not count
+/// as a replicate of mean 0.
+fn with_episodes(groups: &Seeds) -> Seeds {
+    groups.iter().filter(|g| !g.is_empty()).cloned().collect()
+}
+
 /// 95% interval of the mean (percentile bootstrap, fixed seed: reports regenerate equal).
 pub fn mean_ci(groups: &Seeds) -> (f64, f64) {
-    if groups.iter().all(|g| g.is_empty()) {
+    let groups = &with_episodes(groups);
+    if groups.is_empty() {
         return (f64::NAN, f64::NAN);
     }
     let mut rng = StdRng::seed_from_u64(0x5eed);
@@ -46,7 +53,8 @@ pub fn mean_ci(groups: &Seeds) -> (f64, f64) {
 /// 95% interval of mean(a) - mean(b), each resampled independently; the difference is
 /// significant at 5% when the interval excludes 0.
 pub fn difference_ci(a: &Seeds, b: &Seeds) -> (f64, f64) {
-    if a.iter().all(|g| g.is_empty()) || b.iter().all(|g| g.is_empty()) {
+    let (a, b) = (&with_episodes(a), &with_episodes(b));
+    if a.is_empty() || b.is_empty() {
         return (f64::NAN, f64::NAN);
     }
     let mut rng = StdRng::seed_from_u64(0xd1ff);
@@ -65,6 +73,15 @@ pub fn fmt_difference(a: &Seeds, b: &Seeds) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_seed_without_episodes_does_not_pull_the_interval_to_zero() {
+        let seeds: Seeds = vec![vec![10.0, 11.0, 9.0], vec![10.5, 9.5]];
+        let with_empty: Seeds = vec![vec![10.0, 11.0, 9.0], vec![], vec![10.5, 9.5]];
+        assert_eq!(mean_ci(&with_empty), mean_ci(&seeds));
+        assert!(mean_ci(&with_empty).0 > 9.0, "{:?}", mean_ci(&with_empty));
+        assert!(mean_ci(&vec![vec![]]).0.is_nan());
+    }
 
     #[test]
     fn intervals_cover_the_mean_and_widen_with_disagreeing_seeds() {

@@ -66,8 +66,9 @@ pub fn modified_reward(reward: f64, deviation_weight: f64, deltas: &[f64], live:
 /// [eps_min, eps_max]. Dividing by the action dimension makes delta a mean squared
 /// per-dimension disagreement (0 when the workers agree, 4 at most for actions in [-1, 1]),
 /// so one scale fits every task. eps^c is the mean of the eps^(w). Before any deviation is
-/// measured, and with fewer than two live views (nobody to deviate from: nothing is
-/// recorded), eps^(w) is eps_init, the DDPG level.
+/// measured, eps^(w) is eps_init, the DDPG level; a step with fewer than two live views has
+/// nobody to deviate from and records nothing, so a run with one view stays at eps_init
+/// (ADRL with N_w = 1 is DDPG), and a transient loss of views keeps the windowed mean.
 #[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
 pub struct ExplorationLevels {
     window: usize,
@@ -89,6 +90,17 @@ impl ExplorationLevels {
             init: cfg.eps_init,
             action_dim: action_dim.max(1),
             history: vec![Default::default(); workers],
+        }
+    }
+
+    /// The deviations recorded by `saved` (a checkpoint's), under this config's settings:
+    /// a resumed run with other `adrl.eps_*` values uses them.
+    pub fn keep_history_of(&mut self, saved: ExplorationLevels) {
+        for (h, mut s) in self.history.iter_mut().zip(saved.history) {
+            while s.len() > self.window {
+                s.pop_front();
+            }
+            *h = s;
         }
     }
 

@@ -27,12 +27,14 @@ pub struct PolicyStats {
     pub saturated_actions: f64,
 }
 
+/// Mean and sample standard deviation (n - 1: over 3 seeds the population form would
+/// understate the spread by a fifth); one value has std 0.
 pub fn mean_std(v: &[f64]) -> (f64, f64) {
     if v.is_empty() {
         return (f64::NAN, f64::NAN);
     }
     let m = v.iter().sum::<f64>() / v.len() as f64;
-    let var = v.iter().map(|x| (x - m).powi(2)).sum::<f64>() / v.len() as f64;
+    let var = v.iter().map(|x| (x - m).powi(2)).sum::<f64>() / (v.len() - 1).max(1) as f64;
     (m, var.sqrt())
 }
 

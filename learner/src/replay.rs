@@ -3,13 +3,18 @@
 //! (action, reward(s), flags). A transition is (stack ending at i-1, a_i, r_i, stack ending
 //! at i); stacks never reach past an episode's first arrival.
 
+use std::borrow::Cow;
+
 use adrl_common::envs::ObsShape;
 use adrl_common::protocol::flags;
 use rand::RngExt;
 use serde::{Deserialize, Serialize};
 use tch::{Device, Kind, Tensor};
 
-#[derive(Serialize, Deserialize)]
+/// In checkpoints (`runtime.checkpoint_replay`) a replay is written as the rows it holds,
+/// not its capacity: 100k steps in a replay of 1e6 write 100k rows (see `Stored`).
+#[derive(Deserialize)]
+#[serde(try_from = "Stored<'static>")]
 pub struct Replay {
     pub views: usize,
     /// Bytes of one view's observation at one step.
@@ -39,6 +44,102 @@ pub struct Replay {
     len: usize,
     /// Arrivals ever pushed (also counts those overwritten).
     pub pushed: u64,
+}
+
+/// A replay as checkpoints hold it: the first `len` rows of every column (all of them once
+/// the ring has wrapped; the rest are zeros), padded back to the capacity on load. Written
+/// borrowed from the live replay, read back owned.
+#[derive(Serialize, Deserialize)]
+struct Stored<'a> {
+    views: usize,
+    frame_len: usize,
+    obs: ObsShape,
+    stack: usize,
+    action_dim: usize,
+    capacity: usize,
+    frames: Cow<'a, [u8]>,
+    action: Cow<'a, [f32]>,
+    reward: Cow<'a, [f32]>,
+    reward_c: Cow<'a, [f32]>,
+    flag: Cow<'a, [u8]>,
+    live: Cow<'a, [u8]>,
+    mc_return: Cow<'a, [f32]>,
+    mc_known: Cow<'a, [bool]>,
+    discount: f32,
+    next: usize,
+    len: usize,
+    pushed: u64,
+}
+
+impl Serialize for Replay {
+    fn serialize<S: serde::Serializer>(&self, serializer: S) -> Result<S::Ok, S::Error> {
+        // Rows [0, len) are the stored ones until the ring wraps, and then all are.
+        let rows = self.len;
+        let row = self.views * self.frame_len;
+        Stored {
+            views: self.views,
+            frame_len: self.frame_len,
+            obs: self.obs,
+            stack: self.stack,
+            action_dim: self.action_dim,
+            capacity: self.capacity,
+            frames: Cow::Borrowed(&self.frames[..rows * row]),
+            action: Cow::Borrowed(&self.action[..rows * self.action_dim]),
+            reward: Cow::Borrowed(&self.reward[..rows]),
+            reward_c: Cow::Borrowed(&self.reward_c[..rows]),
+            flag: Cow::Borrowed(&self.flag[..rows]),
+            live: Cow::Borrowed(&self.live[..rows]),
+            mc_return: Cow::Borrowed(&self.mc_return[..rows]),
+            mc_known: Cow::Borrowed(&self.mc_known[..rows]),
+            discount: self.discount,
+            next: self.next,
+            len: self.len,
+            pushed: self.pushed,
+        }
+        .serialize(serializer)
+    }
+}
+
+impl TryFrom<Stored<'static>> for Replay {
+    type Error = String;
+
+    fn try_from(s: Stored<'static>) -> Result<Replay, String> {
+        let n = s.capacity;
+        let rows = s.reward.len();
+        let columns_agree = s.frames.len() == rows * s.views * s.frame_len
+            && s.action.len() == rows * s.action_dim
+            && [s.reward_c.len(), s.mc_return.len(), s.flag.len(), s.live.len(), s.mc_known.len()]
+                .iter()
+                .all(|&l| l == rows);
+        if !columns_agree || rows > n || s.len > rows || (n > 0 && s.next >= n) {
+            return Err(format!("a replay of {rows} rows that does not add up (capacity {n}, {} stored)", s.len));
+        }
+        fn padded<T: Clone>(column: Cow<'static, [T]>, len: usize, zero: T) -> Vec<T> {
+            let mut v = column.into_owned();
+            v.resize(len, zero);
+            v
+        }
+        Ok(Replay {
+            views: s.views,
+            frame_len: s.frame_len,
+            obs: s.obs,
+            stack: s.stack,
+            action_dim: s.action_dim,
+            capacity: n,
+            frames: padded(s.frames, n * s.views * s.frame_len, 0),
+            action: padded(s.action, n * s.action_dim, 0.0),
+            reward: padded(s.reward, n, 0.0),
+            reward_c: padded(s.reward_c, n, 0.0),
+            flag: padded(s.flag, n, 0),
+            live: padded(s.live, n, 0),
+            mc_return: padded(s.mc_return, n, 0.0),
+            mc_known: padded(s.mc_known, n, false),
+            discount: s.discount,
+            next: s.next,
+            len: s.len,
+            pushed: s.pushed,
+        })
+    }
 }
 
 /// A sampled mini-batch, as tensors on the training device.
@@ -444,5 +545,58 @@ mod tests {
         assert_eq!(b.obs.size(), vec![8, 1, 3, 1, 1]);
         let rewards: Vec<f32> = Vec::try_from(b.reward.view(-1)).unwrap();
         assert!(rewards.iter().all(|&x| (7.0..=9.0).contains(&x)), "{rewards:?}");
+    }
+    #[test]
+    fn a_checkpointed_replay_holds_its_rows_not_its_capacity_and_comes_back_whole() {
+        let encode = |r: &Replay| bincode::serde::encode_to_vec(r, bincode::config::standard()).unwrap();
+        let decode =
+            |b: &[u8]| -> Replay { bincode::serde::decode_from_slice(b, bincode::config::standard()).unwrap().0 };
+        for (capacity, pushes) in [(10_000, 30u8), (8, 30)] {
+            let mut r = Replay::new(2, ObsShape::Pixels { side: 1 }, 2, 1, capacity);
+            for k in 0..pushes {
+                let f = [frame(k), frame(100 + k)].concat();
+                let flags = if k % 7 == 0 {
+                    flags::FIRST
+                } else if k % 7 == 6 {
+                    flags::TERMINATED
+                } else {
+                    0
+                };
+                r.push(Arrival {
+                    frames: &f,
+                    live_mask: 0b11,
+                    flags,
+                    action: &[k as f32],
+                    reward: k as f32,
+                    reward_c: 1.0,
+                });
+            }
+            let bytes = encode(&r);
+            // 30 rows of 6 frame bytes and a few numbers, whatever the capacity.
+            assert!(bytes.len() < 30 * 64, "capacity {capacity}: {} bytes", bytes.len());
+            let back = decode(&bytes);
+            assert_eq!((back.len(), back.pushed, back.capacity), (r.len(), r.pushed, r.capacity));
+            assert_eq!(encode(&back), bytes, "capacity {capacity}: not the same replay");
+            // The same samples from the same stream.
+            let sample = |r: &Replay| {
+                let b = r.sample(16, None, &mut rand::rngs::StdRng::seed_from_u64(3), Device::Cpu).unwrap();
+                (Vec::<f32>::try_from(b.reward.view(-1)).unwrap(), Vec::<f32>::try_from(b.obs.view(-1)).unwrap())
+            };
+            assert_eq!(sample(&back), sample(&r));
+        }
+        // A replay.bin whose columns do not add up is refused, not sampled from.
+        let mut r = Replay::new(1, ObsShape::Pixels { side: 1 }, 1, 1, 4);
+        r.push(Arrival {
+            frames: &frame(1),
+            live_mask: 1,
+            flags: flags::FIRST,
+            action: &[0.0],
+            reward: 0.0,
+            reward_c: 0.0,
+        });
+        r.next = 9;
+        let bad: Result<(Replay, usize), _> =
+            bincode::serde::decode_from_slice(&encode(&r), bincode::config::standard());
+        assert!(bad.is_err());
     }
 }

@@ -233,7 +233,10 @@ impl Method for Adrl {
     }
 
     fn load_state(&mut self, state: serde_json::Value) -> Result<()> {
-        self.state = serde_json::from_value(state).map_err(|e| anyhow::anyhow!("ADRL state: {e}"))?;
+        let saved: AdrlState = serde_json::from_value(state).map_err(|e| anyhow::anyhow!("ADRL state: {e}"))?;
+        let mut exploration = self.state.exploration.clone();
+        exploration.keep_history_of(saved.exploration);
+        self.state = AdrlState { exploration, ..saved };
         Ok(())
     }
 

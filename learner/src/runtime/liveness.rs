@@ -27,11 +27,21 @@ pub struct Slot {
     pub lost_at: Option<Instant>,
     pub ep_return: f64,
     pub ep_len: u64,
+    /// The actor's episode that its own steps continue (independent and directed stages).
+    pub episode: Option<u64>,
 }
 
 impl Slot {
     pub fn new(now: Instant) -> Slot {
-        Slot { state: SlotState::Absent, incarnation: 0, last_seen: now, lost_at: None, ep_return: 0.0, ep_len: 0 }
+        Slot {
+            state: SlotState::Absent,
+            incarnation: 0,
+            last_seen: now,
+            lost_at: None,
+            ep_return: 0.0,
+            ep_len: 0,
+            episode: None,
+        }
     }
 }
 

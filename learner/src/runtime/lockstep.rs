@@ -118,8 +118,9 @@ impl Learner {
             let deltas = crate::attention::deviations(step.prev_worker_actions, step.prev_live);
             let n_live = step.prev_live.iter().filter(|l| **l).count().max(1) as f64;
             self.window.deviation_sum += deltas.iter().sum::<f64>() / n_live;
+            // Counted with its deviation: a reset step has none, and must not dilute the mean.
+            self.window.lockstep_steps += 1;
         }
-        self.window.lockstep_steps += 1;
         let mut next = self.method.lockstep_action(&step, &mut self.rng);
         if self.warming_up() {
             // The ddpg.random_steps warm-up: a uniformly random action for everyone.

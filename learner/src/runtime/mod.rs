@@ -48,6 +48,11 @@ pub struct Learner {
     counters: RunCounters,
     slots: Vec<Slot>,
     lock: Option<LockEpisode>,
+    /// The actors' own episodes were restarted in the current independent stage. Each
+    /// independent stage begins with a reset: an actor may still be inside the previous
+    /// stage's lockstep episode (or one a restarted learner knows nothing of), and its next
+    /// step must not join that episode to the one its worker's replay last stored.
+    own_episodes_started: bool,
     /// Views addressed on the previous tick (logged when it changes).
     last_live_count: u32,
     /// When the current collect began (ns since the epoch), and the latencies measured.
@@ -150,6 +155,7 @@ impl Learner {
             counters,
             slots: (0..views).map(|_| Slot::new(now)).collect(),
             lock: None,
+            own_episodes_started: false,
             last_live_count: 0,
             waiting_since_ns: u64::MAX,
             latency: LatencyStats::default(),
@@ -332,7 +338,7 @@ impl Learner {
         match stage {
             Stage::Independent => {
                 self.lock = None;
-                c.kind = ControlKind::Step;
+                c.kind = if self.own_episodes_started { ControlKind::Step } else { ControlKind::Reset };
                 c.expect_mask = available;
                 for w in 0..self.views {
                     c.eps[w] = self.method.exploration(w) as f32;
@@ -371,9 +377,10 @@ impl Learner {
             eprintln!("learner: {live}/{} views live from tick {}", self.views, c.tick);
             self.last_live_count = live;
         }
-        if c.kind == ControlKind::Reset {
+        if c.kind == ControlKind::Reset && stage == Stage::Lockstep {
             self.lock = Some(LockEpisode::new(c.expect_mask, c.seed, self.views, self.action_dim));
         }
+        self.own_episodes_started = stage == Stage::Independent;
         Some(c)
     }
 
@@ -388,7 +395,11 @@ impl Learner {
             if r.first() {
                 slot.ep_return = 0.0;
                 slot.ep_len = 0;
+                slot.episode = Some(h.episode);
                 continue;
+            }
+            if slot.episode != Some(h.episode) {
+                self.counters.actors[w].episode_breaks += 1;
             }
             slot.ep_return += h.reward;
             slot.ep_len += 1;
@@ -430,6 +441,9 @@ impl Learner {
     /// under the training views' conditions; one line in `metrics/eval.jsonl`.
     fn evaluate_policy(&mut self) -> Result<()> {
         let every = self.cfg.eval.every_steps;
+        // The step this evaluation was due at: the first tick at or past it may overshoot
+        // by a few steps (independent ticks step several worlds), and seeds compare here.
+        let due_step = self.next_eval;
         self.next_eval = (self.counters.env_steps / every + 1) * every;
         let cameras = algorithms::distinct_cameras(&self.cfg);
         if self.eval_env.is_none() {
@@ -455,8 +469,8 @@ impl Learner {
             100.0 * stats.saturated_actions
         );
         let line = serde_json::json!({
-            "env_steps": self.counters.env_steps, "tick": self.counters.tick, "updates": self.counters.updates,
-            "episodes": n, "mean_return": ret, "std_return": ret_sd,
+            "env_steps": self.counters.env_steps, "due_step": due_step, "tick": self.counters.tick,
+            "updates": self.counters.updates, "episodes": n, "mean_return": ret, "std_return": ret_sd,
             "returns": episodes.iter().map(|e| e.ret).collect::<Vec<_>>(),
             "mean_length": col(|e| e.length as f64).0, "mean_time": col(|e| e.time).0,
             "mean_distance": col(|e| e.distance).0, "saturated_actions": stats.saturated_actions,

@@ -32,6 +32,10 @@ pub struct ActorStats {
     pub last_detection_s: f64,
     /// Seconds from the last answer before a death to the tick it took part in again.
     pub last_rejoin_s: f64,
+    /// Steps of its own episodes that did not continue the episode its worker's replay
+    /// stored last (a transition across two episodes): never expected, checked by tests.
+    #[serde(default)]
+    pub episode_breaks: u64,
 }
 
 #[derive(Debug, Clone, Default, Serialize, Deserialize)]
