@@ -254,6 +254,7 @@ pub fn run(args: ExperimentArgs) -> Result<()> {
         if !finished(&p.dir) {
             let mut cmd = std::process::Command::new(&exe);
             cmd.arg("train");
+            adrl_learner::checkpoint::recover_interrupted_swap(&p.dir);
             if p.dir.join("checkpoint/COMPLETE").exists() {
                 println!(
                     "[experiment] {}/{} resume {} ({:.0} s so far)",

@@ -287,6 +287,7 @@ pub fn train(args: TrainArgs) -> Result<i32> {
             // last checkpoint (at most runtime.checkpoint_every_ticks of training lost), or,
             // killed before its first one, starts over (less than that interval lost).
             learner_restarts += 1;
+            adrl_learner::checkpoint::recover_interrupted_swap(&run_dir);
             let can_resume = run_dir.join("checkpoint/COMPLETE").exists();
             let from = if can_resume { "from the last checkpoint" } else { "from the start (no checkpoint yet)" };
             println!(

@@ -73,6 +73,7 @@ fn load_tensors(run_dir: &Path) -> Result<HashMap<String, Tensor>> {
 }
 
 fn validate_meta(run_dir: &Path, compat: &Compatibility) -> Result<()> {
+    recover_interrupted_swap(run_dir);
     let dir = checkpoint_dir(run_dir);
     let fix = FIX;
     if !dir.join("COMPLETE").exists() {
@@ -95,6 +96,19 @@ pub fn checkpoint_dir(run_dir: &Path) -> PathBuf {
     run_dir.join("checkpoint")
 }
 
+/// Finish a swap that a kill interrupted: `save` renames `checkpoint` to `checkpoint.old`
+/// before it renames the new one into place, so between the two only the old one exists.
+/// Called before anything looks for a checkpoint.
+pub fn recover_interrupted_swap(run_dir: &Path) {
+    let (dir, old) = (checkpoint_dir(run_dir), run_dir.join("checkpoint.old"));
+    if !dir.exists() && old.join("COMPLETE").exists() {
+        let tmp = run_dir.join("checkpoint.tmp");
+        // The new one, if it was complete, is the newer; else the old one.
+        let newest = if tmp.join("COMPLETE").exists() { tmp } else { old };
+        let _ = std::fs::rename(newest, &dir);
+    }
+}
+
 /// Save atomically under `run_dir/checkpoint`: the method's tensors, the state, and with
 /// `with_replays` its replay memories.
 pub fn save<S: Serialize>(
@@ -104,6 +118,7 @@ pub fn save<S: Serialize>(
     method: &dyn Method,
     with_replays: bool,
 ) -> Result<()> {
+    recover_interrupted_swap(run_dir);
     let dir = checkpoint_dir(run_dir);
     let tmp = run_dir.join("checkpoint.tmp");
     let _ = std::fs::remove_dir_all(&tmp);
@@ -220,6 +235,11 @@ mod tests {
             other.run.actors = 3;
             let err = load::<serde_json::Value>(&dir, &Compatibility::of(&other, 3), build(&other).as_mut(), false);
             assert!(err.is_err_and(|e| e.to_string().contains("incompatible config")), "{algo:?}");
+            // A kill between the two renames of a save leaves only checkpoint.old: it is
+            // found again, not reported as missing.
+            std::fs::rename(checkpoint_dir(&dir), dir.join("checkpoint.old")).unwrap();
+            let state: serde_json::Value = load(&dir, &compat, build(&cfg).as_mut(), true).unwrap();
+            assert_eq!(state["tick"], 7, "{algo:?}: the interrupted swap lost the checkpoint");
             let _ = std::fs::remove_dir_all(&dir);
         }
     }
