@@ -488,12 +488,12 @@ fn system(args: &BenchArgs, limits: &std::collections::BTreeMap<String, f64>) ->
                 let what = if training { "acting + training" } else { "acting only" };
                 let m = summarise("system", &format!("{actors} actor(s), {stage}, {what}"), "ticks/s", v);
                 if actors == 4 {
-                    let key = format!("hopper-stairs 4-view ticks, one core, {what}");
+                    let key = format!("hopper-stairs 4-view ticks, two cores, {what}");
                     if let Some(limit) = limits.get(&key) {
                         println!(
-                            "{:<10} {:<44} {:>12.2} {:<14} (2.0 = both cores at the limit)",
+                            "{:<10} {:<44} {:>12.2} {:<14} (1.0 = the limit of its parts)",
                             "system",
-                            "  ratio to the one-core limit",
+                            "  ratio to the two-core limit",
                             m.median / limit,
                             "x"
                         );
