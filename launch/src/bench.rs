@@ -281,20 +281,14 @@ pub fn run(args: BenchArgs) -> Result<()> {
         let mut cfg = cfg_for(task, 84);
         cfg.env.observation = adrl_common::config::Observation::Keypoints;
         let mut env = MultiViewEnv::new(&cfg, &[0, 1, 2, 3])?;
-        let m = measure("keypoints", &format!("{} keypoints, 4 views per step", task.name()), "steps/s", reps, || {
-            steps_per_s(&mut env, 500 * scale)
-        })?;
-        // Per view, physics removed: what one observation costs instead of a render.
-        let per_view_us = (1.0 / m.median - 1.0 / physics_rate[&task]) / 4.0 * 1e6;
-        out.push(Measurement {
-            name: format!("{} keypoints, one view, physics removed", task.name()),
-            unit: "us".into(),
-            median: per_view_us.max(0.0),
-            min: per_view_us.max(0.0),
-            max: per_view_us.max(0.0),
-            ..m.clone()
-        });
-        out.push(m);
+        // Compare with the physics rows: the projections cost less than their noise.
+        out.push(measure(
+            "keypoints",
+            &format!("{} keypoints, 4 views per step", task.name()),
+            "steps/s",
+            reps,
+            || steps_per_s(&mut env, 500 * scale),
+        )?);
     }
 
     // Renders/s at the default config's frame size, for the limit below (physics removed).
