@@ -30,6 +30,15 @@ fn assert_nothing_received_was_lost(s: &serde_json::Value) {
     }
 }
 
+/// The pid of the run's learner: the supervisor's child running `adrl learner`.
+fn learner_pid(run_dir: &std::path::Path) -> u32 {
+    let pgrep = std::process::Command::new("pgrep")
+        .args(["-f", &format!("learner --run-dir {}", run_dir.display())])
+        .output()
+        .unwrap();
+    String::from_utf8_lossy(&pgrep.stdout).lines().next().expect("learner pid").trim().parse().unwrap()
+}
+
 fn kill_one_actor(stage_line: &str, run_id: &str) {
     let out = scratch(run_id);
     let run = LiveRun::start(train_command(4, run_id, &overrides(&out, &[])));
@@ -145,13 +154,7 @@ fn a_killed_learner_is_restarted_from_its_checkpoint_and_the_actors_rejoin() {
     let out = scratch(run_id);
     let run = LiveRun::start(train_command(2, run_id, &overrides(&out, &["runtime.checkpoint_every_ticks=20"])));
     let (at, _) = run.wait_for("(tick 50)", 0, MINUTE).expect("progress");
-    // The learner is the supervisor's child running `adrl learner`.
-    let pgrep = std::process::Command::new("pgrep")
-        .args(["-f", &format!("learner --run-dir {}", out.join(run_id).display())])
-        .output()
-        .unwrap();
-    let pid: u32 = String::from_utf8_lossy(&pgrep.stdout).lines().next().expect("learner pid").trim().parse().unwrap();
-    sigkill(pid);
+    sigkill(learner_pid(&out.join(run_id)));
     let killed = std::time::Instant::now();
     let (i, _) =
         run.wait_for("restarting it from the last checkpoint", at, MINUTE).unwrap_or_else(|| panic!("{}", run.text()));
@@ -181,12 +184,7 @@ fn a_learner_killed_before_its_first_checkpoint_starts_over_and_the_run_goes_on(
     let run = LiveRun::start(train_command(2, run_id, &overrides(&out, &["runtime.checkpoint_every_ticks=100000"])));
     let (at, _) = run.wait_for("(tick 20)", 0, MINUTE).expect("progress");
     assert!(!out.join(run_id).join("checkpoint/COMPLETE").exists(), "a checkpoint exists already");
-    let pgrep = std::process::Command::new("pgrep")
-        .args(["-f", &format!("learner --run-dir {}", out.join(run_id).display())])
-        .output()
-        .unwrap();
-    let pid: u32 = String::from_utf8_lossy(&pgrep.stdout).lines().next().expect("learner pid").trim().parse().unwrap();
-    sigkill(pid);
+    sigkill(learner_pid(&out.join(run_id)));
     let (i, line) = run
         .wait_for("restarting it from the start", at, MINUTE)
         .unwrap_or_else(|| panic!("not restarted:\n{}", run.text()));

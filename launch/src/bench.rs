@@ -119,17 +119,7 @@ fn learner_rows(
     let n = if paper { 2 } else { 5 * scale };
     let mut ctx = TrainContext { rng: &mut rng, device: tch::Device::Cpu };
     let (batch, _, _) = own_batches(&replays, d.batch_size, 1, false, &mut ctx).expect("filled replays");
-    let one: Vec<GroupBatch> = (0..views)
-        .map(|m| GroupBatch {
-            obs: vec![batch.obs[m].shallow_clone()],
-            next_obs: vec![batch.next_obs[m].shallow_clone()],
-            action: batch.action.narrow(0, m as i64, 1),
-            reward: batch.reward.narrow(0, m as i64, 1),
-            terminated: batch.terminated.narrow(0, m as i64, 1),
-            live: batch.live.narrow(0, m as i64, 1),
-            both_live: batch.both_live.narrow(0, m as i64, 1),
-        })
-        .collect();
+    let one: Vec<GroupBatch> = (0..views).map(|m| batch.member(m)).collect();
     let mut rows = Vec::new();
     let per = |f: &mut dyn FnMut()| {
         let t0 = Instant::now();

@@ -73,6 +73,20 @@ impl GroupBatch {
     }
 
     /// One batch per worker, each of that worker's own (one-view) replay.
+    /// Member `m` alone, as a one-member group (its slice of every field).
+    pub fn member(&self, m: usize) -> GroupBatch {
+        let one = |t: &Tensor| t.narrow(0, m as i64, 1);
+        GroupBatch {
+            obs: vec![self.obs[m].shallow_clone()],
+            next_obs: vec![self.next_obs[m].shallow_clone()],
+            action: one(&self.action),
+            reward: one(&self.reward),
+            terminated: one(&self.terminated),
+            live: one(&self.live),
+            both_live: one(&self.both_live),
+        }
+    }
+
     pub fn of_own(batches: &[Batch]) -> GroupBatch {
         let cat = |f: fn(&Batch) -> &Tensor| Tensor::stack(&batches.iter().map(f).collect::<Vec<_>>(), 0);
         let live = cat(|b| &b.live).to_kind(Kind::Float);
@@ -712,17 +726,7 @@ mod tests {
             .collect();
         together.update(&GroupBatch::of_views(&b, &b.reward), 0.99, 0.01, None);
         for (m, mut one) in singles.into_iter().enumerate() {
-            let gb = GroupBatch::of_views(&b, &b.reward);
-            let own = GroupBatch {
-                obs: vec![gb.obs[m].shallow_clone()],
-                next_obs: vec![gb.next_obs[m].shallow_clone()],
-                action: gb.action.narrow(0, m as i64, 1),
-                reward: gb.reward.narrow(0, m as i64, 1),
-                terminated: gb.terminated.narrow(0, m as i64, 1),
-                live: gb.live.narrow(0, m as i64, 1),
-                both_live: gb.both_live.narrow(0, m as i64, 1),
-            };
-            one.update(&own, 0.99, 0.01, None);
+            one.update(&GroupBatch::of_views(&b, &b.reward).member(m), 0.99, 0.01, None);
             let (a, b) = (together.net.member_params(m), one.net.member_params(0));
             let diff = a.iter().zip(&b).map(|(x, y)| (x - y).abs()).fold(0f32, f32::max);
             assert!(diff < 1e-5, "worker {m} differs by {diff} when updated in a group");
