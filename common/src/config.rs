@@ -244,8 +244,20 @@ pub struct NetConfig {
     pub fc: Vec<i64>,
     /// "cpu" or "cuda" (falls back to a clear error when CUDA is absent).
     pub device: String,
-    /// Intra-op threads of libtorch in the learner (actors always use 1).
+    /// Intra-op threads of libtorch in the learner (actors always use 1); 0 = one per CPU
+    /// core: the learner's update runs while the actors wait for the next control, so the
+    /// cores they leave idle then are the learner's (docs/bench.md).
     pub learner_threads: i32,
+}
+
+impl NetConfig {
+    /// `learner_threads` with 0 resolved to this machine's cores.
+    pub fn learner_threads(&self) -> i32 {
+        match self.learner_threads {
+            0 => std::thread::available_parallelism().map_or(1, |n| n.get() as i32),
+            n => n,
+        }
+    }
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -420,7 +432,7 @@ impl Default for NetConfig {
             vector_encoder: Vec::new(),
             fc: vec![600, 400],
             device: "cpu".into(),
-            learner_threads: 1,
+            learner_threads: 0,
         }
     }
 }
@@ -589,7 +601,7 @@ impl Config {
         v.at_least("net.conv_filters", n.conv_filters, 1);
         v.at_least("net.conv_kernel", n.conv_kernel, 1);
         v.at_least("net.bottleneck", n.bottleneck, 0);
-        v.at_least("net.learner_threads", n.learner_threads, 1);
+        v.at_least("net.learner_threads", n.learner_threads, 0);
         v.positive("ddpg.actor_lr", d.actor_lr);
         v.positive("ddpg.critic_lr", d.critic_lr);
         v.in_unit("ddpg.gamma", d.gamma);
@@ -873,7 +885,7 @@ mod tests {
             ("ppo.lr=0.0", "ppo.lr"),
             ("a3c.max_grad_norm=-1.0", "a3c.max_grad_norm"),
             ("eval.during_training_episodes=0", "eval.during_training_episodes"),
-            ("net.learner_threads=0", "net.learner_threads"),
+            ("net.learner_threads=-1", "net.learner_threads"),
             ("net.vector_encoder=[0]", "net.vector_encoder"),
             ("env.track=6", "env.track"),
             ("eval.track=9", "eval.track"),

@@ -550,6 +550,32 @@ pub fn to_vec(t: &Tensor) -> Vec<f32> {
     Vec::<f32>::try_from(&t).expect("float tensor")
 }
 
+/// Make this thread (and the threads it starts from now on, which inherit its floating-point
+/// environment) flush denormal floats to zero, as `torch.set_flush_denormal(True)` does. A
+/// saturated tanh actor backpropagates gradients of 1e-38 and below; on x86 every operation
+/// on such a denormal takes a slow microcode path (measured: the keypoint learner's updates
+/// slow down by ~40% once its actors saturate). Values below 1.2e-38 become 0: nothing a
+/// float32 network can tell apart. Returns whether the CPU supports it.
+pub fn flush_denormals() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        let mut csr: u32 = 0;
+        // SAFETY: stmxcsr/ldmxcsr read and write this thread's SSE control register (every
+        // x86_64 CPU has SSE2); setting FTZ (bit 15) and DAZ (bit 6) changes only how
+        // denormals are treated.
+        unsafe {
+            std::arch::asm!("stmxcsr [{}]", in(reg) &mut csr, options(nostack));
+            csr |= (1 << 15) | (1 << 6);
+            std::arch::asm!("ldmxcsr [{}]", in(reg) &csr, options(nostack));
+        }
+        true
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
 /// Re-home every variable of `vs` into one contiguous buffer, in `sorted_variables` order,
 /// and return the buffer: each variable becomes a view of it (`set_data`), so an optimiser
 /// step, a target update or a parameter blob is a few operations on one tensor instead of
@@ -670,7 +696,12 @@ impl Adam {
         tch::no_grad(|| {
             let _ = self.m.lerp_(&self.grad, 1.0 - b1);
             let _ = self.v.lerp_(&self.grad.square(), 1.0 - b2);
-            let denom = self.v.sqrt().g_div_scalar_(c2.sqrt()).g_add_scalar_(self.eps);
+            // sqrt(max(v, 1e-30)) rather than sqrt(v): MKL's vectorised sqrt takes a slow path
+            // on zeros, and v is 0 wherever a parameter has no gradient yet (measured on 1M
+            // floats, a quarter of them 0: 9.1 ms against 1.1 ms; the whole step 17.1 against
+            // 7.3 ms). It moves the denominator by at most 1e-15 / sqrt(c2) < 3.2e-14, against
+            // eps = 1e-8.
+            let denom = self.v.clamp_min(1e-30).sqrt_().g_div_scalar_(c2.sqrt()).g_add_scalar_(self.eps);
             let _ = self.flat.addcdiv_(&(&self.m * (-self.lr / c1)), &denom);
         });
     }
@@ -717,6 +748,26 @@ impl Adam {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn flushing_denormals_turns_them_into_zeros_in_this_thread_and_its_children() {
+        // Its own thread: the setting must not leak into other tests.
+        std::thread::spawn(|| {
+            let tiny = Tensor::from_slice(&[1e-39f32, 3e-39, 1e-30]);
+            let before = Vec::<f32>::try_from(&tiny * 0.5).unwrap();
+            assert!(before[0] > 0.0 && before[1] > 0.0, "denormals survive by default: {before:?}");
+            if !flush_denormals() {
+                return; // not x86_64: nothing to check
+            }
+            let after = Vec::<f32>::try_from(&tiny * 0.5).unwrap();
+            assert_eq!(&after[..2], &[0.0, 0.0], "flushed in this thread");
+            assert!((after[2] - 5e-31).abs() < 1e-36, "normal floats untouched: {after:?}");
+            let child = std::thread::spawn(|| Vec::<f32>::try_from(Tensor::from_slice(&[2e-39f32]) * 0.5).unwrap());
+            assert_eq!(child.join().unwrap(), vec![0.0], "a thread started after it inherits it");
+        })
+        .join()
+        .unwrap();
+    }
 
     fn spec() -> NetSpec {
         NetSpec {

@@ -12,7 +12,7 @@ use adrl_common::config::{Config, Task};
 use adrl_common::envs::{MultiViewEnv, ObsShape, TaskShape};
 use adrl_common::nets::NetSpec;
 use adrl_learner::replay::{Arrival, Replay};
-use adrl_learner::training::{GroupBatch, Workers};
+use adrl_learner::training::{GlobalLearner, GroupBatch, Pooling, Workers};
 use anyhow::Result;
 use serde::Serialize;
 
@@ -85,32 +85,47 @@ fn steps_per_s(env: &mut MultiViewEnv, steps: usize) -> Result<f64> {
 /// `ddpg.batch_size` from their own replays: one update of all four batched into the same
 /// kernels against four updates one after another (same run), and the batched update split
 /// into its parts. Returns the batched update's median time (ms) and the rows.
+/// A made-up observation of view `w` (pixels: a byte pattern; vectors: floats in [0, 1)).
+fn synthetic_observation(obs: ObsShape, w: usize) -> Vec<u8> {
+    match obs {
+        ObsShape::Pixels { side } => (0..side * side * 3).map(|i| ((i * 7 + w * 31) % 251) as u8).collect(),
+        ObsShape::Vector { dim } => {
+            let v: Vec<f32> = (0..dim).map(|i| ((i * 7 + w * 31) % 251) as f32 / 251.0).collect();
+            adrl_common::envs::f32_bytes(&v)
+        }
+    }
+}
+
+/// `replay_views` views per arrival (1: a worker's replay; 4: a lockstep replay), 512
+/// arrivals in episodes of 50.
+fn synthetic_replay(cfg: &Config, obs: ObsShape, replay_views: usize, seed: usize) -> Replay {
+    let mut r = Replay::new(replay_views, obs, cfg.env.frame_stack, 3, 512);
+    let frames: Vec<u8> = (0..replay_views).flat_map(|v| synthetic_observation(obs, seed + v)).collect();
+    for k in 0..512 {
+        r.push(Arrival {
+            frames: &frames,
+            live_mask: ((1u32 << replay_views) - 1) as u8,
+            flags: if k % 50 == 0 { 1 } else { 0 },
+            action: &[0.1, 0.2, 0.3],
+            reward: 1.0,
+            reward_c: 1.0,
+        });
+    }
+    r
+}
+
 fn learner_rows(
     label: &str,
     cfg: &Config,
     spec: &NetSpec,
+    obs: ObsShape,
     reps: usize,
     scale: usize,
     paper: bool,
-) -> Result<(f64, Vec<Measurement>)> {
+) -> Result<(UpdateCost, Vec<Measurement>)> {
     use adrl_learner::algorithms::{TrainContext, own_batches};
     let views = 4;
-    let side = cfg.env.frame_size;
-    let obs = ObsShape::Pixels { side };
-    let mut replays: Vec<Replay> = (0..views).map(|_| Replay::new(1, obs, cfg.env.frame_stack, 3, 512)).collect();
-    for (w, r) in replays.iter_mut().enumerate() {
-        let frame: Vec<u8> = (0..side * side * 3).map(|i| ((i * 7 + w * 31) % 251) as u8).collect();
-        for k in 0..512 {
-            r.push(Arrival {
-                frames: &frame,
-                live_mask: 1,
-                flags: if k % 50 == 0 { 1 } else { 0 },
-                action: &[0.1, 0.2, 0.3],
-                reward: 1.0,
-                reward_c: 1.0,
-            });
-        }
-    }
+    let replays: Vec<Replay> = (0..views).map(|w| synthetic_replay(cfg, obs, 1, w)).collect();
     let d = &cfg.ddpg;
     let mut rng = <rand::rngs::StdRng as rand::SeedableRng>::seed_from_u64(1);
     let mut group = Workers::new(spec, views, tch::Device::Cpu, d.actor_lr, d.critic_lr);
@@ -133,6 +148,20 @@ fn learner_rows(
             group.update(&batch, d.gamma, d.tau, None);
         }))
     })?;
+    // With the threads the learner runs on (`net.learner_threads`, 0 = one per core).
+    let threads = cfg.net.learner_threads();
+    let threaded = if threads > 1 {
+        tch::set_num_threads(threads);
+        let m = measure("learner", &format!("{label}: 4 workers, batched, {threads} threads"), "ms", reps, || {
+            Ok(per(&mut || {
+                group.update(&batch, d.gamma, d.tau, None);
+            }))
+        });
+        tch::set_num_threads(1);
+        Some(m?)
+    } else {
+        None
+    };
     let sequential =
         measure("learner", &format!("{label}: 4 workers, one update each, one after another"), "ms", reps, || {
             Ok(per(&mut || {
@@ -197,10 +226,35 @@ fn learner_rows(
     }
     let ups = 1e3 / batched.median;
     rows.push(summarise("learner", &format!("{label}: batched 4-worker updates"), "updates/s", vec![ups]));
-    let median = batched.median;
+    // ADRL's global stage: one joint update of the four workers and the global network on
+    // a lockstep batch (eq:pool, eq:r_c), as `GlobalLearner::update` runs it per tick.
+    let lockstep = synthetic_replay(cfg, obs, views, 0);
+    let lb = lockstep.sample(d.batch_size, None, ctx.rng, tch::Device::Cpu).expect("filled replay");
+    let mut global = GlobalLearner::new(
+        spec,
+        views,
+        cfg.adrl.attention_init,
+        Pooling::Attention(cfg.adrl.global_stage),
+        tch::Device::Cpu,
+        (d.actor_lr, d.critic_lr),
+    );
+    rows.push(measure("learner", &format!("{label}: ADRL joint update (4 workers + global)"), "ms", reps, || {
+        Ok(per(&mut || {
+            global.update(&mut group, &lb, d.gamma, d.tau);
+        }))
+    })?);
+    let cost = UpdateCost { one_thread_ms: batched.median, threaded_ms: threaded.as_ref().map(|m| m.median) };
     rows.insert(0, sequential);
+    rows.extend(threaded);
     rows.insert(0, batched);
-    Ok((median, rows))
+    Ok((cost, rows))
+}
+
+/// One batched 4-worker update: on one thread (its CPU time) and on the learner's threads.
+#[derive(Debug, Clone, Copy)]
+struct UpdateCost {
+    one_thread_ms: f64,
+    threaded_ms: Option<f64>,
 }
 
 /// Floats in one worker's parameter blob for `cfg` (Hopper-Stairs action size).
@@ -316,12 +370,37 @@ pub fn run(args: BenchArgs) -> Result<()> {
             }
             Ok(t0.elapsed().as_secs_f64() * 1e3 / n as f64)
         })?;
-        let (train, rows) =
-            learner_rows(label, &cfg, &spec, reps, scale, args.paper_net && label.starts_with("paper"))?;
+        let (train, rows) = learner_rows(
+            label,
+            &cfg,
+            &spec,
+            ObsShape::Pixels { side },
+            reps,
+            scale,
+            args.paper_net && label.starts_with("paper"),
+        )?;
         out.extend(rows);
         net_cost.push((label, fwd.median, train));
         out.push(fwd);
     }
+    // The keypoint experiments' networks (configs/keypoints.toml) on Hopper-Stairs.
+    let keypoints = Config::from_toml(include_str!("../../configs/keypoints.toml"), "configs/keypoints.toml")?;
+    let kshape = MultiViewEnv::new(&keypoints, &[])?.shape();
+    let n = &keypoints.net;
+    let klabel = format!(
+        "keypoints ({}-d, encoder {:?}, bottleneck {}, fc {:?}, batch {})",
+        match kshape.obs {
+            ObsShape::Vector { dim } => dim * keypoints.env.frame_stack,
+            ObsShape::Pixels { .. } => 0,
+        },
+        n.vector_encoder,
+        n.bottleneck,
+        n.fc,
+        keypoints.ddpg.batch_size
+    );
+    out.extend(
+        learner_rows(&klabel, &keypoints, &NetSpec::new(&keypoints, &kshape), kshape.obs, reps, scale, false)?.1,
+    );
 
     // Transport alone: echo actors, 84x84 frames, iceoryx2 and Unix sockets side by side.
     let blob = net_cost_floats(&default);
@@ -334,15 +413,16 @@ pub fn run(args: BenchArgs) -> Result<()> {
     // The limit of the default config on this machine's two cores, from the parts: a
     // 4-view tick costs 4 x (physics + render + actor forward) of actor time, which the
     // actors spread over both cores, and updates_per_tick batched 4-worker updates of
-    // learner time on one thread, overlapped with the actors' next tick. So a tick takes at
-    // least the learner's share, at least the actors' on two cores, and at least all of it
-    // on two cores.
-    let (_, fwd_ms, update_ms) = net_cost[0];
+    // learner time (its one-thread CPU time), overlapped with the actors' next tick. So a
+    // tick takes at least the learner's share on the learner's threads, at least the
+    // actors' on two cores, and at least all of the CPU time on two cores.
+    let (_, fwd_ms, update) = net_cost[0];
     for task in Task::PAPER {
         let acting_ms = 4.0 * (1e3 / physics_rate[&task] + 1e3 / render_rate[&task] + fwd_ms);
-        let learner_ms = default.ddpg.updates_per_tick * update_ms;
+        let learner_cpu_ms = default.ddpg.updates_per_tick * update.one_thread_ms;
+        let learner_wall_ms = default.ddpg.updates_per_tick * update.threaded_ms.unwrap_or(update.one_thread_ms);
         let acting = 1e3 / (acting_ms / 2.0);
-        let training = 1e3 / learner_ms.max(acting_ms / 2.0).max((acting_ms + learner_ms) / 2.0);
+        let training = 1e3 / learner_wall_ms.max(acting_ms / 2.0).max((acting_ms + learner_cpu_ms) / 2.0);
         for (what, v) in [("acting only", acting), ("acting + training", training)] {
             let m = Measurement {
                 section: "limit".into(),
@@ -425,9 +505,21 @@ fn system(args: &BenchArgs, limits: &std::collections::BTreeMap<String, f64>) ->
     let _ = std::fs::remove_dir_all(&runs);
     let exe = std::env::current_exe()?;
     let mut out = Vec::new();
-    for actors in [1usize, 2, 4] {
-        for training in [false, true] {
-            let id = format!("bench-{actors}-{}", if training { "train" } else { "act" });
+    // (actors, training, learner threads): the last row is the same-run baseline of the
+    // learner's threads (the default, 0 = one per core, against one).
+    let mut cases: Vec<(usize, bool, Option<i32>)> =
+        [1usize, 2, 4].iter().flat_map(|&a| [(a, false, None), (a, true, None)]).collect();
+    if Config::load(None, &[])?.net.learner_threads() > 1 {
+        cases.push((4, true, Some(1)));
+    }
+    for (actors, training, threads) in cases {
+        {
+            let suffix = threads.map_or(String::new(), |t| format!(", {t} learner thread(s)"));
+            let id = format!(
+                "bench-{actors}-{}{}",
+                if training { "train" } else { "act" },
+                threads.map_or(String::new(), |t| format!("-t{t}"))
+            );
             // The stages alternate every 100 ticks or so: with M_w / M_c = 1 an iteration of
             // B environment steps has B / (N + 1) ticks in each stage.
             let steps = ticks * (actors as u64 + 1) / 2;
@@ -448,6 +540,9 @@ fn system(args: &BenchArgs, limits: &std::collections::BTreeMap<String, f64>) ->
             c.args(["train", "--actors", &actors.to_string(), "--run-id", &id]);
             for s in &sets {
                 c.args(["--set", s]);
+            }
+            if let Some(t) = threads {
+                c.args(["--set", &format!("net.learner_threads={t}")]);
             }
             let status = c.stdout(std::process::Stdio::null()).stderr(std::process::Stdio::null()).status()?;
             anyhow::ensure!(
@@ -470,8 +565,8 @@ fn system(args: &BenchArgs, limits: &std::collections::BTreeMap<String, f64>) ->
                     continue;
                 }
                 let what = if training { "acting + training" } else { "acting only" };
-                let m = summarise("system", &format!("{actors} actor(s), {stage}, {what}"), "ticks/s", v);
-                if actors == 4 {
+                let m = summarise("system", &format!("{actors} actor(s), {stage}, {what}{suffix}"), "ticks/s", v);
+                if actors == 4 && threads.is_none() {
                     let key = format!("hopper-stairs 4-view ticks, two cores, {what}");
                     if let Some(limit) = limits.get(&key) {
                         println!(
@@ -491,7 +586,7 @@ fn system(args: &BenchArgs, limits: &std::collections::BTreeMap<String, f64>) ->
                 if !u.is_empty() {
                     out.push(summarise(
                         "system",
-                        &format!("{actors} actor(s), learner updates (all workers)"),
+                        &format!("{actors} actor(s), learner updates (all workers){suffix}"),
                         "updates/s",
                         u,
                     ));
