@@ -172,6 +172,22 @@ impl LiveRun {
         Some((i, pid))
     }
 
+    /// Wait up to `timeout` for the process to exit by itself (None: it still ran, and was
+    /// killed), with everything it printed.
+    pub fn wait_exit(mut self, timeout: std::time::Duration) -> (Option<std::process::ExitStatus>, String) {
+        let t0 = std::time::Instant::now();
+        while t0.elapsed() < timeout {
+            if let Ok(Some(status)) = self.child.try_wait() {
+                std::thread::sleep(std::time::Duration::from_millis(100));
+                return (Some(status), self.text());
+            }
+            std::thread::sleep(std::time::Duration::from_millis(50));
+        }
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+        (None, self.text())
+    }
+
     /// Ctrl-C, then wait for the supervisor to exit.
     pub fn stop(mut self) -> (std::process::ExitStatus, String) {
         sigint(self.child.id());

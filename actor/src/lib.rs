@@ -42,7 +42,83 @@ struct Episode {
     worker_action: Vec<f32>,
 }
 
-pub fn run(cfg: &Config, run_id: &str, id: usize, stop: Arc<AtomicBool>) -> Result<ActorExit> {
+/// How an actor reaches the learner.
+pub enum Transport {
+    /// On the learner's host: iceoryx2 shared memory.
+    Local,
+    /// On another host: zenoh over TCP (`adrl actor --connect`).
+    Remote(Box<protocol::remote::ActorEndpoint>),
+}
+
+/// The actor's ends of the protocol on either transport.
+// One per process, built once: the variants' sizes do not matter.
+#[allow(clippy::large_enum_variant)]
+enum Link {
+    Local {
+        publisher: protocol::StepPublisher,
+        notifier: iceoryx2::port::notifier::Notifier<iceoryx2::prelude::ipc::Service>,
+        control: protocol::ControlSubscriber,
+        listener: iceoryx2::port::listener::Listener<iceoryx2::prelude::ipc::Service>,
+        params: protocol::ParamSubscriber,
+        // Dropped last: the ports above belong to it.
+        _node: iceoryx2::prelude::Node<iceoryx2::prelude::ipc::Service>,
+    },
+    Remote(protocol::remote::ActorEndpoint),
+}
+
+impl Link {
+    fn local(run_id: &str, id: usize, max_payload: usize) -> Result<Link> {
+        let chans = RunChannels::new(run_id)?;
+        let node = chans.node(&format!("actor-{id}"))?;
+        let publisher = chans.steps_publisher(&node, max_payload)?;
+        let steps_event = chans.event(&node, "steps")?;
+        let notifier =
+            steps_event.notifier_builder().create().map_err(|e| anyhow::anyhow!("iceoryx2: notifier: {e:?}"))?;
+        let control = chans.control_subscriber(&node)?;
+        let control_event = chans.event(&node, "control")?;
+        let listener =
+            control_event.listener_builder().create().map_err(|e| anyhow::anyhow!("iceoryx2: listener: {e:?}"))?;
+        let params = chans.param_subscriber(&node, id)?;
+        Ok(Link::Local { publisher, notifier, control, listener, params, _node: node })
+    }
+
+    fn send_step(&self, h: StepHeader, frame: &[u8], features: &[f32]) -> Result<()> {
+        match self {
+            Link::Local { publisher, notifier, .. } => {
+                let sent = protocol::send_step(publisher, h, frame, features).map(|_| ());
+                let _ = notifier.notify();
+                sent
+            }
+            Link::Remote(e) => e.send_step(h, frame, features),
+        }
+    }
+
+    /// The controls that arrive within `timeout` (the wait ends at the first).
+    fn receive_controls(&self, timeout: Duration) -> Result<Vec<Control>> {
+        match self {
+            Link::Local { control, listener, .. } => {
+                protocol::wait_event(listener, timeout)?;
+                let mut out = Vec::new();
+                while let Some(sample) =
+                    control.receive().map_err(|e| anyhow::anyhow!("iceoryx2: receive control: {e:?}"))?
+                {
+                    out.push(*sample.payload());
+                }
+                Ok(out)
+            }
+            Link::Remote(e) => Ok(e.receive_controls(timeout)),
+        }
+    }
+
+    fn receive_params(&self) -> Result<Option<(u64, Vec<f32>)>> {
+        match self {
+            Link::Local { params, .. } => protocol::receive_params(params),
+            Link::Remote(e) => Ok(e.receive_params()),
+        }
+    }
+}
+
+pub fn run(cfg: &Config, run_id: &str, id: usize, transport: Transport, stop: Arc<AtomicBool>) -> Result<ActorExit> {
     tch::set_num_threads(1);
     // The method says which camera this actor renders and whose network it runs.
     let plan = adrl_learner::algorithms::actor_plan(cfg, id);
@@ -53,19 +129,12 @@ pub fn run(cfg: &Config, run_id: &str, id: usize, stop: Arc<AtomicBool>) -> Resu
     let mut net = plan.network.map(|_| WorkerNet::new(&NetSpec::new(cfg, &env.shape()), 1, Device::Cpu));
     let mut param_version = 0u64;
 
-    let chans = RunChannels::new(run_id)?;
-    let node = chans.node(&format!("actor-{id}"))?;
     let frame_len = env.shape().obs.bytes();
     let feature_len = net.as_ref().map_or(0, |n| n.reported_dim(plan.features) as usize);
-    let publisher = chans.steps_publisher(&node, frame_len + 4 * feature_len)?;
-    let steps_event = chans.event(&node, "steps")?;
-    let notifier = steps_event.notifier_builder().create().map_err(|e| anyhow::anyhow!("iceoryx2: notifier: {e:?}"))?;
-    let control = chans.control_subscriber(&node)?;
-    let control_event = chans.event(&node, "control")?;
-    let listener =
-        control_event.listener_builder().create().map_err(|e| anyhow::anyhow!("iceoryx2: listener: {e:?}"))?;
-    let params = chans.param_subscriber(&node, id)?;
-
+    let link = match transport {
+        Transport::Local => Link::local(run_id, id, frame_len + 4 * feature_len)?,
+        Transport::Remote(e) => Link::Remote(*e),
+    };
     let incarnation = std::process::id();
     let mut noise = StdRng::seed_from_u64(cfg.run.seed ^ (0xac70_0000 + id as u64) ^ incarnation as u64);
     let mut episode: Option<Episode> = None;
@@ -85,7 +154,7 @@ pub fn run(cfg: &Config, run_id: &str, id: usize, stop: Arc<AtomicBool>) -> Resu
     let send = |h: StepHeader, frame: &[u8], features: &[f32]| -> Result<()> {
         let t0 = Instant::now();
         let marker = h.flags & (flags::HELLO | flags::BYE) != 0;
-        match protocol::send_step(&publisher, h, frame, features) {
+        match link.send_step(h, frame, features) {
             Ok(_) if t0.elapsed() > Duration::from_millis(200) && !slow_noted.replace(true) => eprintln!(
                 "actor {id}: the learner is slow to read (busy training): step {} waited {:.1} s for room, then went through",
                 h.tick,
@@ -99,7 +168,6 @@ pub fn run(cfg: &Config, run_id: &str, id: usize, stop: Arc<AtomicBool>) -> Resu
                 t0.elapsed().as_secs_f64()
             ),
         }
-        let _ = notifier.notify();
         Ok(())
     };
     // (Field assignment rather than `..base`: struct-update syntax here trips a rustc 1.95 ICE.)
@@ -126,7 +194,7 @@ pub fn run(cfg: &Config, run_id: &str, id: usize, stop: Arc<AtomicBool>) -> Resu
             marker(flags::BYE, param_version)?;
             return Ok(ActorExit::Shutdown);
         }
-        if let Some((v, blob)) = protocol::receive_params(&params)?
+        if let Some((v, blob)) = link.receive_params()?
             && let Some(net) = net.as_mut()
         {
             net.load_member_params(0, &blob).with_context(|| format!("actor {id}: parameters version {v}"))?;
@@ -148,11 +216,8 @@ pub fn run(cfg: &Config, run_id: &str, id: usize, stop: Arc<AtomicBool>) -> Resu
             marker(flags::HELLO, param_version)?;
             last_hello = Instant::now();
         }
-        protocol::wait_event(&listener, Duration::from_millis(100))?;
         let mut got_any = false;
-        while let Some(sample) = control.receive().map_err(|e| anyhow::anyhow!("iceoryx2: receive control: {e:?}"))? {
-            let c: Control = *sample.payload();
-            drop(sample);
+        for c in link.receive_controls(Duration::from_millis(100))? {
             let control_latency_ns = protocol::now_ns().saturating_sub(c.sent_at_ns);
             got_any = true;
             if c.version != PROTOCOL_VERSION {
@@ -176,7 +241,7 @@ pub fn run(cfg: &Config, run_id: &str, id: usize, stop: Arc<AtomicBool>) -> Resu
             }
             joined = true;
             // Pick up parameters published just before this tick.
-            if let Some((v, blob)) = protocol::receive_params(&params)?
+            if let Some((v, blob)) = link.receive_params()?
                 && let Some(net) = net.as_mut()
             {
                 net.load_member_params(0, &blob)?;

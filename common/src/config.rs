@@ -388,6 +388,15 @@ pub struct RuntimeConfig {
     pub checkpoint_every_ticks: u64,
     /// Keep the replay memories in checkpoints (large at paper scale).
     pub checkpoint_replay: bool,
+    /// Endpoint (`tcp/HOST:PORT`) the learner listens on for actors on other hosts, over
+    /// zenoh; absent = no port is opened (all actors local, over iceoryx2).
+    pub listen: Option<String>,
+    /// Views whose actors run on other hosts (`adrl actor --connect`): the supervisor does
+    /// not start them here. Needs `listen`.
+    pub remote_views: Vec<usize>,
+    /// A zenoh config file (JSON5) for the learner's session: TLS, user/password
+    /// authentication, interfaces. The endpoint and scouting settings are ours.
+    pub zenoh_config: Option<PathBuf>,
 }
 
 impl Default for RunConfig {
@@ -522,6 +531,9 @@ impl Default for RuntimeConfig {
             learner_deadline_ms: 60_000,
             checkpoint_every_ticks: 10_000,
             checkpoint_replay: false,
+            listen: None,
+            remote_views: Vec::new(),
+            zenoh_config: None,
         }
     }
 }
@@ -697,6 +709,18 @@ impl Config {
             if !ok {
                 return Err(msg);
             }
+        }
+        if let Some(l) = &rt.listen {
+            crate::protocol::remote::check_endpoint(l).map_err(|e| format!("runtime.listen: {e}"))?;
+        }
+        if let Some(&v) = rt.remote_views.iter().find(|&&v| v >= r.actors) {
+            return Err(format!("runtime.remote_views has view {v}, but the run has views 0..{}", r.actors));
+        }
+        if !rt.remote_views.is_empty() && rt.listen.is_none() {
+            return Err(
+                "runtime.remote_views needs runtime.listen (the endpoint remote actors connect to), e.g. \"tcp/0.0.0.0:7447\""
+                    .into(),
+            );
         }
         // The encoder must leave at least one pixel.
         if e.observation == Observation::Pixels && self.conv_output_side() < 1 {
@@ -874,6 +898,8 @@ mod tests {
             ("runtime.actor_deadline_ms=0", "runtime.actor_deadline_ms"),
             ("runtime.learner_deadline_ms=0", "runtime.learner_deadline_ms"),
             ("runtime.param_every_updates=0", "runtime.param_every_updates"),
+            ("runtime.listen=\"10.0.0.1:7447\"", "runtime.listen"),
+            ("runtime.remote_views=[9]", "runtime.remote_views"),
             ("run.total_steps=0", "run.total_steps"),
             ("ddpg.actor_lr=nan", "ddpg.actor_lr"),
             ("ddpg.critic_lr=inf", "ddpg.critic_lr"),

@@ -1,5 +1,6 @@
-//! The actor <-> learner protocol over iceoryx2: every message layout and service name, in
-//! one module both sides import (iceoryx2 checks type names and settings at every open).
+//! The actor <-> learner protocol over iceoryx2 (and, for actors on other hosts, the same
+//! messages over zenoh: `remote`): every message layout and service name, in one module
+//! both sides import (iceoryx2 checks type names and settings at every open).
 //!
 //! Stepping is driven by the learner, one tick at a time:
 //! 1. learner -> all actors: `Control` (Step with per-worker eps, or the global action in
@@ -18,8 +19,11 @@ use iceoryx2::port::BackpressureAction;
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
+use serde::{Deserialize, Serialize};
 
 use crate::config::MAX_VIEWS;
+
+pub mod remote;
 
 /// Bumped whenever a layout below changes; both sides reject other versions.
 pub const PROTOCOL_VERSION: u32 = 4;
@@ -44,7 +48,7 @@ pub mod flags {
     pub const BYE: u32 = 16;
 }
 
-#[derive(Debug, Default, Clone, Copy, PartialEq, Eq, ZeroCopySend)]
+#[derive(Debug, Default, Clone, Copy, PartialEq, Eq, ZeroCopySend, Serialize, Deserialize)]
 #[repr(C)]
 pub enum ControlKind {
     #[default]
@@ -54,7 +58,7 @@ pub enum ControlKind {
     Shutdown = 3,
 }
 
-#[derive(Debug, Default, Clone, Copy, PartialEq, Eq, ZeroCopySend)]
+#[derive(Debug, Default, Clone, Copy, PartialEq, Eq, ZeroCopySend, Serialize, Deserialize)]
 #[repr(C)]
 pub enum Stage {
     /// Workers' stage: each actor runs its own episodes with its own policy.
@@ -68,7 +72,7 @@ pub enum Stage {
 }
 
 /// Learner -> actors, once per tick.
-#[derive(Debug, Default, Clone, Copy, ZeroCopySend)]
+#[derive(Debug, Default, Clone, Copy, ZeroCopySend, Serialize, Deserialize)]
 #[repr(C)]
 #[type_name("adrl::Control")]
 pub struct Control {
@@ -97,7 +101,7 @@ pub struct Control {
 }
 
 /// Actor -> learner, once per tick; the payload is [frame u8 | features f32 LE].
-#[derive(Debug, Default, Clone, Copy, ZeroCopySend)]
+#[derive(Debug, Default, Clone, Copy, ZeroCopySend, Serialize, Deserialize)]
 #[repr(C)]
 #[type_name("adrl::StepHeader")]
 pub struct StepHeader {
@@ -133,7 +137,7 @@ pub struct StepHeader {
 }
 
 /// Learner -> actor w: header of a parameter blob (f32 LE, sorted variable names).
-#[derive(Debug, Default, Clone, Copy, ZeroCopySend)]
+#[derive(Debug, Default, Clone, Copy, ZeroCopySend, Serialize, Deserialize)]
 #[repr(C)]
 #[type_name("adrl::ParamHeader")]
 pub struct ParamHeader {
@@ -149,6 +153,8 @@ pub enum Rejected {
     WrongVersion,
     UnknownActor,
     WrongSize,
+    /// A remote (zenoh) message that does not decode as a step message.
+    Malformed,
 }
 
 impl StepHeader {
@@ -436,7 +442,7 @@ pub fn receive_params(subscriber: &ParamSubscriber) -> Result<Option<(u64, Vec<f
     Ok(newest)
 }
 
-fn bytemuck_cast(v: &[f32]) -> &[u8] {
+pub(crate) fn bytemuck_cast(v: &[f32]) -> &[u8] {
     // SAFETY: f32 has no padding and u8 has alignment 1; the length is scaled by 4.
     // The blob is read back with from_le_bytes, and every supported target is little endian.
     unsafe { std::slice::from_raw_parts(v.as_ptr() as *const u8, std::mem::size_of_val(v)) }

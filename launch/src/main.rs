@@ -41,13 +41,27 @@ enum Command {
         #[arg(long)]
         resume: bool,
     },
-    /// An actor process (started by `train`).
-    #[command(hide = true)]
+    /// An actor process: started by `train` on the learner's host (--run-dir), or by hand
+    /// on another host (--connect to a learner with runtime.listen; see the README).
     Actor {
+        /// The run's folder (local actors, started by `train`).
+        #[arg(long, required_unless_present = "connect", conflicts_with_all = ["connect", "run_id", "zenoh_config"])]
+        run_dir: Option<PathBuf>,
+        /// The learner's endpoint, tcp/HOST:PORT (its runtime.listen).
+        #[arg(long, requires = "run_id", value_name = "tcp/HOST:PORT")]
+        connect: Option<String>,
+        /// The run to join (the learner prints it, and its folder is named after it).
         #[arg(long)]
-        run_dir: PathBuf,
-        #[arg(long)]
+        run_id: Option<String>,
+        /// The view (camera) this actor serves.
+        #[arg(long, visible_alias = "view")]
         id: usize,
+        /// A zenoh config file (JSON5) for this actor's session: TLS, user/password.
+        #[arg(long, requires = "connect")]
+        zenoh_config: Option<PathBuf>,
+        /// How long to keep trying to reach the learner, in seconds.
+        #[arg(long, default_value_t = 60.0, requires = "connect")]
+        connect_timeout: f64,
     },
     /// Render every camera of a task to PNG files.
     Render(render::RenderArgs),
@@ -119,15 +133,42 @@ fn run(cli: Cli) -> Result<i32> {
             learner.run(stop)?;
             Ok(0)
         }
-        Command::Actor { run_dir, id } => {
-            let (cfg, run_id) = run_folder(&run_dir)?;
+        Command::Actor { run_dir, connect, run_id, id, zenoh_config, connect_timeout } => {
+            let (cfg, run_id, transport) = match (run_dir, connect) {
+                (Some(dir), _) => {
+                    let (cfg, run_id) = run_folder(&dir)?;
+                    (cfg, run_id, adrl_actor::Transport::Local)
+                }
+                (None, Some(endpoint)) => {
+                    let run_id = run_id.expect("clap requires --run-id with --connect");
+                    anyhow::ensure!(
+                        connect_timeout.is_finite() && connect_timeout > 0.0,
+                        "--connect-timeout must be a positive number of seconds"
+                    );
+                    let (e, text) = adrl_common::protocol::remote::ActorEndpoint::connect(
+                        &endpoint,
+                        zenoh_config.as_deref(),
+                        &run_id,
+                        id,
+                        std::time::Duration::from_secs_f64(connect_timeout),
+                    )?;
+                    let cfg = Config::from_toml(&text, &format!("the learner's config at {endpoint}"))?;
+                    anyhow::ensure!(
+                        cfg.runtime.remote_views.contains(&id),
+                        "view {id} is not one of run {run_id}'s remote views {:?} (runtime.remote_views): its actor runs on the learner's host",
+                        cfg.runtime.remote_views
+                    );
+                    (cfg, run_id, adrl_actor::Transport::Remote(Box::new(e)))
+                }
+                (None, None) => unreachable!("clap requires --run-dir or --connect"),
+            };
             anyhow::ensure!(
                 id < cfg.run.actors,
                 "actor id {id} is out of range: the run has {} actors",
                 cfg.run.actors
             );
             let stop = stop_flag()?;
-            Ok(match adrl_actor::run(&cfg, &run_id, id, stop)? {
+            Ok(match adrl_actor::run(&cfg, &run_id, id, transport, stop)? {
                 adrl_actor::ActorExit::Shutdown => 0,
                 adrl_actor::ActorExit::LearnerSilent => supervisor::EXIT_LEARNER_SILENT,
             })

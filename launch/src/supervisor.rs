@@ -260,11 +260,23 @@ pub fn train(args: TrainArgs) -> Result<i32> {
     let mut learner = spawn("learner", &learner_args, &logs.join("learner.log"), out.clone())?;
     let actor_args =
         |w: usize| vec!["actor".to_string(), "--run-dir".into(), dir.clone(), "--id".into(), w.to_string()];
+    // Views in runtime.remote_views run on other hosts, over zenoh: started (and restarted)
+    // there, never here.
+    let remote = &cfg.runtime.remote_views;
     let mut actors: Vec<Option<Proc>> = (0..cfg.run.actors)
         .map(|w| {
+            if remote.contains(&w) {
+                return Ok(None);
+            }
             spawn(&format!("actor {w}"), &actor_args(w), &logs.join(format!("actor-{w}.log")), out.clone()).map(Some)
         })
         .collect::<Result<_>>()?;
+    if let (Some(listen), false) = (&cfg.runtime.listen, remote.is_empty()) {
+        println!(
+            "[adrl] views {remote:?} run elsewhere; on each of their hosts: adrl actor --connect tcp/<this host>:{} --run-id {run_id} --view W",
+            listen.rsplit(':').next().unwrap_or("7447")
+        );
+    }
     let mut backoff = vec![Duration::from_millis(500); cfg.run.actors];
     let mut restart_at: Vec<Option<Instant>> = vec![None; cfg.run.actors];
     let mut restarts = 0u64;

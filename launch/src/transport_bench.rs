@@ -1,12 +1,14 @@
 //! Transport part of `adrl bench`: the actor/learner exchange on its own, with echo
 //! processes standing in for the actors (no physics, no networks), over the real protocol
-//! module (iceoryx2) and, for comparison, over Unix domain sockets carrying the same bytes.
+//! module (iceoryx2 and, for remote actors, zenoh over loopback TCP) and, for comparison,
+//! over Unix domain sockets carrying the same bytes.
 
 use std::io::{Read, Write};
 use std::os::unix::net::{UnixListener, UnixStream};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
+use adrl_common::protocol::remote::{ActorEndpoint, LearnerEndpoint, decode};
 use adrl_common::protocol::{self, Control, ControlKind, PROTOCOL_VERSION, RunChannels, StepHeader};
 use anyhow::{Context, Result, bail};
 
@@ -25,6 +27,9 @@ pub struct EchoArgs {
     /// Use this Unix socket instead of iceoryx2.
     #[arg(long)]
     pub uds: Option<String>,
+    /// Use zenoh, connecting to this learner endpoint (tcp/HOST:PORT), instead of iceoryx2.
+    #[arg(long)]
+    pub zenoh: Option<String>,
 }
 
 /// A stand-in actor: answer every control with one frame-sized step message.
@@ -53,6 +58,23 @@ pub fn echo(a: EchoArgs) -> Result<()> {
             s.write_all(&msg)?;
         }
     }
+    if let Some(endpoint) = a.zenoh {
+        let (e, _) = ActorEndpoint::connect(&endpoint, None, &a.run_id, a.id, Duration::from_secs(30))?;
+        let mut param_version = 0;
+        let t0 = Instant::now();
+        while t0.elapsed() < Duration::from_secs(120) {
+            for c in e.receive_controls(Duration::from_millis(100)) {
+                if c.kind == ControlKind::Shutdown {
+                    return Ok(());
+                }
+                if let Some((v, _)) = e.receive_params() {
+                    param_version = v;
+                }
+                e.send_step(echo_header(a.id, &c, param_version), &frame, &features)?;
+            }
+        }
+        return Ok(());
+    }
     let chans = RunChannels::new(&a.run_id)?;
     let node = chans.node(&format!("echo-{}", a.id))?;
     let publisher = chans.steps_publisher(&node, frame.len() + 4 * features.len())?;
@@ -75,19 +97,34 @@ pub fn echo(a: EchoArgs) -> Result<()> {
             if let Some((v, _)) = protocol::receive_params(&params)? {
                 param_version = v;
             }
-            let h = StepHeader {
-                version: PROTOCOL_VERSION,
-                actor_id: a.id as u32,
-                tick: c.tick,
-                param_version,
-                control_latency_ns: protocol::now_ns().saturating_sub(c.sent_at_ns),
-                ..Default::default()
-            };
-            protocol::send_step(&publisher, h, &frame, &features)?;
+            protocol::send_step(&publisher, echo_header(a.id, &c, param_version), &frame, &features)?;
             notifier.notify().map_err(|e| anyhow::anyhow!("{e:?}"))?;
         }
     }
     Ok(())
+}
+
+/// The control of bench tick `tick`, addressed to everyone.
+fn tick_control(tick: u64) -> Control {
+    Control {
+        version: PROTOCOL_VERSION,
+        tick,
+        expect_mask: u32::MAX,
+        sent_at_ns: protocol::now_ns(),
+        ..Default::default()
+    }
+}
+
+/// An echo's answer to control `c`.
+fn echo_header(id: usize, c: &Control, param_version: u64) -> StepHeader {
+    StepHeader {
+        version: PROTOCOL_VERSION,
+        actor_id: id as u32,
+        tick: c.tick,
+        param_version,
+        control_latency_ns: protocol::now_ns().saturating_sub(c.sent_at_ns),
+        ..Default::default()
+    }
 }
 
 fn spawn_echoes(n: usize, extra: &[String]) -> Result<Vec<Child>> {
@@ -132,13 +169,7 @@ pub fn run(n: usize, frame_bytes: usize, ticks: usize, blob_floats: usize) -> Re
     let mut tick = 0u64;
     let exchange = |tick: u64, want_version: Option<u64>| -> Result<(f64, Vec<f64>, Vec<f64>)> {
         let t0 = Instant::now();
-        let c = Control {
-            version: PROTOCOL_VERSION,
-            tick,
-            expect_mask: u32::MAX,
-            sent_at_ns: protocol::now_ns(),
-            ..Default::default()
-        };
+        let c = tick_control(tick);
         control.send_copy(c).map_err(|e| anyhow::anyhow!("{e:?}"))?;
         notifier.notify().map_err(|e| anyhow::anyhow!("{e:?}"))?;
         let (mut got, mut one_way, mut ctrl) = (0, Vec::new(), Vec::new());
@@ -262,5 +293,97 @@ pub fn run(n: usize, frame_bytes: usize, ticks: usize, blob_floats: usize) -> Re
     }
     let _ = std::fs::remove_file(&path);
     out.push(row(&format!("unix socket tick round trip, {n} views x {kb:.0} KB"), "us", uds_rt));
+    out.extend(zenoh_rows(n, frame_bytes, ticks, blob_floats)?);
     Ok(out)
+}
+
+/// The same exchange and broadcast over zenoh on loopback TCP (the remote actors' path).
+fn zenoh_rows(n: usize, frame_bytes: usize, ticks: usize, blob_floats: usize) -> Result<Vec<Measurement>> {
+    let run_id = format!("bench-zenoh-{}", std::process::id());
+    let endpoint = format!("tcp/127.0.0.1:{}", 20000 + std::process::id() % 20000);
+    let all: Vec<usize> = (0..n).collect();
+    let learner = LearnerEndpoint::open(&endpoint, None, &run_id, n.max(1), String::new(), &all)?;
+    let extra = [
+        "--run-id".to_string(),
+        run_id.clone(),
+        "--frame-bytes".into(),
+        frame_bytes.to_string(),
+        "--zenoh".into(),
+        endpoint.clone(),
+    ];
+    let mut children = spawn_echoes(n, &extra)?;
+    let exchange = |tick: u64, want_version: Option<u64>, patience: Duration| -> Result<Option<f64>> {
+        let t0 = Instant::now();
+        let c = tick_control(tick);
+        learner.send_control(&c)?;
+        let mut got = 0;
+        while got < n {
+            if t0.elapsed() > patience {
+                return Ok(None);
+            }
+            let Some(msg) = learner.wait(Duration::from_millis(20)) else { continue };
+            if let Some((h, _)) = decode::<StepHeader>(&msg)
+                && h.tick == tick
+            {
+                if want_version.is_some_and(|v| h.param_version < v) {
+                    return Ok(Some(-1.0));
+                }
+                got += 1;
+            }
+        }
+        Ok(Some(t0.elapsed().as_secs_f64() * 1e6))
+    };
+    // Subscriptions propagate after the connection: tick until every echo answers.
+    let (mut tick, t0) = (0u64, Instant::now());
+    loop {
+        tick += 1;
+        if exchange(tick, None, Duration::from_millis(500))?.is_some() {
+            break;
+        }
+        if t0.elapsed() > Duration::from_secs(30) {
+            bail!("zenoh echo actors never answered");
+        }
+    }
+    let mut rt = Vec::new();
+    for k in 0..ticks + 50 {
+        tick += 1;
+        let r = exchange(tick, None, Duration::from_secs(5))?.context("a zenoh echo actor stopped answering")?;
+        if k >= 50 {
+            rt.push(r);
+        }
+    }
+    let blob = vec![0.25f32; blob_floats];
+    let mut bc = Vec::new();
+    for v in 1..=20u64 {
+        let t0 = Instant::now();
+        for w in 0..n {
+            learner.send_params(w, w, v, &blob)?;
+        }
+        loop {
+            tick += 1;
+            if exchange(tick, Some(v), Duration::from_secs(5))?.context("a zenoh echo actor stopped answering")? >= 0.0
+            {
+                break;
+            }
+        }
+        bc.push(t0.elapsed().as_secs_f64() * 1e3);
+    }
+    let bye =
+        Control { version: PROTOCOL_VERSION, kind: ControlKind::Shutdown, expect_mask: u32::MAX, ..Default::default() };
+    for _ in 0..3 {
+        let _ = learner.send_control(&bye);
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    for c in children.iter_mut() {
+        let _ = c.wait();
+    }
+    let kb = frame_bytes as f64 / 1024.0;
+    Ok(vec![
+        row(&format!("zenoh (tcp, loopback) tick round trip, {n} views x {kb:.0} KB"), "us", rt),
+        row(
+            &format!("zenoh (tcp, loopback) {:.1} MB blob to {n} actors + 1 tick", blob_floats as f64 * 4e-6),
+            "ms",
+            bc,
+        ),
+    ])
 }

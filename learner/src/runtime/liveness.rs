@@ -4,7 +4,7 @@
 use std::collections::BTreeMap;
 use std::time::{Duration, Instant};
 
-use adrl_common::protocol::{self, Control, Rejected, flags};
+use adrl_common::protocol::{self, Control, Rejected, StepHeader, flags};
 use anyhow::Result;
 use serde::{Deserialize, Serialize};
 
@@ -45,10 +45,34 @@ impl Slot {
     }
 }
 
-/// The learner's ends of the steps service.
+/// The learner's ends of the steps service: iceoryx2 for local actors and, with
+/// `runtime.listen`, zenoh for remote ones.
 pub struct Io<'a> {
     pub steps: &'a protocol::StepSubscriber,
     pub listener: &'a iceoryx2::port::listener::Listener<iceoryx2::prelude::ipc::Service>,
+    pub remote: Option<&'a protocol::remote::LearnerEndpoint>,
+    /// A remote message taken while waiting, handled with the next drain.
+    pub held: Option<Vec<u8>>,
+}
+
+impl Io<'_> {
+    /// Wait up to `wait` for a step on either transport. With remote actors the two are
+    /// polled in turns of 1 ms (a tick is tens of ms; neither offers a joint wait).
+    fn wait(&mut self, wait: Duration) -> Result<()> {
+        let Some(remote) = self.remote else {
+            protocol::wait_event(self.listener, wait)?;
+            return Ok(());
+        };
+        let t0 = Instant::now();
+        let slice = Duration::from_millis(1);
+        while self.held.is_none() && t0.elapsed() < wait {
+            if protocol::wait_event(self.listener, slice.min(wait))? {
+                return Ok(());
+            }
+            self.held = remote.try_receive();
+        }
+        Ok(())
+    }
 }
 
 /// Bit mask of the slots in `state`.
@@ -84,7 +108,7 @@ impl Learner {
         }
     }
 
-    /// Drain the steps service for up to `wait`; answers to `tick` go into `pending`.
+    /// Drain the steps services for up to `wait`; answers to `tick` go into `pending`.
     pub(super) fn poll(
         &mut self,
         io: &mut Io,
@@ -92,65 +116,82 @@ impl Learner {
         mut pending: Option<(&Control, &mut BTreeMap<usize, Reply>)>,
     ) -> Result<()> {
         if !wait.is_zero() {
-            protocol::wait_event(io.listener, wait)?;
+            io.wait(wait)?;
         }
         while let Some(sample) = io.steps.receive().map_err(|e| anyhow::anyhow!("iceoryx2: receive: {e:?}"))? {
-            let h = *sample.user_header();
-            if let Err(why) = h.check(sample.payload().len(), self.views, self.frame_len) {
-                let r = &mut self.counters.rejected;
-                match why {
-                    Rejected::WrongVersion => r.wrong_version += 1,
-                    Rejected::UnknownActor => r.unknown_actor += 1,
-                    Rejected::WrongSize => r.wrong_size += 1,
-                }
-                let total = r.wrong_version + r.unknown_actor + r.wrong_size;
-                if total.is_power_of_two() {
-                    eprintln!(
-                        "learner: rejected a step message ({why:?}: version {}, actor {}, {} bytes); {total} rejected so far",
-                        h.version,
-                        h.actor_id,
-                        sample.payload().len()
-                    );
-                }
-                continue;
-            }
-            let w = h.actor_id as usize;
-            if h.flags & flags::HELLO != 0 {
-                self.hello(w, h.incarnation);
-                continue;
-            }
-            if h.flags & flags::BYE != 0 {
-                if self.slots[w].incarnation == h.incarnation && self.slots[w].state != SlotState::Absent {
-                    eprintln!("learner: actor {w} said goodbye");
-                    self.slots[w].state = SlotState::Absent;
-                }
-                continue;
-            }
-            let slot = &mut self.slots[w];
-            match &mut pending {
-                Some((ctrl, replies))
-                    if h.tick == ctrl.tick
-                        && ctrl.expect_mask & (1 << w) != 0
-                        && slot.incarnation == h.incarnation
-                        && !replies.contains_key(&w) =>
-                {
-                    slot.last_seen = Instant::now();
-                    let (frame, features) = protocol::split_step_payload(&h, sample.payload());
-                    let st = &mut self.counters.actors[w];
-                    st.received += 1;
-                    st.param_version_seen = st.param_version_seen.max(h.param_version);
-                    // Transport only: a message sent while we were busy training waited in
-                    // the buffer, which is queueing, not transport.
-                    if h.sent_at_ns >= self.waiting_since_ns {
-                        self.latency.record(protocol::now_ns().saturating_sub(h.sent_at_ns));
+            self.accept(*sample.user_header(), sample.payload(), pending.as_mut().map(|(c, r)| (*c, &mut **r)));
+        }
+        if let Some(remote) = io.remote {
+            while let Some(msg) = io.held.take().or_else(|| remote.try_receive()) {
+                match protocol::remote::decode::<StepHeader>(&msg) {
+                    Some((h, payload)) => {
+                        self.accept(h, payload, pending.as_mut().map(|(c, r)| (*c, &mut **r)));
                     }
-                    self.control_latency.record(h.control_latency_ns);
-                    replies.insert(w, Reply { header: h, frame, features });
+                    None => self.reject(Rejected::Malformed, &StepHeader::default(), msg.len()),
                 }
-                _ => self.counters.actors[w].stale += 1,
             }
         }
         Ok(())
+    }
+
+    fn reject(&mut self, why: Rejected, h: &StepHeader, len: usize) {
+        let r = &mut self.counters.rejected;
+        match why {
+            Rejected::WrongVersion => r.wrong_version += 1,
+            Rejected::UnknownActor => r.unknown_actor += 1,
+            Rejected::WrongSize => r.wrong_size += 1,
+            Rejected::Malformed => r.malformed += 1,
+        }
+        let total = r.wrong_version + r.unknown_actor + r.wrong_size + r.malformed;
+        if total.is_power_of_two() {
+            eprintln!(
+                "learner: rejected a step message ({why:?}: version {}, actor {}, {len} bytes); {total} rejected so far",
+                h.version, h.actor_id,
+            );
+        }
+    }
+
+    /// One received step message, from either transport.
+    fn accept(&mut self, h: StepHeader, payload: &[u8], pending: Option<(&Control, &mut BTreeMap<usize, Reply>)>) {
+        if let Err(why) = h.check(payload.len(), self.views, self.frame_len) {
+            self.reject(why, &h, payload.len());
+            return;
+        }
+        let w = h.actor_id as usize;
+        if h.flags & flags::HELLO != 0 {
+            self.hello(w, h.incarnation);
+            return;
+        }
+        if h.flags & flags::BYE != 0 {
+            if self.slots[w].incarnation == h.incarnation && self.slots[w].state != SlotState::Absent {
+                eprintln!("learner: actor {w} said goodbye");
+                self.slots[w].state = SlotState::Absent;
+            }
+            return;
+        }
+        let slot = &mut self.slots[w];
+        match pending {
+            Some((ctrl, replies))
+                if h.tick == ctrl.tick
+                    && ctrl.expect_mask & (1 << w) != 0
+                    && slot.incarnation == h.incarnation
+                    && !replies.contains_key(&w) =>
+            {
+                slot.last_seen = Instant::now();
+                let (frame, features) = protocol::split_step_payload(&h, payload);
+                let st = &mut self.counters.actors[w];
+                st.received += 1;
+                st.param_version_seen = st.param_version_seen.max(h.param_version);
+                // Transport only: a message sent while we were busy training waited in
+                // the buffer, which is queueing, not transport.
+                if h.sent_at_ns >= self.waiting_since_ns {
+                    self.latency.record(protocol::now_ns().saturating_sub(h.sent_at_ns));
+                }
+                self.control_latency.record(h.control_latency_ns);
+                replies.insert(w, Reply { header: h, frame, features });
+            }
+            _ => self.counters.actors[w].stale += 1,
+        }
     }
 
     fn hello(&mut self, w: usize, incarnation: u32) {

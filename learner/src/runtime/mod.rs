@@ -92,10 +92,19 @@ pub fn device_of(cfg: &Config) -> Result<Device> {
     })
 }
 
+/// Where parameter blobs go: (actor, worker, iceoryx2 publisher) for every actor that runs
+/// a network, and the zenoh endpoint for those on other hosts.
+struct Outbox {
+    local: Vec<(usize, usize, ParamPublisher)>,
+    remote: Option<protocol::remote::LearnerEndpoint>,
+}
+
 impl Learner {
     pub fn new(cfg: &Config, run_id: &str, run_dir: &Path, resume: bool) -> Result<Learner> {
         let device = device_of(cfg)?;
-        tch::set_num_threads(cfg.net.learner_threads.max(1));
+        // Before libtorch starts its threads: they inherit the setting.
+        adrl_common::nets::flush_denormals();
+        tch::set_num_threads(cfg.net.learner_threads());
         let views = cfg.run.actors;
         let task = MultiViewEnv::new(cfg, &[])?.shape();
         let action_dim = task.action_dim;
@@ -185,10 +194,37 @@ impl Learner {
             control_event.notifier_builder().create().map_err(|e| anyhow::anyhow!("iceoryx2: notifier: {e:?}"))?;
         // One publisher per actor that runs a worker network (none under central inference).
         let nparams = self.method.params_per_worker();
-        let params: Vec<(usize, ParamPublisher)> = (0..self.views)
+        let local = (0..self.views)
             .filter_map(|a| algorithms::actor_plan(&self.cfg, a).network.map(|w| (a, w)))
-            .map(|(a, w)| Ok((w, chans.param_publisher(&node, a, nparams)?)))
+            .map(|(a, w)| Ok((a, w, chans.param_publisher(&node, a, nparams)?)))
             .collect::<Result<_>>()?;
+        // Actors on other hosts (runtime.listen): the same messages over zenoh.
+        let remote = match &self.cfg.runtime.listen {
+            Some(endpoint) => {
+                let rt = &self.cfg.runtime;
+                let with_network: Vec<usize> = rt
+                    .remote_views
+                    .iter()
+                    .copied()
+                    .filter(|&a| algorithms::actor_plan(&self.cfg, a).network.is_some())
+                    .collect();
+                let e = protocol::remote::LearnerEndpoint::open(
+                    endpoint,
+                    rt.zenoh_config.as_deref(),
+                    &self.run_id,
+                    self.views,
+                    self.cfg.to_toml(),
+                    &with_network,
+                )?;
+                eprintln!(
+                    "learner: listening on {endpoint} for actors on other hosts (views {:?}): adrl actor --connect {endpoint} --run-id {} --view W",
+                    rt.remote_views, self.run_id
+                );
+                Some(e)
+            }
+            None => None,
+        };
+        let params = Outbox { local, remote };
         self.publish_params(&params)?;
         eprintln!(
             "learner: run {} | {} | {} actors on {} | {} params per worker | {}",
@@ -201,7 +237,7 @@ impl Learner {
         );
         let deadline = Duration::from_millis(self.cfg.runtime.actor_deadline_ms);
         let mut last_wait_note = Instant::now();
-        let mut ctx = Io { steps: &steps, listener: &listener };
+        let mut ctx = Io { steps: &steps, listener: &listener, remote: params.remote.as_ref(), held: None };
 
         let send = |c: &Control| {
             let c = Control { sent_at_ns: protocol::now_ns(), ..*c };
@@ -209,6 +245,11 @@ impl Learner {
                 eprintln!("learner: control message for tick {} not delivered to every actor: {e:?}", c.tick);
             }
             let _ = notifier.notify();
+            if let Some(r) = &params.remote
+                && let Err(e) = r.send_control(&c)
+            {
+                eprintln!("learner: control message for tick {} not sent to the remote actors: {e:#}", c.tick);
+            }
         };
         // The next tick's control goes out before training, so the actors step and render
         // while the learner trains (its networks are one tick behind; DDPG is off-policy).
@@ -275,6 +316,9 @@ impl Learner {
         for _ in 0..3 {
             let _ = control.send_copy(bye);
             let _ = notifier.notify();
+            if let Some(r) = &params.remote {
+                let _ = r.send_control(&bye);
+            }
             std::thread::sleep(Duration::from_millis(30));
         }
         self.checkpoint(finished)?;
@@ -413,7 +457,7 @@ impl Learner {
         Ok(TickProgress { stage, env_steps: self.counters.env_steps })
     }
 
-    fn train(&mut self, params: &[(usize, ParamPublisher)]) -> Result<()> {
+    fn train(&mut self, params: &Outbox) -> Result<()> {
         let before = self.counters.updates;
         let done = self.method.train(&mut TrainContext { rng: &mut self.rng, device: self.device })?;
         self.counters.updates += done;
@@ -427,12 +471,17 @@ impl Learner {
         Ok(())
     }
 
-    fn publish_params(&self, params: &[(usize, ParamPublisher)]) -> Result<()> {
+    fn publish_params(&self, out: &Outbox) -> Result<()> {
         // One blob per worker network: DDPG/D3PG send the same one to every actor.
         let blobs = self.method.worker_params();
-        for (w, p) in params {
-            let blob = blobs.iter().find(|(i, _)| i == w).map(|(_, b)| b).context("no parameters for a worker")?;
+        let blob_of =
+            |w: usize| blobs.iter().find(|(i, _)| *i == w).map(|(_, b)| b).context("no parameters for a worker");
+        for (a, w, p) in &out.local {
+            let blob = blob_of(*w)?;
             protocol::send_params(p, *w, self.counters.param_version, blob)?;
+            if let Some(r) = &out.remote {
+                r.send_params(*a, *w, self.counters.param_version, blob)?;
+            }
         }
         Ok(())
     }

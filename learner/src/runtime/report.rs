@@ -43,6 +43,9 @@ pub struct RejectCounts {
     pub wrong_version: u64,
     pub unknown_actor: u64,
     pub wrong_size: u64,
+    /// Remote (zenoh) messages that do not decode as a step message at all.
+    #[serde(default)]
+    pub malformed: u64,
 }
 
 /// Where the run is and what it has seen; in checkpoints and in `summary.json`.

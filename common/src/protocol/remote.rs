@@ -1,0 +1,478 @@
+//! The same protocol over zenoh (TCP only), for actors on other hosts.
+//!
+//! iceoryx2 stops at one host; zenoh carries the same messages between hosts. The layouts
+//! are the ones above (`Control`, `StepHeader`, `ParamHeader`), encoded with bincode, and
+//! the semantics are the same:
+//! - `adrl/<run>/steps`: actor -> learner, one `StepHeader` + payload per tick, reliable
+//!   and blocking under congestion (nothing an actor sends is dropped);
+//! - `adrl/<run>/control`: learner -> actors, dropping under congestion (a hung remote
+//!   actor never stalls the learner; the deadline masks it);
+//! - `adrl/<run>/params/<w>`: learner -> actor w, newest only; a late joiner asks the
+//!   learner's queryable on the same key for the newest blob (iceoryx2's history 1);
+//! - `adrl/<run>/config`: the learner's queryable answers with the run's config (TOML), so a
+//!   remote actor needs nothing but the endpoint, the run id and its view.
+//!
+//! A message is [u32 LE header length | bincode header | payload]; anything that does not
+//! decode is rejected and counted like a foreign iceoryx2 sample.
+
+use std::path::Path;
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use anyhow::{Result, anyhow, bail};
+use serde::Serialize;
+use serde::de::DeserializeOwned;
+use zenoh::Wait;
+use zenoh::handlers::{FifoChannelHandler, RingChannelHandler};
+use zenoh::pubsub::{Publisher, Subscriber};
+use zenoh::qos::CongestionControl;
+use zenoh::query::Queryable;
+use zenoh::sample::Sample;
+
+use super::{Control, PROTOCOL_VERSION, ParamHeader, StepHeader, now_ns};
+
+/// Steps the learner's subscriber buffers (all remote actors together) before zenoh's
+/// own flow control holds the senders back.
+const STEP_QUEUE: usize = 1024;
+
+fn zerr(what: &'static str) -> impl FnOnce(zenoh::Error) -> anyhow::Error {
+    move |e| anyhow!("zenoh: {what}: {e}")
+}
+
+fn bincode_config() -> impl bincode::config::Config {
+    bincode::config::standard().with_fixed_int_encoding()
+}
+
+/// Key of `what` in run `run_id`.
+pub fn key(run_id: &str, what: &str) -> String {
+    format!("adrl/{run_id}/{what}")
+}
+
+/// Check an endpoint the way the config and the command line take it: `tcp/HOST:PORT`.
+pub fn check_endpoint(endpoint: &str) -> Result<(), String> {
+    let Some(addr) = endpoint.strip_prefix("tcp/") else {
+        return Err(format!("'{endpoint}' is not a TCP endpoint; write tcp/HOST:PORT (e.g. tcp/0.0.0.0:7447)"));
+    };
+    match addr.rsplit_once(':') {
+        Some((host, port)) if !host.is_empty() && port.parse::<u16>().is_ok_and(|p| p > 0) => Ok(()),
+        _ => Err(format!("'{endpoint}' has no HOST:PORT after tcp/; write tcp/HOST:PORT (e.g. tcp/10.0.0.1:7447)")),
+    }
+}
+
+/// One encoded message: [u32 LE header length | bincode header | payload].
+pub fn encode<H: Serialize>(header: &H, payload: &[&[u8]]) -> Vec<u8> {
+    let h = bincode::serde::encode_to_vec(header, bincode_config()).expect("protocol headers always encode");
+    let mut out = Vec::with_capacity(4 + h.len() + payload.iter().map(|p| p.len()).sum::<usize>());
+    out.extend_from_slice(&(h.len() as u32).to_le_bytes());
+    out.extend_from_slice(&h);
+    for p in payload {
+        out.extend_from_slice(p);
+    }
+    out
+}
+
+/// The header and payload of a message, or None when it is not one of ours.
+pub fn decode<H: DeserializeOwned>(bytes: &[u8]) -> Option<(H, &[u8])> {
+    let len = u32::from_le_bytes(bytes.get(..4)?.try_into().ok()?) as usize;
+    let body = bytes.get(4..4usize.checked_add(len)?)?;
+    let (h, used) = bincode::serde::decode_from_slice::<H, _>(body, bincode_config()).ok()?;
+    (used == len).then(|| (h, &bytes[4 + len..]))
+}
+
+/// A step message with its frame and features (f32 LE), as `send_step` lays it out.
+pub fn encode_step(header: StepHeader, frame: &[u8], features: &[f32]) -> Vec<u8> {
+    let h = StepHeader {
+        frame_len: frame.len() as u32,
+        feature_len: features.len() as u32,
+        sent_at_ns: now_ns(),
+        ..header
+    };
+    encode(&h, &[frame, super::bytemuck_cast(features)])
+}
+
+fn session_config(file: Option<&Path>) -> Result<zenoh::Config> {
+    let mut c = match file {
+        Some(f) => zenoh::Config::from_file(f)
+            .map_err(|e| anyhow!("zenoh config {}: {e}; fix the file or leave the option out", f.display()))?,
+        None => zenoh::Config::default(),
+    };
+    // Only the endpoints we are told: no multicast scouting, no gossip to strangers.
+    for (k, v) in [("scouting/multicast/enabled", "false"), ("scouting/gossip/enabled", "false")] {
+        c.insert_json5(k, v).map_err(|e| anyhow!("zenoh config {k}: {e}"))?;
+    }
+    Ok(c)
+}
+
+fn floats_of(bytes: &[u8]) -> Vec<f32> {
+    bytes.chunks_exact(4).map(|c| f32::from_le_bytes(c.try_into().expect("4 bytes"))).collect()
+}
+
+/// Decode a parameter message: (version, floats), if it is a whole one of this version.
+pub fn decode_params(bytes: &[u8]) -> Option<(ParamHeader, Vec<f32>)> {
+    let (h, payload) = decode::<ParamHeader>(bytes)?;
+    (h.protocol_version == PROTOCOL_VERSION && payload.len() as u64 == 4 * h.num_floats)
+        .then(|| (h, floats_of(payload)))
+}
+
+/// The learner's end: it listens on `runtime.listen`, receives remote actors' steps, and
+/// sends them controls and parameters.
+pub struct LearnerEndpoint {
+    session: zenoh::Session,
+    steps: Subscriber<FifoChannelHandler<Sample>>,
+    control: Publisher<'static>,
+    /// (actor, its parameter publisher) for every remote actor that runs a network.
+    params: Vec<(usize, Publisher<'static>)>,
+    /// The newest encoded blob per actor, for the queryable late joiners ask.
+    newest: Arc<Mutex<Vec<Option<Vec<u8>>>>>,
+    _config: Queryable<()>,
+    _params_query: Queryable<()>,
+    pub endpoint: String,
+}
+
+impl LearnerEndpoint {
+    /// Listen on `endpoint` (tcp/HOST:PORT) for run `run_id`; `config_toml` is served to
+    /// remote actors; `param_actors` are the remote actors that get parameter blobs.
+    pub fn open(
+        endpoint: &str,
+        zenoh_config: Option<&Path>,
+        run_id: &str,
+        views: usize,
+        config_toml: String,
+        param_actors: &[usize],
+    ) -> Result<LearnerEndpoint> {
+        check_endpoint(endpoint).map_err(|e| anyhow!("runtime.listen: {e}"))?;
+        let mut c = session_config(zenoh_config)?;
+        c.insert_json5("mode", "\"peer\"").map_err(|e| anyhow!("zenoh config mode: {e}"))?;
+        c.insert_json5("listen/endpoints", &serde_json::to_string(&[endpoint])?)
+            .map_err(|e| anyhow!("zenoh config listen: {e}"))?;
+        c.insert_json5("connect/endpoints", "[]").map_err(|e| anyhow!("zenoh config connect: {e}"))?;
+        let session = zenoh::open(c).wait().map_err(|e| {
+            anyhow!("zenoh: cannot listen on {endpoint} ({e}); is the address this host's and the port free? (runtime.listen)")
+        })?;
+        let steps = session
+            .declare_subscriber(key(run_id, "steps"))
+            .with(zenoh::handlers::FifoChannel::new(STEP_QUEUE))
+            .wait()
+            .map_err(zerr("steps subscriber"))?;
+        let control = session
+            .declare_publisher(key(run_id, "control"))
+            .congestion_control(CongestionControl::Drop)
+            .express(true)
+            .wait()
+            .map_err(zerr("control publisher"))?;
+        let params = param_actors
+            .iter()
+            .map(|&a| {
+                let p = session
+                    .declare_publisher(key(run_id, &format!("params/{a}")))
+                    .congestion_control(CongestionControl::Block)
+                    .wait()
+                    .map_err(zerr("params publisher"))?;
+                Ok((a, p))
+            })
+            .collect::<Result<Vec<_>>>()?;
+        let config_key = key(run_id, "config");
+        let config = session
+            .declare_queryable(&config_key)
+            .callback(move |q| {
+                let _ = q.reply(q.key_expr().clone(), config_toml.clone().into_bytes()).wait();
+            })
+            .wait()
+            .map_err(zerr("config queryable"))?;
+        let newest = Arc::new(Mutex::new(vec![None; views]));
+        let prefix = key(run_id, "params/");
+        let served = newest.clone();
+        let params_query = session
+            .declare_queryable(key(run_id, "params/*"))
+            .callback(move |q| {
+                let Some(a) = q.key_expr().as_str().strip_prefix(&prefix).and_then(|s| s.parse::<usize>().ok()) else {
+                    return;
+                };
+                let blob = served.lock().ok().and_then(|n| n.get(a).cloned().flatten());
+                if let Some(blob) = blob {
+                    let _ = q.reply(q.key_expr().clone(), blob).wait();
+                }
+            })
+            .wait()
+            .map_err(zerr("params queryable"))?;
+        Ok(LearnerEndpoint {
+            session,
+            steps,
+            control,
+            params,
+            newest,
+            _config: config,
+            _params_query: params_query,
+            endpoint: endpoint.to_string(),
+        })
+    }
+
+    pub fn send_control(&self, c: &Control) -> Result<()> {
+        self.control.put(encode(c, &[])).wait().map_err(zerr("send control"))
+    }
+
+    /// Publish worker `worker`'s blob to remote actor `actor` (if it is one) and keep it as
+    /// the newest for a late joiner.
+    pub fn send_params(&self, actor: usize, worker: usize, version: u64, params: &[f32]) -> Result<()> {
+        let Some((_, p)) = self.params.iter().find(|(a, _)| *a == actor) else { return Ok(()) };
+        let h = ParamHeader {
+            protocol_version: PROTOCOL_VERSION,
+            worker: worker as u32,
+            version,
+            num_floats: params.len() as u64,
+        };
+        let msg = encode(&h, &[super::bytemuck_cast(params)]);
+        if let Ok(mut n) = self.newest.lock()
+            && let Some(slot) = n.get_mut(actor)
+        {
+            *slot = Some(msg.clone());
+        }
+        p.put(msg).wait().map_err(zerr("send params"))
+    }
+
+    /// The next received step message (raw bytes: `decode` them), if one is queued.
+    pub fn try_receive(&self) -> Option<Vec<u8>> {
+        match self.steps.try_recv() {
+            Ok(Some(s)) => Some(s.payload().to_bytes().into_owned()),
+            _ => None,
+        }
+    }
+
+    /// Wait up to `timeout` for a step message; it stays queued for `try_receive`.
+    pub fn wait(&self, timeout: Duration) -> Option<Vec<u8>> {
+        match self.steps.recv_timeout(timeout) {
+            Ok(Some(s)) => Some(s.payload().to_bytes().into_owned()),
+            _ => None,
+        }
+    }
+}
+
+impl Drop for LearnerEndpoint {
+    fn drop(&mut self) {
+        let _ = self.session.close().wait();
+    }
+}
+
+/// A remote actor's end: it connects to the learner's `runtime.listen` endpoint.
+pub struct ActorEndpoint {
+    session: zenoh::Session,
+    steps: Publisher<'static>,
+    control: Subscriber<FifoChannelHandler<Sample>>,
+    params: Subscriber<RingChannelHandler<Sample>>,
+    /// The newest blob the learner had when we connected (its queryable's answer).
+    first_params: Mutex<Option<(u64, Vec<f32>)>>,
+}
+
+impl ActorEndpoint {
+    /// Connect to the learner at `endpoint` as actor `view` of run `run_id`, waiting up to
+    /// `timeout` for it; returns the endpoint and the run's config (TOML).
+    pub fn connect(
+        endpoint: &str,
+        zenoh_config: Option<&Path>,
+        run_id: &str,
+        view: usize,
+        timeout: Duration,
+    ) -> Result<(ActorEndpoint, String)> {
+        check_endpoint(endpoint).map_err(|e| anyhow!("--connect: {e}"))?;
+        let mut c = session_config(zenoh_config)?;
+        c.insert_json5("mode", "\"client\"").map_err(|e| anyhow!("zenoh config mode: {e}"))?;
+        c.insert_json5("connect/endpoints", &serde_json::to_string(&[endpoint])?)
+            .map_err(|e| anyhow!("zenoh config connect: {e}"))?;
+        c.insert_json5("listen/endpoints", "[]").map_err(|e| anyhow!("zenoh config listen: {e}"))?;
+        // Keep trying to reach the learner for `timeout` (it may start after us).
+        let ms = timeout.as_millis().max(1000) as u64;
+        c.insert_json5("connect/timeout_ms", &ms.to_string()).map_err(|e| anyhow!("zenoh config timeout: {e}"))?;
+        let t0 = Instant::now();
+        let session = zenoh::open(c).wait().map_err(|e| {
+            anyhow!("zenoh: cannot reach the learner at {endpoint} ({e}); is it running with runtime.listen = \"{endpoint}\"?")
+        })?;
+        let steps = session
+            .declare_publisher(key(run_id, "steps"))
+            .congestion_control(CongestionControl::Block)
+            .express(true)
+            .wait()
+            .map_err(zerr("steps publisher"))?;
+        let control = session
+            .declare_subscriber(key(run_id, "control"))
+            .with(zenoh::handlers::FifoChannel::new(64))
+            .wait()
+            .map_err(zerr("control subscriber"))?;
+        let params = session
+            .declare_subscriber(key(run_id, &format!("params/{view}")))
+            .with(zenoh::handlers::RingChannel::new(1))
+            .wait()
+            .map_err(zerr("params subscriber"))?;
+        let config = loop {
+            let replies = session
+                .get(key(run_id, "config"))
+                .timeout(Duration::from_secs(2))
+                .wait()
+                .map_err(zerr("ask for the config"))?;
+            if let Some(text) = replies
+                .into_iter()
+                .find_map(|r| r.result().ok().map(|s| String::from_utf8_lossy(&s.payload().to_bytes()).into_owned()))
+            {
+                break text;
+            }
+            if t0.elapsed() > timeout {
+                bail!(
+                    "no learner of run '{run_id}' answered at {endpoint} within {:.0} s; check the run id and that the learner runs with runtime.listen",
+                    timeout.as_secs_f64()
+                );
+            }
+            std::thread::sleep(Duration::from_millis(200));
+        };
+        let first_params = session
+            .get(key(run_id, &format!("params/{view}")))
+            .timeout(Duration::from_secs(5))
+            .wait()
+            .ok()
+            .and_then(|replies| {
+                replies.into_iter().find_map(|r| r.result().ok().and_then(|s| decode_params(&s.payload().to_bytes())))
+            })
+            .map(|(h, f)| (h.version, f));
+        Ok((ActorEndpoint { session, steps, control, params, first_params: Mutex::new(first_params) }, config))
+    }
+
+    pub fn send_step(&self, header: StepHeader, frame: &[u8], features: &[f32]) -> Result<()> {
+        self.steps.put(encode_step(header, frame, features)).wait().map_err(zerr("send step"))
+    }
+
+    /// Controls that arrived within `timeout` (waiting for the first only); undecodable
+    /// ones are skipped.
+    pub fn receive_controls(&self, timeout: Duration) -> Vec<Control> {
+        let mut out = Vec::new();
+        let mut next = self.control.recv_timeout(timeout).ok().flatten();
+        while let Some(s) = next {
+            if let Some((c, _)) = decode::<Control>(&s.payload().to_bytes()) {
+                out.push(c);
+            }
+            next = self.control.try_recv().ok().flatten();
+        }
+        out
+    }
+
+    /// The newest parameter blob since the last call: (version, floats).
+    pub fn receive_params(&self) -> Option<(u64, Vec<f32>)> {
+        let mut newest = self.first_params.lock().ok().and_then(|mut f| f.take());
+        while let Ok(Some(s)) = self.params.try_recv() {
+            if let Some((h, f)) = decode_params(&s.payload().to_bytes())
+                && newest.as_ref().is_none_or(|(v, _)| h.version >= *v)
+            {
+                newest = Some((h.version, f));
+            }
+        }
+        newest
+    }
+
+    /// Context for errors: the session's id.
+    pub fn id(&self) -> String {
+        self.session.zid().to_string()
+    }
+}
+
+impl Drop for ActorEndpoint {
+    fn drop(&mut self) {
+        let _ = self.session.close().wait();
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::protocol::{ControlKind, Stage};
+
+    #[test]
+    fn messages_round_trip_and_garbage_is_rejected() {
+        let c = Control {
+            version: PROTOCOL_VERSION,
+            kind: ControlKind::Reset,
+            stage: Stage::Lockstep,
+            expect_mask: 0b1011,
+            tick: 42,
+            seed: 7,
+            ..Default::default()
+        };
+        let bytes = encode(&c, &[]);
+        let (back, rest) = decode::<Control>(&bytes).expect("decodes");
+        assert_eq!((back.kind, back.stage, back.expect_mask, back.tick, back.seed), (c.kind, c.stage, 0b1011, 42, 7));
+        assert!(rest.is_empty());
+
+        let h = StepHeader { version: PROTOCOL_VERSION, actor_id: 2, reward: 1.5, ..Default::default() };
+        let msg = encode_step(h, &[1, 2, 3], &[0.5, -1.0]);
+        let (back, payload) = decode::<StepHeader>(&msg).expect("decodes");
+        assert_eq!((back.actor_id, back.frame_len, back.feature_len, back.reward), (2, 3, 2, 1.5));
+        assert_eq!(back.check(payload.len(), 4, 3), Ok(()));
+        let (frame, features) = crate::protocol::split_step_payload(&back, payload);
+        assert_eq!((frame, features), (vec![1, 2, 3], vec![0.5, -1.0]));
+
+        // Truncated, oversized length, foreign bytes, an invalid enum value: all rejected.
+        assert!(decode::<StepHeader>(&msg[..10]).is_none());
+        assert!(decode::<StepHeader>(&[255, 255, 255, 255, 0]).is_none());
+        assert!(decode::<Control>(b"hello, learner").is_none());
+        let mut bad = encode(&c, &[]);
+        bad[4 + 4] = 9; // kind: no ControlKind has discriminant 9
+        assert!(decode::<Control>(&bad).is_none());
+
+        let p = ParamHeader { protocol_version: PROTOCOL_VERSION, worker: 1, version: 3, num_floats: 2 };
+        let blob = encode(&p, &[crate::protocol::bytemuck_cast(&[1.0f32, 2.0])]);
+        assert_eq!(decode_params(&blob).map(|(h, f)| (h.version, f)), Some((3, vec![1.0, 2.0])));
+        let wrong = encode(&ParamHeader { num_floats: 3, ..p }, &[crate::protocol::bytemuck_cast(&[1.0f32, 2.0])]);
+        assert!(decode_params(&wrong).is_none(), "a blob shorter than its header says");
+    }
+
+    #[test]
+    fn endpoints_are_checked_with_a_fix() {
+        assert!(check_endpoint("tcp/10.0.0.1:7447").is_ok());
+        assert!(check_endpoint("tcp/[::1]:7447").is_ok());
+        for bad in ["10.0.0.1:7447", "udp/1.2.3.4:5", "tcp/1.2.3.4", "tcp/:7447", "tcp/h:0", "tcp/h:99999"] {
+            let e = check_endpoint(bad).unwrap_err();
+            assert!(e.contains("tcp/HOST:PORT"), "{bad}: {e}");
+        }
+    }
+
+    #[test]
+    fn an_actor_and_a_learner_exchange_steps_controls_config_and_params_over_loopback() {
+        let port = 17447 + (std::process::id() % 1000) as u16;
+        let ep = format!("tcp/127.0.0.1:{port}");
+        let run = format!("t{}", std::process::id());
+        let learner = LearnerEndpoint::open(&ep, None, &run, 4, "[run]\nactors = 4\n".into(), &[2]).unwrap();
+        learner.send_params(2, 0, 5, &[1.0, 2.0, 3.0]).unwrap();
+        let (actor, config) = ActorEndpoint::connect(&ep, None, &run, 2, Duration::from_secs(10)).unwrap();
+        assert!(config.contains("actors = 4"));
+        assert_eq!(actor.receive_params(), Some((5, vec![1.0, 2.0, 3.0])), "the newest blob for a late joiner");
+        // Subscriptions propagate asynchronously: retry the first control until it lands.
+        let c = Control { version: PROTOCOL_VERSION, tick: 9, ..Default::default() };
+        let mut got = Vec::new();
+        for _ in 0..50 {
+            learner.send_control(&c).unwrap();
+            got = actor.receive_controls(Duration::from_millis(100));
+            if !got.is_empty() {
+                break;
+            }
+        }
+        assert_eq!(got.first().map(|c| c.tick), Some(9));
+        let h = StepHeader { version: PROTOCOL_VERSION, actor_id: 2, tick: 9, ..Default::default() };
+        let mut received = None;
+        for _ in 0..50 {
+            actor.send_step(h, &[7; 16], &[]).unwrap();
+            if let Some(m) = learner.wait(Duration::from_millis(100)) {
+                received = Some(m);
+                break;
+            }
+        }
+        let m = received.expect("a step reached the learner");
+        let (back, payload) = decode::<StepHeader>(&m).unwrap();
+        assert_eq!((back.actor_id, back.tick, payload.len()), (2, 9, 16));
+        learner.send_params(2, 0, 6, &[4.0]).unwrap();
+        let mut newest = None;
+        for _ in 0..50 {
+            newest = actor.receive_params();
+            if newest.is_some() {
+                break;
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        assert_eq!(newest, Some((6, vec![4.0])));
+    }
+}

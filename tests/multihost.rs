@@ -1,0 +1,163 @@
+//! Actors on another host: two network namespaces joined by a veth pair stand for two
+//! machines. The learner and actors 0-1 run in one (iceoryx2), actors 2-3 in the other
+//! (zenoh over TCP to the learner's `runtime.listen`). A remote actor is SIGKILLed mid-run:
+//! it is masked, restarted (by hand, as a remote host's service manager would) and rejoins;
+//! nothing received is lost; the run ends cleanly and leaves no namespace, process or
+//! shared-memory file behind.
+
+use std::process::Command;
+use std::time::Duration;
+
+use adrl_system_tests::*;
+
+const MINUTE: Duration = Duration::from_secs(60);
+
+/// Two namespaces and the veth pair between them; removed on drop (also on a failed assert).
+struct Hosts {
+    learner: String,
+    remote: String,
+}
+
+fn ip(args: &[&str]) -> std::io::Result<std::process::Output> {
+    Command::new("ip").args(args).output()
+}
+
+impl Hosts {
+    /// None (with the reason) where namespaces cannot be made: not root, no `ip`.
+    fn create(tag: &str) -> Result<Hosts, String> {
+        let h = Hosts { learner: format!("adrl-{tag}-a"), remote: format!("adrl-{tag}-b") };
+        h.remove();
+        let run = |args: &[&str]| -> Result<(), String> {
+            let out = ip(args).map_err(|e| format!("cannot run ip ({e})"))?;
+            if out.status.success() {
+                Ok(())
+            } else {
+                Err(format!("ip {}: {}", args.join(" "), String::from_utf8_lossy(&out.stderr).trim()))
+            }
+        };
+        let (a, b) = (h.learner.as_str(), h.remote.as_str());
+        let (va, vb) = (format!("va-{tag}"), format!("vb-{tag}"));
+        run(&["netns", "add", a])?;
+        run(&["netns", "add", b])?;
+        run(&["link", "add", &va, "type", "veth", "peer", "name", &vb])?;
+        run(&["link", "set", &va, "netns", a])?;
+        run(&["link", "set", &vb, "netns", b])?;
+        for (ns, dev, addr) in [(a, &va, "10.231.7.1/24"), (b, &vb, "10.231.7.2/24")] {
+            run(&["-n", ns, "addr", "add", addr, "dev", dev])?;
+            run(&["-n", ns, "link", "set", dev, "up"])?;
+            run(&["-n", ns, "link", "set", "lo", "up"])?;
+        }
+        Ok(h)
+    }
+
+    fn remove(&self) {
+        // Deleting a namespace deletes the veth pair with it.
+        for ns in [&self.learner, &self.remote] {
+            let _ = ip(&["netns", "delete", ns]);
+        }
+    }
+
+    fn exec(&self, ns: &str, args: &[&str]) -> Command {
+        let mut c = Command::new("ip");
+        c.args(["netns", "exec", ns]).arg(adrl_bin()).args(args);
+        c
+    }
+}
+
+impl Drop for Hosts {
+    fn drop(&mut self) {
+        self.remove();
+    }
+}
+
+fn remote_actor(hosts: &Hosts, endpoint: &str, run_id: &str, view: usize) -> LiveRun {
+    LiveRun::start(hosts.exec(
+        &hosts.remote,
+        &["actor", "--connect", endpoint, "--run-id", run_id, "--view", &view.to_string(), "--connect-timeout", "60"],
+    ))
+}
+
+#[test]
+fn remote_actors_in_another_namespace_train_with_local_ones_and_one_killed_rejoins() {
+    let run_id = "multihost";
+    let hosts = match Hosts::create("mh") {
+        Ok(h) => h,
+        Err(why) => {
+            println!("skipped: network namespaces are not available here ({why}); run as root with iproute2");
+            return;
+        }
+    };
+    let out = scratch(run_id);
+    let endpoint = "tcp/10.231.7.1:7447";
+    let mut o = tiny_overrides(&out);
+    o.extend(
+        [
+            &format!("runtime.listen=\"{endpoint}\""),
+            "runtime.remote_views=[2, 3]",
+            "runtime.actor_deadline_ms=1500",
+            "adrl.iterations=50",
+            "adrl.stage_ratio_first=1.0",
+            "run.total_steps=100000",
+            "run.log_every=10",
+        ]
+        .map(String::from),
+    );
+    let mut train = hosts.exec(&hosts.learner, &["train", "--actors", "4", "--run-id", run_id]);
+    for s in &o {
+        train.args(["--set", s]);
+    }
+    let run = LiveRun::start(train);
+    run.wait_for("listening on tcp/10.231.7.1:7447", 0, MINUTE)
+        .unwrap_or_else(|| panic!("the learner does not listen:\n{}", run.text()));
+    let r2 = remote_actor(&hosts, endpoint, run_id, 2);
+    let r3 = remote_actor(&hosts, endpoint, run_id, 3);
+    let (_, pid2) = r2.actor_pid(2, 0, MINUTE).unwrap_or_else(|| panic!("remote actor 2 never up:\n{}", r2.text()));
+    let (at, _) = run
+        .wait_for("live 4/4", 0, MINUTE)
+        .unwrap_or_else(|| panic!("never four views:\n{}\nactor 2:\n{}", run.text(), r2.text()));
+    run.wait_for("/100000 (tick", at + 1, MINUTE).expect("progress with four views");
+    sigkill(pid2);
+    let _ = r2.stop();
+    let (i, died) = run
+        .wait_for_any(&["actor 2 silent for", "actor 2 restarted"], at, MINUTE)
+        .unwrap_or_else(|| panic!("the remote actor's death was not detected:\n{}", run.text()));
+    let r2 = remote_actor(&hosts, endpoint, run_id, 2);
+    let (k, back) = run
+        .wait_for("actor 2 rejoined", i, MINUTE)
+        .unwrap_or_else(|| panic!("not rejoined:\n{}\n{}", run.text(), r2.text()));
+    println!("{died}\n{back}");
+    run.wait_for("/100000 (tick", k, MINUTE).expect("progress after the rejoin");
+    let run_dir = out.join(run_id);
+    let (status, text) = run.stop();
+    assert!(status.success(), "{text}");
+    // The learner's shutdown reaches the remote actors, which exit by themselves.
+    for (w, r) in [(2, r2), (3, r3)] {
+        let (status, log) = r.wait_exit(Duration::from_secs(20));
+        let status = status.unwrap_or_else(|| panic!("remote actor {w} did not exit after the shutdown:\n{log}"));
+        assert!(status.success(), "remote actor {w} ended with {status}:\n{log}");
+    }
+    let s = summary(&run_dir);
+    let a2 = &s["actors"][2];
+    assert!(a2["deaths"].as_u64().unwrap() >= 1 && a2["joins"].as_u64().unwrap() >= 2, "{a2}");
+    for w in 0..4 {
+        let a = &s["actors"][w];
+        assert!(a["received"].as_u64().unwrap() > 0, "actor {w} sent nothing: {a}");
+        assert_eq!(a["stored"], a["received"], "actor {w}: a received step was not stored: {a}");
+        assert_eq!(a["episode_breaks"], 0, "actor {w}: {a}");
+    }
+    for w in [0, 1, 3] {
+        assert_eq!(s["actors"][w]["deaths"], 0, "actor {w} was taken for dead: {}", s["actors"][w]);
+    }
+    for k in ["wrong_version", "unknown_actor", "wrong_size", "malformed"] {
+        assert_eq!(s["rejected"][k], 0, "{k}: {}", s["rejected"]);
+    }
+    assert_eq!(s["lockstep_divergences"], 0);
+    // Nothing left: no namespace, no process of the run, no shared-memory file.
+    let names = [hosts.learner.clone(), hosts.remote.clone()];
+    drop(hosts);
+    let list = ip(&["netns", "list"]).map(|o| String::from_utf8_lossy(&o.stdout).to_string()).unwrap_or_default();
+    assert!(!list.lines().any(|l| names.iter().any(|n| l.starts_with(n.as_str()))), "a namespace is left: {list}");
+    let left = Command::new("pgrep").args(["-f", &format!("run-id {run_id}")]).output().unwrap();
+    assert!(left.stdout.is_empty(), "processes left: {}", String::from_utf8_lossy(&left.stdout));
+    assert!(shm_left(run_id).is_empty(), "shared memory left: {:?}", shm_left(run_id));
+}
