@@ -250,6 +250,38 @@ pub struct NetConfig {
     pub learner_threads: i32,
 }
 
+impl Config {
+    /// The first setting (as "key = value here / there") in which `other` would train
+    /// differently; None when only how the run is executed differs: the learner's threads
+    /// and where the actors run (a run resumed by a newer build, or on another machine, is
+    /// the same run).
+    pub fn learning_difference(&self, other: &Config) -> Option<String> {
+        let normal = |c: &Config| {
+            let mut c = c.clone();
+            c.net.learner_threads = 0;
+            c.runtime.listen = None;
+            c.runtime.remote_views.clear();
+            c.runtime.zenoh_config = None;
+            c
+        };
+        let (a, b) = (normal(self), normal(other));
+        if a == b {
+            return None;
+        }
+        let (ta, tb) = (a.to_toml(), b.to_toml());
+        let mut section = String::new();
+        for (la, lb) in ta.lines().zip(tb.lines()) {
+            if la.starts_with('[') {
+                section = la.trim_matches(|c| c == '[' || c == ']').to_string();
+            }
+            if la != lb {
+                return Some(format!("{section}: {} / {}", la.trim(), lb.trim()));
+            }
+        }
+        Some("a setting differs".into())
+    }
+}
+
 impl NetConfig {
     /// `learner_threads` with 0 resolved to this machine's cores.
     pub fn learner_threads(&self) -> i32 {
@@ -890,6 +922,19 @@ mod tests {
             let err = Config::from_toml(text, "x").unwrap_err().to_string();
             assert!(err.contains(key), "{text}: {err}");
         }
+    }
+
+    #[test]
+    fn runs_differ_in_what_they_learn_not_in_where_they_run() {
+        let a = Config::default();
+        let mut b = a.clone();
+        b.net.learner_threads = 1;
+        b.runtime.listen = Some("tcp/10.0.0.1:7447".into());
+        b.runtime.remote_views = vec![2];
+        assert_eq!(a.learning_difference(&b), None);
+        b.ddpg.batch_size = 64;
+        let d = a.learning_difference(&b).expect("a learning setting differs");
+        assert!(d.contains("ddpg") && d.contains("batch_size"), "{d}");
     }
 
     #[test]

@@ -243,9 +243,9 @@ pub fn run(args: ExperimentArgs) -> Result<()> {
         let saved = p.dir.join("config.toml");
         if saved.exists() {
             let existing = Config::load(Some(&saved), &[])?;
-            if existing != p.config {
+            if let Some(key) = existing.learning_difference(&p.config) {
                 bail!(
-                    "{} holds a run with another config than experiment {} asks for; use another out_dir or delete it",
+                    "{} holds a run with another config than experiment {} asks for ({key}); use another out_dir or delete it",
                     p.dir.display(),
                     exp.name
                 );
