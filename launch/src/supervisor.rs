@@ -272,9 +272,15 @@ pub fn train(args: TrainArgs) -> Result<i32> {
         })
         .collect::<Result<_>>()?;
     if let (Some(listen), false) = (&cfg.runtime.listen, remote.is_empty()) {
+        // A wildcard bind address is no address to connect to: name the port only.
+        let target = match listen.rsplit_once(':') {
+            Some((host, port)) if host.ends_with("0.0.0.0") || host.ends_with("[::]") => {
+                format!("tcp/<this host>:{port}")
+            }
+            _ => listen.clone(),
+        };
         println!(
-            "[adrl] views {remote:?} run elsewhere; on each of their hosts: adrl actor --connect tcp/<this host>:{} --run-id {run_id} --view W",
-            listen.rsplit(':').next().unwrap_or("7447")
+            "[adrl] views {remote:?} run elsewhere; on each of their hosts: adrl actor --connect {target} --run-id {run_id} --view W"
         );
     }
     let mut backoff = vec![Duration::from_millis(500); cfg.run.actors];

@@ -7,8 +7,9 @@
 //!   and blocking under congestion (nothing an actor sends is dropped);
 //! - `adrl/<run>/control`: learner -> actors, dropping under congestion (a hung remote
 //!   actor never stalls the learner; the deadline masks it);
-//! - `adrl/<run>/params/<w>`: learner -> actor w, newest only; a late joiner asks the
-//!   learner's queryable on the same key for the newest blob (iceoryx2's history 1);
+//! - `adrl/<run>/params/<w>`: learner -> actor w, newest only, dropping under congestion
+//!   too; a late joiner asks the learner's queryable on the same key for the newest blob
+//!   (iceoryx2's history 1);
 //! - `adrl/<run>/config`: the learner's queryable answers with the run's config (TOML), so a
 //!   remote actor needs nothing but the endpoint, the run id and its view.
 //!
@@ -163,9 +164,12 @@ impl LearnerEndpoint {
         let params = param_actors
             .iter()
             .map(|&a| {
+                // Dropping, like controls: a hung remote actor's full link must not stall the
+                // learner. A dropped blob is replaced by the next broadcast, and a (re)joining
+                // actor asks the queryable for the newest.
                 let p = session
                     .declare_publisher(key(run_id, &format!("params/{a}")))
-                    .congestion_control(CongestionControl::Block)
+                    .congestion_control(CongestionControl::Drop)
                     .wait()
                     .map_err(zerr("params publisher"))?;
                 Ok((a, p))
