@@ -409,8 +409,7 @@ pub fn now_ns() -> u64 {
 pub fn split_step_payload(header: &StepHeader, payload: &[u8]) -> (Vec<u8>, Vec<f32>) {
     let f = header.frame_len as usize;
     let frame = payload[..f].to_vec();
-    let features =
-        payload[f..].chunks_exact(4).map(|c| f32::from_le_bytes(c.try_into().expect("4 bytes"))).collect::<Vec<f32>>();
+    let features = crate::envs::bytes_f32(&payload[f..]);
     (frame, features)
 }
 
@@ -436,7 +435,7 @@ pub fn receive_params(subscriber: &ParamSubscriber) -> Result<Option<(u64, Vec<f
         if h.protocol_version != PROTOCOL_VERSION || sample.payload().len() != 4 * h.num_floats as usize {
             continue;
         }
-        let floats = sample.payload().chunks_exact(4).map(|c| f32::from_le_bytes(c.try_into().unwrap())).collect();
+        let floats = crate::envs::bytes_f32(sample.payload());
         newest = Some((h.version, floats));
     }
     Ok(newest)

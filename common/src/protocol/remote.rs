@@ -91,28 +91,32 @@ pub fn encode_step(header: StepHeader, frame: &[u8], features: &[f32]) -> Vec<u8
     encode(&h, &[frame, super::bytemuck_cast(features)])
 }
 
-fn session_config(file: Option<&Path>) -> Result<zenoh::Config> {
+/// A zenoh session's config: the user's file (TLS, authentication) if given, our mode
+/// and endpoints, and no multicast scouting or gossip (only the endpoints we are told).
+fn session_config(file: Option<&Path>, mode: &str, listen: &[&str], connect: &[&str]) -> Result<zenoh::Config> {
     let mut c = match file {
         Some(f) => zenoh::Config::from_file(f)
             .map_err(|e| anyhow!("zenoh config {}: {e}; fix the file or leave the option out", f.display()))?,
         None => zenoh::Config::default(),
     };
-    // Only the endpoints we are told: no multicast scouting, no gossip to strangers.
-    for (k, v) in [("scouting/multicast/enabled", "false"), ("scouting/gossip/enabled", "false")] {
-        c.insert_json5(k, v).map_err(|e| anyhow!("zenoh config {k}: {e}"))?;
+    let settings = [
+        ("mode", serde_json::to_string(mode)?),
+        ("listen/endpoints", serde_json::to_string(listen)?),
+        ("connect/endpoints", serde_json::to_string(connect)?),
+        ("scouting/multicast/enabled", "false".into()),
+        ("scouting/gossip/enabled", "false".into()),
+    ];
+    for (k, v) in settings {
+        c.insert_json5(k, &v).map_err(|e| anyhow!("zenoh config {k}: {e}"))?;
     }
     Ok(c)
-}
-
-fn floats_of(bytes: &[u8]) -> Vec<f32> {
-    bytes.chunks_exact(4).map(|c| f32::from_le_bytes(c.try_into().expect("4 bytes"))).collect()
 }
 
 /// Decode a parameter message: (version, floats), if it is a whole one of this version.
 pub fn decode_params(bytes: &[u8]) -> Option<(ParamHeader, Vec<f32>)> {
     let (h, payload) = decode::<ParamHeader>(bytes)?;
     (h.protocol_version == PROTOCOL_VERSION && payload.len() as u64 == 4 * h.num_floats)
-        .then(|| (h, floats_of(payload)))
+        .then(|| (h, crate::envs::bytes_f32(payload)))
 }
 
 /// The learner's end: it listens on `runtime.listen`, receives remote actors' steps, and
@@ -127,7 +131,6 @@ pub struct LearnerEndpoint {
     newest: Arc<Mutex<Vec<Option<Vec<u8>>>>>,
     _config: Queryable<()>,
     _params_query: Queryable<()>,
-    pub endpoint: String,
 }
 
 impl LearnerEndpoint {
@@ -142,11 +145,7 @@ impl LearnerEndpoint {
         param_actors: &[usize],
     ) -> Result<LearnerEndpoint> {
         check_endpoint(endpoint).map_err(|e| anyhow!("runtime.listen: {e}"))?;
-        let mut c = session_config(zenoh_config)?;
-        c.insert_json5("mode", "\"peer\"").map_err(|e| anyhow!("zenoh config mode: {e}"))?;
-        c.insert_json5("listen/endpoints", &serde_json::to_string(&[endpoint])?)
-            .map_err(|e| anyhow!("zenoh config listen: {e}"))?;
-        c.insert_json5("connect/endpoints", "[]").map_err(|e| anyhow!("zenoh config connect: {e}"))?;
+        let c = session_config(zenoh_config, "peer", &[endpoint], &[])?;
         let session = zenoh::open(c).wait().map_err(|e| {
             anyhow!("zenoh: cannot listen on {endpoint} ({e}); is the address this host's and the port free? (runtime.listen)")
         })?;
@@ -199,16 +198,7 @@ impl LearnerEndpoint {
             })
             .wait()
             .map_err(zerr("params queryable"))?;
-        Ok(LearnerEndpoint {
-            session,
-            steps,
-            control,
-            params,
-            newest,
-            _config: config,
-            _params_query: params_query,
-            endpoint: endpoint.to_string(),
-        })
+        Ok(LearnerEndpoint { session, steps, control, params, newest, _config: config, _params_query: params_query })
     }
 
     pub fn send_control(&self, c: &Control) -> Result<()> {
@@ -236,18 +226,12 @@ impl LearnerEndpoint {
 
     /// The next received step message (raw bytes: `decode` them), if one is queued.
     pub fn try_receive(&self) -> Option<Vec<u8>> {
-        match self.steps.try_recv() {
-            Ok(Some(s)) => Some(s.payload().to_bytes().into_owned()),
-            _ => None,
-        }
+        self.steps.try_recv().ok().flatten().map(|s| s.payload().to_bytes().into_owned())
     }
 
     /// Wait up to `timeout` for a step message; it stays queued for `try_receive`.
     pub fn wait(&self, timeout: Duration) -> Option<Vec<u8>> {
-        match self.steps.recv_timeout(timeout) {
-            Ok(Some(s)) => Some(s.payload().to_bytes().into_owned()),
-            _ => None,
-        }
+        self.steps.recv_timeout(timeout).ok().flatten().map(|s| s.payload().to_bytes().into_owned())
     }
 }
 
@@ -278,11 +262,7 @@ impl ActorEndpoint {
         timeout: Duration,
     ) -> Result<(ActorEndpoint, String)> {
         check_endpoint(endpoint).map_err(|e| anyhow!("--connect: {e}"))?;
-        let mut c = session_config(zenoh_config)?;
-        c.insert_json5("mode", "\"client\"").map_err(|e| anyhow!("zenoh config mode: {e}"))?;
-        c.insert_json5("connect/endpoints", &serde_json::to_string(&[endpoint])?)
-            .map_err(|e| anyhow!("zenoh config connect: {e}"))?;
-        c.insert_json5("listen/endpoints", "[]").map_err(|e| anyhow!("zenoh config listen: {e}"))?;
+        let mut c = session_config(zenoh_config, "client", &[], &[endpoint])?;
         // Keep trying to reach the learner for `timeout` (it may start after us).
         let ms = timeout.as_millis().max(1000) as u64;
         c.insert_json5("connect/timeout_ms", &ms.to_string()).map_err(|e| anyhow!("zenoh config timeout: {e}"))?;
@@ -367,11 +347,6 @@ impl ActorEndpoint {
             }
         }
         newest
-    }
-
-    /// Context for errors: the session's id.
-    pub fn id(&self) -> String {
-        self.session.zid().to_string()
     }
 }
 

@@ -194,7 +194,7 @@ impl Learner {
             control_event.notifier_builder().create().map_err(|e| anyhow::anyhow!("iceoryx2: notifier: {e:?}"))?;
         // One publisher per actor that runs a worker network (none under central inference).
         let nparams = self.method.params_per_worker();
-        let local = (0..self.views)
+        let local: Vec<(usize, usize, ParamPublisher)> = (0..self.views)
             .filter_map(|a| algorithms::actor_plan(&self.cfg, a).network.map(|w| (a, w)))
             .map(|(a, w)| Ok((a, w, chans.param_publisher(&node, a, nparams)?)))
             .collect::<Result<_>>()?;
@@ -202,12 +202,9 @@ impl Learner {
         let remote = match &self.cfg.runtime.listen {
             Some(endpoint) => {
                 let rt = &self.cfg.runtime;
-                let with_network: Vec<usize> = rt
-                    .remote_views
-                    .iter()
-                    .copied()
-                    .filter(|&a| algorithms::actor_plan(&self.cfg, a).network.is_some())
-                    .collect();
+                // The remote ones among the actors that run a network.
+                let with_network: Vec<usize> =
+                    local.iter().map(|(a, _, _)| *a).filter(|a| rt.remote_views.contains(a)).collect();
                 let e = protocol::remote::LearnerEndpoint::open(
                     endpoint,
                     rt.zenoh_config.as_deref(),
