@@ -55,9 +55,27 @@ fn four_actor_run(name: &str, extra: &[&str]) -> std::path::PathBuf {
     assert!(episodes.contains("\"who\":\"global\"") && episodes.contains("\"who\":\"worker3\""));
     let train = std::fs::read_to_string(run_dir.join("metrics/train.jsonl")).unwrap();
     assert!(train.contains("global_critic"), "no global update logged");
+    updates_follow_the_ticks(&train, 0.5);
     assert!(run_dir.join("checkpoint/COMPLETE").exists());
     assert!(shm_left(run_id).is_empty(), "shared memory left: {:?}", shm_left(run_id));
     run_dir
+}
+
+/// Updates run on a training thread while the ticks go on, but their number still follows
+/// `ddpg.updates_per_tick`: between two progress lines once the replays are warm, the
+/// updates made equal the ticks times the rate, give or take the one still in flight.
+fn updates_follow_the_ticks(train_jsonl: &str, per_tick: f64) {
+    let lines: Vec<(f64, f64)> = train_jsonl
+        .lines()
+        .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
+        .map(|l| (l["tick"].as_f64().unwrap(), l["updates"].as_f64().unwrap()))
+        .collect();
+    assert!(lines.len() >= 4, "too few progress lines: {train_jsonl}");
+    for w in lines.windows(2).skip(1) {
+        let ((t0, u0), (t1, u1)) = (w[0], w[1]);
+        let due = (t1 - t0) * per_tick;
+        assert!(((u1 - u0) - due).abs() <= 1.0, "ticks {t0}-{t1}: {} updates, {due} due", u1 - u0);
+    }
 }
 
 /// The run's TensorBoard event files read back: CRCs, the file version, the training

@@ -420,6 +420,10 @@ pub struct RuntimeConfig {
     pub checkpoint_every_ticks: u64,
     /// Keep the replay memories in checkpoints (large at paper scale).
     pub checkpoint_replay: bool,
+    /// In an independent stage, the ticks go on while an update runs (for at most one
+    /// update's worth of `ddpg.updates_per_tick`); false: each tick waits for the updates
+    /// due before it (the update of one tick still overlaps the actors' next step).
+    pub overlap_updates: bool,
     /// Endpoint (`tcp/HOST:PORT`) the learner listens on for actors on other hosts, over
     /// zenoh; absent = no port is opened (all actors local, over iceoryx2).
     pub listen: Option<String>,
@@ -563,6 +567,7 @@ impl Default for RuntimeConfig {
             learner_deadline_ms: 60_000,
             checkpoint_every_ticks: 10_000,
             checkpoint_replay: false,
+            overlap_updates: true,
             listen: None,
             remote_views: Vec::new(),
             zenoh_config: None,

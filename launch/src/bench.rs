@@ -132,7 +132,7 @@ fn learner_rows(
     let mut singles: Vec<Workers> =
         (0..views).map(|_| Workers::new(spec, 1, tch::Device::Cpu, d.actor_lr, d.critic_lr)).collect();
     let n = if paper { 2 } else { 5 * scale };
-    let mut ctx = TrainContext { rng: &mut rng, device: tch::Device::Cpu };
+    let mut ctx = TrainContext { rng: &mut rng, device: tch::Device::Cpu, ticks: 1 };
     let (batch, _, _) = own_batches(&replays, d.batch_size, 1, false, &mut ctx).expect("filled replays");
     let one: Vec<GroupBatch> = (0..views).map(|m| batch.member(m)).collect();
     let mut rows = Vec::new();
@@ -505,21 +505,25 @@ fn system(args: &BenchArgs, limits: &std::collections::BTreeMap<String, f64>) ->
     let _ = std::fs::remove_dir_all(&runs);
     let exe = std::env::current_exe()?;
     let mut out = Vec::new();
-    // (actors, training, learner threads): the last row is the same-run baseline of the
-    // learner's threads (the default, 0 = one per core, against one).
-    let mut cases: Vec<(usize, bool, Option<i32>)> =
+    // (actors, training, variant): the variants are same-run baselines of the default's
+    // learner: one libtorch thread instead of one per core, and every tick waiting for its
+    // updates (runtime.overlap_updates = false) instead of going on while they run.
+    let mut cases: Vec<(usize, bool, Option<Variant>)> =
         [1usize, 2, 4].iter().flat_map(|&a| [(a, false, None), (a, true, None)]).collect();
     if Config::load(None, &[])?.net.learner_threads() > 1 {
-        cases.push((4, true, Some(1)));
+        cases.push((4, true, Some(Variant::OneThread)));
     }
-    for (actors, training, threads) in cases {
+    cases.push((4, true, Some(Variant::NoOverlap)));
+    for (actors, training, variant) in cases {
         {
-            let suffix = threads.map_or(String::new(), |t| format!(", {t} learner thread(s)"));
-            let id = format!(
-                "bench-{actors}-{}{}",
-                if training { "train" } else { "act" },
-                threads.map_or(String::new(), |t| format!("-t{t}"))
-            );
+            let (suffix, tag, set) = match variant {
+                None => ("", "", None),
+                Some(Variant::OneThread) => (", 1 learner thread(s)", "-t1", Some("net.learner_threads=1")),
+                Some(Variant::NoOverlap) => {
+                    (", ticks wait for updates", "-serial", Some("runtime.overlap_updates=false"))
+                }
+            };
+            let id = format!("bench-{actors}-{}{tag}", if training { "train" } else { "act" });
             // The stages alternate every 100 ticks or so: with M_w / M_c = 1 an iteration of
             // B environment steps has B / (N + 1) ticks in each stage.
             let steps = ticks * (actors as u64 + 1) / 2;
@@ -541,8 +545,8 @@ fn system(args: &BenchArgs, limits: &std::collections::BTreeMap<String, f64>) ->
             for s in &sets {
                 c.args(["--set", s]);
             }
-            if let Some(t) = threads {
-                c.args(["--set", &format!("net.learner_threads={t}")]);
+            if let Some(set) = set {
+                c.args(["--set", set]);
             }
             let status = c.stdout(std::process::Stdio::null()).stderr(std::process::Stdio::null()).status()?;
             anyhow::ensure!(
@@ -566,7 +570,7 @@ fn system(args: &BenchArgs, limits: &std::collections::BTreeMap<String, f64>) ->
                 }
                 let what = if training { "acting + training" } else { "acting only" };
                 let m = summarise("system", &format!("{actors} actor(s), {stage}, {what}{suffix}"), "ticks/s", v);
-                if actors == 4 && threads.is_none() {
+                if actors == 4 && variant.is_none() {
                     let key = format!("hopper-stairs 4-view ticks, two cores, {what}");
                     if let Some(limit) = limits.get(&key) {
                         println!(
@@ -595,6 +599,13 @@ fn system(args: &BenchArgs, limits: &std::collections::BTreeMap<String, f64>) ->
         }
     }
     Ok(out)
+}
+
+/// A same-run baseline of the system section's 4-actor training.
+#[derive(Clone, Copy)]
+enum Variant {
+    OneThread,
+    NoOverlap,
 }
 
 /// Median and spread of repeated measurements, printed as a table row.

@@ -407,7 +407,7 @@ pub struct OnPolicyMethod<R> {
     cfg: Config,
     learner: OnPolicyLearner,
     losses: std::collections::BTreeMap<String, f64>,
-    _rule: std::marker::PhantomData<R>,
+    _rule: std::marker::PhantomData<fn() -> R>,
 }
 
 /// PPO's or A3C's setting of the shared update (`algorithms::ppo`, `algorithms::a3c`).

@@ -261,13 +261,16 @@ pub struct UpdateClock {
 }
 
 impl UpdateClock {
-    /// Updates due on this tick.
-    pub fn tick(&mut self, per_tick: f64) -> u64 {
-        self.budget += per_tick;
+    /// Updates due over `ticks` ticks (more than one where the runtime went on ticking while
+    /// an update ran); the same arithmetic as one call per tick.
+    pub fn tick(&mut self, per_tick: f64, ticks: u64) -> u64 {
         let mut n = 0;
-        while self.budget >= 1.0 {
-            self.budget -= 1.0;
-            n += 1;
+        for _ in 0..ticks {
+            self.budget += per_tick;
+            while self.budget >= 1.0 {
+                self.budget -= 1.0;
+                n += 1;
+            }
         }
         n
     }

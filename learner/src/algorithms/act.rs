@@ -90,7 +90,7 @@ impl Method for Act {
     fn train(&mut self, ctx: &mut TrainContext) -> Result<u64> {
         let d = &self.cfg.ddpg;
         let mut done = 0;
-        for _ in 0..self.book.clock.tick(d.updates_per_tick) {
+        for _ in 0..self.book.clock.tick(d.updates_per_tick, ctx.ticks) {
             let Some(batch) = lockstep_batch(&self.book.replays[0], &self.cfg, ctx) else { continue };
             let losses = self.workers.update(&GroupBatch::of_views(&batch, &batch.reward), d.gamma, d.tau, None);
             for (w, l) in losses.iter().enumerate() {

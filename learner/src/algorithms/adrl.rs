@@ -155,6 +155,12 @@ impl Method for Adrl {
         self.state.exploration.eps(actor)
     }
 
+    /// The workers' stage: the position moves only at its end, and eps^(w) only with the
+    /// deviations of lockstep steps.
+    fn steady_until(&self) -> Option<u64> {
+        (!self.state.position.lockstep).then_some(self.state.position.stage_end)
+    }
+
     fn store_own_episodes(&mut self, _stage: Stage, replies: &Replies) -> Result<()> {
         push_own_steps(&mut self.worker_replays, replies);
         Ok(())
@@ -204,7 +210,7 @@ impl Method for Adrl {
 
     fn train(&mut self, ctx: &mut TrainContext) -> Result<u64> {
         let mut clock = UpdateClock { budget: self.state.update_budget };
-        let due = clock.tick(self.cfg.ddpg.updates_per_tick);
+        let due = clock.tick(self.cfg.ddpg.updates_per_tick, ctx.ticks);
         self.state.update_budget = clock.budget;
         Ok((0..due).filter(|_| self.update(ctx)).count() as u64)
     }

@@ -51,6 +51,11 @@ impl Method for Ddpg {
         self.cfg.adrl.eps_init
     }
 
+    /// One stage and a fixed eps for the whole run.
+    fn steady_until(&self) -> Option<u64> {
+        Some(u64::MAX)
+    }
+
     fn store_own_episodes(&mut self, _stage: Stage, replies: &Replies) -> Result<()> {
         push_own_steps(&mut self.book.replays, replies);
         Ok(())
@@ -59,7 +64,7 @@ impl Method for Ddpg {
     fn train(&mut self, ctx: &mut TrainContext) -> Result<u64> {
         let d = &self.cfg.ddpg;
         let mut done = 0;
-        for _ in 0..self.book.clock.tick(d.updates_per_tick) {
+        for _ in 0..self.book.clock.tick(d.updates_per_tick, ctx.ticks) {
             let stored: usize = self.book.replays.iter().map(|r| r.len()).sum();
             if stored < d.warmup {
                 continue;

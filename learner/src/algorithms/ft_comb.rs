@@ -73,7 +73,7 @@ impl Method for FtComb {
     fn train(&mut self, ctx: &mut TrainContext) -> Result<u64> {
         let d = &self.cfg.ddpg;
         let mut done = 0;
-        for _ in 0..self.book.clock.tick(d.updates_per_tick) {
+        for _ in 0..self.book.clock.tick(d.updates_per_tick, ctx.ticks) {
             let Some(batch) = lockstep_batch(&self.book.replays[0], &self.cfg, ctx) else { continue };
             let l = self.net.update_concat(&mut self.encoders, &batch, d.gamma, d.tau);
             self.book.losses.insert("critic".into(), l.critic);

@@ -142,6 +142,10 @@ pub struct TickProgress {
 pub struct TrainContext<'a> {
     pub rng: &'a mut StdRng,
     pub device: Device,
+    /// The ticks this call trains for: 1, or more where the runtime went on ticking while
+    /// the previous update ran (`crate::runtime`'s training thread); updates due are
+    /// `ddpg.updates_per_tick` per tick either way.
+    pub ticks: u64,
 }
 
 /// What a method builds its networks from.
@@ -184,14 +188,23 @@ pub struct LogWindow {
 
 /// One learning method: ADRL or a baseline. The runtime calls these per tick, in this
 /// order: `stage`, then (per stage) `exploration` / `directed_actions`; after the replies,
-/// `store_*`, `lockstep_action`, `after_tick`; then `train`.
-pub trait Method {
+/// `store_*`, `lockstep_action`, `after_tick`; then `train`, on the runtime's training
+/// thread (hence `Send`), which may still run while the next independent ticks go out.
+pub trait Method: Send {
     /// The stage of the coming tick.
     fn stage(&self) -> Stage;
 
     /// Independent stage: the exploration level eps of actor `actor` (a = mu(s) + eps N(0, 1)).
     fn exploration(&self, _actor: usize) -> f64 {
         0.0
+    }
+
+    /// In an independent stage: the environment step before which `stage`, `exploration`
+    /// and `schedule_position` stay what they are now, whatever is stored and trained
+    /// meanwhile. The runtime then goes on ticking while an update runs, and stores the
+    /// replies once it is done. None (the default): every tick waits for the update.
+    fn steady_until(&self) -> Option<u64> {
+        None
     }
 
     /// Directed stage (central inference): actions for the addressed actors that are inside

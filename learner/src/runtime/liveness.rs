@@ -248,7 +248,8 @@ impl Learner {
         }
         for w in 0..self.views {
             if ctrl.expect_mask & (1 << w) != 0 && !replies.contains_key(&w) {
-                self.method.actor_lost(w);
+                self.settle()?;
+                super::training_thread::lock(&self.trainee)?.method.actor_lost(w);
                 let slot = &mut self.slots[w];
                 self.counters.actors[w].missed += 1;
                 if slot.state == SlotState::Live {

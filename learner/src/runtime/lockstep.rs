@@ -8,6 +8,7 @@ use adrl_common::protocol::{Control, ControlKind, flags};
 use anyhow::Result;
 
 use super::Learner;
+use super::training_thread::{self, Trainee};
 use crate::algorithms::{LockstepStep, Replies, TickProgress};
 use adrl_common::protocol::Stage;
 
@@ -59,6 +60,7 @@ impl Learner {
     }
 
     pub(super) fn store_lockstep(&mut self, ctrl: &Control, replies: &Replies) -> Result<TickProgress> {
+        self.settle()?;
         let nothing = TickProgress { stage: Stage::Lockstep, env_steps: self.counters.env_steps };
         let Some((_, reference)) = replies.iter().next() else { return Ok(nothing) };
         let Some(mut lock) = self.lock.take() else { return Ok(nothing) };
@@ -96,7 +98,7 @@ impl Learner {
             prev_worker_actions: &lock.worker_actions,
             prev_live: &lock.live,
         };
-        let stored = self.method.store_lockstep(&step)?;
+        let stored = training_thread::lock(&self.trainee)?.method.store_lockstep(&step)?;
         for &w in replies.keys() {
             self.counters.actors[w].stored += 1;
         }
@@ -121,11 +123,16 @@ impl Learner {
             // Counted with its deviation: a reset step has none, and must not dilute the mean.
             self.window.lockstep_steps += 1;
         }
-        let mut next = self.method.lockstep_action(&step, &mut self.rng);
-        if self.warming_up() {
-            // The ddpg.random_steps warm-up: a uniformly random action for everyone.
-            next.action.iter_mut().for_each(|a| *a = rand::RngExt::random_range(&mut self.rng, -1.0f32..=1.0));
-        }
+        let next = {
+            let mut t = training_thread::lock(&self.trainee)?;
+            let Trainee { method, rng } = &mut *t;
+            let mut next = method.lockstep_action(&step, rng);
+            if self.warming_up() {
+                // The ddpg.random_steps warm-up: a uniformly random action for everyone.
+                next.action.iter_mut().for_each(|a| *a = rand::RngExt::random_range(rng, -1.0f32..=1.0));
+            }
+            next
+        };
         let reports = step.view_reports(self.views, self.action_dim);
         let live = step.live;
         if !first {

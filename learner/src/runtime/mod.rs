@@ -6,15 +6,16 @@
 //! (independent, lockstep, directed), and the runtime does what that stage needs.
 //! - `liveness`: slots, hellos, deadlines, checks on received samples;
 //! - `lockstep`: the shared world's episodes (reset seeds, divergence checks);
-//! - `report`: counters, summary, progress lines and metrics files.
+//! - `report`: counters, summary, progress lines and metrics files;
+//! - `training_thread`: the updates, beside the tick loop.
 
 mod liveness;
 mod lockstep;
 mod report;
+mod training_thread;
 
 use std::collections::VecDeque;
 use std::path::{Path, PathBuf};
-use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
@@ -27,7 +28,7 @@ use anyhow::{Context, Result, bail};
 use rand::{SeedableRng, rngs::StdRng};
 use tch::Device;
 
-use crate::algorithms::{self, Method, Replies, TickProgress, TrainContext};
+use crate::algorithms::{self, Replies, TickProgress};
 use crate::checkpoint::{self, Compatibility};
 use crate::evaluation::{EpisodeResult, mean_std, play_episodes};
 use liveness::{Io, Slot};
@@ -35,6 +36,8 @@ use lockstep::LockEpisode;
 pub use report::{ActorStats, LatencySummary, LearnerState, RejectCounts, RunCounters, Summary};
 use report::{LatencyStats, ProgressWindow};
 use std::io::Write;
+use std::sync::{Arc, Mutex};
+use training_thread::{SharedTrainee, Steady, Trainee, TrainingThread, lock};
 
 pub struct Learner {
     cfg: Config,
@@ -44,7 +47,20 @@ pub struct Learner {
     action_dim: usize,
     frame_len: usize,
     device: Device,
-    method: Box<dyn Method>,
+    /// The method and its random stream; on the training thread while an update runs.
+    trainee: SharedTrainee,
+    trainer: Option<TrainingThread>,
+    /// Replies of independent ticks that went on while an update ran, stored at `settle`.
+    deferred: Vec<(Replies, TickProgress)>,
+    /// The independent stage the ticks go on in while an update runs (None: they wait).
+    steady: Option<Steady>,
+    /// Ticks since the last update was handed to the training thread.
+    untrained_ticks: u64,
+    /// Parameter blobs of a finished update, broadcast at the end of the tick.
+    blobs_due: Option<Vec<(usize, Vec<f32>)>>,
+    /// The method's schedule as of its last `after_tick` (read while an update runs).
+    schedule_done: bool,
+    position: Option<crate::schedule::SchedulePosition>,
     counters: RunCounters,
     slots: Vec<Slot>,
     lock: Option<LockEpisode>,
@@ -59,7 +75,6 @@ pub struct Learner {
     waiting_since_ns: u64,
     latency: LatencyStats,
     control_latency: LatencyStats,
-    rng: StdRng,
     /// Samples for diagnostics only, so that they leave training's random stream alone.
     diag_rng: StdRng,
     compat: Compatibility,
@@ -157,8 +172,17 @@ impl Learner {
             action_dim,
             frame_len: task.obs.bytes(),
             device,
-            method,
-            rng: StdRng::seed_from_u64(cfg.run.seed ^ 0x1ea2_4e12 ^ counters.tick),
+            schedule_done: method.schedule_done(),
+            position: method.schedule_position(),
+            trainee: Arc::new(Mutex::new(Trainee {
+                method,
+                rng: StdRng::seed_from_u64(cfg.run.seed ^ 0x1ea2_4e12 ^ counters.tick),
+            })),
+            trainer: None,
+            deferred: Vec::new(),
+            steady: None,
+            untrained_ticks: 0,
+            blobs_due: None,
             diag_rng: StdRng::seed_from_u64(cfg.run.seed ^ 0xd1a9),
             window: ProgressWindow::new(counters.tick, counters.updates),
             counters,
@@ -193,7 +217,7 @@ impl Learner {
         let notifier =
             control_event.notifier_builder().create().map_err(|e| anyhow::anyhow!("iceoryx2: notifier: {e:?}"))?;
         // One publisher per actor that runs a worker network (none under central inference).
-        let nparams = self.method.params_per_worker();
+        let nparams = lock(&self.trainee)?.method.params_per_worker();
         let local: Vec<(usize, usize, ParamPublisher)> = (0..self.views)
             .filter_map(|a| algorithms::actor_plan(&self.cfg, a).network.map(|w| (a, w)))
             .map(|(a, w)| Ok((a, w, chans.param_publisher(&node, a, nparams)?)))
@@ -222,7 +246,9 @@ impl Learner {
             None => None,
         };
         let params = Outbox { local, remote };
-        self.publish_params(&params)?;
+        let blobs = lock(&self.trainee)?.method.worker_params();
+        self.publish_params(&params, &blobs)?;
+        self.trainer = Some(TrainingThread::spawn(self.trainee.clone(), self.device, self.cfg.net.learner_threads())?);
         eprintln!(
             "learner: run {} | {} | {} actors on {} | {} params per worker | {}",
             self.run_id,
@@ -230,7 +256,7 @@ impl Learner {
             self.views,
             self.cfg.env.task.name(),
             nparams,
-            self.method.memory_note(),
+            lock(&self.trainee)?.method.memory_note(),
         );
         let deadline = Duration::from_millis(self.cfg.runtime.actor_deadline_ms);
         let mut last_wait_note = Instant::now();
@@ -248,15 +274,16 @@ impl Learner {
                 eprintln!("learner: control message for tick {} not sent to the remote actors: {e:#}", c.tick);
             }
         };
-        // The next tick's control goes out before training, so the actors step and render
-        // while the learner trains (its networks are one tick behind; DDPG is off-policy).
+        // The next tick's control goes out before training, and the training thread runs the
+        // updates while the actors step and render (the networks they act with are a tick or
+        // a few behind; DDPG is off-policy).
         let mut inflight: Option<Control> = None;
         while !self.should_stop(&stop) {
             let ctrl = match inflight.take() {
                 Some(c) => c,
                 None => {
                     self.poll(&mut ctx, Duration::ZERO, None)?;
-                    let Some(c) = self.next_control() else {
+                    let Some(c) = self.next_control()? else {
                         if last_wait_note.elapsed() > Duration::from_secs(2) {
                             eprintln!("learner: waiting for actors to say hello (none live)");
                             last_wait_note = Instant::now();
@@ -268,24 +295,28 @@ impl Learner {
                     c
                 }
             };
+            let t0 = Instant::now();
             let replies = self.collect(&mut ctx, &ctrl, deadline)?;
-            let progress = match ctrl.stage {
-                Stage::Independent | Stage::Directed => self.store_own_episodes(ctrl.stage, &replies)?,
-                Stage::Lockstep => self.store_lockstep(&ctrl, &replies)?,
-            };
-            if let Some(line) = self.method.after_tick(&progress) {
-                eprintln!("learner: {line}");
-                self.lock = None;
+            self.window.waiting_for_actors += t0.elapsed();
+            match ctrl.stage {
+                Stage::Independent | Stage::Directed => self.store_own_episodes(ctrl.stage, replies)?,
+                Stage::Lockstep => {
+                    let progress = self.store_lockstep(&ctrl, &replies)?;
+                    self.stored(&progress)?;
+                }
             }
             self.counters.tick += 1;
             if !self.should_stop(&stop) {
                 self.poll(&mut ctx, Duration::ZERO, None)?;
-                inflight = self.next_control();
+                inflight = self.next_control()?;
                 if let Some(c) = &inflight {
                     send(c);
                 }
             }
-            self.train(&params)?;
+            self.train()?;
+            if let Some(blobs) = self.blobs_due.take() {
+                self.publish_params(&params, &blobs)?;
+            }
             if self.counters.tick.is_multiple_of(self.cfg.run.log_every) {
                 self.log_progress()?;
             }
@@ -296,6 +327,12 @@ impl Learner {
             if every > 0 && self.counters.tick.is_multiple_of(every) {
                 self.checkpoint(false)?;
             }
+        }
+        // The updates due on the last ticks (at most one update's worth) still run.
+        self.settle()?;
+        if self.untrained_ticks > 0 {
+            self.hand_over()?;
+            self.settle()?;
         }
         let finished = !stop.load(Ordering::SeqCst);
         // The last, partial window too: a run's final losses and rates are in train.jsonl.
@@ -319,6 +356,7 @@ impl Learner {
             std::thread::sleep(Duration::from_millis(30));
         }
         self.checkpoint(finished)?;
+        self.trainer = None;
         let summary = self.summary(finished);
         eprintln!(
             "learner: {} after {} ticks, {} updates, {:.0} s; summary in {}",
@@ -332,9 +370,55 @@ impl Learner {
     }
 
     fn should_stop(&self, stop: &AtomicBool) -> bool {
-        stop.load(Ordering::SeqCst)
-            || self.counters.env_steps >= self.cfg.run.total_steps
-            || self.method.schedule_done()
+        stop.load(Ordering::SeqCst) || self.counters.env_steps >= self.cfg.run.total_steps || self.schedule_done
+    }
+
+    fn update_in_flight(&self) -> bool {
+        self.trainer.as_ref().is_some_and(|t| t.in_flight())
+    }
+
+    /// Wait for the update in flight, take its counts and blobs, and store the replies kept
+    /// back meanwhile: from here the tick loop may use the method.
+    fn settle(&mut self) -> Result<()> {
+        let done = match self.trainer.as_mut() {
+            Some(t) => t.finish(true)?,
+            None => None,
+        };
+        if let Some(done) = done {
+            self.absorb(done);
+        }
+        for (replies, progress) in std::mem::take(&mut self.deferred) {
+            lock(&self.trainee)?.method.store_own_episodes(progress.stage, &replies)?;
+            self.stored(&progress)?;
+        }
+        Ok(())
+    }
+
+    fn absorb(&mut self, done: training_thread::Trained) {
+        self.window.training += done.took;
+        self.window.waiting_for_updates += done.waited;
+        let before = self.counters.updates;
+        self.counters.updates += done.updates;
+        // A broadcast whenever the update count passes a multiple of runtime.param_every_updates.
+        let every = self.cfg.runtime.param_every_updates.max(1);
+        self.counters.param_version += self.counters.updates / every - before / every;
+        if done.blobs.is_some() {
+            self.blobs_due = done.blobs;
+        }
+    }
+
+    /// A tick's replies are in the method: count the tick in its schedule.
+    fn stored(&mut self, progress: &TickProgress) -> Result<()> {
+        let mut t = lock(&self.trainee)?;
+        let line = t.method.after_tick(progress);
+        self.schedule_done = t.method.schedule_done();
+        self.position = t.method.schedule_position();
+        drop(t);
+        if let Some(line) = line {
+            eprintln!("learner: {line}");
+            self.lock = None;
+        }
+        Ok(())
     }
 
     /// The first `ddpg.random_steps` environment steps act uniformly at random.
@@ -354,8 +438,18 @@ impl Learner {
     }
 
     /// The control message of this tick, or None if no actor is there to answer.
-    fn next_control(&mut self) -> Option<Control> {
-        let stage = self.method.stage();
+    fn next_control(&mut self) -> Result<Option<Control>> {
+        // While an update runs, a steady independent stage goes on from its snapshot;
+        // anything else waits for the update.
+        let steady = self.steady.clone().filter(|s| self.counters.env_steps < s.until && self.update_in_flight());
+        let (stage, eps) = match steady {
+            Some(s) => (Stage::Independent, s.eps),
+            None => {
+                self.settle()?;
+                let t = lock(&self.trainee)?;
+                (t.method.stage(), (0..self.views).map(|w| t.method.exploration(w)).collect())
+            }
+        };
         let mut c = Control {
             version: PROTOCOL_VERSION,
             stage,
@@ -381,8 +475,8 @@ impl Learner {
                 self.lock = None;
                 c.kind = if self.own_episodes_started { ControlKind::Step } else { ControlKind::Reset };
                 c.expect_mask = available;
-                for w in 0..self.views {
-                    c.eps[w] = self.method.exploration(w) as f32;
+                for (w, e) in eps.iter().enumerate() {
+                    c.eps[w] = *e as f32;
                 }
                 if self.warming_up() {
                     c.random_mask = available;
@@ -393,7 +487,11 @@ impl Learner {
                 c.kind = ControlKind::Step;
                 c.expect_mask = available;
                 let addressed: Vec<usize> = (0..self.views).filter(|w| available & (1 << w) != 0).collect();
-                let acted = self.method.directed_actions(&addressed, &mut self.rng);
+                let acted = {
+                    let mut t = lock(&self.trainee)?;
+                    let Trainee { method, rng } = &mut *t;
+                    method.directed_actions(&addressed, rng)
+                };
                 for (w, a) in &acted {
                     c.actions[*w][..self.action_dim].copy_from_slice(a);
                 }
@@ -410,7 +508,7 @@ impl Learner {
         if c.expect_mask == 0 {
             // Everyone in the lockstep episode is gone: start a new one with whoever is here.
             self.lock = None;
-            return None;
+            return Ok(None);
         }
         self.admit(&c);
         let live = c.expect_mask.count_ones();
@@ -422,14 +520,13 @@ impl Learner {
             self.lock = Some(LockEpisode::new(c.expect_mask, c.seed, self.views, self.action_dim));
         }
         self.own_episodes_started = stage == Stage::Independent;
-        Some(c)
+        Ok(Some(c))
     }
 
     /// Independent or directed tick: every actor in its own world. Episode returns are
-    /// kept per actor; the method stores the steps.
-    fn store_own_episodes(&mut self, stage: Stage, replies: &Replies) -> Result<TickProgress> {
-        self.method.store_own_episodes(stage, replies)?;
-        for (&w, r) in replies {
+    /// kept per actor; the method stores the steps (once the update in flight is done).
+    fn store_own_episodes(&mut self, stage: Stage, replies: Replies) -> Result<()> {
+        for (&w, r) in &replies {
             let h = &r.header;
             self.counters.actors[w].stored += 1;
             let slot = &mut self.slots[w];
@@ -451,26 +548,53 @@ impl Learner {
             }
         }
         self.counters.env_steps += replies.values().filter(|r| !r.first()).count() as u64;
-        Ok(TickProgress { stage, env_steps: self.counters.env_steps })
-    }
-
-    fn train(&mut self, params: &Outbox) -> Result<()> {
-        let before = self.counters.updates;
-        let done = self.method.train(&mut TrainContext { rng: &mut self.rng, device: self.device })?;
-        self.counters.updates += done;
-        // A broadcast whenever the update count passes a multiple of runtime.param_every_updates.
-        let every = self.cfg.runtime.param_every_updates.max(1);
-        let crossed = self.counters.updates / every - before / every;
-        if crossed > 0 {
-            self.counters.param_version += crossed;
-            self.publish_params(params)?;
+        let progress = TickProgress { stage, env_steps: self.counters.env_steps };
+        if stage == Stage::Independent && self.steady.is_some() && self.update_in_flight() {
+            self.deferred.push((replies, progress));
+            return Ok(());
         }
-        Ok(())
+        self.settle()?;
+        lock(&self.trainee)?.method.store_own_episodes(stage, &replies)?;
+        self.stored(&progress)
     }
 
-    fn publish_params(&self, out: &Outbox) -> Result<()> {
+    /// The end of a tick: hand the updates due to the training thread, unless the last
+    /// ones still run and the stage may go on without them (for at most one update's worth
+    /// of ticks, `training_thread::window`).
+    fn train(&mut self) -> Result<()> {
+        self.untrained_ticks += 1;
+        let steady = self.steady.as_ref().is_some_and(|s| self.counters.env_steps < s.until);
+        let window = training_thread::window(self.cfg.ddpg.updates_per_tick);
+        let trainer = self.trainer.as_mut().context("the training thread is not running")?;
+        if trainer.in_flight() {
+            match trainer.finish(!steady || self.untrained_ticks >= window)? {
+                Some(done) => self.absorb(done),
+                None => return Ok(()),
+            }
+        }
+        self.settle()?;
+        let t = lock(&self.trainee)?;
+        self.steady = match (t.method.stage(), t.method.steady_until()) {
+            (Stage::Independent, Some(until))
+                if self.cfg.runtime.overlap_updates && self.counters.env_steps < until =>
+            {
+                Some(Steady { until, eps: (0..self.views).map(|w| t.method.exploration(w)).collect() })
+            }
+            _ => None,
+        };
+        drop(t);
+        self.hand_over()
+    }
+
+    /// The updates due on the ticks since the last hand-over go to the training thread.
+    fn hand_over(&mut self) -> Result<()> {
+        let (ticks, before) = (std::mem::take(&mut self.untrained_ticks), self.counters.updates);
+        let every = self.cfg.runtime.param_every_updates;
+        self.trainer.as_mut().context("the training thread is not running")?.start(ticks, before, every)
+    }
+
+    fn publish_params(&self, out: &Outbox, blobs: &[(usize, Vec<f32>)]) -> Result<()> {
         // One blob per worker network: DDPG/D3PG send the same one to every actor.
-        let blobs = self.method.worker_params();
         let blob_of =
             |w: usize| blobs.iter().find(|(i, _)| *i == w).map(|(_, b)| b).context("no parameters for a worker");
         for (a, w, p) in &out.local {
@@ -498,8 +622,10 @@ impl Learner {
             cfg.env = cfg.eval.env(&cfg.env);
             self.eval_env = Some(MultiViewEnv::new(&cfg, &cameras).context("building the evaluation world")?);
         }
+        self.settle()?;
+        let t = lock(&self.trainee)?;
+        let method = t.method.as_ref();
         let env = self.eval_env.as_mut().expect("built");
-        let method = self.method.as_ref();
         let policy = |obs: &[Vec<f32>]| {
             let (a, p) = method.act_deterministic(obs);
             (a.into_iter().map(|x| x.clamp(-1.0, 1.0)).collect(), p)
@@ -532,14 +658,11 @@ impl Learner {
     }
 
     fn checkpoint(&mut self, finished: bool) -> Result<()> {
-        let state = LearnerState { counters: self.counters.clone(), method: self.method.state() };
-        checkpoint::save(
-            &self.run_dir,
-            &self.compat,
-            &state,
-            self.method.as_ref(),
-            self.cfg.runtime.checkpoint_replay,
-        )?;
+        self.settle()?;
+        let t = lock(&self.trainee)?;
+        let state = LearnerState { counters: self.counters.clone(), method: t.method.state() };
+        checkpoint::save(&self.run_dir, &self.compat, &state, t.method.as_ref(), self.cfg.runtime.checkpoint_replay)?;
+        drop(t);
         let s = self.summary(finished);
         std::fs::write(self.run_dir.join("summary.json"), serde_json::to_vec_pretty(&s)?)?;
         Ok(())

@@ -2,7 +2,7 @@
 //! progress line, `metrics/episodes.jsonl` and `metrics/train.jsonl`, latency percentiles.
 
 use std::io::Write;
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 use adrl_common::protocol::{StepHeader, flags};
 use anyhow::Result;
@@ -151,11 +151,25 @@ pub struct ProgressWindow {
     /// Sum over lockstep steps of the mean delta^(w) over live views (eq:delta0).
     pub deviation_sum: f64,
     pub lockstep_steps: u64,
+    /// Where the tick loop's time went: waiting for the actors' replies, waiting for the
+    /// training thread; and how long that thread trained.
+    pub waiting_for_actors: Duration,
+    pub waiting_for_updates: Duration,
+    pub training: Duration,
 }
 
 impl ProgressWindow {
     pub fn new(tick: u64, updates: u64) -> ProgressWindow {
-        ProgressWindow { since: Instant::now(), tick, updates, deviation_sum: 0.0, lockstep_steps: 0 }
+        ProgressWindow {
+            since: Instant::now(),
+            tick,
+            updates,
+            deviation_sum: 0.0,
+            lockstep_steps: 0,
+            waiting_for_actors: Duration::ZERO,
+            waiting_for_updates: Duration::ZERO,
+            training: Duration::ZERO,
+        }
     }
 }
 
@@ -178,7 +192,7 @@ impl Learner {
         self.recent_returns.push_back(ret);
         let line = serde_json::json!({
             "tick": self.counters.tick, "env_steps": self.counters.env_steps, "who": who, "stage": if who == "global" { "global" } else { "workers" },
-            "iteration": self.method.schedule_position().map(|p| p.iteration), "return": ret, "return_c": ret_c, "length": len,
+            "iteration": self.position.map(|p| p.iteration), "return": ret, "return_c": ret_c, "length": len,
             "time": h.time, "distance": h.distance, "terminated": h.flags & flags::TERMINATED != 0,
         });
         writeln!(self.episodes_log, "{line}")?;
@@ -189,15 +203,22 @@ impl Learner {
     }
 
     pub(super) fn log_progress(&mut self) -> Result<()> {
+        self.settle()?;
+        let mut t = super::training_thread::lock(&self.trainee)?;
         let w = &self.window;
         let dt = w.since.elapsed().as_secs_f64().max(1e-9);
         let ticks_s = (self.counters.tick - w.tick) as f64 / dt;
         let updates_s = (self.counters.updates - w.updates) as f64 / dt;
         let deviation = w.deviation_sum / w.lockstep_steps.max(1) as f64;
-        let m = self.method.log_window();
-        let diagnostics = self
-            .method
-            .diagnostics(&mut crate::algorithms::TrainContext { rng: &mut self.diag_rng, device: self.device });
+        let share = |d: Duration| d.as_secs_f64() / dt;
+        let (wait_actors, wait_updates, training) =
+            (share(w.waiting_for_actors), share(w.waiting_for_updates), share(w.training));
+        let m = t.method.log_window();
+        let diagnostics = t.method.diagnostics(&mut crate::algorithms::TrainContext {
+            rng: &mut self.diag_rng,
+            device: self.device,
+            ticks: 0,
+        });
         // The progress line shows the method's main network: the global one where it has one.
         let main = diagnostics.get("global").or_else(|| diagnostics.get("net")).or_else(|| diagnostics.values().next());
         let diag_note = main
@@ -206,24 +227,29 @@ impl Learner {
         let mean_ret = self.recent_returns.iter().sum::<f64>() / self.recent_returns.len().max(1) as f64;
         let live = self.live_mask().count_ones();
         eprintln!(
-            "learner: step {}/{} (tick {}) | {} | live {live}/{} | return(last {}) {:.2} | {:.1} ticks/s {:.1} updates/s | eps {} | attention {}{diag_note}",
+            "learner: step {}/{} (tick {}) | {} | live {live}/{} | return(last {}) {:.2} | {:.1} ticks/s {:.1} updates/s (waiting for actors {:.0}%, for updates {:.0}%; training {:.0}%) | eps {} | attention {}{diag_note}",
             self.counters.env_steps,
             self.cfg.run.total_steps,
             self.counters.tick,
-            self.method.progress_label(),
+            t.method.progress_label(),
             self.views,
             self.recent_returns.len(),
             mean_ret,
             ticks_s,
             updates_s,
+            100.0 * wait_actors,
+            100.0 * wait_updates,
+            100.0 * training,
             fmt_vec(&m.eps),
             if m.attention.is_empty() { "-".into() } else { fmt_vec(&m.attention) },
         );
-        let pos = self.method.schedule_position();
+        let pos = t.method.schedule_position();
+        drop(t);
         let line = serde_json::json!({
             "tick": self.counters.tick, "env_steps": self.counters.env_steps, "updates": self.counters.updates,
             "iteration": pos.map(|p| p.iteration), "lockstep": pos.map(|p| p.lockstep),
-            "ticks_per_s": ticks_s, "updates_per_s": updates_s, "live": live, "mean_return": mean_ret,
+            "ticks_per_s": ticks_s, "updates_per_s": updates_s, "live": live,
+            "time_shares": {"waiting_for_actors": wait_actors, "waiting_for_updates": wait_updates, "training": training}, "mean_return": mean_ret,
             "eps": m.eps, "attention": m.attention, "attention_g": m.attention_g, "deviation": deviation,
             "losses": m.losses, "worker_replay": m.worker_replay,
             "global_replay": m.global_replay, "param_version": self.counters.param_version,
@@ -252,7 +278,7 @@ impl Learner {
             control_latency_us: self.control_latency.summary(),
             finished,
             counters: self.counters.clone(),
-            method: self.method.summary_fields(),
+            method: super::training_thread::lock(&self.trainee).map(|t| t.method.summary_fields()).unwrap_or_default(),
             wall_seconds: self.started.elapsed().as_secs_f64(),
         }
     }
