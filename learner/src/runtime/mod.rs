@@ -107,6 +107,11 @@ pub fn device_of(cfg: &Config) -> Result<Device> {
     })
 }
 
+/// eps of every actor, as the method sets it now.
+fn exploration_levels(method: &dyn algorithms::Method, views: usize) -> Vec<f64> {
+    (0..views).map(|w| method.exploration(w)).collect()
+}
+
 /// Where parameter blobs go: (actor, worker, iceoryx2 publisher) for every actor that runs
 /// a network, and the zenoh endpoint for those on other hosts.
 struct Outbox {
@@ -373,6 +378,11 @@ impl Learner {
         stop.load(Ordering::SeqCst) || self.counters.env_steps >= self.cfg.run.total_steps || self.schedule_done
     }
 
+    /// The steady stage's snapshot, while the run is still inside it.
+    fn steady_now(&self) -> Option<&Steady> {
+        self.steady.as_ref().filter(|s| self.counters.env_steps < s.until)
+    }
+
     fn update_in_flight(&self) -> bool {
         self.trainer.as_ref().is_some_and(|t| t.in_flight())
     }
@@ -441,13 +451,13 @@ impl Learner {
     fn next_control(&mut self) -> Result<Option<Control>> {
         // While an update runs, a steady independent stage goes on from its snapshot;
         // anything else waits for the update.
-        let steady = self.steady.clone().filter(|s| self.counters.env_steps < s.until && self.update_in_flight());
+        let steady = self.steady_now().filter(|_| self.update_in_flight()).map(|s| s.eps.clone());
         let (stage, eps) = match steady {
-            Some(s) => (Stage::Independent, s.eps),
+            Some(eps) => (Stage::Independent, eps),
             None => {
                 self.settle()?;
                 let t = lock(&self.trainee)?;
-                (t.method.stage(), (0..self.views).map(|w| t.method.exploration(w)).collect())
+                (t.method.stage(), exploration_levels(t.method.as_ref(), self.views))
             }
         };
         let mut c = Control {
@@ -563,7 +573,7 @@ impl Learner {
     /// of ticks, `training_thread::window`).
     fn train(&mut self) -> Result<()> {
         self.untrained_ticks += 1;
-        let steady = self.steady.as_ref().is_some_and(|s| self.counters.env_steps < s.until);
+        let steady = self.steady_now().is_some();
         let window = training_thread::window(self.cfg.ddpg.updates_per_tick);
         let trainer = self.trainer.as_mut().context("the training thread is not running")?;
         if trainer.in_flight() {
@@ -578,7 +588,7 @@ impl Learner {
             (Stage::Independent, Some(until))
                 if self.cfg.runtime.overlap_updates && self.counters.env_steps < until =>
             {
-                Some(Steady { until, eps: (0..self.views).map(|w| t.method.exploration(w)).collect() })
+                Some(Steady { until, eps: exploration_levels(t.method.as_ref(), self.views) })
             }
             _ => None,
         };
