@@ -691,18 +691,34 @@ impl Adam {
         self.home_gradients();
         self.steps += 1;
         let (b1, b2) = (self.beta1, self.beta2);
-        let c1 = 1.0 - b1.powi(self.steps as i32);
-        let c2 = 1.0 - b2.powi(self.steps as i32);
+        let step = AdamStep {
+            b1: b1 as f32,
+            b2: b2 as f32,
+            a1: (1.0 - b1) as f32,
+            a2: (1.0 - b2) as f32,
+            lr_c1: (self.lr / (1.0 - b1.powi(self.steps as i32))) as f32,
+            inv_sqrt_c2: (1.0 / (1.0 - b2.powi(self.steps as i32)).sqrt()) as f32,
+            eps: self.eps as f32,
+        };
+        if self.flat.device() == Device::Cpu {
+            // SAFETY: the four buffers are distinct contiguous float tensors of one length
+            // made in `new` (checked in `cpu_slice`), and nothing else uses them during the
+            // step: autograd has no graph pending on the parameters (every loss is
+            // backpropagated before its step) and this struct owns m, v and the gradient.
+            unsafe {
+                let (p, g) = (cpu_slice(&self.flat), cpu_slice(&self.grad));
+                let (m, v) = (cpu_slice(&self.m), cpu_slice(&self.v));
+                step.run_parallel(p, g, m, v, tch::get_num_threads().max(1) as usize);
+            }
+            return;
+        }
         tch::no_grad(|| {
             let _ = self.m.lerp_(&self.grad, 1.0 - b1);
             let _ = self.v.lerp_(&self.grad.square(), 1.0 - b2);
             // sqrt(max(v, 1e-30)) rather than sqrt(v): MKL's vectorised sqrt takes a slow path
-            // on zeros, and v is 0 wherever a parameter has no gradient yet (measured on 1M
-            // floats, a quarter of them 0: 9.1 ms against 1.1 ms; the whole step 17.1 against
-            // 7.3 ms). It moves the denominator by at most 1e-15 / sqrt(c2) < 3.2e-14, against
-            // eps = 1e-8.
-            let denom = self.v.clamp_min(1e-30).sqrt_().g_div_scalar_(c2.sqrt()).g_add_scalar_(self.eps);
-            let _ = self.flat.addcdiv_(&(&self.m * (-self.lr / c1)), &denom);
+            // on zeros (the CPU path above does not use it).
+            let denom = self.v.clamp_min(1e-30).sqrt_().g_mul_scalar_(step.inv_sqrt_c2 as f64).g_add_scalar_(self.eps);
+            let _ = self.flat.addcdiv_(&(&self.m * (-(step.lr_c1 as f64))), &denom);
         });
     }
 
@@ -743,6 +759,86 @@ impl Adam {
             Ok(())
         })
     }
+}
+
+/// The coefficients of one Adam step, for the fused CPU pass.
+#[derive(Debug, Clone, Copy)]
+struct AdamStep {
+    b1: f32,
+    b2: f32,
+    /// 1 - beta1 and 1 - beta2, computed in double: 1 - (0.999 as f32) is 4.7e-5 off.
+    a1: f32,
+    a2: f32,
+    /// lr / (1 - beta1^t): the first moment's bias correction folded into the rate.
+    lr_c1: f32,
+    /// 1 / sqrt(1 - beta2^t): the second moment's.
+    inv_sqrt_c2: f32,
+    eps: f32,
+}
+
+impl AdamStep {
+    /// One pass over p, g, m, v: m <- b1 m + (1 - b1) g; v <- b2 v + (1 - b2) g^2;
+    /// p <- p - lr_c1 m / (sqrt(v) inv_sqrt_c2 + eps). libtorch's tensor ops make about
+    /// eight passes for the same step (lerp, square, lerp, clamp, sqrt, scale, add,
+    /// addcdiv), each reading or writing the whole store; this loop reads each buffer once
+    /// and writes three, and the compiler vectorises it (no bounds checks in the zip).
+    fn run(&self, p: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32]) {
+        let (b1, b2, a1, a2) = (self.b1, self.b2, self.a1, self.a2);
+        for (((p, &g), m), v) in p.iter_mut().zip(g).zip(m.iter_mut()).zip(v.iter_mut()) {
+            let mi = b1 * *m + a1 * g;
+            let vi = b2 * *v + a2 * g * g;
+            *m = mi;
+            *v = vi;
+            *p -= self.lr_c1 * mi / (vi.sqrt() * self.inv_sqrt_c2 + self.eps);
+        }
+    }
+
+    /// `run` over `threads` contiguous chunks at once (large stores only: a thread costs
+    /// ~20 us to start, a 64k-float chunk ~30 us to update).
+    fn run_parallel(&self, p: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32], threads: usize) {
+        const MIN_CHUNK: usize = 1 << 16;
+        let threads = threads.min(p.len() / MIN_CHUNK).max(1);
+        if threads == 1 {
+            return self.run(p, g, m, v);
+        }
+        let chunk = p.len().div_ceil(threads);
+        std::thread::scope(|scope| {
+            let parts = p.chunks_mut(chunk).zip(g.chunks(chunk)).zip(m.chunks_mut(chunk)).zip(v.chunks_mut(chunk));
+            let mut parts: Vec<_> = parts.collect();
+            // This thread takes the last chunk itself. The others start with this thread's
+            // floating-point environment (the learner's denormal flushing included).
+            let (((p0, g0), m0), v0) = parts.pop().expect("threads >= 2 chunks");
+            for (((p, g), m), v) in parts {
+                scope.spawn(move || self.run(p, g, m, v));
+            }
+            self.run(p0, g0, m0, v0);
+        });
+    }
+}
+
+/// A new contiguous CPU float tensor of `shape` whose elements `fill` writes, in memory
+/// order: for inputs built element by element, without a second copy through a Vec.
+pub fn filled_cpu_tensor(shape: &[i64], fill: impl FnOnce(&mut [f32])) -> Tensor {
+    let t = Tensor::empty(shape, (Kind::Float, Device::Cpu));
+    // SAFETY: the tensor was just made and nothing else refers to it.
+    fill(unsafe { cpu_slice(&t) });
+    t
+}
+
+/// The elements of a contiguous CPU float tensor as a mutable slice.
+///
+/// # Safety
+/// The caller must make sure no other slice or tensor operation touches the buffer while the
+/// slice lives.
+#[allow(clippy::mut_from_ref)]
+unsafe fn cpu_slice(t: &Tensor) -> &mut [f32] {
+    assert!(
+        t.device() == Device::Cpu && t.kind() == Kind::Float && t.is_contiguous(),
+        "a flat parameter buffer must be a contiguous CPU float tensor"
+    );
+    // SAFETY: a contiguous float tensor holds numel f32 values from data_ptr (the caller
+    // guarantees exclusive access).
+    unsafe { std::slice::from_raw_parts_mut(t.data_ptr() as *mut f32, t.numel()) }
 }
 
 #[cfg(test)]
@@ -841,6 +937,46 @@ mod tests {
             g2.load_member_params(1, &group.member_params(0)).unwrap();
             assert_eq!(g2.member_params(1), group.member_params(0));
             assert_eq!(g2.member_params(2), before);
+        }
+    }
+
+    #[test]
+    fn the_fused_adam_pass_computes_adams_formula_and_splits_into_chunks_exactly() {
+        let n = 300_001;
+        let rand = |seed: i64| {
+            tch::manual_seed(seed);
+            Tensor::randn([n], (Kind::Float, Device::Cpu))
+        };
+        let (p, g, m) = (rand(1), rand(2), rand(3) * 0.1);
+        let v = rand(4).square() * 0.01;
+        let _ = v.narrow(0, 0, 1000).zero_();
+        let step = AdamStep {
+            b1: 0.9,
+            b2: 0.999,
+            a1: 0.1,
+            a2: 0.001,
+            lr_c1: 1e-3 / 0.19,
+            inv_sqrt_c2: 1.0 / 0.001999f32.sqrt(),
+            eps: 1e-8,
+        };
+        // Reference in double precision with libtorch's ops.
+        let d = |t: &Tensor| t.to_kind(Kind::Double);
+        let m_ref = d(&m) * 0.9 + d(&g) * 0.1;
+        let v_ref = d(&v) * 0.999 + d(&g).square() * 0.001;
+        let p_ref = d(&p) - &m_ref * step.lr_c1 as f64 / (v_ref.sqrt() * step.inv_sqrt_c2 as f64 + 1e-8);
+        let (mut p1, g1, mut m1, mut v1) = (to_vec(&p), to_vec(&g), to_vec(&m), to_vec(&v));
+        let (mut p2, mut m2, mut v2) = (p1.clone(), m1.clone(), v1.clone());
+        step.run(&mut p1, &g1, &mut m1, &mut v1);
+        step.run_parallel(&mut p2, &g1, &mut m2, &mut v2, 3);
+        assert_eq!((&p1, &m1, &v1), (&p2, &m2, &v2), "chunks change the result");
+        // Float rounding, relative to the sizes of the terms that are added (they may cancel).
+        let step_ref = d(&p) - &p_ref;
+        let scales = [d(&p).abs() + step_ref.abs(), d(&m).abs() * 0.9 + d(&g).abs() * 0.1, v_ref.shallow_clone()];
+        for ((got, want), scale) in [(&p1, &p_ref), (&m1, &m_ref), (&v1, &v_ref)].into_iter().zip(scales) {
+            let err = Tensor::from_slice(got).to_kind(Kind::Double) - want;
+            let excess = err.abs() - &scale * 1e-6;
+            let worst = excess.max().double_value(&[]);
+            assert!(worst <= 1e-12, "an element is off by {worst} more than float rounding allows");
         }
     }
 

@@ -6,6 +6,7 @@
 use std::borrow::Cow;
 
 use adrl_common::envs::ObsShape;
+use adrl_common::nets::filled_cpu_tensor;
 use adrl_common::protocol::flags;
 use rand::RngExt;
 use serde::{Deserialize, Serialize};
@@ -371,39 +372,40 @@ impl Replay {
     /// Observation stacks ending at the given ages, as network input (see `Batch::obs`).
     fn gather(&self, ages: &[usize], views: &[usize], device: Device) -> Tensor {
         let fl = self.frame_len;
-        let mut bytes = Vec::with_capacity(ages.len() * views.len() * self.stack * fl);
         let frame = |a: usize, v: usize| {
             let off = (self.slot(a) * self.views + v) * fl;
             &self.frames[off..off + fl]
         };
         match self.obs {
             ObsShape::Pixels { side } => {
-                // Straight into the network's channels-last layout: per pixel, the stack's
-                // frames' RGB side by side (channel = frame * 3 + colour).
+                // Straight into the network's input, channels-last: per pixel, the stack's
+                // frames' RGB side by side (channel = frame * 3 + colour), each byte / 255 as
+                // a float. One pass: gathering bytes and converting them with libtorch took
+                // three (copy, to float, divide) over the batch's 21 MB of floats.
                 let st = self.stack;
-                for &k in ages {
-                    let stack = self.stack_ages(k);
-                    for &v in views {
-                        let frames: Vec<&[u8]> = stack.iter().map(|&a| frame(a, v)).collect();
-                        let start = bytes.len();
-                        bytes.resize(start + side * side * 3 * st, 0);
-                        let out = &mut bytes[start..];
-                        for (j, f) in frames.iter().enumerate() {
-                            for (dst, src) in out.chunks_exact_mut(3 * st).zip(f.chunks_exact(3)) {
-                                dst[3 * j..3 * j + 3].copy_from_slice(src);
+                let (b, nv) = (ages.len() as i64, views.len() as i64);
+                let per_obs = side * side * 3 * st;
+                let lut: [f32; 256] = std::array::from_fn(|x| x as f32 / 255.0);
+                let input = filled_cpu_tensor(&[b, nv, side as i64, side as i64, (st * 3) as i64], |out| {
+                    let mut obs = out.chunks_exact_mut(per_obs);
+                    for &k in ages {
+                        let stack = self.stack_ages(k);
+                        for &v in views {
+                            let out = obs.next().expect("one slot per sample and view");
+                            for (j, &a) in stack.iter().enumerate() {
+                                for (dst, src) in out.chunks_exact_mut(3 * st).zip(frame(a, v).chunks_exact(3)) {
+                                    for (d, &x) in dst[3 * j..3 * j + 3].iter_mut().zip(src) {
+                                        *d = lut[x as usize];
+                                    }
+                                }
                             }
                         }
                     }
-                }
-                let (b, nv, st, side) = (ages.len() as i64, views.len() as i64, st as i64, side as i64);
-                Tensor::from_slice(&bytes)
-                    .to_device(device)
-                    .view([b, nv, side, side, st * 3])
-                    .permute([0, 1, 4, 2, 3])
-                    .to_kind(Kind::Float)
-                    / 255.0
+                });
+                input.to_device(device).permute([0, 1, 4, 2, 3])
             }
             ObsShape::Vector { .. } => {
+                let mut bytes = Vec::with_capacity(ages.len() * views.len() * self.stack * fl);
                 for &k in ages {
                     let stack = self.stack_ages(k);
                     for &v in views {
