@@ -211,7 +211,22 @@ fn run(cli: Cli) -> Result<i32> {
     }
 }
 
+/// Mesa's llvmpipe starts one rasteriser thread per core for every GL context and hands each
+/// frame to them; a 48x48 or 84x84 frame is one or two 64-pixel tiles, so the hand-off costs
+/// more than it spreads (measured with `adrl bench --quick`: one 48x48 view 240 -> 316 frames/s,
+/// 84x84 209 -> 283 with rasterising in the calling thread), and four actors' eight idle
+/// rasteriser threads compete with the learner's. `LP_NUM_THREADS=0` rasterises in the
+/// calling thread; a value the user set is kept. Set before any thread starts, so every
+/// process of a run (actors, learner, evaluation, the bench's peer) inherits it.
+fn render_in_the_calling_thread() {
+    if std::env::var_os("LP_NUM_THREADS").is_none() {
+        // SAFETY: called first thing in main, before this process starts any thread.
+        unsafe { std::env::set_var("LP_NUM_THREADS", "0") };
+    }
+}
+
 fn main() {
+    render_in_the_calling_thread();
     let cli = Cli::parse();
     // A command whose output goes into a pipe that closes (`adrl experiment --dry-run |
     // head`) ends quietly, as Unix tools do. Not the processes of a training: the supervisor
