@@ -527,7 +527,7 @@ fn system(args: &BenchArgs, limits: &std::collections::BTreeMap<String, f64>) ->
             // The stages alternate every 100 ticks or so: with M_w / M_c = 1 an iteration of
             // B environment steps has B / (N + 1) ticks in each stage.
             let steps = ticks * (actors as u64 + 1) / 2;
-            let sets = [
+            let mut sets = [
                 format!("run.out_dir=\"{}\"", runs.display()),
                 format!("run.total_steps={steps}"),
                 "run.log_every=50".into(),
@@ -539,7 +539,13 @@ fn system(args: &BenchArgs, limits: &std::collections::BTreeMap<String, f64>) ->
                     "ddpg.updates_per_tick={}",
                     if training { Config::load(None, &[])?.ddpg.updates_per_tick } else { 0.0 }
                 ),
-            ];
+            ]
+            .to_vec();
+            if args.quick {
+                // 300 ticks do not fill a replay to the default warm-up: start updating as
+                // soon as one batch is there, so the short form measures training too.
+                sets.push(format!("ddpg.warmup={}", Config::load(None, &[])?.ddpg.batch_size));
+            }
             let mut c = std::process::Command::new(&exe);
             c.args(["train", "--actors", &actors.to_string(), "--run-id", &id]);
             for s in &sets {
