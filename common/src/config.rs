@@ -171,14 +171,28 @@ impl Observation {
 #[serde(rename_all = "kebab-case")]
 pub enum GlobalStage {
     /// The paper (Method section): x^(w) is the output of worker w's task-dependent FC
-    /// layers (its actor's hidden layers); the global critic and actor losses, on r^c,
-    /// train those layers, the global network and g, and each worker's own losses in this
+    /// layers (its actor's hidden layers); the global critic loss, on r^c, trains those
+    /// layers, Q^c and g; the global actor loss trains mu^c only (the paper's sampled policy
+    /// gradient is taken with respect to theta^{mu^c}), and each worker's own losses in this
     /// stage use r^c too. Each worker's encoder (conv) gets gradients only from its own loss.
     Paper,
+    /// The paper's routing as this code first read it, kept for comparison: the global
+    /// actor loss -Q^c(x, mu^c(x)) also moves x, the workers' actor FC layers, so mu^c can
+    /// raise Q^c by moving its own input (suspected in the global policy's collapse on
+    /// keypoint views, docs/results-keypoints/).
+    PaperActorThroughX,
     /// The earlier routing, kept for comparison: x^(w) is the encoder's output (detached),
     /// the global losses reach the workers only through f_w into their critics' FC layers,
     /// and the workers' own losses use r.
     Encoder,
+}
+
+impl GlobalStage {
+    /// Whether x^(w) is the workers' actor hidden layers (the paper's routings) rather than
+    /// their encoders' output.
+    pub fn pools_actor_hidden(self) -> bool {
+        matches!(self, GlobalStage::Paper | GlobalStage::PaperActorThroughX)
+    }
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -335,7 +349,8 @@ pub struct AdrlConfig {
     /// eps before any deviation has been measured, with fewer than two live views, and the
     /// fixed level of the DDPG-style baselines.
     pub eps_init: f64,
-    /// How the global stage trains the workers: "paper" or "encoder" (see `GlobalStage`).
+    /// How the global stage trains the workers: "paper", "paper-actor-through-x" or
+    /// "encoder" (see `GlobalStage`).
     pub global_stage: GlobalStage,
 }
 

@@ -329,8 +329,8 @@ impl GlobalNet {
         let actor_vs = nn::VarStore::new(device);
         let feat = match pooling {
             // x^(w) = the worker actor's last hidden layer (its width is the last of net.fc).
-            Pooling::Attention(GlobalStage::Paper) => *spec.fc.last().expect("net.fc has a layer"),
-            Pooling::Attention(GlobalStage::Encoder) => spec.feature_dim(),
+            Pooling::Attention(stage) if stage.pools_actor_hidden() => *spec.fc.last().expect("net.fc has a layer"),
+            Pooling::Attention(_) => spec.feature_dim(),
             Pooling::Concat => spec.feature_dim() * views as i64,
         };
         let critic = Mlp::new(&(critic_vs.root() / "qc"), feat + spec.action_dim, &spec.fc, 1);
@@ -427,10 +427,7 @@ impl GlobalLearner {
             let h = net.actor.hidden(z);
             let a = net.actor.head(&h).tanh().detach();
             let f = net.q(z, &a);
-            let x = match stage {
-                GlobalStage::Paper => h,
-                GlobalStage::Encoder => z.shallow_clone(),
-            };
+            let x = if stage.pools_actor_hidden() { h } else { z.shallow_clone() };
             (x, f)
         };
         let (x, f) = if grad { run() } else { tch::no_grad(run) };
@@ -438,23 +435,31 @@ impl GlobalLearner {
         (pooled_state(&p, &x.transpose(0, 1)), p)
     }
 
+    /// mu^c's input in the global actor loss: x_k detached, so that the loss trains mu^c
+    /// only (the paper's policy gradient with respect to theta^{mu^c}); under
+    /// `PaperActorThroughX` x_k recomputed with its gradient to the workers' actor FC layers.
+    fn actor_input(workers: &Workers, e: &Encoded, b: &Batch, g: &Tensor, stage: GlobalStage, x: &Tensor) -> Tensor {
+        match stage {
+            GlobalStage::PaperActorThroughX => Self::pool(&workers.net, &e.detached, &b.live, g, stage, true).0,
+            GlobalStage::Paper | GlobalStage::Encoder => x.detach(),
+        }
+    }
+
     /// The joint update of the global stage on one batch of lockstep steps (all views),
     /// in two phases:
     /// 1. critics: every worker's critic on its own view (its encoder's only gradient) and
     ///    Q^c on x_k with r^c (eq:r_c); the latter trains g and, through f_w, the workers'
     ///    critic FC layers, and (paper routing) through x^(w) their actor FC layers;
-    /// 2. actors: every worker's actor on its own view and mu^c on x_k (paper routing:
-    ///    recomputed with the gradient to the workers' actor FC layers, which then take one
-    ///    Adam step on both phases' gradients; encoder routing: detached).
+    /// 2. actors: every worker's actor on its own view and mu^c on x_k detached (under
+    ///    `PaperActorThroughX`: recomputed with the gradient to the workers' actor FC
+    ///    layers); the workers' actor FC layers then take one Adam step on both phases'
+    ///    gradients.
     ///
     /// The workers' own losses use r^c under the paper routing and r under the encoder one.
     pub fn update(&mut self, workers: &mut Workers, b: &Batch, gamma: f64, tau: f64) -> GlobalLosses {
         let stage = self.stage().expect("the joint update pools with attention");
         let views = workers.members();
-        let worker_reward = match stage {
-            GlobalStage::Paper => &b.reward_c,
-            GlobalStage::Encoder => &b.reward,
-        };
+        let worker_reward = if stage.pools_actor_hidden() { &b.reward_c } else { &b.reward };
         let gb = GroupBatch::of_views(b, worker_reward);
         workers.critic_opt.zero_grad();
         workers.actor_opt.zero_grad();
@@ -478,10 +483,7 @@ impl GlobalLearner {
 
         // Phase 2: actors. The workers' actor gradients of phase 1 stay and add up.
         let la = workers.actor_losses(&gb, &e);
-        let xa = match stage {
-            GlobalStage::Paper => Self::pool(&workers.net, &e.detached, &b.live, &self.net.g, stage, true).0,
-            GlobalStage::Encoder => x.detach(),
-        };
+        let xa = Self::actor_input(workers, &e, b, &self.net.g, stage, &x);
         let lga = -value(&self.net.critic, &xa, &policy(&self.net.actor, &xa)).mean(Kind::Float);
         (la.sum(Kind::Float) + &lga).backward();
         workers.actor_opt.step();
@@ -637,7 +639,7 @@ mod tests {
 
     #[test]
     fn the_global_losses_never_reach_the_encoders_and_reach_the_workers_fc_layers_as_routed() {
-        for stage in [GlobalStage::Paper, GlobalStage::Encoder] {
+        for stage in [GlobalStage::Paper, GlobalStage::PaperActorThroughX, GlobalStage::Encoder] {
             let views = 3;
             let workers = Workers::new(&spec(), views, Device::Cpu, 1e-3, 1e-3);
             let global = GlobalLearner::new(&spec(), views, 0.1, Pooling::Attention(stage), Device::Cpu, (1e-3, 1e-3));
@@ -652,9 +654,10 @@ mod tests {
             assert_eq!(grad_sum(&workers.net, "enc."), 0.0, "{stage:?}: an encoder got a global gradient");
             assert!(grad_sum(&workers.net, "critic/q.") > 0.0, "{stage:?}: f_w must carry the gradient to Q^(w)'s FC");
             let actor_fc = grad_sum(&workers.net, "actor/mu.");
-            match stage {
-                GlobalStage::Paper => assert!(actor_fc > 0.0, "x^(w) must carry the gradient to mu^(w)'s FC"),
-                GlobalStage::Encoder => assert_eq!(actor_fc, 0.0, "x^(w) is the detached encoder output"),
+            if stage.pools_actor_hidden() {
+                assert!(actor_fc > 0.0, "{stage:?}: x^(w) must carry the gradient to mu^(w)'s FC");
+            } else {
+                assert_eq!(actor_fc, 0.0, "x^(w) is the detached encoder output");
             }
             assert!(global.net.g.grad().abs().sum(Kind::Float).double_value(&[]) > 0.0, "g must be trained");
         }
@@ -686,7 +689,7 @@ mod tests {
         // reach get another gradient (paper routing: actor and critic FC; encoder routing:
         // critic FC, through f_w); Adam's first step is about lr * sign(gradient) whatever
         // its size, so the gradients are compared through Adam's first moments.
-        for stage in [GlobalStage::Paper, GlobalStage::Encoder] {
+        for stage in [GlobalStage::Paper, GlobalStage::PaperActorThroughX, GlobalStage::Encoder] {
             let views = 2;
             let mut joint = Workers::new(&spec(), views, Device::Cpu, 1e-3, 1e-3);
             let mut g = GlobalLearner::new(&spec(), views, 0.1, Pooling::Attention(stage), Device::Cpu, (1e-3, 1e-3));
@@ -695,7 +698,7 @@ mod tests {
             let mut rng = rand::rngs::StdRng::seed_from_u64(6);
             let b = lockstep_replay(views).sample(8, None, &mut rng, Device::Cpu).unwrap();
             g.update(&mut joint, &b, 0.99, 0.01);
-            let reward = if stage == GlobalStage::Paper { &b.reward_c } else { &b.reward };
+            let reward = if stage.pools_actor_hidden() { &b.reward_c } else { &b.reward };
             alone.update(&GroupBatch::of_views(&b, reward), 0.99, 0.01, None);
             for ((n, x), (_, y)) in joint.net.encoder_variables().iter().zip(alone.net.encoder_variables()) {
                 let diff = (x - y).abs().max().double_value(&[]);
@@ -705,8 +708,34 @@ mod tests {
                 moments(&joint, part).iter().zip(moments(&alone, part)).map(|(p, q)| (p - q).abs()).fold(0f32, f32::max)
             };
             assert!(moved("q.fc") > 0.0, "{stage:?}: the critic FC layers got no global gradient");
-            if stage == GlobalStage::Paper {
+            if stage.pools_actor_hidden() {
                 assert!(moved("mu.fc") > 0.0, "{stage:?}: the actor FC layers got no global gradient");
+            }
+        }
+    }
+
+    #[test]
+    fn the_global_actor_loss_trains_mu_c_alone_except_under_the_through_x_routing() {
+        for stage in [GlobalStage::Paper, GlobalStage::PaperActorThroughX, GlobalStage::Encoder] {
+            let views = 2;
+            let workers = Workers::new(&spec(), views, Device::Cpu, 1e-3, 1e-3);
+            let global = GlobalLearner::new(&spec(), views, 0.1, Pooling::Attention(stage), Device::Cpu, (1e-3, 1e-3));
+            let mut rng = rand::rngs::StdRng::seed_from_u64(7);
+            let b = lockstep_replay(views).sample(8, None, &mut rng, Device::Cpu).unwrap();
+            let e = workers.encode(&GroupBatch::of_views(&b, &b.reward_c));
+            let (x, _) = GlobalLearner::pool(&workers.net, &e.detached, &b.live, &global.net.g, stage, true);
+            let xa = GlobalLearner::actor_input(&workers, &e, &b, &global.net.g, stage, &x);
+            (-value(&global.net.critic, &xa, &policy(&global.net.actor, &xa)).mean(Kind::Float)).backward();
+            let actor_fc = grad_sum(&workers.net, "actor/mu.");
+            let mu_c: f64 = sorted_variables(&global.net.actor_vs, "")
+                .iter()
+                .map(|(_, t)| t.grad().abs().sum(Kind::Float).double_value(&[]))
+                .sum();
+            assert!(mu_c > 0.0, "{stage:?}: mu^c got no gradient");
+            if stage == GlobalStage::PaperActorThroughX {
+                assert!(actor_fc > 0.0, "{stage:?}: the global actor loss must reach mu^(w)'s FC");
+            } else {
+                assert_eq!(actor_fc, 0.0, "{stage:?}: the global actor loss moved the workers' actor FC");
             }
         }
     }

@@ -93,7 +93,7 @@ impl MethodKind for Adrl {
 /// Which layers x^(w) comes from under each routing of the global stage.
 pub fn feature_source(stage: GlobalStage) -> FeatureSource {
     match stage {
-        GlobalStage::Paper => FeatureSource::ActorHidden,
+        GlobalStage::Paper | GlobalStage::PaperActorThroughX => FeatureSource::ActorHidden,
         GlobalStage::Encoder => FeatureSource::Encoder,
     }
 }
