@@ -262,6 +262,19 @@ pub struct NetConfig {
     /// core: the learner's update runs while the actors wait for the next control, so the
     /// cores they leave idle then are the learner's (docs/bench.md).
     pub learner_threads: i32,
+    /// How the workers' updates use those threads: "members" (each thread updates its own
+    /// group of workers with one libtorch thread) or "intra-op" (all workers in the same
+    /// kernels, each kernel split over the threads by libtorch). The same computation
+    /// either way; which is faster depends on what the actors leave idle (docs/bench.md).
+    pub learner_parallelism: LearnerParallelism,
+}
+
+/// `net.learner_parallelism`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum LearnerParallelism {
+    Members,
+    IntraOp,
 }
 
 impl Config {
@@ -273,6 +286,7 @@ impl Config {
         let normal = |c: &Config| {
             let mut c = c.clone();
             c.net.learner_threads = 0;
+            c.net.learner_parallelism = LearnerParallelism::Members;
             c.runtime.listen = None;
             c.runtime.remote_views.clear();
             c.runtime.zenoh_config = None;
@@ -302,6 +316,14 @@ impl NetConfig {
         match self.learner_threads {
             0 => std::thread::available_parallelism().map_or(1, |n| n.get() as i32),
             n => n,
+        }
+    }
+
+    /// Threads the workers' update spreads its members over (`learner_parallelism`).
+    pub fn member_threads(&self) -> usize {
+        match self.learner_parallelism {
+            LearnerParallelism::Members => self.learner_threads() as usize,
+            LearnerParallelism::IntraOp => 1,
         }
     }
 }
@@ -493,6 +515,7 @@ impl Default for NetConfig {
             fc: vec![600, 400],
             device: "cpu".into(),
             learner_threads: 0,
+            learner_parallelism: LearnerParallelism::Members,
         }
     }
 }

@@ -256,6 +256,11 @@ impl EnsembleLinear {
     pub fn forward(&self, x: &Tensor) -> Tensor {
         self.bs.baddbmm(x, &self.ws, 1.0, 1.0)
     }
+
+    /// The same layer with `f` applied to each variable (weight, then bias).
+    pub fn map(&self, f: &mut dyn FnMut(&Tensor) -> Tensor) -> EnsembleLinear {
+        EnsembleLinear { ws: f(&self.ws), bs: f(&self.bs) }
+    }
 }
 
 /// N MLPs at once: ReLU between the layers, a linear (small) output layer.
@@ -295,6 +300,11 @@ impl EnsembleMlp {
 
     pub fn hidden_dim(&self) -> i64 {
         self.layers.last().expect("an output layer").ws.size()[1]
+    }
+
+    /// The same MLP with `f` applied to each variable, layer by layer.
+    pub fn map(&self, f: &mut dyn FnMut(&Tensor) -> Tensor) -> EnsembleMlp {
+        EnsembleMlp { layers: self.layers.iter().map(|l| l.map(f)).collect() }
     }
 }
 
@@ -382,6 +392,16 @@ impl EnsembleEncoder {
             None => x,
         }
     }
+
+    /// The same encoder with `f` applied to each variable.
+    pub fn map(&self, f: &mut dyn FnMut(&Tensor) -> Tensor) -> EnsembleEncoder {
+        EnsembleEncoder {
+            input: self.input,
+            convs: self.convs.iter().map(|(w, b, stride)| (f(w), f(b), *stride)).collect(),
+            layers: self.layers.iter().map(|l| l.map(f)).collect(),
+            bottleneck: self.bottleneck.as_ref().map(|(l, w, b)| (l.map(f), f(w), f(b))),
+        }
+    }
 }
 
 /// N workers, each its own encoder + actor mu^(w) + critic Q^(w), with their parameters
@@ -398,24 +418,20 @@ pub struct WorkerNet {
     /// Every variable of each store in one buffer (`flatten_variables`).
     pub critic_flat: Tensor,
     pub actor_flat: Tensor,
+    pub layers: WorkerLayers,
+}
+
+/// The layers of N stacked workers: what their forward passes use. `WorkerNet` owns one
+/// over all its members; `WorkerNet::member_slice` makes one over some of them (views of the
+/// same parameters) for the learner's member-parallel update.
+#[derive(Debug)]
+pub struct WorkerLayers {
     pub encoder: EnsembleEncoder,
     pub critic: EnsembleMlp,
     pub actor: EnsembleMlp,
 }
 
-impl WorkerNet {
-    pub fn new(spec: &NetSpec, members: usize, device: Device) -> WorkerNet {
-        let n = members as i64;
-        let critic_vs = nn::VarStore::new(device);
-        let actor_vs = nn::VarStore::new(device);
-        let feat = spec.feature_dim();
-        let encoder = EnsembleEncoder::new(&(critic_vs.root() / "enc"), spec, n);
-        let critic = EnsembleMlp::new(&(critic_vs.root() / "q"), n, feat + spec.action_dim, &spec.fc, 1);
-        let actor = EnsembleMlp::new(&(actor_vs.root() / "mu"), n, feat, &spec.fc, spec.action_dim);
-        let (critic_flat, actor_flat) = (flatten_variables(&critic_vs), flatten_variables(&actor_vs));
-        WorkerNet { spec: spec.clone(), members, critic_vs, actor_vs, critic_flat, actor_flat, encoder, critic, actor }
-    }
-
+impl WorkerLayers {
     /// Each member's observations ([B, ...], N of them) -> z [N, B, F].
     pub fn features(&self, obs: &[Tensor]) -> Tensor {
         self.encoder.forward(obs)
@@ -430,12 +446,76 @@ impl WorkerNet {
     pub fn q(&self, z: &Tensor, action: &Tensor) -> Tensor {
         self.critic.forward(&Tensor::cat(&[z, action], 2))
     }
+}
+
+/// Members `first..first + count` of a `WorkerNet`, as their own layers.
+pub struct MemberSlice {
+    pub layers: WorkerLayers,
+    /// The slices' variables of each store in `WorkerLayers::map` order (encoder, Q; mu).
+    pub critic_vars: Vec<Tensor>,
+    pub actor_vars: Vec<Tensor>,
+}
+
+impl WorkerNet {
+    pub fn new(spec: &NetSpec, members: usize, device: Device) -> WorkerNet {
+        let n = members as i64;
+        let critic_vs = nn::VarStore::new(device);
+        let actor_vs = nn::VarStore::new(device);
+        let feat = spec.feature_dim();
+        let encoder = EnsembleEncoder::new(&(critic_vs.root() / "enc"), spec, n);
+        let critic = EnsembleMlp::new(&(critic_vs.root() / "q"), n, feat + spec.action_dim, &spec.fc, 1);
+        let actor = EnsembleMlp::new(&(actor_vs.root() / "mu"), n, feat, &spec.fc, spec.action_dim);
+        let (critic_flat, actor_flat) = (flatten_variables(&critic_vs), flatten_variables(&actor_vs));
+        let layers = WorkerLayers { encoder, critic, actor };
+        WorkerNet { spec: spec.clone(), members, critic_vs, actor_vs, critic_flat, actor_flat, layers }
+    }
+
+    /// Each member's observations ([B, ...], N of them) -> z [N, B, F].
+    pub fn features(&self, obs: &[Tensor]) -> Tensor {
+        self.layers.features(obs)
+    }
+
+    /// mu^(w)(z) in [-1, 1]: [N, B, A].
+    pub fn act(&self, z: &Tensor) -> Tensor {
+        self.layers.act(z)
+    }
+
+    /// Q^(w)(z, a): [N, B, 1].
+    pub fn q(&self, z: &Tensor, action: &Tensor) -> Tensor {
+        self.layers.q(z, action)
+    }
+
+    /// Members `first..first + count` as layers of their own whose variables are views of
+    /// this network's (every variable is member-first, so each slice is contiguous). With
+    /// `leaves`, each slice is detached into an autograd leaf of its own: a loss on the slice
+    /// puts its gradient on the slice's variables and nowhere else, so slices of different
+    /// members can train in different threads at once (their graphs share nothing).
+    pub fn member_slice(&self, first: usize, count: usize, leaves: bool) -> MemberSlice {
+        let slice = |t: &Tensor| {
+            let s = t.narrow(0, first as i64, count as i64);
+            if leaves { s.detach().set_requires_grad(true) } else { s }
+        };
+        let (mut critic_vars, mut actor_vars) = (Vec::new(), Vec::new());
+        let mut critic_side = |t: &Tensor| {
+            let s = slice(t);
+            critic_vars.push(s.shallow_clone());
+            s
+        };
+        let encoder = self.layers.encoder.map(&mut critic_side);
+        let critic = self.layers.critic.map(&mut critic_side);
+        let actor = self.layers.actor.map(&mut |t: &Tensor| {
+            let s = slice(t);
+            actor_vars.push(s.shallow_clone());
+            s
+        });
+        MemberSlice { layers: WorkerLayers { encoder, critic, actor }, critic_vars, actor_vars }
+    }
 
     /// Size of x^(w) from `source`.
     pub fn reported_dim(&self, source: FeatureSource) -> i64 {
         match source {
             FeatureSource::Encoder => self.spec.feature_dim(),
-            FeatureSource::ActorHidden => self.actor.hidden_dim(),
+            FeatureSource::ActorHidden => self.layers.actor.hidden_dim(),
         }
     }
 
@@ -448,8 +528,8 @@ impl WorkerNet {
         tch::no_grad(|| {
             let input = self.spec.input_tensor(&flat, n, self.device());
             let z = self.features(&(0..n).map(|m| input.narrow(0, m, 1)).collect::<Vec<_>>());
-            let h = self.actor.hidden(&z);
-            let a = self.actor.head(&h).tanh();
+            let h = self.layers.actor.hidden(&z);
+            let a = self.layers.actor.head(&h).tanh();
             let f = self.q(&z, &a);
             let x = match source {
                 FeatureSource::Encoder => z,
@@ -689,17 +769,8 @@ impl Adam {
     /// One Adam step on every parameter (those without a gradient see zeros).
     pub fn step(&mut self) {
         self.home_gradients();
-        self.steps += 1;
+        let step = self.next_step();
         let (b1, b2) = (self.beta1, self.beta2);
-        let step = AdamStep {
-            b1: b1 as f32,
-            b2: b2 as f32,
-            a1: (1.0 - b1) as f32,
-            a2: (1.0 - b2) as f32,
-            lr_c1: (self.lr / (1.0 - b1.powi(self.steps as i32))) as f32,
-            inv_sqrt_c2: (1.0 / (1.0 - b2.powi(self.steps as i32)).sqrt()) as f32,
-            eps: self.eps as f32,
-        };
         if self.flat.device() == Device::Cpu {
             // SAFETY: the four buffers are distinct contiguous float tensors of one length
             // made in `new` (checked in `cpu_slice`), and nothing else uses them during the
@@ -720,6 +791,31 @@ impl Adam {
             let denom = self.v.clamp_min(1e-30).sqrt_().g_mul_scalar_(step.inv_sqrt_c2 as f64).g_add_scalar_(self.eps);
             let _ = self.flat.addcdiv_(&(&self.m * (-(step.lr_c1 as f64))), &denom);
         });
+    }
+
+    /// Count one more step and return its coefficients.
+    fn next_step(&mut self) -> AdamStep {
+        self.steps += 1;
+        let (b1, b2) = (self.beta1, self.beta2);
+        AdamStep {
+            b1: b1 as f32,
+            b2: b2 as f32,
+            a1: (1.0 - b1) as f32,
+            a2: (1.0 - b2) as f32,
+            lr_c1: (self.lr / (1.0 - b1.powi(self.steps as i32))) as f32,
+            inv_sqrt_c2: (1.0 / (1.0 - b2.powi(self.steps as i32)).sqrt()) as f32,
+            eps: self.eps as f32,
+        }
+    }
+
+    /// One step to be taken slice by slice (`AdamSlices::step`), on CPU: the step count
+    /// moves on now, as `step` would move it. The flat gradient buffer is not used: each
+    /// slice brings its own gradient.
+    pub fn slices_for_next_step(&mut self) -> AdamSlices {
+        assert_eq!(self.flat.device(), Device::Cpu, "a step by slices runs on CPU stores");
+        let step = self.next_step();
+        let addr = |t: &Tensor| t.data_ptr() as usize;
+        AdamSlices { step, p: addr(&self.flat), m: addr(&self.m), v: addr(&self.v), len: self.flat.numel() }
     }
 
     /// Per-parameter views of a moment buffer.
@@ -816,6 +912,48 @@ impl AdamStep {
     }
 }
 
+/// One Adam step over a CPU store, to be taken in parts: each part is a contiguous slice of
+/// the store (a `MemberSlice` variable) with its own gradient, and parts of different
+/// threads may run at once. Holds the buffers' addresses only (so it can go to threads).
+#[derive(Debug, Clone, Copy)]
+pub struct AdamSlices {
+    step: AdamStep,
+    p: usize,
+    m: usize,
+    v: usize,
+    len: usize,
+}
+
+impl AdamSlices {
+    /// Step the parameters that `slice` views with `slice`'s gradient (zeros without one,
+    /// as `Adam::step` treats a parameter without a gradient).
+    ///
+    /// # Safety
+    /// `slice` must view this step's store, the `Adam` must outlive the call, and no other
+    /// thread may step, read or write the same elements (or their moments) meanwhile.
+    pub unsafe fn step(&self, slice: &Tensor) {
+        let (start, n) = ((slice.data_ptr() as usize).wrapping_sub(self.p) / 4, slice.numel());
+        assert!(
+            slice.device() == Device::Cpu
+                && slice.kind() == Kind::Float
+                && slice.is_contiguous()
+                && slice.data_ptr() as usize >= self.p
+                && start + n <= self.len,
+            "a slice stepped by Adam must be a contiguous part of its store"
+        );
+        let grad = slice.grad();
+        let grad = if grad.defined() { grad.contiguous() } else { slice.zeros_like() };
+        // SAFETY: start..start + n lies in the store and its moments (checked above; the three
+        // buffers have one length), the gradient is a tensor of n floats of its own, and the
+        // caller guarantees that nothing else touches these elements.
+        unsafe {
+            let at = |base: usize| std::slice::from_raw_parts_mut((base as *mut f32).add(start), n);
+            let g = std::slice::from_raw_parts(grad.data_ptr() as *const f32, n);
+            self.step.run(at(self.p), g, at(self.m), at(self.v));
+        }
+    }
+}
+
 /// A new contiguous CPU float tensor of `shape` whose elements `fill` writes, in memory
 /// order: for inputs built element by element, without a second copy through a Vec.
 pub fn filled_cpu_tensor(shape: &[i64], fill: impl FnOnce(&mut [f32])) -> Tensor {
@@ -834,7 +972,7 @@ pub fn filled_cpu_tensor(shape: &[i64], fill: impl FnOnce(&mut [f32])) -> Tensor
 unsafe fn cpu_slice(t: &Tensor) -> &mut [f32] {
     assert!(
         t.device() == Device::Cpu && t.kind() == Kind::Float && t.is_contiguous(),
-        "a flat parameter buffer must be a contiguous CPU float tensor"
+        "the fused CPU passes need a contiguous CPU float tensor"
     );
     // SAFETY: a contiguous float tensor holds numel f32 values from data_ptr (the caller
     // guarantees exclusive access).

@@ -8,7 +8,7 @@
 use std::path::PathBuf;
 use std::time::Instant;
 
-use adrl_common::config::{Config, Task};
+use adrl_common::config::{Config, LearnerParallelism, Task};
 use adrl_common::envs::{MultiViewEnv, ObsShape, TaskShape};
 use adrl_common::nets::NetSpec;
 use adrl_learner::replay::{Arrival, Replay};
@@ -148,20 +148,40 @@ fn learner_rows(
             group.update(&batch, d.gamma, d.tau, None);
         }))
     })?;
-    // With the threads the learner runs on (`net.learner_threads`, 0 = one per core).
+    // With the threads the learner runs on (`net.learner_threads`, 0 = one per core), both
+    // ways of using them (`net.learner_parallelism`); the configured one is the learner's.
     let threads = cfg.net.learner_threads();
-    let threaded = if threads > 1 {
+    let mut threaded = Vec::new();
+    if threads > 1 {
         tch::set_num_threads(threads);
-        let m = measure("learner", &format!("{label}: 4 workers, batched, {threads} threads"), "ms", reps, || {
-            Ok(per(&mut || {
-                group.update(&batch, d.gamma, d.tau, None);
-            }))
-        });
+        let intra_op =
+            measure("learner", &format!("{label}: 4 workers, batched, {threads} intra-op threads"), "ms", reps, || {
+                Ok(per(&mut || {
+                    group.update(&batch, d.gamma, d.tau, None);
+                }))
+            });
         tch::set_num_threads(1);
-        Some(m?)
-    } else {
-        None
-    };
+        group.member_threads = threads.min(views as i32) as usize;
+        let members =
+            measure("learner", &format!("{label}: 4 workers, members on {threads} threads"), "ms", reps, || {
+                Ok(per(&mut || {
+                    group.update(&batch, d.gamma, d.tau, None);
+                }))
+            });
+        group.member_threads = 1;
+        let (intra_op, members) = (intra_op?, members?);
+        println!(
+            "{:<10} {:<44} {:>12.2} {:<14}",
+            "learner",
+            "  members on threads vs intra-op",
+            intra_op.median / members.median,
+            "x"
+        );
+        threaded = match cfg.net.learner_parallelism {
+            LearnerParallelism::Members => vec![members, intra_op],
+            LearnerParallelism::IntraOp => vec![intra_op, members],
+        };
+    }
     let sequential =
         measure("learner", &format!("{label}: 4 workers, one update each, one after another"), "ms", reps, || {
             Ok(per(&mut || {
@@ -243,7 +263,7 @@ fn learner_rows(
             global.update(&mut group, &lb, d.gamma, d.tau);
         }))
     })?);
-    let cost = UpdateCost { one_thread_ms: batched.median, threaded_ms: threaded.as_ref().map(|m| m.median) };
+    let cost = UpdateCost { one_thread_ms: batched.median, threaded_ms: threaded.first().map(|m| m.median) };
     rows.insert(0, sequential);
     rows.extend(threaded);
     rows.insert(0, batched);
@@ -512,6 +532,7 @@ fn system(args: &BenchArgs, limits: &std::collections::BTreeMap<String, f64>) ->
         [1usize, 2, 4].iter().flat_map(|&a| [(a, false, None), (a, true, None)]).collect();
     if Config::load(None, &[])?.net.learner_threads() > 1 {
         cases.push((4, true, Some(Variant::OneThread)));
+        cases.push((4, true, Some(Variant::OtherParallelism)));
     }
     cases.push((4, true, Some(Variant::NoOverlap)));
     for (actors, training, variant) in cases {
@@ -519,6 +540,14 @@ fn system(args: &BenchArgs, limits: &std::collections::BTreeMap<String, f64>) ->
             let (suffix, tag, set) = match variant {
                 None => ("", "", None),
                 Some(Variant::OneThread) => (", 1 learner thread(s)", "-t1", Some("net.learner_threads=1")),
+                Some(Variant::OtherParallelism) => match Config::load(None, &[])?.net.learner_parallelism {
+                    LearnerParallelism::Members => {
+                        (", intra-op threads", "-intra-op", Some("net.learner_parallelism=\"intra-op\""))
+                    }
+                    LearnerParallelism::IntraOp => {
+                        (", members on threads", "-members", Some("net.learner_parallelism=\"members\""))
+                    }
+                },
                 Some(Variant::NoOverlap) => {
                     (", ticks wait for updates", "-serial", Some("runtime.overlap_updates=false"))
                 }
@@ -611,6 +640,8 @@ fn system(args: &BenchArgs, limits: &std::collections::BTreeMap<String, f64>) ->
 #[derive(Clone, Copy)]
 enum Variant {
     OneThread,
+    /// The `net.learner_parallelism` the default config does not use.
+    OtherParallelism,
     NoOverlap,
 }
 

@@ -15,7 +15,8 @@ use std::collections::HashMap;
 
 use adrl_common::config::GlobalStage;
 use adrl_common::nets::{
-    Adam, Mlp, NetSpec, WorkerNet, flatten_variables, policy, soft_update, sorted_variables, value,
+    Adam, AdamSlices, MemberSlice, Mlp, NetSpec, WorkerLayers, WorkerNet, flatten_variables, policy, soft_update,
+    sorted_variables, value,
 };
 use tch::{Device, Kind, Tensor, nn};
 
@@ -28,6 +29,10 @@ pub struct Workers {
     pub target: WorkerNet,
     pub critic_opt: Adam,
     pub actor_opt: Adam,
+    /// Threads that `update` spreads the members over (`net.worker_parallelism = "members"`),
+    /// each running its group's update on one libtorch thread; 1: all members in the same
+    /// kernels on the calling thread's libtorch threads.
+    pub member_threads: usize,
 }
 
 #[derive(Debug, Clone, Copy, Default, serde::Serialize)]
@@ -75,15 +80,21 @@ impl GroupBatch {
     /// One batch per worker, each of that worker's own (one-view) replay.
     /// Member `m` alone, as a one-member group (its slice of every field).
     pub fn member(&self, m: usize) -> GroupBatch {
-        let one = |t: &Tensor| t.narrow(0, m as i64, 1);
+        self.members(m, 1)
+    }
+
+    /// Members `first..first + count`, as a group of their own.
+    pub fn members(&self, first: usize, count: usize) -> GroupBatch {
+        let part = |t: &Tensor| t.narrow(0, first as i64, count as i64);
+        let shallow = |v: &[Tensor]| v[first..first + count].iter().map(|t| t.shallow_clone()).collect();
         GroupBatch {
-            obs: vec![self.obs[m].shallow_clone()],
-            next_obs: vec![self.next_obs[m].shallow_clone()],
-            action: one(&self.action),
-            reward: one(&self.reward),
-            terminated: one(&self.terminated),
-            live: one(&self.live),
-            both_live: one(&self.both_live),
+            obs: shallow(&self.obs),
+            next_obs: shallow(&self.next_obs),
+            action: part(&self.action),
+            reward: part(&self.reward),
+            terminated: part(&self.terminated),
+            live: part(&self.live),
+            both_live: part(&self.both_live),
         }
     }
 
@@ -132,7 +143,16 @@ impl Workers {
         target.copy_from(&net);
         let critic_opt = Adam::new(&net.critic_flat, sorted_variables(&net.critic_vs, ""), critic_lr);
         let actor_opt = Adam::new(&net.actor_flat, sorted_variables(&net.actor_vs, ""), actor_lr);
-        Workers { net, target, critic_opt, actor_opt }
+        Workers { net, target, critic_opt, actor_opt, member_threads: 1 }
+    }
+
+    /// Spread `update` over `threads` groups of members (CPU only; 1 or a single member:
+    /// no spreading).
+    pub fn with_member_threads(mut self, threads: usize) -> Workers {
+        if self.net.device() == Device::Cpu {
+            self.member_threads = threads.clamp(1, self.members());
+        }
+        self
     }
 
     pub fn members(&self) -> usize {
@@ -140,27 +160,19 @@ impl Workers {
     }
 
     pub fn encode(&self, b: &GroupBatch) -> Encoded {
-        let z = self.net.features(&b.obs);
-        let z_next = tch::no_grad(|| self.target.features(&b.next_obs));
-        Encoded { detached: z.detach(), z, z_next }
+        encode(&self.net.layers, &self.target.layers, b)
     }
 
     /// Per member, the masked mean of squared TD errors: y = r + gamma (1 - terminated)
     /// Q'(s', mu'(s')). [N]
     pub fn critic_losses(&self, b: &GroupBatch, e: &Encoded, gamma: f64) -> Tensor {
-        let q = self.net.q(&e.z, &b.action);
-        let y: Tensor = tch::no_grad(|| {
-            let qn = self.target.q(&e.z_next, &self.target.act(&e.z_next));
-            &b.reward + (1.0 - &b.terminated) * qn * gamma
-        });
-        masked_means(&(q - y).square(), &b.both_live)
+        critic_losses(&self.net.layers, &self.target.layers, b, e, gamma)
     }
 
     /// Per member, -Q(s, mu(s)) on the detached features of the critic's pass: the actor
     /// loss trains mu only (the encoder belongs to the critic). [N]
     pub fn actor_losses(&self, b: &GroupBatch, e: &Encoded) -> Tensor {
-        let q = self.net.q(&e.detached, &self.net.act(&e.detached));
-        -masked_means(&q, &b.live)
+        actor_losses(&self.net.layers, b, e)
     }
 
     /// One DDPG update of every worker on its part of the batch; `active` (default: all)
@@ -170,10 +182,10 @@ impl Workers {
             Tensor::from_slice(&a.iter().map(|&x| if x { 1f32 } else { 0.0 }).collect::<Vec<_>>())
                 .to_device(self.net.device())
         });
-        let weighted = |l: &Tensor| match &weight {
-            Some(w) => (l * w).sum(Kind::Float),
-            None => l.sum(Kind::Float),
-        };
+        if self.member_threads > 1 {
+            return self.update_member_groups(b, gamma, tau, weight);
+        }
+        let weighted = |l: &Tensor| weighted_sum(l, weight.as_ref());
         self.critic_opt.zero_grad();
         let e = self.encode(b);
         let lc = self.critic_losses(b, &e, gamma);
@@ -187,6 +199,51 @@ impl Workers {
         losses_of(&lc, &la)
     }
 
+    /// `update` with the members split into `member_threads` groups, each updated on a
+    /// thread of its own with one libtorch thread: the same computation per member (its
+    /// losses reach only its own parameters, and Adam is elementwise), in coarse parallel
+    /// pieces. Two threads of intra-op parallelism meet at every kernel, so an actor holding
+    /// one core stalls both; here it delays one group (docs/bench.md).
+    fn update_member_groups(&mut self, b: &GroupBatch, gamma: f64, tau: f64, weight: Option<Tensor>) -> Vec<Losses> {
+        let (n, groups) = (self.members(), self.member_threads);
+        let (critic_step, actor_step) = (self.critic_opt.slices_for_next_step(), self.actor_opt.slices_for_next_step());
+        let jobs: Vec<MemberGroupUpdate> = (0..groups)
+            .map(|g| {
+                let (first, end) = (g * n / groups, (g + 1) * n / groups);
+                MemberGroupUpdate {
+                    net: self.net.member_slice(first, end - first, true),
+                    target: self.target.member_slice(first, end - first, false),
+                    batch: b.members(first, end - first),
+                    weight: weight.as_ref().map(|w| w.narrow(0, first as i64, (end - first) as i64)),
+                }
+            })
+            .collect();
+        let outer_threads = tch::get_num_threads();
+        let run = move |job: MemberGroupUpdate| {
+            tch::set_num_threads(1);
+            job.run(gamma, tau, critic_step, actor_step)
+        };
+        let results: Vec<(Tensor, Tensor)> = std::thread::scope(|scope| {
+            let mut jobs = jobs;
+            let own = jobs.remove(0);
+            let others: Vec<_> = jobs
+                .into_iter()
+                .map(|job| {
+                    scope.spawn(move || {
+                        adrl_common::nets::flush_denormals();
+                        run(job)
+                    })
+                })
+                .collect();
+            let mut out = vec![run(own)];
+            out.extend(others.into_iter().map(|h| h.join().unwrap_or_else(|p| std::panic::resume_unwind(p))));
+            out
+        });
+        tch::set_num_threads(outer_threads);
+        let (lc, la): (Vec<Tensor>, Vec<Tensor>) = results.into_iter().unzip();
+        losses_of(&Tensor::cat(&lc, 0), &Tensor::cat(&la, 0))
+    }
+
     pub fn soft_update(&mut self, tau: f64) {
         soft_update(&self.target.critic_flat, &self.net.critic_flat, tau);
         soft_update(&self.target.actor_flat, &self.net.actor_flat, tau);
@@ -197,7 +254,7 @@ impl Workers {
         tch::no_grad(|| {
             let z = self.net.features(&b.obs);
             let q = self.net.q(&z, &b.action);
-            let pre = self.net.actor.forward(&z);
+            let pre = self.net.layers.actor.forward(&z);
             (0..self.members() as i64).map(|m| Diagnostics::of(&q.get(m), &mc.get(m), &pre.get(m))).collect()
         })
     }
@@ -220,6 +277,72 @@ impl Workers {
     pub fn load_named(&mut self, prefix: &str, saved: &HashMap<String, Tensor>) -> anyhow::Result<()> {
         crate::algorithms::copy_saved(self.named_tensors(prefix), saved)?;
         load_optimisers(prefix, [&mut self.critic_opt, &mut self.actor_opt], saved)
+    }
+}
+
+/// `Workers::encode` on any layers (all members, or a `MemberSlice`'s).
+fn encode(net: &WorkerLayers, target: &WorkerLayers, b: &GroupBatch) -> Encoded {
+    let z = net.features(&b.obs);
+    let z_next = tch::no_grad(|| target.features(&b.next_obs));
+    Encoded { detached: z.detach(), z, z_next }
+}
+
+/// `Workers::critic_losses` on any layers.
+fn critic_losses(net: &WorkerLayers, target: &WorkerLayers, b: &GroupBatch, e: &Encoded, gamma: f64) -> Tensor {
+    let q = net.q(&e.z, &b.action);
+    let y: Tensor = tch::no_grad(|| {
+        let qn = target.q(&e.z_next, &target.act(&e.z_next));
+        &b.reward + (1.0 - &b.terminated) * qn * gamma
+    });
+    masked_means(&(q - y).square(), &b.both_live)
+}
+
+/// `Workers::actor_losses` on any layers.
+fn actor_losses(net: &WorkerLayers, b: &GroupBatch, e: &Encoded) -> Tensor {
+    let q = net.q(&e.detached, &net.act(&e.detached));
+    -masked_means(&q, &b.live)
+}
+
+/// The sum of per-member losses [N], each weighted where `weight` [N] is given.
+fn weighted_sum(losses: &Tensor, weight: Option<&Tensor>) -> Tensor {
+    match weight {
+        Some(w) => (losses * w).sum(Kind::Float),
+        None => losses.sum(Kind::Float),
+    }
+}
+
+/// One group's share of `Workers::update_member_groups`: owned views of its members'
+/// parameters and batch, so that it can run on a thread of its own.
+struct MemberGroupUpdate {
+    net: MemberSlice,
+    target: MemberSlice,
+    batch: GroupBatch,
+    weight: Option<Tensor>,
+}
+
+impl MemberGroupUpdate {
+    /// `Workers::update`'s steps on this group: critic loss, its Adam step, actor loss on
+    /// the stepped critic, its Adam step, target update. Returns the losses ([k], [k]).
+    fn run(self, gamma: f64, tau: f64, critic_step: AdamSlices, actor_step: AdamSlices) -> (Tensor, Tensor) {
+        let (net, target, b) = (&self.net.layers, &self.target.layers, &self.batch);
+        let e = encode(net, target, b);
+        let lc = critic_losses(net, target, b, &e, gamma);
+        weighted_sum(&lc, self.weight.as_ref()).backward();
+        // SAFETY: each group's slices are its own members' parts of the stores, disjoint from
+        // every other group's; the stores' `Adam`s outlive the scope these groups run in,
+        // and nothing else uses the stores until every group is done.
+        unsafe { self.net.critic_vars.iter().for_each(|v| critic_step.step(v)) };
+        let la = actor_losses(net, b, &e);
+        weighted_sum(&la, self.weight.as_ref()).backward();
+        // SAFETY: as for the critic's step.
+        unsafe { self.net.actor_vars.iter().for_each(|v| actor_step.step(v)) };
+        tch::no_grad(|| {
+            let pairs = self.target.critic_vars.iter().zip(&self.net.critic_vars);
+            for (t, s) in pairs.chain(self.target.actor_vars.iter().zip(&self.net.actor_vars)) {
+                let _ = t.shallow_clone().lerp_(s, tau);
+            }
+        });
+        (lc.detach(), la.detach())
     }
 }
 
@@ -424,8 +547,8 @@ impl GlobalLearner {
         grad: bool,
     ) -> (Tensor, Tensor) {
         let run = || {
-            let h = net.actor.hidden(z);
-            let a = net.actor.head(&h).tanh().detach();
+            let h = net.layers.actor.hidden(z);
+            let a = net.layers.actor.head(&h).tanh().detach();
             let f = net.q(z, &a);
             let x = if stage.pools_actor_hidden() { h } else { z.shallow_clone() };
             (x, f)
@@ -762,6 +885,40 @@ mod tests {
             let (a, b) = (together.net.member_params(m), one.net.member_params(0));
             let diff = a.iter().zip(&b).map(|(x, y)| (x - y).abs()).fold(0f32, f32::max);
             assert!(diff < 1e-5, "worker {m} differs by {diff} when updated in a group");
+        }
+    }
+
+    #[test]
+    fn spreading_the_members_over_threads_computes_the_batched_update() {
+        // `net.learner_parallelism = "members"`: the same networks, targets and Adam
+        // moments after a few updates (one worker left out of one of them) as the batched
+        // update on one thread, with the members split evenly and unevenly.
+        let views = 3;
+        let mut rng = rand::rngs::StdRng::seed_from_u64(11);
+        let replay = lockstep_replay(views);
+        let batches: Vec<Batch> = (0..3).map(|_| replay.sample(8, None, &mut rng, Device::Cpu).unwrap()).collect();
+        let train = |threads: usize| {
+            tch::manual_seed(5);
+            let mut w = Workers::new(&spec(), views, Device::Cpu, 1e-3, 1e-3).with_member_threads(threads);
+            let mut losses = Vec::new();
+            for (i, b) in batches.iter().enumerate() {
+                let active = [true, i != 1, true];
+                losses.extend(w.update(&GroupBatch::of_views(b, &b.reward), 0.99, 0.01, Some(&active)));
+            }
+            (w, losses)
+        };
+        let (serial, serial_losses) = train(1);
+        assert_eq!(serial.member_threads, 1);
+        for threads in [2, 3] {
+            let (spread, losses) = train(threads);
+            assert_eq!(spread.member_threads, threads);
+            for ((name, a), (_, b)) in serial.named_tensors("w").iter().zip(spread.named_tensors("w")) {
+                let diff = (a - &b).abs().max().double_value(&[]);
+                assert!(diff < 1e-6, "{name} differs by {diff} with the members on {threads} threads");
+            }
+            for (a, b) in serial_losses.iter().zip(&losses) {
+                assert!((a.critic - b.critic).abs() < 1e-6 && (a.actor - b.actor).abs() < 1e-6, "{a:?} / {b:?}");
+            }
         }
     }
 

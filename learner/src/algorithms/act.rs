@@ -44,7 +44,8 @@ impl MethodKind for Act {
         Ok(Act {
             cfg: cfg.clone(),
             rule,
-            workers: Workers::new(&spec, ctx.views(), ctx.device, d.actor_lr, d.critic_lr),
+            workers: Workers::new(&spec, ctx.views(), ctx.device, d.actor_lr, d.critic_lr)
+                .with_member_threads(ctx.cfg.net.member_threads()),
             book: Bookkeeping::new(vec![ctx.replay(ctx.views())]),
         })
     }

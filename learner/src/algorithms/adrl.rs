@@ -66,7 +66,8 @@ impl MethodKind for Adrl {
         let schedule = Schedule::new(&cfg.adrl, cfg.run.total_steps, views);
         Ok(Adrl {
             cfg: cfg.clone(),
-            workers: Workers::new(&spec, views, ctx.device, d.actor_lr, d.critic_lr),
+            workers: Workers::new(&spec, views, ctx.device, d.actor_lr, d.critic_lr)
+                .with_member_threads(ctx.cfg.net.member_threads()),
             global: GlobalLearner::new(
                 &spec,
                 views,
