@@ -530,7 +530,8 @@ fn system(args: &BenchArgs, limits: &std::collections::BTreeMap<String, f64>) ->
     // updates (runtime.overlap_updates = false) instead of going on while they run.
     let mut cases: Vec<(usize, bool, Option<Variant>)> =
         [1usize, 2, 4].iter().flat_map(|&a| [(a, false, None), (a, true, None)]).collect();
-    if Config::load(None, &[])?.net.learner_threads() > 1 {
+    let default = Config::load(None, &[])?;
+    if default.net.learner_threads() > 1 {
         cases.push((4, true, Some(Variant::OneThread)));
         cases.push((4, true, Some(Variant::OtherParallelism)));
     }
@@ -540,7 +541,7 @@ fn system(args: &BenchArgs, limits: &std::collections::BTreeMap<String, f64>) ->
             let (suffix, tag, set) = match variant {
                 None => ("", "", None),
                 Some(Variant::OneThread) => (", 1 learner thread(s)", "-t1", Some("net.learner_threads=1")),
-                Some(Variant::OtherParallelism) => match Config::load(None, &[])?.net.learner_parallelism {
+                Some(Variant::OtherParallelism) => match default.net.learner_parallelism {
                     LearnerParallelism::Members => {
                         (", intra-op threads", "-intra-op", Some("net.learner_parallelism=\"intra-op\""))
                     }
@@ -564,16 +565,13 @@ fn system(args: &BenchArgs, limits: &std::collections::BTreeMap<String, f64>) ->
                 format!("adrl.iterations={}", (ticks / 200).max(1)),
                 "adrl.stage_ratio_first=1.0".into(),
                 "adrl.stage_ratio_last=1.0".into(),
-                format!(
-                    "ddpg.updates_per_tick={}",
-                    if training { Config::load(None, &[])?.ddpg.updates_per_tick } else { 0.0 }
-                ),
+                format!("ddpg.updates_per_tick={}", if training { default.ddpg.updates_per_tick } else { 0.0 }),
             ]
             .to_vec();
             if args.quick {
                 // 300 ticks do not fill a replay to the default warm-up: start updating as
                 // soon as one batch is there, so the short form measures training too.
-                sets.push(format!("ddpg.warmup={}", Config::load(None, &[])?.ddpg.batch_size));
+                sets.push(format!("ddpg.warmup={}", default.ddpg.batch_size));
             }
             let mut c = std::process::Command::new(&exe);
             c.args(["train", "--actors", &actors.to_string(), "--run-id", &id]);

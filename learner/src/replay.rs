@@ -378,27 +378,15 @@ impl Replay {
         };
         match self.obs {
             ObsShape::Pixels { side } => {
-                // Straight into the network's input, channels-last: per pixel, the stack's
-                // frames' RGB side by side (channel = frame * 3 + colour), each byte / 255 as
-                // a float. One pass: gathering bytes and converting them with libtorch took
-                // three (copy, to float, divide) over the batch's 21 MB of floats.
-                let st = self.stack;
                 let (b, nv) = (ages.len() as i64, views.len() as i64);
-                let per_obs = side * side * 3 * st;
-                let lut: [f32; 256] = std::array::from_fn(|x| x as f32 / 255.0);
-                let input = filled_cpu_tensor(&[b, nv, side as i64, side as i64, (st * 3) as i64], |out| {
-                    let mut obs = out.chunks_exact_mut(per_obs);
+                let lut = unit_floats();
+                let input = filled_cpu_tensor(&[b, nv, side as i64, side as i64, (self.stack * 3) as i64], |out| {
+                    let mut obs = out.chunks_exact_mut(side * side * 3 * self.stack);
                     for &k in ages {
                         let stack = self.stack_ages(k);
                         for &v in views {
-                            let out = obs.next().expect("one slot per sample and view");
-                            for (j, &a) in stack.iter().enumerate() {
-                                for (dst, src) in out.chunks_exact_mut(3 * st).zip(frame(a, v).chunks_exact(3)) {
-                                    for (d, &x) in dst[3 * j..3 * j + 3].iter_mut().zip(src) {
-                                        *d = lut[x as usize];
-                                    }
-                                }
-                            }
+                            let frames: Vec<&[u8]> = stack.iter().map(|&a| frame(a, v)).collect();
+                            write_stack(obs.next().expect("one slot per sample and view"), &frames, &lut);
                         }
                     }
                 });
@@ -436,16 +424,36 @@ pub fn obs_to_tensor(bytes: &[u8], batch: usize, views: usize, stack: usize, obs
 /// actor's FrameStack. The tensor is channels-last in memory ([B, V, H, W, 3*S]): libtorch's
 /// CPU convolutions run ~25% faster on that layout than on contiguous NCHW.
 pub fn stacks_to_tensor(bytes: &[u8], batch: usize, views: usize, stack: usize, side: usize, device: Device) -> Tensor {
-    let (b, nv, st, side) = (batch as i64, views as i64, stack as i64, side as i64);
-    Tensor::from_slice(bytes)
-        .to_device(device)
-        .view([b, nv, st, side, side, 3])
-        .permute([0, 1, 3, 4, 2, 5])
-        .contiguous()
-        .view([b, nv, side, side, st * 3])
-        .permute([0, 1, 4, 2, 3])
-        .to_kind(Kind::Float)
-        / 255.0
+    let frame_len = side * side * 3;
+    assert_eq!(bytes.len(), batch * views * stack * frame_len, "stacks of {batch} x {views} x {stack} frames");
+    let lut = unit_floats();
+    let (b, nv, c) = (batch as i64, views as i64, (stack * 3) as i64);
+    let input = filled_cpu_tensor(&[b, nv, side as i64, side as i64, c], |out| {
+        let per_obs = frame_len * stack;
+        for (dst, src) in out.chunks_exact_mut(per_obs).zip(bytes.chunks_exact(per_obs)) {
+            write_stack(dst, &src.chunks_exact(frame_len).collect::<Vec<_>>(), &lut);
+        }
+    });
+    input.to_device(device).permute([0, 1, 4, 2, 3])
+}
+
+/// byte -> byte / 255 as a float, looked up.
+fn unit_floats() -> [f32; 256] {
+    std::array::from_fn(|x| x as f32 / 255.0)
+}
+
+/// One observation's stack of HWC u8 frames (oldest first) into the network's channels-last
+/// input: per pixel, the frames' RGB side by side (channel = frame * 3 + colour), each byte
+/// / 255. One pass: converting with libtorch took three (copy, to float, divide).
+fn write_stack(out: &mut [f32], frames: &[&[u8]], lut: &[f32; 256]) {
+    let c = 3 * frames.len();
+    for (j, frame) in frames.iter().enumerate() {
+        for (dst, src) in out.chunks_exact_mut(c).zip(frame.chunks_exact(3)) {
+            for (d, &x) in dst[3 * j..3 * j + 3].iter_mut().zip(src) {
+                *d = lut[x as usize];
+            }
+        }
+    }
 }
 
 impl Replay {
@@ -495,6 +503,24 @@ mod tests {
 
     fn frame(v: u8) -> Vec<u8> {
         vec![v; 3]
+    }
+
+    #[test]
+    fn frame_stacks_become_the_layout_libtorch_makes_of_them() {
+        // The one-pass conversion against libtorch's own permute, to-float and divide of
+        // the same bytes: [B, V, 3*S, H, W], channel = frame * 3 + colour.
+        let (b, v, st, side) = (2, 3, 3, 5);
+        let bytes: Vec<u8> = (0..b * v * st * side * side * 3).map(|i| (i * 37 % 256) as u8).collect();
+        let ours = stacks_to_tensor(&bytes, b, v, st, side, Device::Cpu);
+        let (bi, vi, si, sd) = (b as i64, v as i64, st as i64, side as i64);
+        let theirs = Tensor::from_slice(&bytes)
+            .view([bi, vi, si, sd, sd, 3])
+            .permute([0, 1, 2, 5, 3, 4])
+            .reshape([bi, vi, si * 3, sd, sd])
+            .to_kind(Kind::Float)
+            / 255.0;
+        assert_eq!(ours.size(), theirs.size());
+        assert_eq!((ours - theirs).abs().max().double_value(&[]), 0.0);
     }
 
     #[test]

@@ -29,7 +29,7 @@ pub struct Workers {
     pub target: WorkerNet,
     pub critic_opt: Adam,
     pub actor_opt: Adam,
-    /// Threads that `update` spreads the members over (`net.worker_parallelism = "members"`),
+    /// Threads that `update` spreads the members over (`net.learner_parallelism = "members"`),
     /// each running its group's update on one libtorch thread; 1: all members in the same
     /// kernels on the calling thread's libtorch threads.
     pub member_threads: usize,
