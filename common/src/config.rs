@@ -280,8 +280,8 @@ pub enum LearnerParallelism {
 impl Config {
     /// The first setting (as "key = value here / there") in which `other` would train
     /// differently; None when only how the run is executed differs: the learner's threads
-    /// and where the actors run (a run resumed by a newer build, or on another machine, is
-    /// the same run).
+    /// and how the workers' update uses them, and where the actors run (a run resumed by a
+    /// newer build, or on another machine, is the same run).
     pub fn learning_difference(&self, other: &Config) -> Option<String> {
         let normal = |c: &Config| {
             let mut c = c.clone();

@@ -161,14 +161,14 @@ fn learner_rows(
                 }))
             });
         tch::set_num_threads(1);
-        group.member_threads = threads.min(views as i32) as usize;
+        group.set_member_threads(threads as usize);
         let members =
             measure("learner", &format!("{label}: 4 workers, members on {threads} threads"), "ms", reps, || {
                 Ok(per(&mut || {
                     group.update(&batch, d.gamma, d.tau, None);
                 }))
             });
-        group.member_threads = 1;
+        group.set_member_threads(1);
         let (intra_op, members) = (intra_op?, members?);
         println!(
             "{:<10} {:<44} {:>12.2} {:<14}",

@@ -149,10 +149,15 @@ impl Workers {
     /// Spread `update` over `threads` groups of members (CPU only; 1 or a single member:
     /// no spreading).
     pub fn with_member_threads(mut self, threads: usize) -> Workers {
+        self.set_member_threads(threads);
+        self
+    }
+
+    /// `with_member_threads` on a built learner.
+    pub fn set_member_threads(&mut self, threads: usize) {
         if self.net.device() == Device::Cpu {
             self.member_threads = threads.clamp(1, self.members());
         }
-        self
     }
 
     pub fn members(&self) -> usize {
