@@ -46,22 +46,29 @@ fn smooth(points: &[(f64, f64)], k: usize) -> Vec<(f64, f64)> {
 }
 
 pub(crate) fn line_chart(path: &Path, title: &str, y_label: &str, series: &[(String, Vec<(f64, f64)>)]) -> Result<()> {
-    line_chart_xy(path, title, "environment step", y_label, series)
+    line_chart_xy(path, title, "environment step", y_label, series, &[])
 }
 
+/// Lines of (x, y) points; `intervals[i]`, where given, holds series i's (lo, hi) per
+/// point, drawn as vertical error bars (a 95% interval, say).
 pub(crate) fn line_chart_xy(
     path: &Path,
     title: &str,
     x_label: &str,
     y_label: &str,
     series: &[(String, Vec<(f64, f64)>)],
+    intervals: &[Vec<(f64, f64)>],
 ) -> Result<()> {
     let pts: Vec<&(f64, f64)> = series.iter().flat_map(|(_, s)| s.iter()).collect();
     if pts.is_empty() {
         bail!("nothing to plot for {title}");
     }
     let (x0, x1) = pts.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), p| (a.min(p.0), b.max(p.0)));
-    let (y0, y1) = pts.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), p| (a.min(p.1), b.max(p.1)));
+    let ends = intervals.iter().flatten().flat_map(|&(lo, hi)| [lo, hi]).filter(|v| v.is_finite());
+    let ys = pts.iter().map(|p| p.1).chain(ends);
+    let (y0, y1) = ys.fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), y| (a.min(y), b.max(y)));
+    // Error bars at the ends of the x range stay inside the plot.
+    let (x0, x1) = if intervals.is_empty() { (x0, x1) } else { (x0 - 0.05 * (x1 - x0), x1 + 0.05 * (x1 - x0)) };
     let pad = ((y1 - y0) * 0.05).max(1e-3);
     let root = BitMapBackend::new(path, (900, 500)).into_drawing_area();
     root.fill(&WHITE)?;
@@ -78,6 +85,12 @@ pub(crate) fn line_chart_xy(
             .draw_series(LineSeries::new(s.iter().copied(), colour.stroke_width(2)))?
             .label(name.clone())
             .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], colour.stroke_width(2)));
+        if let Some(bars) = intervals.get(i) {
+            let bars = s.iter().zip(bars).filter(|(_, (lo, hi))| lo.is_finite() && hi.is_finite());
+            chart.draw_series(
+                bars.map(|(&(x, y), &(lo, hi))| ErrorBar::new_vertical(x, lo, y, hi, colour.stroke_width(2), 12)),
+            )?;
+        }
     }
     chart.configure_series_labels().background_style(WHITE.mix(0.8)).border_style(BLACK).draw()?;
     root.present()?;

@@ -1,12 +1,13 @@
 //! `adrl report`: the paper's tables and figures from a set of run folders.
 //!
-//! - Table 1: methods x tasks, mean / standard deviation of the time and the distance moved
-//!   before termination over all evaluation episodes of all seeds, normalised by the
-//!   maximum over all runs of the task in the table (as the paper does), and in raw
-//!   seconds and metres;
+//! - Table 1: methods x tasks, mean / standard deviation of the evaluation return, and of
+//!   the time and the distance moved before termination over all evaluation episodes of all
+//!   seeds, normalised by the maximum over all runs of the task in the table (as the paper
+//!   does), and in raw seconds and metres;
 //! - Table 2: ADRL vs ACT-AVG under noise scenarios (sigma_E^2, sigma_P^2, N_w), normalised
 //!   the same way over the table's rows;
-//! - irrelevant views: ADRL's average evaluation reward with 0..3 cameras turned away;
+//! - irrelevant views: ADRL's evaluation return (with its 95% interval) with 0..3 cameras
+//!   turned away;
 //! - training curves: average episode return against environment steps, mean over seeds.
 //!
 //! Everything lands in `<out>/report.md` with PNG figures next to it.
@@ -19,7 +20,7 @@ use adrl_common::config::{Algo, Config, Task};
 use anyhow::{Context, Result, bail};
 
 use crate::eval::{EpisodeResult, EvalResult, mean_std};
-use crate::stats::{Seeds, fmt_difference};
+use crate::stats::{Seeds, fmt_difference, fmt_difference_to};
 
 #[derive(clap::Args, Debug)]
 pub struct ReportArgs {
@@ -131,22 +132,32 @@ pub fn load_run(dir: &Path) -> Result<RunInfo> {
     })
 }
 
-/// One table cell: mean / std of time and distance, normalised by the given maxima.
+/// One table cell: mean / std of the evaluation return, and of time and distance
+/// normalised by the given maxima.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Cell {
+    /// The return as it is (the paper's tables give time and distance; the return is what
+    /// the methods maximise).
+    pub ret: (f64, f64),
     pub time: (f64, f64),
     pub distance: (f64, f64),
     pub raw_time: (f64, f64),
     pub raw_distance: (f64, f64),
     pub episodes: usize,
     pub seeds: usize,
-    /// The normalised values per seed (for intervals and comparisons).
+    /// The values per seed (for intervals and comparisons); time and distance normalised.
+    pub ret_by_seed: Seeds,
     pub time_by_seed: Seeds,
     pub distance_by_seed: Seeds,
 }
 
 impl Cell {
-    /// "mean / std [95% CI]" of the normalised time and distance.
+    /// "mean / std [95% CI]" of the return, and of the normalised time and distance.
+    fn return_text(&self) -> String {
+        let (lo, hi) = crate::stats::mean_ci(&self.ret_by_seed);
+        format!("{:.1} / {:.1} [{lo:.1}, {hi:.1}]", self.ret.0, self.ret.1)
+    }
+
     fn time_text(&self) -> String {
         with_ci(self.time, &self.time_by_seed)
     }
@@ -177,12 +188,14 @@ pub fn normalised_cells(rows: &[(String, Vec<&EvalResult>)]) -> Vec<(String, Cel
                 rs.iter().map(|r| r.episodes.iter().map(|e| norm(f(e), m)).collect()).collect()
             };
             let cell = Cell {
+                ret: mean_std(&eps.iter().map(|e| e.ret).collect::<Vec<_>>()),
                 time: mean_std(&t.iter().map(|&x| norm(x, max_t)).collect::<Vec<_>>()),
                 distance: mean_std(&d.iter().map(|&x| norm(x, max_d)).collect::<Vec<_>>()),
                 raw_time: mean_std(&t),
                 raw_distance: mean_std(&d),
                 episodes: eps.len(),
                 seeds: rs.len(),
+                ret_by_seed: rs.iter().map(|r| r.episodes.iter().map(|e| e.ret).collect()).collect(),
                 time_by_seed: by_seed(|e| e.time, max_t),
                 distance_by_seed: by_seed(|e| e.distance, max_d),
             };
@@ -251,9 +264,10 @@ pub fn write_report(runs: &[RunInfo], out: &Path, table1_scenario: &str) -> Resu
     writeln!(md, "## Table 1: methods x tasks (evaluation scenario `{table1_scenario}`)\n")?;
     writeln!(
         md,
-        "Per task: mean / standard deviation over all evaluation episodes of all seeds of the time and the \
-         distance moved before termination, each divided by the maximum over all episodes of the task's \
-         table (the paper's normalisation), with the 95% confidence interval of the mean in brackets. \
+        "Per task: mean / standard deviation over all evaluation episodes of all seeds of the return, and of \
+         the time and the distance moved before termination, each divided by the maximum over all episodes \
+         of the task's table (the paper's normalisation; the paper gives these two, not the return), with \
+         the 95% confidence interval of the mean in brackets. \
          The last columns give ADRL's mean minus the method's, with its 95% interval; `*` marks a \
          difference whose interval excludes 0 (significant at 5%). Intervals come from a hierarchical \
          bootstrap over seeds, then episodes within a seed ({} replicates): episodes of one seed share its \
@@ -284,20 +298,22 @@ pub fn write_report(runs: &[RunInfo], out: &Path, table1_scenario: &str) -> Resu
         writeln!(md, "### {}\n", task.name())?;
         writeln!(
             md,
-            "| Method | time | distance | ADRL - method, time | ADRL - method, distance | seeds | episodes |\n|---|---|---|---|---|---|---|"
+            "| Method | return | time | distance | ADRL - method, return | ADRL - method, time | ADRL - method, distance | seeds | episodes |\n|---|---|---|---|---|---|---|---|---|"
         )?;
         let mut raw = String::from("| Method | time (s) | distance (m) |\n|---|---|---|\n");
         for (label, c) in &cells {
-            let (dt, dd) = match &adrl {
+            let (dr, dt, dd) = match &adrl {
                 Some(a) if label != Algo::Adrl.label() => (
+                    fmt_difference_to(&a.ret_by_seed, &c.ret_by_seed, 1),
                     fmt_difference(&a.time_by_seed, &c.time_by_seed),
                     fmt_difference(&a.distance_by_seed, &c.distance_by_seed),
                 ),
-                _ => ("-".to_string(), "-".to_string()),
+                _ => ("-".to_string(), "-".to_string(), "-".to_string()),
             };
             writeln!(
                 md,
-                "| **{label}** | {} | {} | {dt} | {dd} | {} | {} |",
+                "| **{label}** | {} | {} | {} | {dr} | {dt} | {dd} | {} | {} |",
+                c.return_text(),
                 c.time_text(),
                 c.distance_text(),
                 c.seeds,
@@ -333,27 +349,29 @@ pub fn write_report(runs: &[RunInfo], out: &Path, table1_scenario: &str) -> Resu
         writeln!(t2, "### {} (normalised over the rows of this table)\n", task.name())?;
         writeln!(
             t2,
-            "| Method | sigma_E^2 | sigma_P^2 | N_w | time | distance | time (s) | distance (m) | ADRL - ACT-AVG, time | ADRL - ACT-AVG, distance | seeds |"
+            "| Method | sigma_E^2 | sigma_P^2 | N_w | return | time | distance | time (s) | distance (m) | ADRL - ACT-AVG, return | ADRL - ACT-AVG, time | ADRL - ACT-AVG, distance | seeds |"
         )?;
-        writeln!(t2, "|---|---|---|---|---|---|---|---|---|---|---|")?;
+        writeln!(t2, "|---|---|---|---|---|---|---|---|---|---|---|---|---|")?;
         for (i, (Table2Row(key, label, _), (_, c))) in rows.iter().zip(&cells).enumerate() {
             let sp = if key.1 > 0.0 { format!("{}", key.1) } else { "---".into() };
             // ADRL's row of a scenario is compared with ACT-AVG's at the same noise and N_w.
             let rival = rows.iter().zip(&cells).enumerate().find(|(j, (r, _))| {
                 *j != i && (r.0.0, r.0.1, r.0.2) == (key.0, key.1, key.2) && r.1 == Algo::ActAvg.label()
             });
-            let (dt, dd) = match rival {
+            let (dr, dt, dd) = match rival {
                 Some((_, (_, (_, other)))) if label == Algo::Adrl.label() => (
+                    fmt_difference_to(&c.ret_by_seed, &other.ret_by_seed, 1),
                     fmt_difference(&c.time_by_seed, &other.time_by_seed),
                     fmt_difference(&c.distance_by_seed, &other.distance_by_seed),
                 ),
-                _ => ("-".into(), "-".into()),
+                _ => ("-".into(), "-".into(), "-".into()),
             };
             writeln!(
                 t2,
-                "| **{label}** | {} | {sp} | {} | {} | {} | {} | {} | {dt} | {dd} | {} |",
+                "| **{label}** | {} | {sp} | {} | {} | {} | {} | {} | {} | {dr} | {dt} | {dd} | {} |",
                 key.0,
                 key.2,
+                c.return_text(),
                 c.time_text(),
                 c.distance_text(),
                 pair(c.raw_time),
@@ -379,6 +397,7 @@ pub fn write_report(runs: &[RunInfo], out: &Path, table1_scenario: &str) -> Resu
         crate::eval::Scenario { irrelevant_views: 0, ..s.clone() }.name() == table1_scenario
     };
     let mut irrelevant_series = Vec::new();
+    let mut irrelevant_intervals = Vec::new();
     for &task in &tasks {
         // One series per view count: N_w = 1 and N_w = 4 runs do not average together.
         // k irrelevant views -> one group of episodes per seed.
@@ -419,9 +438,10 @@ pub fn write_report(runs: &[RunInfo], out: &Path, table1_scenario: &str) -> Resu
             }
             writeln!(iv)?;
             irrelevant_series.push((
-                format!("{} {}", task.name(), method_label(Algo::Adrl, *n)),
+                format!("{} {}, mean and 95% interval", task.name(), method_label(Algo::Adrl, *n)),
                 by_k.keys().map(|k| (*k as f64, mean_std(&all(&seeds_of(k, |e| e.ret))).0)).collect::<Vec<_>>(),
             ));
+            irrelevant_intervals.push(by_k.keys().map(|k| crate::stats::mean_ci(&seeds_of(k, |e| e.ret))).collect());
         }
     }
     if !irrelevant_series.is_empty() {
@@ -432,6 +452,7 @@ pub fn write_report(runs: &[RunInfo], out: &Path, table1_scenario: &str) -> Resu
             "irrelevant views",
             "mean return",
             &irrelevant_series,
+            &irrelevant_intervals,
         )?;
         writeln!(iv, "![irrelevant views](irrelevant-views.png)\n")?;
     }
@@ -553,7 +574,13 @@ mod tests {
             episodes: times
                 .iter()
                 .zip(dists)
-                .map(|(&time, &distance)| EpisodeResult { ret: 0.0, time, distance, length: 10, terminated: true })
+                .map(|(&time, &distance)| EpisodeResult {
+                    ret: 10.0 * time,
+                    time,
+                    distance,
+                    length: 10,
+                    terminated: true,
+                })
                 .collect(),
             mean_return: 0.0,
             mean_time: 0.0,
@@ -580,6 +607,10 @@ mod tests {
         assert!((cb.distance.0 - (1.0 - 0.25) / 2.0).abs() < 1e-12);
         assert_eq!((cb.episodes, cb.seeds), (2, 2));
         assert!((cb.raw_time.0 - 6.0).abs() < 1e-12 && (cb.raw_time.1 - 2.0 * sqrt2).abs() < 1e-12);
+        // The return is not normalised, and keeps its seeds apart (for the intervals).
+        assert!((cb.ret.0 - 60.0).abs() < 1e-12 && (cb.ret.1 - 20.0 * sqrt2).abs() < 1e-12, "{cb:?}");
+        assert_eq!(cb.ret_by_seed, vec![vec![80.0], vec![40.0]]);
+        assert!(cb.return_text().starts_with("60.0 / 28.3 ["), "{}", cb.return_text());
         // The best episode of all is exactly 1.
         let best = normalised_cells(&[("B".to_string(), vec![&b1])]);
         assert_eq!(best[0].1.time, (1.0, 0.0));

@@ -63,11 +63,17 @@ pub fn difference_ci(a: &Seeds, b: &Seeds) -> (f64, f64) {
 
 /// "+0.12 [0.03, 0.20]*" with a star where the interval excludes 0.
 pub fn fmt_difference(a: &Seeds, b: &Seeds) -> String {
+    fmt_difference_to(a, b, 2)
+}
+
+/// `fmt_difference` with `decimals` places (returns are in the hundreds, fractions near 1).
+pub fn fmt_difference_to(a: &Seeds, b: &Seeds, decimals: usize) -> String {
     let all = |g: &Seeds| g.iter().flatten().copied().collect::<Vec<_>>();
     let (ma, mb) = (crate::eval::mean_std(&all(a)).0, crate::eval::mean_std(&all(b)).0);
     let (lo, hi) = difference_ci(a, b);
     let star = if lo > 0.0 || hi < 0.0 { "*" } else { "" };
-    format!("{:+.2} [{lo:+.2}, {hi:+.2}]{star}", ma - mb)
+    let d = decimals;
+    format!("{:+.d$} [{lo:+.d$}, {hi:+.d$}]{star}", ma - mb)
 }
 
 #[cfg(test)]
