@@ -244,6 +244,22 @@ fn learner_rows(
     ] {
         rows.push(summarise("learner", &format!("{label}: batched update, {part}"), "ms", vec![ms(v)]));
     }
+    if threads > 1 {
+        // The gathers split their samples over the learner's libtorch threads.
+        tch::set_num_threads(threads);
+        rows.push(measure(
+            "learner",
+            &format!("{label}: replay sample (4 batches), {threads} threads"),
+            "ms",
+            reps,
+            || {
+                Ok(per(&mut || {
+                    std::hint::black_box(own_batches(&replays, d.batch_size, 1, false, &mut ctx));
+                }))
+            },
+        )?);
+        tch::set_num_threads(1);
+    }
     let ups = 1e3 / batched.median;
     rows.push(summarise("learner", &format!("{label}: batched 4-worker updates"), "updates/s", vec![ups]));
     // ADRL's global stage: one joint update of the four workers and the global network on
@@ -517,10 +533,21 @@ fn ratios(out: &[Measurement]) -> std::collections::BTreeMap<String, Option<f64>
 
 /// Whole trainings through the supervisor (real processes, Hopper-Stairs, default config):
 /// ticks/s in each stage with and without training, and learner updates/s, for 1, 2 and 4
-/// actors. The stages alternate every 100 ticks; each progress line of `train.jsonl`
-/// (50 ticks) is one sample, so the spread is over those lines.
+/// actors. Each progress line of `train.jsonl` (50 ticks) inside one stage is one sample
+/// (`whole_stage_lines`), so the spread is over those lines.
 fn system(args: &BenchArgs, limits: &std::collections::BTreeMap<String, f64>) -> Result<Vec<Measurement>> {
-    let ticks: u64 = if args.quick { 300 } else { 800 };
+    // The 4-actor trainings, which the ratios read, run longer: their first few hundred ticks
+    // fill the replays to the warm-up and build libtorch's kernels, and a short run has few
+    // progress lines inside one stage.
+    let ticks_of = |actors: usize, training: bool| -> u64 {
+        match (args.quick, actors == 4 && training) {
+            (true, false) => 300,
+            (true, true) => 600,
+            (false, false) => 800,
+            (false, true) => 2000,
+        }
+    };
+    const LOG_EVERY: u64 = 50;
     let runs = args.out.join("system-runs");
     let _ = std::fs::remove_dir_all(&runs);
     let exe = std::env::current_exe()?;
@@ -554,15 +581,17 @@ fn system(args: &BenchArgs, limits: &std::collections::BTreeMap<String, f64>) ->
                 }
             };
             let id = format!("bench-{actors}-{}{tag}", if training { "train" } else { "act" });
-            // The stages alternate every 100 ticks or so: with M_w / M_c = 1 an iteration of
-            // B environment steps has B / (N + 1) ticks in each stage.
+            // The stages alternate every 200 ticks or so (300 in the short form): with
+            // M_w / M_c = 1 an iteration of B environment steps has B / (N + 1) ticks in
+            // each stage.
+            let ticks = ticks_of(actors, training);
             let steps = ticks * (actors as u64 + 1) / 2;
             let mut sets = [
                 format!("run.out_dir=\"{}\"", runs.display()),
                 format!("run.total_steps={steps}"),
-                "run.log_every=50".into(),
+                format!("run.log_every={LOG_EVERY}"),
                 "runtime.checkpoint_every_ticks=0".into(),
-                format!("adrl.iterations={}", (ticks / 200).max(1)),
+                format!("adrl.iterations={}", (ticks / 400).max(1)),
                 "adrl.stage_ratio_first=1.0".into(),
                 "adrl.stage_ratio_last=1.0".into(),
                 format!("ddpg.updates_per_tick={}", if training { default.ddpg.updates_per_tick } else { 0.0 }),
@@ -589,10 +618,10 @@ fn system(args: &BenchArgs, limits: &std::collections::BTreeMap<String, f64>) ->
             );
             let text = std::fs::read_to_string(runs.join(&id).join("metrics/train.jsonl"))?;
             let lines: Vec<serde_json::Value> = text.lines().filter_map(|l| serde_json::from_str(l).ok()).collect();
+            let lines = whole_stage_lines(&lines, LOG_EVERY);
             for (stage, lockstep) in [("independent", false), ("lockstep", true)] {
                 let v: Vec<f64> = lines
                     .iter()
-                    .skip(1) // the first line includes start-up
                     .filter(|l| l["lockstep"] == lockstep)
                     // With training, only lines where it ran (not the replay warm-up).
                     .filter(|l| !training || l["updates_per_s"].as_f64().is_some_and(|u| u > 0.0))
@@ -618,12 +647,16 @@ fn system(args: &BenchArgs, limits: &std::collections::BTreeMap<String, f64>) ->
                 out.push(m);
             }
             if training {
-                let u: Vec<f64> =
-                    lines.iter().skip(1).filter_map(|l| l["updates_per_s"].as_f64()).filter(|&u| u > 0.0).collect();
+                let u: Vec<f64> = lines
+                    .iter()
+                    .filter(|l| l["lockstep"] == false)
+                    .filter_map(|l| l["updates_per_s"].as_f64())
+                    .filter(|&u| u > 0.0)
+                    .collect();
                 if !u.is_empty() {
                     out.push(summarise(
                         "system",
-                        &format!("{actors} actor(s), learner updates (all workers){suffix}"),
+                        &format!("{actors} actor(s), learner updates (all workers), independent{suffix}"),
                         "updates/s",
                         u,
                     ));
@@ -632,6 +665,21 @@ fn system(args: &BenchArgs, limits: &std::collections::BTreeMap<String, f64>) ->
         }
     }
     Ok(out)
+}
+
+/// The progress lines of `train.jsonl` that measure one stage alone: not the first (it
+/// includes start-up), not one that began in the other stage (the line's `lockstep` is the
+/// stage at its end; ADRL's global-stage ticks run the joint update, twice as slow), not the
+/// one in which the updates began (the replay's warm-up ended inside it), and not a last,
+/// partial one.
+fn whole_stage_lines(lines: &[serde_json::Value], log_every: u64) -> Vec<&serde_json::Value> {
+    let training = |l: &serde_json::Value| l["updates_per_s"].as_f64().is_some_and(|u| u > 0.0);
+    lines
+        .windows(2)
+        .filter(|w| w[0]["lockstep"] == w[1]["lockstep"] && training(&w[0]) == training(&w[1]))
+        .filter(|w| w[1]["tick"].as_u64().zip(w[0]["tick"].as_u64()).is_some_and(|(b, a)| b - a == log_every))
+        .map(|w| &w[1])
+        .collect()
 }
 
 /// A same-run baseline of the system section's 4-actor training.
@@ -732,4 +780,27 @@ fn peer(args: &BenchArgs, system: &[Measurement]) -> Result<Vec<Measurement>> {
 
 fn net_fc(cfg: &Config) -> Vec<String> {
     cfg.net.fc.iter().map(|u| u.to_string()).collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_stage_is_measured_on_the_lines_it_fills_alone() {
+        let line = |tick: u64, lockstep: bool, updates: f64| serde_json::json!({"tick": tick, "lockstep": lockstep, "updates_per_s": updates, "ticks_per_s": tick as f64});
+        let lines = [
+            line(50, false, 0.0),  // start-up
+            line(100, false, 0.0), // acting, warm-up
+            line(150, false, 2.0), // the updates began in it
+            line(200, false, 15.0),
+            line(250, true, 9.0), // began in the workers' stage
+            line(300, true, 9.0),
+            line(350, false, 15.0), // began in the global stage
+            line(400, false, 15.0),
+            line(420, false, 15.0), // the last, partial line
+        ];
+        let kept: Vec<u64> = whole_stage_lines(&lines, 50).iter().filter_map(|l| l["tick"].as_u64()).collect();
+        assert_eq!(kept, vec![100, 200, 300, 400]);
+    }
 }

@@ -380,8 +380,9 @@ impl Replay {
             ObsShape::Pixels { side } => {
                 let (b, nv) = (ages.len() as i64, views.len() as i64);
                 let lut = unit_floats();
-                let input = filled_cpu_tensor(&[b, nv, side as i64, side as i64, (self.stack * 3) as i64], |out| {
-                    let mut obs = out.chunks_exact_mut(side * side * 3 * self.stack);
+                let per_stack = side * side * 3 * self.stack;
+                let write = |ages: &[usize], out: &mut [f32]| {
+                    let mut obs = out.chunks_exact_mut(per_stack);
                     for &k in ages {
                         let stack = self.stack_ages(k);
                         for &v in views {
@@ -389,6 +390,23 @@ impl Replay {
                             write_stack(obs.next().expect("one slot per sample and view"), &frames, &lut);
                         }
                     }
+                };
+                let input = filled_cpu_tensor(&[b, nv, side as i64, side as i64, (self.stack * 3) as i64], |out| {
+                    // The samples split over the caller's libtorch threads, as a libtorch
+                    // kernel would split them (one thread on an actor or a member group's
+                    // thread); small batches stay on this thread (a thread costs ~20-50 us).
+                    const MIN_FLOATS: usize = 1 << 18;
+                    let threads = (tch::get_num_threads().max(1) as usize).min(out.len() / MIN_FLOATS).max(1);
+                    let per = ages.len().div_ceil(threads).max(1);
+                    let parts = ages.chunks(per).zip(out.chunks_mut(per * per_stack * views.len()));
+                    let mut parts: Vec<_> = parts.collect();
+                    let Some((own_ages, own_out)) = parts.pop() else { return };
+                    std::thread::scope(|scope| {
+                        for (a, o) in parts {
+                            scope.spawn(|| write(a, o));
+                        }
+                        write(own_ages, own_out);
+                    });
                 });
                 input.to_device(device).permute([0, 1, 4, 2, 3])
             }
@@ -521,6 +539,31 @@ mod tests {
             / 255.0;
         assert_eq!(ours.size(), theirs.size());
         assert_eq!((ours - theirs).abs().max().double_value(&[]), 0.0);
+    }
+
+    #[test]
+    fn a_gather_split_over_threads_writes_what_one_thread_writes() {
+        // 2 views of 48x48, stacks of 4, episodes of 7: 64 samples are 2.8M floats per
+        // gather, enough to split; the episode starts exercise the shortened stacks.
+        let (side, views) = (48, 2);
+        let mut r = Replay::new(views, ObsShape::Pixels { side }, 4, 1, 300);
+        for i in 0..200usize {
+            let frames: Vec<u8> = (0..views * side * side * 3).map(|j| ((i * 131 + j * 7) % 256) as u8).collect();
+            let f = if i % 7 == 0 { flags::FIRST } else { 0 };
+            r.push(Arrival { frames: &frames, live_mask: 3, flags: f, action: &[0.0], reward: 0.0, reward_c: 0.0 });
+        }
+        let ages: Vec<usize> = (0..64).map(|k| 1 + (k * 37) % 198).collect();
+        // Its own thread: the libtorch thread count is a per-thread setting.
+        let (one, two) = std::thread::spawn(move || {
+            tch::set_num_threads(1);
+            let one = r.gather(&ages, &[0, 1], Device::Cpu);
+            tch::set_num_threads(2);
+            (one, r.gather(&ages, &[0, 1], Device::Cpu))
+        })
+        .join()
+        .unwrap();
+        assert_eq!(one.size(), vec![64, 2, 12, 48, 48]);
+        assert!(one.equal(&two), "the split gather differs");
     }
 
     #[test]
