@@ -898,18 +898,23 @@ impl AdamStep {
             return self.run(p, g, m, v);
         }
         let chunk = p.len().div_ceil(threads);
-        std::thread::scope(|scope| {
-            let parts = p.chunks_mut(chunk).zip(g.chunks(chunk)).zip(m.chunks_mut(chunk)).zip(v.chunks_mut(chunk));
-            let mut parts: Vec<_> = parts.collect();
-            // This thread takes the last chunk itself. The others start with this thread's
-            // floating-point environment (the learner's denormal flushing included).
-            let (((p0, g0), m0), v0) = parts.pop().expect("threads >= 2 chunks");
-            for (((p, g), m), v) in parts {
-                scope.spawn(move || self.run(p, g, m, v));
-            }
-            self.run(p0, g0, m0, v0);
-        });
+        let parts = p.chunks_mut(chunk).zip(g.chunks(chunk)).zip(m.chunks_mut(chunk)).zip(v.chunks_mut(chunk));
+        run_parts(parts.collect(), |(((p, g), m), v)| self.run(p, g, m, v));
     }
+}
+
+/// `work` on every part at once, one thread per part; this thread takes the last part
+/// itself. The others start with this thread's floating-point environment (the learner's
+/// denormal flushing included). For the fused passes over large buffers, split in parts of
+/// a thread's worth (a thread costs ~20-50 us to start).
+pub fn run_parts<T: Send>(mut parts: Vec<T>, work: impl Fn(T) + Sync) {
+    let Some(own) = parts.pop() else { return };
+    std::thread::scope(|scope| {
+        for part in parts {
+            scope.spawn(|| work(part));
+        }
+        work(own);
+    });
 }
 
 /// One Adam step over a CPU store, to be taken in parts: each part is a contiguous slice of

@@ -6,7 +6,7 @@
 use std::borrow::Cow;
 
 use adrl_common::envs::ObsShape;
-use adrl_common::nets::filled_cpu_tensor;
+use adrl_common::nets::{filled_cpu_tensor, run_parts};
 use adrl_common::protocol::flags;
 use rand::RngExt;
 use serde::{Deserialize, Serialize};
@@ -399,14 +399,7 @@ impl Replay {
                     let threads = (tch::get_num_threads().max(1) as usize).min(out.len() / MIN_FLOATS).max(1);
                     let per = ages.len().div_ceil(threads).max(1);
                     let parts = ages.chunks(per).zip(out.chunks_mut(per * per_stack * views.len()));
-                    let mut parts: Vec<_> = parts.collect();
-                    let Some((own_ages, own_out)) = parts.pop() else { return };
-                    std::thread::scope(|scope| {
-                        for (a, o) in parts {
-                            scope.spawn(|| write(a, o));
-                        }
-                        write(own_ages, own_out);
-                    });
+                    run_parts(parts.collect(), |(a, o)| write(a, o));
                 });
                 input.to_device(device).permute([0, 1, 4, 2, 3])
             }
