@@ -249,7 +249,8 @@ pub fn run(cfg: &Config, run_id: &str, id: usize, transport: Transport, stop: Ar
             }
             let reset_seed = match (c.kind, c.stage, &episode) {
                 (ControlKind::Reset, Stage::Lockstep, _) => Some(c.seed),
-                (ControlKind::Step, Stage::Directed, _) if c.reset_mask & (1 << id) != 0 => {
+                // The learner lost a step of this episode (or never saw it begin).
+                (ControlKind::Step, Stage::Independent | Stage::Directed, _) if c.reset_mask & (1 << id) != 0 => {
                     Some(independent_seed(c.seed, id, episodes_started))
                 }
                 (ControlKind::Reset, Stage::Independent | Stage::Directed, _)

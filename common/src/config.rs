@@ -287,6 +287,7 @@ impl Config {
             let mut c = c.clone();
             c.net.learner_threads = 0;
             c.net.learner_parallelism = LearnerParallelism::Members;
+            c.runtime.start_wait_ms = 0;
             c.runtime.listen = None;
             c.runtime.remote_views.clear();
             c.runtime.zenoh_config = None;
@@ -450,6 +451,10 @@ pub struct RuntimeConfig {
     pub param_every_updates: u64,
     /// An actor silent for this long is treated as dead (its view masked).
     pub actor_deadline_ms: u64,
+    /// Before its first tick the learner waits this long for every view's actor to say
+    /// hello, then starts with those there (the others join when they come). Without it a
+    /// fast run trains its first hundreds of ticks on whichever view started first.
+    pub start_wait_ms: u64,
     /// How long an actor waits for the learner before it gives up and exits (long enough
     /// for a paper-scale checkpoint, during which the learner sends nothing).
     pub learner_deadline_ms: u64,
@@ -602,6 +607,7 @@ impl Default for RuntimeConfig {
         RuntimeConfig {
             param_every_updates: 100,
             actor_deadline_ms: 3000,
+            start_wait_ms: 30_000,
             learner_deadline_ms: 60_000,
             checkpoint_every_ticks: 10_000,
             checkpoint_replay: false,

@@ -89,8 +89,9 @@ pub struct Control {
     pub action: [f32; MAX_ACTION],
     /// Per-actor actions in the directed stage.
     pub actions: [[f32; MAX_ACTION]; MAX_VIEWS],
-    /// Directed stage: actors (bit w) that must start a new episode now, because the
-    /// learner knows no episode of theirs (it restarted, or they just joined).
+    /// Independent and directed steps: actors (bit w) that must start a new episode now,
+    /// because the learner knows no episode of theirs it could continue (it restarted, they
+    /// just joined, or one of their steps was lost).
     pub reset_mask: u32,
     /// Independent stage: actors (bit w) that act uniformly at random this tick instead of
     /// mu(s) + eps N(0, 1) (the `ddpg.random_steps` warm-up).

@@ -28,6 +28,8 @@ pub struct Slot {
     pub ep_return: f64,
     pub ep_len: u64,
     /// The actor's episode that its own steps continue (independent and directed stages).
+    /// None when the learner holds no episode of this actor that a step could continue
+    /// (never started, ended, or a step of it was lost): the next step control resets it.
     pub episode: Option<u64>,
 }
 
@@ -73,6 +75,15 @@ impl Io<'_> {
         }
         Ok(())
     }
+}
+
+/// Of the addressed actors (`addressed`), those whose episode the learner does not know
+/// and must therefore start anew. An answer that came after its tick closed (a restarted
+/// actor answering a control meant for its dead incarnation, or a late one) is dropped as
+/// stale, while the actor goes on with the episode that step began or continued: without
+/// this reset its next steps would join two episodes in the replay.
+pub fn unknown_episodes(slots: &[Slot], addressed: u32) -> u32 {
+    mask_of(slots, |s| s.episode.is_none()) & addressed
 }
 
 /// Bit mask of the slots in `state`.
@@ -218,6 +229,7 @@ impl Learner {
         slot.last_seen = Instant::now();
         slot.ep_return = 0.0;
         slot.ep_len = 0;
+        slot.episode = None;
     }
 
     /// Wait for one answer per addressed actor; mask those that miss the deadline.
@@ -251,6 +263,8 @@ impl Learner {
                 self.settle()?;
                 super::training_thread::lock(&self.trainee)?.method.actor_lost(w);
                 let slot = &mut self.slots[w];
+                // Its answer, if it comes, is stale: the episode it continues is broken.
+                slot.episode = None;
                 self.counters.actors[w].missed += 1;
                 if slot.state == SlotState::Live {
                     let silent = slot.last_seen.elapsed().as_secs_f64();
@@ -267,5 +281,23 @@ impl Learner {
             }
         }
         Ok(replies)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn only_addressed_actors_without_a_known_episode_are_reset() {
+        let now = Instant::now();
+        let mut slots: Vec<Slot> = (0..4).map(|_| Slot::new(now)).collect();
+        slots[0].episode = Some(3);
+        slots[1].episode = Some(1);
+        // 2 and 3 know no episode; 3 is not addressed.
+        assert_eq!(unknown_episodes(&slots, 0b0111), 0b0100);
+        slots[1].episode = None;
+        assert_eq!(unknown_episodes(&slots, 0b1111), 0b1110);
+        assert_eq!(unknown_episodes(&slots, 0), 0);
     }
 }

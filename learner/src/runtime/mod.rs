@@ -69,6 +69,8 @@ pub struct Learner {
     /// stage's lockstep episode (or one a restarted learner knows nothing of), and its next
     /// step must not join that episode to the one its worker's replay last stored.
     own_episodes_started: bool,
+    /// The first tick went out (`waiting_to_start`).
+    ticking: bool,
     /// Views addressed on the previous tick (logged when it changes).
     last_live_count: u32,
     /// When the current collect began (ns since the epoch), and the latencies measured.
@@ -194,6 +196,7 @@ impl Learner {
             slots: (0..views).map(|_| Slot::new(now)).collect(),
             lock: None,
             own_episodes_started: false,
+            ticking: false,
             last_live_count: 0,
             waiting_since_ns: u64::MAX,
             latency: LatencyStats::default(),
@@ -265,6 +268,7 @@ impl Learner {
         );
         let deadline = Duration::from_millis(self.cfg.runtime.actor_deadline_ms);
         let mut last_wait_note = Instant::now();
+        let run_start = Instant::now();
         let mut ctx = Io { steps: &steps, listener: &listener, remote: params.remote.as_ref(), held: None };
 
         let send = |c: &Control| {
@@ -288,6 +292,10 @@ impl Learner {
                 Some(c) => c,
                 None => {
                     self.poll(&mut ctx, Duration::ZERO, None)?;
+                    if self.waiting_to_start(run_start, &mut last_wait_note) {
+                        self.poll(&mut ctx, Duration::from_millis(20), None)?;
+                        continue;
+                    }
                     let Some(c) = self.next_control()? else {
                         if last_wait_note.elapsed() > Duration::from_secs(2) {
                             eprintln!("learner: waiting for actors to say hello (none live)");
@@ -372,6 +380,37 @@ impl Learner {
             self.run_dir.join("summary.json").display()
         );
         Ok(summary)
+    }
+
+    /// Before the first tick: every view's actor has not said hello yet, and
+    /// `runtime.start_wait_ms` has not passed (a run that started with the first actor up
+    /// would train on that view alone while the others start, and differ from run to run
+    /// with the processes' start-up order).
+    fn waiting_to_start(&mut self, since: Instant, note: &mut Instant) -> bool {
+        if self.ticking {
+            return false;
+        }
+        let here = self.available_mask();
+        let waited = since.elapsed();
+        let limit = Duration::from_millis(self.cfg.runtime.start_wait_ms);
+        if here.count_ones() as usize == self.views || (waited >= limit && here != 0) {
+            if waited >= limit && here.count_ones() as usize != self.views {
+                eprintln!(
+                    "learner: {}/{} actors said hello within runtime.start_wait_ms = {} ms; starting with them (the others join when they come)",
+                    here.count_ones(),
+                    self.views,
+                    limit.as_millis()
+                );
+            }
+            self.ticking = true;
+            return false;
+        }
+        if note.elapsed() > Duration::from_secs(2) {
+            let missing: Vec<usize> = (0..self.views).filter(|w| here & (1 << w) == 0).collect();
+            eprintln!("learner: waiting for actors {missing:?} to say hello ({:.0} s)", waited.as_secs_f64());
+            *note = Instant::now();
+        }
+        true
     }
 
     fn should_stop(&self, stop: &AtomicBool) -> bool {
@@ -485,6 +524,9 @@ impl Learner {
                 self.lock = None;
                 c.kind = if self.own_episodes_started { ControlKind::Step } else { ControlKind::Reset };
                 c.expect_mask = available;
+                if c.kind == ControlKind::Step {
+                    c.reset_mask = liveness::unknown_episodes(&self.slots, available);
+                }
                 for (w, e) in eps.iter().enumerate() {
                     c.eps[w] = *e as f32;
                 }
@@ -507,6 +549,7 @@ impl Learner {
                 }
                 // Whoever the policy could not act for has no episode the learner knows of
                 // (just joined, or a new learner): it starts one now.
+                c.reset_mask = liveness::unknown_episodes(&self.slots, available);
                 for &w in &addressed {
                     if !acted.iter().any(|(a, _)| *a == w) {
                         c.reset_mask |= 1 << w;
@@ -540,6 +583,12 @@ impl Learner {
             let h = &r.header;
             self.counters.actors[w].stored += 1;
             let slot = &mut self.slots[w];
+            if h.incarnation != slot.incarnation {
+                // The last step of an incarnation whose successor said hello while this
+                // tick was collected: it ends the episode the restart dropped (the method
+                // still stores it); the slot follows the new incarnation's episodes.
+                continue;
+            }
             if r.first() {
                 slot.ep_return = 0.0;
                 slot.ep_len = 0;
@@ -552,6 +601,7 @@ impl Learner {
             slot.ep_return += h.reward;
             slot.ep_len += 1;
             if h.flags & (flags::TERMINATED | flags::TRUNCATED) != 0 {
+                slot.episode = None;
                 self.counters.actors[w].episodes += 1;
                 let (ret, len) = (slot.ep_return, slot.ep_len);
                 self.episode_done(&format!("worker{w}"), ret, None, len, h)?;
