@@ -100,10 +100,11 @@ fn an_experiment_trains_evaluates_reports_and_reuses_its_runs() {
         .chain(["run.total_steps=120".to_string()])
         .collect();
     let text = format!(
-        "name = \"tiny\"\nout_dir = \"{}\"\ntasks = [\"hopper-stairs\"]\nseeds = [1, 2]\nset = {sets:?}\neval_episodes = 3\n\
+        "name = \"tiny\"\nout_dir = \"{}\"\narchive = \"{}\"\ntasks = [\"hopper-stairs\"]\nseeds = [1, 2]\nset = {sets:?}\neval_episodes = 3\n\
          [[methods]]\nalgo = \"adrl\"\nactors = 2\n[[methods]]\nalgo = \"act-avg\"\nactors = 2\n\
          [[scenarios]]\nenv_noise_var = 0.01\n[[scenarios]]\nenv_noise_var = 0.01\nirrelevant_views = 1\nalgos = [\"adrl\"]\n",
-        out.display()
+        out.display(),
+        out.join("archive").display()
     );
     std::fs::write(&file, text).unwrap();
     let run = || Command::new(adrl_bin()).arg("experiment").arg(&file).output().unwrap();
@@ -130,4 +131,21 @@ fn an_experiment_trains_evaluates_reports_and_reuses_its_runs() {
     let stdout = String::from_utf8_lossy(&o.stdout).to_string();
     assert!(o.status.success());
     assert!(!stdout.contains(" train "), "a finished run was trained again: {stdout}");
+    // On a machine without the runs (a fresh checkout), the archive stands in for them:
+    // nothing trains, and the report reads the same numbers.
+    let archived = out.join("archive/adrl-n2-hopper-stairs-s1");
+    assert!(archived.join("eval/noise0.01-irrelevant1.json").exists() && archived.join("summary.json").exists());
+    assert!(!archived.join("checkpoint").exists(), "the archive holds networks");
+    let tables = |r: &str| r.lines().filter(|l| l.starts_with("| **")).map(str::to_string).collect::<Vec<_>>();
+    for e in std::fs::read_dir(&out).unwrap().flatten() {
+        if e.file_name().to_string_lossy().contains("-hopper-stairs-s") {
+            std::fs::remove_dir_all(e.path()).unwrap();
+        }
+    }
+    let o = run();
+    let stdout = String::from_utf8_lossy(&o.stdout).to_string();
+    assert!(o.status.success(), "{stdout}\n{}", String::from_utf8_lossy(&o.stderr));
+    assert!(!stdout.contains(" train ") && stdout.matches(": archived in ").count() == 4, "{stdout}");
+    let again = std::fs::read_to_string(out.join("reports/tiny/report.md")).unwrap();
+    assert_eq!(tables(&again), tables(&report), "the archived runs report other numbers");
 }

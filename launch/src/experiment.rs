@@ -32,6 +32,12 @@ pub struct Experiment {
     pub config: Option<PathBuf>,
     /// Runs go to `<out_dir>/<run id>`, the report to `<out_dir>/reports/<name>/`.
     pub out_dir: PathBuf,
+    /// Each finished, evaluated run's results (config, summary, learning curves and
+    /// evaluations; no networks, no replay) are copied to `<archive>/<run id>/`. A run found
+    /// there with every evaluation the plan asks of it is not trained again, so an
+    /// experiment of many hours goes on across machines whose `out_dir` is gone: commit it.
+    #[serde(default)]
+    pub archive: Option<PathBuf>,
     pub tasks: Vec<Task>,
     pub seeds: Vec<u64>,
     /// `section.key=value` overrides for every run.
@@ -112,6 +118,11 @@ impl Experiment {
         }
         if e.out_dir.is_relative() {
             e.out_dir = base.join(&e.out_dir);
+        }
+        if let Some(a) = &e.archive
+            && a.is_relative()
+        {
+            e.archive = Some(base.join(a));
         }
         if let Some(c) = &e.config
             && !c.exists()
@@ -214,6 +225,64 @@ fn finished(dir: &Path) -> bool {
         .is_some_and(|s| s["finished"] == true)
 }
 
+/// A run of the same id from another experiment (or an archive) is reused only if it is
+/// the same run.
+fn same_run(dir: &Path, p: &PlannedRun, experiment: &str) -> Result<()> {
+    let saved = dir.join("config.toml");
+    if saved.exists() {
+        let existing = Config::load(Some(&saved), &[])?;
+        if let Some(key) = existing.learning_difference(&p.config) {
+            bail!(
+                "{} holds a run with another config than experiment {experiment} asks for ({key}); use another out_dir or archive, or delete it",
+                dir.display(),
+            );
+        }
+    }
+    Ok(())
+}
+
+/// The results of finished runs, kept apart from their networks and replay.
+mod archive {
+    use super::*;
+
+    /// What a report reads of a run (`report::load_run`): small, and worth committing.
+    const FILES: [&str; 4] = ["config.toml", "summary.json", "metrics/episodes.jsonl", "metrics/eval.jsonl"];
+
+    /// The archive holds the finished run and every evaluation the plan asks of it.
+    pub fn holds_all(dir: &Path, p: &PlannedRun) -> bool {
+        finished(dir) && p.scenarios.iter().all(|s| eval::result_path(dir, s).exists())
+    }
+
+    /// Copy a finished run's results (and all its evaluations) to `to`, replacing what was
+    /// there; written beside it first, so an interrupted copy leaves the old one whole.
+    pub fn store(run: &Path, to: &Path) -> Result<()> {
+        // (Run ids hold dots, "noise0.01": no with_extension.)
+        let tmp = to.with_file_name(format!("{}.tmp", to.file_name().context("an archive folder")?.to_string_lossy()));
+        if tmp.exists() {
+            std::fs::remove_dir_all(&tmp)?;
+        }
+        std::fs::create_dir_all(tmp.join("metrics"))?;
+        std::fs::create_dir_all(tmp.join("eval"))?;
+        for f in FILES {
+            if run.join(f).exists() {
+                std::fs::copy(run.join(f), tmp.join(f))
+                    .with_context(|| format!("archiving {}", run.join(f).display()))?;
+            }
+        }
+        for e in std::fs::read_dir(run.join("eval")).into_iter().flatten().flatten() {
+            let path = e.path();
+            if path.extension().is_some_and(|x| x == "json") {
+                std::fs::copy(&path, tmp.join("eval").join(e.file_name()))?;
+            }
+        }
+        if to.exists() {
+            std::fs::remove_dir_all(to)?;
+        }
+        std::fs::rename(&tmp, to).with_context(|| format!("archiving {} in {}", run.display(), to.display()))?;
+        Ok(())
+    }
+}
+
 pub fn run(args: ExperimentArgs) -> Result<()> {
     let exp = Experiment::load(&args.file)?;
     let plan = exp.plan()?;
@@ -235,21 +304,33 @@ pub fn run(args: ExperimentArgs) -> Result<()> {
         .context("cannot install the Ctrl-C handler")?;
     let stopped = || stop.load(std::sync::atomic::Ordering::SeqCst);
     let t0 = std::time::Instant::now();
+    // Where each run's results are read from for the report: its folder, or its archive.
+    let mut results: Vec<PathBuf> = Vec::with_capacity(plan.len());
     for (i, p) in plan.iter().enumerate() {
         if stopped() {
             bail!("experiment {} stopped by Ctrl-C after {i} runs; start it again to go on", exp.name);
         }
-        // A run of the same id from another experiment is reused only if it is the same run.
-        let saved = p.dir.join("config.toml");
-        if saved.exists() {
-            let existing = Config::load(Some(&saved), &[])?;
-            if let Some(key) = existing.learning_difference(&p.config) {
-                bail!(
-                    "{} holds a run with another config than experiment {} asks for ({key}); use another out_dir or delete it",
-                    p.dir.display(),
-                    exp.name
-                );
-            }
+        let archived = exp.archive.as_ref().map(|a| a.join(&p.run_id));
+        if let Some(a) = &archived {
+            same_run(a, p, &exp.name)?;
+        }
+        if !p.dir.exists()
+            && let Some(a) = archived.as_ref().filter(|a| archive::holds_all(a, p))
+        {
+            println!("[experiment] {}/{} {}: archived in {}", i + 1, plan.len(), p.run_id, a.display());
+            results.push(a.clone());
+            continue;
+        }
+        same_run(&p.dir, p, &exp.name)?;
+        if !p.dir.exists()
+            && let Some(a) = archived.as_ref().filter(|a| finished(a))
+        {
+            // Its networks are not archived: a new evaluation needs them trained again.
+            println!(
+                "[experiment] {} is archived in {} without every evaluation asked of it: training it again",
+                p.run_id,
+                a.display()
+            );
         }
         if !finished(&p.dir) {
             let mut cmd = std::process::Command::new(&exe);
@@ -304,9 +385,13 @@ pub fn run(args: ExperimentArgs) -> Result<()> {
                 eval::evaluate(&policy, &p.dir, s, exp.eval_episodes)?;
             }
         }
+        if let Some(a) = &archived {
+            archive::store(&p.dir, a)?;
+        }
+        results.push(p.dir.clone());
     }
     let runs: Vec<crate::report::RunInfo> =
-        plan.iter().map(|p| crate::report::load_run(&p.dir)).collect::<Result<_>>()?;
+        results.iter().map(|d| crate::report::load_run(d)).collect::<Result<_>>()?;
     let out = exp.out_dir.join("reports").join(&exp.name);
     let md = crate::report::write_report(&runs, &out, exp.table1_scenario.as_deref().unwrap_or("noise0.01"))?;
     println!("[experiment] {} done in {:.0} s; report: {}", exp.name, t0.elapsed().as_secs_f64(), md.display());
