@@ -225,6 +225,11 @@ fn finished(dir: &Path) -> bool {
         .is_some_and(|s| s["finished"] == true)
 }
 
+/// The plan's evaluations of `p` that have no result file in `dir` (its folder or archive).
+fn missing_evaluations<'a>(dir: &Path, p: &'a PlannedRun) -> Vec<&'a Scenario> {
+    p.scenarios.iter().filter(|s| !eval::result_path(dir, s).exists()).collect()
+}
+
 /// A run of the same id from another experiment (or an archive) is reused only if it is
 /// the same run.
 fn same_run(dir: &Path, p: &PlannedRun, experiment: &str) -> Result<()> {
@@ -250,7 +255,7 @@ mod archive {
 
     /// The archive holds the finished run and every evaluation the plan asks of it.
     pub fn holds_all(dir: &Path, p: &PlannedRun) -> bool {
-        finished(dir) && p.scenarios.iter().all(|s| eval::result_path(dir, s).exists())
+        finished(dir) && missing_evaluations(dir, p).is_empty()
     }
 
     /// Copy a finished run's results (and all its evaluations) to `to`, replacing what was
@@ -378,7 +383,7 @@ pub fn run(args: ExperimentArgs) -> Result<()> {
             }
         }
         // The trained networks are loaded once for all of the run's missing evaluations.
-        let missing: Vec<&Scenario> = p.scenarios.iter().filter(|s| !eval::result_path(&p.dir, s).exists()).collect();
+        let missing = missing_evaluations(&p.dir, p);
         if !missing.is_empty() {
             let policy = adrl_learner::policy::TrainedPolicy::load(&p.dir)?;
             for s in missing {
