@@ -645,6 +645,24 @@ fn system(args: &BenchArgs, limits: &std::collections::BTreeMap<String, f64>) ->
                     }
                 }
                 out.push(m);
+                if actors == 4 && variant.is_none() && !lockstep {
+                    let stage_lines: Vec<&serde_json::Value> = lines
+                        .iter()
+                        .copied()
+                        .filter(|l| l["lockstep"] == lockstep)
+                        .filter(|l| !training || l["updates_per_s"].as_f64().is_some_and(|u| u > 0.0))
+                        .collect();
+                    for (part, unit, v) in cpu_per_tick(&stage_lines) {
+                        if !v.is_empty() {
+                            out.push(summarise(
+                                "system",
+                                &format!("{actors} actor(s), {stage}, {what}: {part}"),
+                                unit,
+                                v,
+                            ));
+                        }
+                    }
+                }
             }
             if training {
                 let u: Vec<f64> = lines
@@ -680,6 +698,42 @@ fn whole_stage_lines(lines: &[serde_json::Value], log_every: u64) -> Vec<&serde_
         .filter(|w| w[1]["tick"].as_u64().zip(w[0]["tick"].as_u64()).is_some_and(|(b, a)| b - a == log_every))
         .map(|w| &w[1])
         .collect()
+}
+
+/// Where each progress line's CPU went, per tick: the cores' busy share, then milliseconds
+/// of CPU per tick for the machine, the learner's tick loop, the rest of the learner (the
+/// training thread and libtorch's threads) and everything else (the actors, on a quiet
+/// machine). Set against the parts measured alone, this says whether a training loses its
+/// time to idle cores or to work the parts do not have.
+fn cpu_per_tick(lines: &[&serde_json::Value]) -> Vec<(&'static str, &'static str, Vec<f64>)> {
+    let mut busy = Vec::new();
+    let (mut machine, mut tick_loop, mut training, mut rest) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    for l in lines {
+        let (Some(ticks_s), cpu) = (l["ticks_per_s"].as_f64().filter(|&t| t > 0.0), &l["cpu"]) else {
+            continue;
+        };
+        let ms = |cores_worth: f64| 1000.0 * cores_worth / ticks_s;
+        let cores = cpu["cores"].as_f64().unwrap_or(1.0);
+        let (b, learner, lp) = (cpu["machine_busy"].as_f64(), cpu["learner"].as_f64(), cpu["tick_loop"].as_f64());
+        if let Some(b) = b {
+            busy.push(100.0 * b);
+            machine.push(ms(b * cores));
+        }
+        if let (Some(learner), Some(lp)) = (learner, lp) {
+            tick_loop.push(ms(lp));
+            training.push(ms((learner - lp).max(0.0)));
+        }
+        if let (Some(b), Some(learner)) = (b, learner) {
+            rest.push(ms((b * cores - learner).max(0.0)));
+        }
+    }
+    vec![
+        ("all cores busy", "%", busy),
+        ("CPU per tick, whole machine", "ms", machine),
+        ("CPU per tick, learner tick loop", "ms", tick_loop),
+        ("CPU per tick, learner training threads", "ms", training),
+        ("CPU per tick, actors and the rest", "ms", rest),
+    ]
 }
 
 /// A same-run baseline of the system section's 4-actor training.
@@ -802,5 +856,21 @@ mod tests {
         ];
         let kept: Vec<u64> = whole_stage_lines(&lines, 50).iter().filter_map(|l| l["tick"].as_u64()).collect();
         assert_eq!(kept, vec![100, 200, 300, 400]);
+    }
+
+    #[test]
+    fn a_lines_cpu_is_split_per_tick() {
+        // 40 ticks/s; two cores 75% busy = 1.5 cores = 37.5 ms a tick; the learner 1.0 core
+        // (25 ms), of it the tick loop 0.2 (5 ms).
+        let line = serde_json::json!({"ticks_per_s": 40.0, "cpu": {"cores": 2, "machine_busy": 0.75, "learner": 1.0, "tick_loop": 0.2}});
+        let no_cpu = serde_json::json!({"ticks_per_s": 40.0});
+        let rows = cpu_per_tick(&[&line, &no_cpu]);
+        let get = |name: &str| rows.iter().find(|r| r.0 == name).map(|r| r.2.clone()).unwrap();
+        let close = |v: Vec<f64>, x: f64| v.len() == 1 && (v[0] - x).abs() < 1e-9;
+        assert!(close(get("all cores busy"), 75.0));
+        assert!(close(get("CPU per tick, whole machine"), 37.5));
+        assert!(close(get("CPU per tick, learner tick loop"), 5.0));
+        assert!(close(get("CPU per tick, learner training threads"), 20.0));
+        assert!(close(get("CPU per tick, actors and the rest"), 12.5));
     }
 }

@@ -4,11 +4,13 @@
 //!
 //! Nothing here depends on which method runs: the method says which stage each tick is
 //! (independent, lockstep, directed), and the runtime does what that stage needs.
+//! - `cpu`: where the CPU went between progress lines (machine, learner, tick loop);
 //! - `liveness`: slots, hellos, deadlines, checks on received samples;
 //! - `lockstep`: the shared world's episodes (reset seeds, divergence checks);
 //! - `report`: counters, summary, progress lines and metrics files;
 //! - `training_thread`: the updates, beside the tick loop.
 
+mod cpu;
 mod liveness;
 mod lockstep;
 mod report;

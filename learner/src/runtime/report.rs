@@ -9,6 +9,7 @@ use anyhow::Result;
 use serde::{Deserialize, Serialize};
 
 use super::Learner;
+use super::cpu::CpuMark;
 
 /// What the learner knows of each actor; the counters go into `summary.json`.
 #[derive(Debug, Clone, Default, Serialize, Deserialize)]
@@ -156,6 +157,8 @@ pub struct ProgressWindow {
     pub waiting_for_actors: Duration,
     pub waiting_for_updates: Duration,
     pub training: Duration,
+    /// CPU counters at the window's start (machine, this process, the tick loop's thread).
+    pub cpu: CpuMark,
 }
 
 impl ProgressWindow {
@@ -169,6 +172,7 @@ impl ProgressWindow {
             waiting_for_actors: Duration::ZERO,
             waiting_for_updates: Duration::ZERO,
             training: Duration::ZERO,
+            cpu: CpuMark::now(),
         }
     }
 }
@@ -206,7 +210,9 @@ impl Learner {
         self.settle()?;
         let mut t = super::training_thread::lock(&self.trainee)?;
         let w = &self.window;
-        let dt = w.since.elapsed().as_secs_f64().max(1e-9);
+        let wall = w.since.elapsed();
+        let dt = wall.as_secs_f64().max(1e-9);
+        let cpu = w.cpu.shares_until(&CpuMark::now(), wall);
         let ticks_s = (self.counters.tick - w.tick) as f64 / dt;
         let updates_s = (self.counters.updates - w.updates) as f64 / dt;
         let deviation = w.deviation_sum / w.lockstep_steps.max(1) as f64;
@@ -249,7 +255,7 @@ impl Learner {
             "tick": self.counters.tick, "env_steps": self.counters.env_steps, "updates": self.counters.updates,
             "iteration": pos.map(|p| p.iteration), "lockstep": pos.map(|p| p.lockstep),
             "ticks_per_s": ticks_s, "updates_per_s": updates_s, "live": live,
-            "time_shares": {"waiting_for_actors": wait_actors, "waiting_for_updates": wait_updates, "training": training}, "mean_return": mean_ret,
+            "time_shares": {"waiting_for_actors": wait_actors, "waiting_for_updates": wait_updates, "training": training}, "cpu": cpu, "mean_return": mean_ret,
             "eps": m.eps, "attention": m.attention, "attention_g": m.attention_g, "deviation": deviation,
             "losses": m.losses, "worker_replay": m.worker_replay,
             "global_replay": m.global_replay, "param_version": self.counters.param_version,

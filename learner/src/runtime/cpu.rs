@@ -1,0 +1,125 @@
+//! Where the machine's CPU went between two progress lines: how busy all cores were, and how
+//! much of it this learner took, split into the tick loop's thread and the rest (the
+//! training thread and libtorch's threads). With the rates of the same line this says per
+//! tick what the parts cost inside a training, which the benchmark sets against the parts
+//! measured alone (docs/bench.md).
+//!
+//! Linux only (`/proc/stat`, `getrusage`, the thread CPU clock); elsewhere the figures are
+//! absent, never made up.
+
+use std::time::Duration;
+
+/// CPU counters at one moment.
+#[derive(Clone, Copy, Debug)]
+pub struct CpuMark {
+    /// All cores together, from `/proc/stat`: (busy, total) in clock ticks.
+    machine: Option<(u64, u64)>,
+    /// User + system time of this process (every thread).
+    process: Option<Duration>,
+    /// CPU time of the calling thread: the tick loop's when the window is its own.
+    thread: Option<Duration>,
+}
+
+/// What one window used, in CPU seconds per wall second (1.0 = one core all the time).
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize)]
+pub struct CpuShares {
+    pub cores: usize,
+    /// Busy share of all cores (0..=1), from every process on the machine.
+    pub machine_busy: Option<f64>,
+    /// Cores' worth taken by this process.
+    pub learner: Option<f64>,
+    /// Cores' worth taken by the thread that made the marks (the tick loop).
+    pub tick_loop: Option<f64>,
+}
+
+impl CpuMark {
+    pub fn now() -> CpuMark {
+        CpuMark { machine: machine_ticks(), process: process_time(), thread: thread_time() }
+    }
+
+    /// The shares used from `self` to `later` over `wall`.
+    pub fn shares_until(&self, later: &CpuMark, wall: Duration) -> CpuShares {
+        let wall = wall.as_secs_f64().max(1e-9);
+        let per_wall =
+            |a: Option<Duration>, b: Option<Duration>| a.zip(b).map(|(a, b)| b.saturating_sub(a).as_secs_f64() / wall);
+        CpuShares {
+            cores: std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1),
+            machine_busy: self.machine.zip(later.machine).and_then(|((b0, t0), (b1, t1))| {
+                let total = t1.saturating_sub(t0);
+                (total > 0).then(|| b1.saturating_sub(b0) as f64 / total as f64)
+            }),
+            learner: per_wall(self.process, later.process),
+            tick_loop: per_wall(self.thread, later.thread),
+        }
+    }
+}
+
+/// The first line of `/proc/stat`: `cpu user nice system idle iowait irq softirq steal ...`;
+/// idle and iowait are the idle part.
+fn parse_proc_stat(text: &str) -> Option<(u64, u64)> {
+    let line = text.lines().next()?;
+    let mut fields = line.split_whitespace();
+    if fields.next()? != "cpu" {
+        return None;
+    }
+    // guest and guest_nice are already inside user and nice.
+    let v: Vec<u64> = fields.take(8).map(|f| f.parse().ok()).collect::<Option<_>>()?;
+    if v.len() < 5 {
+        return None;
+    }
+    let total: u64 = v.iter().sum();
+    let idle = v[3] + v[4];
+    Some((total - idle, total))
+}
+
+fn machine_ticks() -> Option<(u64, u64)> {
+    parse_proc_stat(&std::fs::read_to_string("/proc/stat").ok()?)
+}
+
+fn timeval(t: libc::timeval) -> Duration {
+    Duration::from_secs(t.tv_sec.max(0) as u64) + Duration::from_micros(t.tv_usec.max(0) as u64)
+}
+
+fn process_time() -> Option<Duration> {
+    // SAFETY: getrusage writes one struct we own; no pointers are kept.
+    let mut u: libc::rusage = unsafe { std::mem::zeroed() };
+    (unsafe { libc::getrusage(libc::RUSAGE_SELF, &mut u) } == 0).then(|| timeval(u.ru_utime) + timeval(u.ru_stime))
+}
+
+fn thread_time() -> Option<Duration> {
+    // SAFETY: clock_gettime writes one struct we own.
+    let mut t: libc::timespec = unsafe { std::mem::zeroed() };
+    (unsafe { libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut t) } == 0)
+        .then(|| Duration::new(t.tv_sec.max(0) as u64, t.tv_nsec.clamp(0, 999_999_999) as u32))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn proc_stat_busy_excludes_idle_and_iowait() {
+        let text = "cpu  100 5 50 800 20 3 2 0 0 0\ncpu0 50 2 25 400 10 1 1 0 0 0\n";
+        assert_eq!(parse_proc_stat(text), Some((160, 980)));
+        assert_eq!(parse_proc_stat("intr 1 2 3\n"), None);
+        assert_eq!(parse_proc_stat("cpu 1 2\n"), None);
+    }
+
+    #[test]
+    fn a_spinning_thread_shows_as_about_one_core_of_its_process() {
+        let a = CpuMark::now();
+        let start = std::time::Instant::now();
+        let mut x = 0u64;
+        while start.elapsed() < Duration::from_millis(200) {
+            x = std::hint::black_box(x.wrapping_mul(6364136223846793005).wrapping_add(1));
+        }
+        let s = a.shares_until(&CpuMark::now(), start.elapsed());
+        let tick_loop = s.tick_loop.expect("thread clock on Linux");
+        let learner = s.learner.expect("getrusage on Linux");
+        // A loaded machine may take some of the 200 ms from this thread; it never gives more.
+        assert!(tick_loop > 0.2 && tick_loop < 1.05, "{s:?}");
+        assert!(learner + 0.02 >= tick_loop, "{s:?}");
+        let busy = s.machine_busy.expect("/proc/stat on Linux");
+        assert!((0.0..=1.0).contains(&busy), "{s:?}");
+    }
+}
