@@ -250,8 +250,11 @@ fn same_run(dir: &Path, p: &PlannedRun, experiment: &str) -> Result<()> {
 mod archive {
     use super::*;
 
-    /// What a report reads of a run (`report::load_run`): small, and worth committing.
-    const FILES: [&str; 4] = ["config.toml", "summary.json", "metrics/episodes.jsonl", "metrics/eval.jsonl"];
+    /// What a report reads of a run (`report::load_run`), and the progress lines (attention,
+    /// saturation and Q against return over training, for `adrl plot`): small, and worth
+    /// committing.
+    const FILES: [&str; 5] =
+        ["config.toml", "summary.json", "metrics/episodes.jsonl", "metrics/eval.jsonl", "metrics/train.jsonl"];
 
     /// The archive holds the finished run and every evaluation the plan asks of it.
     pub fn holds_all(dir: &Path, p: &PlannedRun) -> bool {
