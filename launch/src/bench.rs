@@ -459,15 +459,15 @@ pub fn run(args: BenchArgs) -> Result<()> {
         let learner_wall_ms = default.ddpg.updates_per_tick * update.threaded_ms.unwrap_or(update.one_thread_ms);
         let acting = 1e3 / (acting_ms / 2.0);
         let training = 1e3 / learner_wall_ms.max(acting_ms / 2.0).max((acting_ms + learner_cpu_ms) / 2.0);
-        for (what, v) in [("acting only", acting), ("acting + training", training)] {
-            let m = Measurement {
-                section: "limit".into(),
-                name: format!("{} 4-view ticks, two cores, {what}", task.name()),
-                unit: "ticks/s".into(),
-                median: v,
-                min: v,
-                max: v,
-            };
+        // The parts' CPU per tick, beside the system section's CPU per tick inside a training.
+        let rows = [
+            (format!("{} 4-view ticks, two cores, acting only", task.name()), "ticks/s", acting),
+            (format!("{} 4-view ticks, two cores, acting + training", task.name()), "ticks/s", training),
+            (format!("{} 4-view tick, parts' CPU: actors", task.name()), "ms", acting_ms),
+            (format!("{} 4-view tick, parts' CPU: updates (one thread)", task.name()), "ms", learner_cpu_ms),
+        ];
+        for (name, unit, v) in rows {
+            let m = Measurement { section: "limit".into(), name, unit: unit.into(), median: v, min: v, max: v };
             println!("{:<10} {:<44} {:>12.1} {:<14}", m.section, m.name, m.median, m.unit);
             out.push(m);
         }
