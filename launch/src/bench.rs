@@ -620,13 +620,14 @@ fn system(args: &BenchArgs, limits: &std::collections::BTreeMap<String, f64>) ->
             let lines: Vec<serde_json::Value> = text.lines().filter_map(|l| serde_json::from_str(l).ok()).collect();
             let lines = whole_stage_lines(&lines, LOG_EVERY);
             for (stage, lockstep) in [("independent", false), ("lockstep", true)] {
-                let v: Vec<f64> = lines
+                let stage_lines: Vec<&serde_json::Value> = lines
                     .iter()
+                    .copied()
                     .filter(|l| l["lockstep"] == lockstep)
                     // With training, only lines where it ran (not the replay warm-up).
                     .filter(|l| !training || l["updates_per_s"].as_f64().is_some_and(|u| u > 0.0))
-                    .filter_map(|l| l["ticks_per_s"].as_f64())
                     .collect();
+                let v: Vec<f64> = stage_lines.iter().filter_map(|l| l["ticks_per_s"].as_f64()).collect();
                 if v.is_empty() {
                     continue;
                 }
@@ -646,12 +647,6 @@ fn system(args: &BenchArgs, limits: &std::collections::BTreeMap<String, f64>) ->
                 }
                 out.push(m);
                 if actors == 4 && variant.is_none() && !lockstep {
-                    let stage_lines: Vec<&serde_json::Value> = lines
-                        .iter()
-                        .copied()
-                        .filter(|l| l["lockstep"] == lockstep)
-                        .filter(|l| !training || l["updates_per_s"].as_f64().is_some_and(|u| u > 0.0))
-                        .collect();
                     for (part, unit, v) in cpu_per_tick(&stage_lines) {
                         if !v.is_empty() {
                             out.push(summarise(

@@ -13,7 +13,7 @@ use std::time::Duration;
 #[derive(Clone, Copy, Debug)]
 pub struct CpuMark {
     /// All cores together, from `/proc/stat`: (busy, total) in clock ticks.
-    machine: Option<(u64, u64)>,
+    machine: Option<MachineTicks>,
     /// User + system time of this process (every thread).
     process: Option<Duration>,
     /// CPU time of the calling thread: the tick loop's when the window is its own.
@@ -23,6 +23,8 @@ pub struct CpuMark {
 /// What one window used, in CPU seconds per wall second (1.0 = one core all the time).
 #[derive(Clone, Copy, Debug, PartialEq, serde::Serialize)]
 pub struct CpuShares {
+    /// The cores `machine_busy` is a share of: those `/proc/stat` counts, not this thread's
+    /// affinity (a pinned tick loop would read 1 of 2).
     pub cores: usize,
     /// Busy share of all cores (0..=1), from every process on the machine.
     pub machine_busy: Option<f64>,
@@ -43,10 +45,13 @@ impl CpuMark {
         let per_wall =
             |a: Option<Duration>, b: Option<Duration>| a.zip(b).map(|(a, b)| b.saturating_sub(a).as_secs_f64() / wall);
         CpuShares {
-            cores: std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1),
-            machine_busy: self.machine.zip(later.machine).and_then(|((b0, t0), (b1, t1))| {
-                let total = t1.saturating_sub(t0);
-                (total > 0).then(|| b1.saturating_sub(b0) as f64 / total as f64)
+            cores: later
+                .machine
+                .map(|m| m.cores)
+                .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get())),
+            machine_busy: self.machine.zip(later.machine).and_then(|(a, b)| {
+                let total = b.total.saturating_sub(a.total);
+                (total > 0).then(|| b.busy.saturating_sub(a.busy) as f64 / total as f64)
             }),
             learner: per_wall(self.process, later.process),
             tick_loop: per_wall(self.thread, later.thread),
@@ -54,9 +59,17 @@ impl CpuMark {
     }
 }
 
+/// `/proc/stat`'s counters of all cores together, and how many cores they add up.
+#[derive(Clone, Copy, Debug, PartialEq)]
+struct MachineTicks {
+    busy: u64,
+    total: u64,
+    cores: usize,
+}
+
 /// The first line of `/proc/stat`: `cpu user nice system idle iowait irq softirq steal ...`;
-/// idle and iowait are the idle part.
-fn parse_proc_stat(text: &str) -> Option<(u64, u64)> {
+/// idle and iowait are the idle part. The `cpuN` lines after it count the cores.
+fn parse_proc_stat(text: &str) -> Option<MachineTicks> {
     let line = text.lines().next()?;
     let mut fields = line.split_whitespace();
     if fields.next()? != "cpu" {
@@ -69,10 +82,16 @@ fn parse_proc_stat(text: &str) -> Option<(u64, u64)> {
     }
     let total: u64 = v.iter().sum();
     let idle = v[3] + v[4];
-    Some((total - idle, total))
+    let cores = text
+        .lines()
+        .skip(1)
+        .filter(|l| l.strip_prefix("cpu").is_some_and(|n| n.starts_with(|c: char| c.is_ascii_digit())))
+        .count()
+        .max(1);
+    Some(MachineTicks { busy: total - idle, total, cores })
 }
 
-fn machine_ticks() -> Option<(u64, u64)> {
+fn machine_ticks() -> Option<MachineTicks> {
     parse_proc_stat(&std::fs::read_to_string("/proc/stat").ok()?)
 }
 
@@ -99,8 +118,9 @@ mod tests {
 
     #[test]
     fn proc_stat_busy_excludes_idle_and_iowait() {
-        let text = "cpu  100 5 50 800 20 3 2 0 0 0\ncpu0 50 2 25 400 10 1 1 0 0 0\n";
-        assert_eq!(parse_proc_stat(text), Some((160, 980)));
+        let text =
+            "cpu  100 5 50 800 20 3 2 0 0 0\ncpu0 50 2 25 400 10 1 1 0 0 0\ncpu1 50 3 25 400 10 2 1 0 0 0\nintr 7\n";
+        assert_eq!(parse_proc_stat(text), Some(MachineTicks { busy: 160, total: 980, cores: 2 }));
         assert_eq!(parse_proc_stat("intr 1 2 3\n"), None);
         assert_eq!(parse_proc_stat("cpu 1 2\n"), None);
     }
