@@ -56,9 +56,36 @@ fn four_actor_run(name: &str, extra: &[&str]) -> std::path::PathBuf {
     let train = std::fs::read_to_string(run_dir.join("metrics/train.jsonl")).unwrap();
     assert!(train.contains("global_critic"), "no global update logged");
     updates_follow_the_ticks(&train, 0.5);
+    actors_profiled_their_steps(&run_dir, actors);
     assert!(run_dir.join("checkpoint/COMPLETE").exists());
     assert!(shm_left(run_id).is_empty(), "shared memory left: {:?}", shm_left(run_id));
     run_dir
+}
+
+/// Every actor wrote its step profile as it exited: one line each, its steps those the
+/// learner received from it (a reset counts), its phases' CPU per step plausible.
+fn actors_profiled_their_steps(run_dir: &std::path::Path, summary_actors: &[serde_json::Value]) {
+    let text = std::fs::read_to_string(run_dir.join("metrics/actors.jsonl")).expect("metrics/actors.jsonl");
+    let mut profiles: Vec<serde_json::Value> = text.lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    profiles.sort_by_key(|p| p["actor"].as_u64());
+    assert_eq!(profiles.len(), 4, "{text}");
+    for (w, (p, a)) in profiles.iter().zip(summary_actors).enumerate() {
+        assert_eq!(p["actor"], w as u64);
+        assert_eq!(
+            p["steps"], a["received"],
+            "actor {w}: profiled {} steps, the learner received {}",
+            p["steps"], a["received"]
+        );
+        let cpu = p["cpu_ms_per_step"].as_object().unwrap();
+        for phase in ["physics", "rendering", "forward", "sending", "parameters", "waiting", "other"] {
+            let ms = cpu[phase].as_f64().unwrap_or_else(|| panic!("actor {w}: no {phase} in {p}"));
+            assert!((0.0..1000.0).contains(&ms), "actor {w}: {phase} {ms} ms per step");
+        }
+        // Every step simulates and observes; the wall clock is never behind the CPU clock.
+        assert!(cpu["physics"].as_f64().unwrap() > 0.0 && cpu["rendering"].as_f64().unwrap() > 0.0, "{p}");
+        let wall = p["wall_ms_per_step"]["rendering"].as_f64().unwrap();
+        assert!(wall + 1e-6 >= cpu["rendering"].as_f64().unwrap(), "{p}");
+    }
 }
 
 /// Updates run on a training thread while the ticks go on, but their number still follows

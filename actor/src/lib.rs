@@ -13,6 +13,7 @@ use std::time::{Duration, Instant};
 use adrl_common::config::Config;
 use adrl_common::envs::MultiViewEnv;
 use adrl_common::nets::{NetSpec, WorkerNet};
+use adrl_common::profile::{PhaseCost, Stopwatch, thread_preemptions};
 use adrl_common::protocol::{
     self, Control, ControlKind, MAX_ACTION, PROTOCOL_VERSION, RunChannels, Stage, StepHeader, flags,
 };
@@ -33,6 +34,105 @@ pub enum ActorExit {
 /// Independent-stage reset seed of actor `id`'s `episode`-th episode.
 pub fn independent_seed(base: u64, id: usize, episode: u64) -> u64 {
     base.wrapping_mul(0x9e37_79b9_7f4a_7c15) ^ ((id as u64) << 48) ^ episode.wrapping_mul(0xbf58_476d_1ce4_e5b9)
+}
+
+/// How an actor ended, and what its steps cost.
+pub struct ActorEnd {
+    pub exit: ActorExit,
+    pub profile: ActorProfile,
+}
+
+/// What this actor's steps cost, per step (a reset counts as one): CPU of its thread (what
+/// the work took of a core) and wall time (preemptions included), by phase. Set against the
+/// parts measured alone (`adrl bench`), it says which part costs more inside a training.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct ActorProfile {
+    pub actor: usize,
+    pub camera: String,
+    pub incarnation: u32,
+    pub steps: u64,
+    pub wall_s: f64,
+    /// physics (the step less its rendering), rendering (or projecting keypoints), forward
+    /// (the worker's network and its input), sending, parameters (loading a new blob),
+    /// waiting (for the next control), other (the rest of the loop).
+    pub cpu_ms_per_step: std::collections::BTreeMap<&'static str, f64>,
+    pub wall_ms_per_step: std::collections::BTreeMap<&'static str, f64>,
+    /// Involuntary context switches of the thread per step.
+    pub preemptions_per_step: Option<f64>,
+}
+
+/// The phases' costs while the actor runs.
+#[derive(Default)]
+struct StepCosts {
+    /// `env.reset` or `env.step`, rendering included.
+    env: PhaseCost,
+    forward: PhaseCost,
+    sending: PhaseCost,
+    parameters: PhaseCost,
+    waiting: PhaseCost,
+    steps: u64,
+}
+
+impl StepCosts {
+    fn profile(
+        &self,
+        actor: usize,
+        camera: &str,
+        incarnation: u32,
+        whole: PhaseCost,
+        rendering: PhaseCost,
+        preemptions: Option<u64>,
+    ) -> ActorProfile {
+        let physics = self.env.less(&rendering);
+        let named = [
+            ("physics", physics),
+            ("rendering", rendering),
+            ("forward", self.forward),
+            ("sending", self.sending),
+            ("parameters", self.parameters),
+            ("waiting", self.waiting),
+        ];
+        let parts = named.iter().fold(PhaseCost::default(), |a, (_, c)| PhaseCost {
+            cpu: a.cpu + c.cpu,
+            wall: a.wall + c.wall,
+            count: 0,
+        });
+        let n = self.steps.max(1) as f64;
+        let per_step = |f: &dyn Fn(&PhaseCost) -> std::time::Duration| {
+            named
+                .iter()
+                .map(|(k, c)| (*k, f(c).as_secs_f64() * 1e3 / n))
+                .chain([("other", f(&whole.less(&parts)).as_secs_f64() * 1e3 / n)])
+                .collect()
+        };
+        ActorProfile {
+            actor,
+            camera: camera.to_string(),
+            incarnation,
+            steps: self.steps,
+            wall_s: whole.wall.as_secs_f64(),
+            cpu_ms_per_step: per_step(&|c| c.cpu),
+            wall_ms_per_step: per_step(&|c| c.wall),
+            preemptions_per_step: preemptions.map(|p| p as f64 / n),
+        }
+    }
+}
+
+impl ActorProfile {
+    /// One line for the actor's log.
+    pub fn line(&self) -> String {
+        let cpu: Vec<String> =
+            self.cpu_ms_per_step.iter().filter(|(k, _)| **k != "waiting").map(|(k, v)| format!("{k} {v:.2}")).collect();
+        format!(
+            "actor {}: {} steps in {:.0} s; per step, ms of its thread's CPU: {}; waiting {:.2} ms; {} preemptions",
+            self.actor,
+            self.steps,
+            self.wall_s,
+            cpu.join(", "),
+            self.wall_ms_per_step["waiting"],
+            self.preemptions_per_step.map_or("?".into(), |p| format!("{p:.1}")),
+        )
+    }
 }
 
 struct Episode {
@@ -118,7 +218,7 @@ impl Link {
     }
 }
 
-pub fn run(cfg: &Config, run_id: &str, id: usize, transport: Transport, stop: Arc<AtomicBool>) -> Result<ActorExit> {
+pub fn run(cfg: &Config, run_id: &str, id: usize, transport: Transport, stop: Arc<AtomicBool>) -> Result<ActorEnd> {
     tch::set_num_threads(1);
     // The method says which camera this actor renders and whose network it runs.
     let plan = adrl_learner::algorithms::actor_plan(cfg, id);
@@ -189,15 +289,22 @@ pub fn run(cfg: &Config, run_id: &str, id: usize, transport: Transport, stop: Ar
         net.as_ref().map_or("actions from the learner".to_string(), |n| format!("{} params", n.num_params()))
     );
 
-    loop {
+    // The profile covers the loop, not the start-up (the GL context, the network).
+    let whole = Stopwatch::start();
+    let preempted_before = thread_preemptions();
+    let mut costs = StepCosts::default();
+    let exit = 'ticks: loop {
         if stop.load(Ordering::SeqCst) {
             marker(flags::BYE, param_version)?;
-            return Ok(ActorExit::Shutdown);
+            break 'ticks ActorExit::Shutdown;
         }
         if let Some((v, blob)) = link.receive_params()?
             && let Some(net) = net.as_mut()
         {
-            net.load_member_params(0, &blob).with_context(|| format!("actor {id}: parameters version {v}"))?;
+            costs
+                .parameters
+                .time(|| net.load_member_params(0, &blob))
+                .with_context(|| format!("actor {id}: parameters version {v}"))?;
             param_version = v;
         }
         // Until the learner addresses us, say hello now and then: subscribers connect
@@ -217,7 +324,8 @@ pub fn run(cfg: &Config, run_id: &str, id: usize, transport: Transport, stop: Ar
             last_hello = Instant::now();
         }
         let mut got_any = false;
-        for c in link.receive_controls(Duration::from_millis(100))? {
+        let controls = costs.waiting.time(|| link.receive_controls(Duration::from_millis(100)))?;
+        for c in controls {
             let control_latency_ns = protocol::now_ns().saturating_sub(c.sent_at_ns);
             got_any = true;
             if c.version != PROTOCOL_VERSION {
@@ -229,7 +337,7 @@ pub fn run(cfg: &Config, run_id: &str, id: usize, transport: Transport, stop: Ar
             }
             if c.kind == ControlKind::Shutdown {
                 marker(flags::BYE, param_version)?;
-                return Ok(ActorExit::Shutdown);
+                break 'ticks ActorExit::Shutdown;
             }
             if c.expect_mask & (1 << id) == 0 {
                 // Not addressed: the learner counts us out (not joined yet, or masked).
@@ -244,7 +352,7 @@ pub fn run(cfg: &Config, run_id: &str, id: usize, transport: Transport, stop: Ar
             if let Some((v, blob)) = link.receive_params()?
                 && let Some(net) = net.as_mut()
             {
-                net.load_member_params(0, &blob)?;
+                costs.parameters.time(|| net.load_member_params(0, &blob))?;
                 param_version = v;
             }
             let reset_seed = match (c.kind, c.stage, &episode) {
@@ -268,6 +376,7 @@ pub fn run(cfg: &Config, run_id: &str, id: usize, transport: Transport, stop: Ar
             h.stage = c.stage;
             h.control_latency_ns = control_latency_ns;
             h.param_version = param_version;
+            let env_step = Stopwatch::start();
             if let Some(seed) = reset_seed {
                 env.reset(seed)?;
                 episodes_started += 1;
@@ -299,9 +408,12 @@ pub fn run(cfg: &Config, run_id: &str, id: usize, transport: Transport, stop: Ar
                     | if out.truncated { flags::TRUNCATED } else { 0 };
                 h.applied_action[..dim].copy_from_slice(&action);
             }
+            costs.env.add_since(&env_step);
             // Under central inference the learner runs the policy on the frames it receives.
             let (x, a, f) = match net.as_ref() {
-                Some(net) if c.stage != Stage::Directed => net.evaluate(&env.observation(0), plan.features),
+                Some(net) if c.stage != Stage::Directed => {
+                    costs.forward.time(|| net.evaluate(&env.observation(0), plan.features))
+                }
                 _ => (Vec::new(), vec![0.0; dim], 0.0),
             };
             let ep = episode.as_mut().expect("episode");
@@ -312,7 +424,8 @@ pub fn run(cfg: &Config, run_id: &str, id: usize, transport: Transport, stop: Ar
             h.q_value = f;
             ep.worker_action = a;
             let done = h.flags & (flags::TERMINATED | flags::TRUNCATED) != 0;
-            send(h, env.frame(0), &x)?;
+            costs.sending.time(|| send(h, env.frame(0), &x))?;
+            costs.steps += 1;
             if done {
                 episode = None;
             }
@@ -324,7 +437,14 @@ pub fn run(cfg: &Config, run_id: &str, id: usize, transport: Transport, stop: Ar
                 "actor {id}: no word from the learner for {:.1} s (runtime.learner_deadline_ms); exiting",
                 last_control.elapsed().as_secs_f64()
             );
-            return Ok(ActorExit::LearnerSilent);
+            break 'ticks ActorExit::LearnerSilent;
         }
-    }
+    };
+    let camera_name = adrl_common::envs::camera_names(cfg.env.task)[camera];
+    let preemptions = preempted_before.zip(thread_preemptions()).map(|(a, b)| b.saturating_sub(a));
+    let mut whole_cost = PhaseCost::default();
+    whole_cost.add_since(&whole);
+    let profile = costs.profile(id, camera_name, incarnation, whole_cost, env.render_cost(), preemptions);
+    eprintln!("{}", profile.line());
+    Ok(ActorEnd { exit, profile })
 }

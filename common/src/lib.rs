@@ -2,7 +2,9 @@
 //!
 //! - `config`: typed hyper-parameters, the one source of truth (TOML under `configs/`).
 //! - `envs`: the multi-view MuJoCo tasks and frame processing.
+//! - `profile`: what a thread's work costs, phase by phase (CPU and wall).
 pub mod config;
 pub mod envs;
 pub mod nets;
+pub mod profile;
 pub mod protocol;

@@ -5,7 +5,7 @@
 //! the worker network's acting forward (batch 1) and train step (batch 32); and the
 //! resulting best possible 4-view step rate on one core.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use adrl_common::config::{Config, LearnerParallelism, Task};
@@ -659,6 +659,10 @@ fn system(args: &BenchArgs, limits: &std::collections::BTreeMap<String, f64>) ->
                     }
                 }
             }
+            if actors == 4 && variant.is_none() {
+                let what = if training { "acting + training" } else { "acting only" };
+                out.extend(actor_step_rows(&runs.join(&id), &format!("{actors} actor(s), {what}")));
+            }
             if training {
                 let u: Vec<f64> = lines
                     .iter()
@@ -729,6 +733,44 @@ fn cpu_per_tick(lines: &[&serde_json::Value]) -> Vec<(&'static str, &'static str
         ("CPU per tick, learner training threads", "ms", training),
         ("CPU per tick, actors and the rest", "ms", rest),
     ]
+}
+
+/// What each actor's step cost inside a training, by phase (`metrics/actors.jsonl`, one
+/// line per actor as it exits; the actors are the samples): CPU of its thread per step,
+/// set against the actor section's parts alone (physics, rendering, forward), then its
+/// wait for the next control and its preemptions per step.
+fn actor_step_rows(run: &Path, label: &str) -> Vec<Measurement> {
+    let Ok(text) = std::fs::read_to_string(run.join("metrics/actors.jsonl")) else {
+        return Vec::new();
+    };
+    let profiles: Vec<serde_json::Value> = text.lines().filter_map(|l| serde_json::from_str(l).ok()).collect();
+    let mut rows = Vec::new();
+    let mut row = |name: String, unit: &str, v: Vec<f64>| {
+        if !v.is_empty() {
+            rows.push(summarise("system", &name, unit, v));
+        }
+    };
+    for phase in ["physics", "rendering", "forward", "sending", "parameters", "other"] {
+        let v = profiles.iter().filter_map(|p| p["cpu_ms_per_step"][phase].as_f64()).collect();
+        row(format!("{label}: actor step CPU, {phase}"), "ms", v);
+    }
+    let total = profiles
+        .iter()
+        .filter_map(|p| p["cpu_ms_per_step"].as_object())
+        .map(|m| m.iter().filter(|(k, _)| *k != "waiting").filter_map(|(_, v)| v.as_f64()).sum())
+        .collect();
+    row(format!("{label}: actor step CPU, all but waiting"), "ms", total);
+    row(
+        format!("{label}: actor waiting for the control (wall)"),
+        "ms",
+        profiles.iter().filter_map(|p| p["wall_ms_per_step"]["waiting"].as_f64()).collect(),
+    );
+    row(
+        format!("{label}: actor preemptions per step"),
+        "count",
+        profiles.iter().filter_map(|p| p["preemptions_per_step"].as_f64()).collect(),
+    );
+    rows
 }
 
 /// A same-run baseline of the system section's 4-actor training.
@@ -834,6 +876,34 @@ fn net_fc(cfg: &Config) -> Vec<String> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_actors_step_profiles_become_one_row_per_phase_with_one_sample_per_actor() {
+        let run = std::env::temp_dir().join(format!("adrl-bench-profiles-{}", std::process::id()));
+        std::fs::create_dir_all(run.join("metrics")).unwrap();
+        let line = |rendering: f64| {
+            serde_json::json!({
+                "actor": 0, "steps": 100,
+                "cpu_ms_per_step": {"physics": 0.2, "rendering": rendering, "forward": 0.4, "sending": 0.1,
+                                    "parameters": 0.0, "waiting": 0.3, "other": 0.5},
+                "wall_ms_per_step": {"waiting": 2.0},
+                "preemptions_per_step": 1.5,
+            })
+            .to_string()
+        };
+        std::fs::write(run.join("metrics/actors.jsonl"), format!("{}\n{}\nnot json\n", line(3.0), line(5.0))).unwrap();
+        let rows = actor_step_rows(&run, "4 actor(s), acting only");
+        let get = |suffix: &str| rows.iter().find(|m| m.name.ends_with(suffix)).unwrap_or_else(|| panic!("{suffix}"));
+        let rendering = get("CPU, rendering");
+        assert_eq!((rendering.min, rendering.max), (3.0, 5.0));
+        // Everything but the wait: 0.2 + r + 0.4 + 0.1 + 0.0 + 0.5.
+        let total = get("CPU, all but waiting");
+        assert!((total.min - 4.2).abs() < 1e-9 && (total.max - 6.2).abs() < 1e-9, "{total:?}");
+        assert_eq!(get("(wall)").median, 2.0);
+        assert_eq!(get("preemptions per step").median, 1.5);
+        assert!(actor_step_rows(&run.join("missing"), "x").is_empty());
+        std::fs::remove_dir_all(&run).unwrap();
+    }
 
     #[test]
     fn a_stage_is_measured_on_the_lines_it_fills_alone() {

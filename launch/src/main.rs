@@ -123,6 +123,20 @@ fn stop_flag() -> Result<Arc<AtomicBool>> {
     Ok(stop)
 }
 
+/// Append one JSON line to `path` (one write: actors that exit together do not interleave).
+fn append_json_line(path: &std::path::Path, value: &impl serde::Serialize) -> Result<()> {
+    use std::io::Write;
+    let mut line = serde_json::to_vec(value)?;
+    line.push(b'\n');
+    std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(path)
+        .with_context(|| format!("opening {}", path.display()))?
+        .write_all(&line)
+        .with_context(|| format!("writing {}", path.display()))
+}
+
 fn run(cli: Cli) -> Result<i32> {
     match cli.command {
         Command::Train(a) => supervisor::train(a),
@@ -134,9 +148,9 @@ fn run(cli: Cli) -> Result<i32> {
             Ok(0)
         }
         Command::Actor { run_dir, connect, run_id, id, zenoh_config, connect_timeout } => {
-            let (cfg, run_id, transport) = match (run_dir, connect) {
+            let (cfg, run_id, transport) = match (run_dir.as_ref(), connect) {
                 (Some(dir), _) => {
-                    let (cfg, run_id) = run_folder(&dir)?;
+                    let (cfg, run_id) = run_folder(dir)?;
                     (cfg, run_id, adrl_actor::Transport::Local)
                 }
                 (None, Some(endpoint)) => {
@@ -168,7 +182,14 @@ fn run(cli: Cli) -> Result<i32> {
                 cfg.run.actors
             );
             let stop = stop_flag()?;
-            Ok(match adrl_actor::run(&cfg, &run_id, id, transport, stop)? {
+            let end = adrl_actor::run(&cfg, &run_id, id, transport, stop)?;
+            // A local actor's profile goes beside the learner's metrics (`adrl bench` reads it).
+            if let Some(dir) = &run_dir
+                && let Err(e) = append_json_line(&dir.join("metrics/actors.jsonl"), &end.profile)
+            {
+                eprintln!("actor {id}: its step profile was not saved ({e:#})");
+            }
+            Ok(match end.exit {
                 adrl_actor::ActorExit::Shutdown => 0,
                 adrl_actor::ActorExit::LearnerSilent => supervisor::EXIT_LEARNER_SILENT,
             })

@@ -19,6 +19,7 @@ use rand::{RngExt, SeedableRng, rngs::StdRng};
 use rand_distr::StandardNormal;
 
 use crate::config::{Config, EnvConfig, MAX_VIEWS, Observation, Task};
+use crate::profile::{PhaseCost, Stopwatch};
 use frames::{FrameStack, add_pixel_noise, downsample_rgb};
 pub use scene::{CAMERA_NAMES, Scene, camera_names};
 
@@ -96,6 +97,8 @@ pub struct MultiViewEnv {
     start_x: f64,
     start_goal_dist: f64,
     noise_rng: StdRng,
+    /// What making the views' observations has cost (rendering, or projecting keypoints).
+    render_cost: PhaseCost,
 }
 
 /// The car's place in its episode.
@@ -218,6 +221,7 @@ impl MultiViewEnv {
             start_x: 0.0,
             start_goal_dist: 0.0,
             noise_rng: StdRng::seed_from_u64(0),
+            render_cost: PhaseCost::default(),
         })
     }
 
@@ -339,7 +343,7 @@ impl MultiViewEnv {
         // Pixel noise has its own stream so that physics never depends on which views render.
         self.noise_rng = StdRng::seed_from_u64(seed ^ 0x05ee_d0f4_015e);
         for i in 0..self.views.len() {
-            let f = self.render_index(i)?;
+            let f = self.render_timed(i)?;
             self.views[i].stack.reset(&f);
             self.views[i].last_frame = f;
         }
@@ -413,7 +417,7 @@ impl MultiViewEnv {
         self.steps += 1;
         let truncated = !terminated && self.steps >= self.cfg.max_episode_steps;
         for i in 0..self.views.len() {
-            let f = self.render_index(i)?;
+            let f = self.render_timed(i)?;
             self.views[i].stack.push(&f);
             self.views[i].last_frame = f;
         }
@@ -506,6 +510,18 @@ impl MultiViewEnv {
             Some(_) => self.start_goal_dist - self.goal_distance(),
             None => self.torso_pos()[0] - self.start_x,
         }
+    }
+
+    /// What making the views' observations has cost so far (inside `reset` and `step`).
+    pub fn render_cost(&self) -> PhaseCost {
+        self.render_cost
+    }
+
+    fn render_timed(&mut self, i: usize) -> Result<Vec<u8>> {
+        let s = Stopwatch::start();
+        let f = self.render_index(i);
+        self.render_cost.add_since(&s);
+        f
     }
 
     fn render_index(&mut self, i: usize) -> Result<Vec<u8>> {

@@ -36,7 +36,7 @@ pub struct CpuShares {
 
 impl CpuMark {
     pub fn now() -> CpuMark {
-        CpuMark { machine: machine_ticks(), process: process_time(), thread: thread_time() }
+        CpuMark { machine: machine_ticks(), process: process_time(), thread: adrl_common::profile::thread_cpu_time() }
     }
 
     /// The shares used from `self` to `later` over `wall`.
@@ -103,13 +103,6 @@ fn process_time() -> Option<Duration> {
     // SAFETY: getrusage writes one struct we own; no pointers are kept.
     let mut u: libc::rusage = unsafe { std::mem::zeroed() };
     (unsafe { libc::getrusage(libc::RUSAGE_SELF, &mut u) } == 0).then(|| timeval(u.ru_utime) + timeval(u.ru_stime))
-}
-
-fn thread_time() -> Option<Duration> {
-    // SAFETY: clock_gettime writes one struct we own.
-    let mut t: libc::timespec = unsafe { std::mem::zeroed() };
-    (unsafe { libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut t) } == 0)
-        .then(|| Duration::new(t.tv_sec.max(0) as u64, t.tv_nsec.clamp(0, 999_999_999) as u32))
 }
 
 #[cfg(test)]
