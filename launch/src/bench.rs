@@ -10,7 +10,7 @@ use std::time::Instant;
 
 use adrl_common::config::{Config, LearnerParallelism, Task};
 use adrl_common::envs::{MultiViewEnv, ObsShape, TaskShape};
-use adrl_common::nets::NetSpec;
+use adrl_common::nets::{FeatureSource, NetSpec, WorkerNet};
 use adrl_learner::replay::{Arrival, Replay};
 use adrl_learner::training::{GlobalLearner, GroupBatch, Pooling, Workers};
 use anyhow::Result;
@@ -67,6 +67,29 @@ fn cfg_for(task: Task, frame: usize) -> Config {
     c
 }
 
+/// An actor's step as an actor runs it, alone on this thread: the physics, render and frame
+/// stack of camera `view`, then its worker's forward on that stack (`net`: one member).
+/// Between two forwards the render passes through the caches, as in an actor; the forward
+/// rows above run back to back. Returns (ms per whole step, ms of it in the forward).
+fn actor_step_ms(cfg: &Config, net: &WorkerNet, view: usize, steps: usize) -> Result<(f64, f64)> {
+    let mut env = MultiViewEnv::new(cfg, &[view])?;
+    env.reset(1)?;
+    let dim = env.action_dim();
+    let mut forward = std::time::Duration::ZERO;
+    let t0 = Instant::now();
+    for k in 0..steps {
+        let a: Vec<f32> = (0..dim).map(|i| ((k + i) as f32 * 0.37).sin() * 0.5).collect();
+        if env.step(&a)?.done() {
+            env.reset(k as u64)?;
+        }
+        let t = Instant::now();
+        std::hint::black_box(net.evaluate(&env.observation(0), FeatureSource::ActorHidden));
+        forward += t.elapsed();
+    }
+    let per_step = |d: std::time::Duration| d.as_secs_f64() * 1e3 / steps as f64;
+    Ok((per_step(t0.elapsed()), per_step(forward)))
+}
+
 /// Agent steps per second of `env` with a fixed action pattern, resetting on termination.
 fn steps_per_s(env: &mut MultiViewEnv, steps: usize) -> Result<f64> {
     env.reset(1)?;
@@ -81,10 +104,6 @@ fn steps_per_s(env: &mut MultiViewEnv, steps: usize) -> Result<f64> {
     Ok(steps as f64 / t0.elapsed().as_secs_f64())
 }
 
-/// The learner's cost at `cfg`'s network, for 4 workers (the default's views) on batches of
-/// `ddpg.batch_size` from their own replays: one update of all four batched into the same
-/// kernels against four updates one after another (same run), and the batched update split
-/// into its parts. Returns the batched update's median time (ms) and the rows.
 /// A made-up observation of view `w` (pixels: a byte pattern; vectors: floats in [0, 1)).
 fn synthetic_observation(obs: ObsShape, w: usize) -> Vec<u8> {
     match obs {
@@ -114,6 +133,10 @@ fn synthetic_replay(cfg: &Config, obs: ObsShape, replay_views: usize, seed: usiz
     r
 }
 
+/// The learner's cost at `cfg`'s network, for 4 workers (the default's views) on batches of
+/// `ddpg.batch_size` from their own replays: one update of all four batched into the same
+/// kernels against four updates one after another (same run), and the batched update split
+/// into its parts. Returns the batched update's median time (ms) and the rows.
 fn learner_rows(
     label: &str,
     cfg: &Config,
@@ -393,6 +416,8 @@ pub fn run(args: BenchArgs) -> Result<()> {
         nets.push(("paper (84x84, 53M)", Config::default()));
     }
     let mut net_cost = Vec::new();
+    // The four cameras' actor steps alone (Hopper-Stairs, default network), for the limit.
+    let mut actor_steps_ms = None;
     for (label, cfg) in nets {
         let side = cfg.env.frame_size;
         let spec = NetSpec::new(&cfg, &TaskShape { action_dim: 3, obs: ObsShape::Pixels { side } });
@@ -406,6 +431,35 @@ pub fn run(args: BenchArgs) -> Result<()> {
             }
             Ok(t0.elapsed().as_secs_f64() * 1e3 / n as f64)
         })?;
+        if net_cost.is_empty() {
+            // The default's four cameras on Hopper-Stairs, each as an actor steps it.
+            let cfg = cfg_for(Task::HopperStairs, side);
+            let names = adrl_common::envs::camera_names(Task::HopperStairs);
+            let mut whole = 0.0;
+            for (view, name) in names.iter().enumerate().take(4) {
+                let mut forward = Vec::new();
+                let m = measure(
+                    "actor",
+                    &format!("hopper-stairs step alone, camera {name} ({side}x{side})"),
+                    "ms",
+                    reps,
+                    || {
+                        let (step, fwd) = actor_step_ms(&cfg, &learner.net, view, 60 * scale)?;
+                        forward.push(fwd);
+                        Ok(step)
+                    },
+                )?;
+                whole += m.median;
+                out.push(m);
+                out.push(summarise(
+                    "actor",
+                    &format!("hopper-stairs step alone, camera {name}: of it the forward"),
+                    "ms",
+                    forward,
+                ));
+            }
+            actor_steps_ms = Some(whole);
+        }
         let (train, rows) = learner_rows(
             label,
             &cfg,
@@ -466,6 +520,20 @@ pub fn run(args: BenchArgs) -> Result<()> {
             (format!("{} 4-view tick, parts' CPU: actors", task.name()), "ms", acting_ms),
             (format!("{} 4-view tick, parts' CPU: updates (one thread)", task.name()), "ms", learner_cpu_ms),
         ];
+        let mut rows = rows.to_vec();
+        // The same limit with the actors' part taken from their whole steps alone (every
+        // camera, the forward after a render): beside the ratios' limit, not instead of it.
+        if let (Task::HopperStairs, Some(steps_ms)) = (task, actor_steps_ms) {
+            let training = 1e3 / learner_wall_ms.max(steps_ms / 2.0).max((steps_ms + learner_cpu_ms) / 2.0);
+            rows.extend([
+                (format!("{} 4-view tick, actors' CPU as whole steps alone", task.name()), "ms", steps_ms),
+                (
+                    format!("{} 4-view ticks, two cores, acting + training, actors as whole steps", task.name()),
+                    "ticks/s",
+                    training,
+                ),
+            ]);
+        }
         for (name, unit, v) in rows {
             let m = Measurement { section: "limit".into(), name, unit: unit.into(), median: v, min: v, max: v };
             println!("{:<10} {:<44} {:>12.1} {:<14}", m.section, m.name, m.median, m.unit);
