@@ -81,10 +81,11 @@ fn actors_profiled_their_steps(run_dir: &std::path::Path, summary_actors: &[serd
             let ms = cpu[phase].as_f64().unwrap_or_else(|| panic!("actor {w}: no {phase} in {p}"));
             assert!((0.0..1000.0).contains(&ms), "actor {w}: {phase} {ms} ms per step");
         }
-        // Every step simulates and observes; the wall clock is never behind the CPU clock.
+        // Every step simulates and observes. Over the whole loop the wall clock is not
+        // behind the thread's CPU clock (a phase of a few microseconds can read either way).
         assert!(cpu["physics"].as_f64().unwrap() > 0.0 && cpu["rendering"].as_f64().unwrap() > 0.0, "{p}");
-        let wall = p["wall_ms_per_step"]["rendering"].as_f64().unwrap();
-        assert!(wall + 1e-6 >= cpu["rendering"].as_f64().unwrap(), "{p}");
+        let sum = |m: &serde_json::Value| m.as_object().unwrap().values().filter_map(|v| v.as_f64()).sum::<f64>();
+        assert!(sum(&p["wall_ms_per_step"]) >= 0.95 * sum(&p["cpu_ms_per_step"]), "{p}");
     }
 }
 
