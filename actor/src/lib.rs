@@ -52,14 +52,20 @@ pub struct ActorProfile {
     pub incarnation: u32,
     pub steps: u64,
     pub wall_s: f64,
-    /// physics (the step less its rendering), rendering (or projecting keypoints), forward
-    /// (the worker's network and its input), sending, parameters (loading a new blob),
-    /// waiting (for the next control), other (the rest of the loop).
+    /// Keyed by `STEP_PHASES`.
     pub cpu_ms_per_step: std::collections::BTreeMap<&'static str, f64>,
     pub wall_ms_per_step: std::collections::BTreeMap<&'static str, f64>,
     /// Involuntary context switches of the thread per step.
     pub preemptions_per_step: Option<f64>,
 }
+
+/// The phases of a step in `ActorProfile`, in its maps' keys: physics (the step less its
+/// rendering), rendering (or projecting keypoints), forward (the worker's network and its
+/// input), sending, parameters (loading a new blob), waiting (for the next control), other
+/// (the rest of the loop).
+pub const STEP_PHASES: [&str; 7] = ["physics", "rendering", "forward", "sending", "parameters", WAITING, "other"];
+/// The phase spent waiting for the learner, not working.
+pub const WAITING: &str = "waiting";
 
 /// The phases' costs while the actor runs.
 #[derive(Default)]
@@ -83,27 +89,27 @@ impl StepCosts {
         rendering: PhaseCost,
         preemptions: Option<u64>,
     ) -> ActorProfile {
-        let physics = self.env.less(&rendering);
-        let named = [
-            ("physics", physics),
-            ("rendering", rendering),
-            ("forward", self.forward),
-            ("sending", self.sending),
-            ("parameters", self.parameters),
-            ("waiting", self.waiting),
+        // In STEP_PHASES's order (the array type keeps the two the same length); "other",
+        // last, is the loop's time outside the measured phases.
+        let mut costs: [PhaseCost; STEP_PHASES.len()] = [
+            self.env.less(&rendering),
+            rendering,
+            self.forward,
+            self.sending,
+            self.parameters,
+            self.waiting,
+            PhaseCost::default(),
         ];
-        let parts = named.iter().fold(PhaseCost::default(), |a, (_, c)| PhaseCost {
+        let last = costs.len() - 1;
+        let measured = costs[..last].iter().fold(PhaseCost::default(), |a, c| PhaseCost {
             cpu: a.cpu + c.cpu,
             wall: a.wall + c.wall,
             count: 0,
         });
+        costs[last] = whole.less(&measured);
         let n = self.steps.max(1) as f64;
         let per_step = |f: &dyn Fn(&PhaseCost) -> std::time::Duration| {
-            named
-                .iter()
-                .map(|(k, c)| (*k, f(c).as_secs_f64() * 1e3 / n))
-                .chain([("other", f(&whole.less(&parts)).as_secs_f64() * 1e3 / n)])
-                .collect()
+            STEP_PHASES.iter().zip(&costs).map(|(k, c)| (*k, f(c).as_secs_f64() * 1e3 / n)).collect()
         };
         ActorProfile {
             actor,
@@ -122,14 +128,14 @@ impl ActorProfile {
     /// One line for the actor's log.
     pub fn line(&self) -> String {
         let cpu: Vec<String> =
-            self.cpu_ms_per_step.iter().filter(|(k, _)| **k != "waiting").map(|(k, v)| format!("{k} {v:.2}")).collect();
+            self.cpu_ms_per_step.iter().filter(|(k, _)| **k != WAITING).map(|(k, v)| format!("{k} {v:.2}")).collect();
         format!(
             "actor {}: {} steps in {:.0} s; per step, ms of its thread's CPU: {}; waiting {:.2} ms; {} preemptions",
             self.actor,
             self.steps,
             self.wall_s,
             cpu.join(", "),
-            self.wall_ms_per_step["waiting"],
+            self.wall_ms_per_step[WAITING],
             self.preemptions_per_step.map_or("?".into(), |p| format!("{p:.1}")),
         )
     }
@@ -283,9 +289,9 @@ pub fn run(cfg: &Config, run_id: &str, id: usize, transport: Transport, stop: Ar
     let mut last_hello = Instant::now();
     let mut joined = false;
     marker(flags::HELLO, param_version)?;
+    let camera_name = adrl_common::envs::camera_names(cfg.env.task)[camera];
     eprintln!(
-        "actor {id}: up (pid {incarnation}, camera {}, {})",
-        adrl_common::envs::camera_names(cfg.env.task)[camera],
+        "actor {id}: up (pid {incarnation}, camera {camera_name}, {})",
         net.as_ref().map_or("actions from the learner".to_string(), |n| format!("{} params", n.num_params()))
     );
 
@@ -440,7 +446,6 @@ pub fn run(cfg: &Config, run_id: &str, id: usize, transport: Transport, stop: Ar
             break 'ticks ActorExit::LearnerSilent;
         }
     };
-    let camera_name = adrl_common::envs::camera_names(cfg.env.task)[camera];
     let preemptions = preempted_before.zip(thread_preemptions()).map(|(a, b)| b.saturating_sub(a));
     let mut whole_cost = PhaseCost::default();
     whole_cost.add_since(&whole);

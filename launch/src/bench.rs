@@ -74,14 +74,10 @@ fn cfg_for(task: Task, frame: usize) -> Config {
 fn actor_step_ms(cfg: &Config, net: &WorkerNet, view: usize, steps: usize) -> Result<(f64, f64)> {
     let mut env = MultiViewEnv::new(cfg, &[view])?;
     env.reset(1)?;
-    let dim = env.action_dim();
     let mut forward = std::time::Duration::ZERO;
     let t0 = Instant::now();
     for k in 0..steps {
-        let a: Vec<f32> = (0..dim).map(|i| ((k + i) as f32 * 0.37).sin() * 0.5).collect();
-        if env.step(&a)?.done() {
-            env.reset(k as u64)?;
-        }
+        pattern_step(&mut env, k)?;
         let t = Instant::now();
         std::hint::black_box(net.evaluate(&env.observation(0), FeatureSource::ActorHidden));
         forward += t.elapsed();
@@ -90,16 +86,21 @@ fn actor_step_ms(cfg: &Config, net: &WorkerNet, view: usize, steps: usize) -> Re
     Ok((per_step(t0.elapsed()), per_step(forward)))
 }
 
-/// Agent steps per second of `env` with a fixed action pattern, resetting on termination.
+/// The `k`-th step of the bench's fixed action pattern, resetting on termination.
+fn pattern_step(env: &mut MultiViewEnv, k: usize) -> Result<()> {
+    let a: Vec<f32> = (0..env.action_dim()).map(|i| ((k + i) as f32 * 0.37).sin() * 0.5).collect();
+    if env.step(&a)?.done() {
+        env.reset(k as u64)?;
+    }
+    Ok(())
+}
+
+/// Agent steps per second of `env` with the fixed action pattern.
 fn steps_per_s(env: &mut MultiViewEnv, steps: usize) -> Result<f64> {
     env.reset(1)?;
-    let dim = env.action_dim();
     let t0 = Instant::now();
     for k in 0..steps {
-        let a: Vec<f32> = (0..dim).map(|i| ((k + i) as f32 * 0.37).sin() * 0.5).collect();
-        if env.step(&a)?.done() {
-            env.reset(k as u64)?;
-        }
+        pattern_step(env, k)?;
     }
     Ok(steps as f64 / t0.elapsed().as_secs_f64())
 }
@@ -687,6 +688,7 @@ fn system(args: &BenchArgs, limits: &std::collections::BTreeMap<String, f64>) ->
             let text = std::fs::read_to_string(runs.join(&id).join("metrics/train.jsonl"))?;
             let lines: Vec<serde_json::Value> = text.lines().filter_map(|l| serde_json::from_str(l).ok()).collect();
             let lines = whole_stage_lines(&lines, LOG_EVERY);
+            let what = if training { "acting + training" } else { "acting only" };
             for (stage, lockstep) in [("independent", false), ("lockstep", true)] {
                 let stage_lines: Vec<&serde_json::Value> = lines
                     .iter()
@@ -699,7 +701,6 @@ fn system(args: &BenchArgs, limits: &std::collections::BTreeMap<String, f64>) ->
                 if v.is_empty() {
                     continue;
                 }
-                let what = if training { "acting + training" } else { "acting only" };
                 let m = summarise("system", &format!("{actors} actor(s), {stage}, {what}{suffix}"), "ticks/s", v);
                 if actors == 4 && variant.is_none() {
                     let key = format!("hopper-stairs 4-view ticks, two cores, {what}");
@@ -728,7 +729,6 @@ fn system(args: &BenchArgs, limits: &std::collections::BTreeMap<String, f64>) ->
                 }
             }
             if actors == 4 && variant.is_none() {
-                let what = if training { "acting + training" } else { "acting only" };
                 out.extend(actor_step_rows(&runs.join(&id), &format!("{actors} actor(s), {what}")));
             }
             if training {
@@ -818,20 +818,20 @@ fn actor_step_rows(run: &Path, label: &str) -> Vec<Measurement> {
             rows.push(summarise("system", &name, unit, v));
         }
     };
-    for phase in ["physics", "rendering", "forward", "sending", "parameters", "other"] {
+    for phase in adrl_actor::STEP_PHASES.iter().filter(|&&p| p != adrl_actor::WAITING) {
         let v = profiles.iter().filter_map(|p| p["cpu_ms_per_step"][phase].as_f64()).collect();
         row(format!("{label}: actor step CPU, {phase}"), "ms", v);
     }
     let total = profiles
         .iter()
         .filter_map(|p| p["cpu_ms_per_step"].as_object())
-        .map(|m| m.iter().filter(|(k, _)| *k != "waiting").filter_map(|(_, v)| v.as_f64()).sum())
+        .map(|m| m.iter().filter(|(k, _)| *k != adrl_actor::WAITING).filter_map(|(_, v)| v.as_f64()).sum())
         .collect();
     row(format!("{label}: actor step CPU, all but waiting"), "ms", total);
     row(
         format!("{label}: actor waiting for the control (wall)"),
         "ms",
-        profiles.iter().filter_map(|p| p["wall_ms_per_step"]["waiting"].as_f64()).collect(),
+        profiles.iter().filter_map(|p| p["wall_ms_per_step"][adrl_actor::WAITING].as_f64()).collect(),
     );
     row(
         format!("{label}: actor preemptions per step"),
