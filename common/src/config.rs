@@ -345,6 +345,13 @@ pub struct DdpgConfig {
     pub updates_per_tick: f64,
     /// The first this many environment steps act uniformly at random (warm-up data).
     pub random_steps: u64,
+    /// lambda of lambda * mean(u^2) over a deterministic actor's pre-tanh outputs u, added
+    /// to its loss: every DDPG-family actor (DDPG, D3PG, the workers of ACT-* and ADRL,
+    /// ADRL's mu^c, FT-COMB's actor). 0 is the paper's DDPG. Why it exists: Adam divides
+    /// out the shrinking gradient of a saturating tanh, so an actor whose critic favours a
+    /// bound pushes |u| on; past |u| ~ 9, tanh'(u) is 0 in f32 and the actor gets no
+    /// gradient at all, stuck at the bounds (docs/results-keypoints: mean |u| of 20 to 170).
+    pub pre_tanh_penalty: f64,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -537,6 +544,7 @@ impl Default for DdpgConfig {
             warmup: 1000,
             updates_per_tick: 1.0,
             random_steps: 0,
+            pre_tanh_penalty: 0.0,
         }
     }
 }
@@ -701,6 +709,7 @@ impl Config {
         v.in_unit("ddpg.tau", d.tau);
         v.at_least("ddpg.batch_size", d.batch_size, 1);
         v.non_negative("ddpg.updates_per_tick", d.updates_per_tick);
+        v.non_negative("ddpg.pre_tanh_penalty", d.pre_tanh_penalty);
         v.at_least("adrl.iterations", a.iterations, 1);
         v.positive("adrl.stage_ratio_first", a.stage_ratio_first);
         v.positive("adrl.stage_ratio_last", a.stage_ratio_last);

@@ -33,6 +33,8 @@ pub struct Workers {
     /// each running its group's update on one libtorch thread; 1: all members in the same
     /// kernels on the calling thread's libtorch threads.
     pub member_threads: usize,
+    /// `ddpg.pre_tanh_penalty`: lambda of the actors' lambda * mean(u^2) term.
+    pub pre_tanh_penalty: f64,
 }
 
 #[derive(Debug, Clone, Copy, Default, serde::Serialize)]
@@ -143,13 +145,19 @@ impl Workers {
         target.copy_from(&net);
         let critic_opt = Adam::new(&net.critic_flat, sorted_variables(&net.critic_vs, ""), critic_lr);
         let actor_opt = Adam::new(&net.actor_flat, sorted_variables(&net.actor_vs, ""), actor_lr);
-        Workers { net, target, critic_opt, actor_opt, member_threads: 1 }
+        Workers { net, target, critic_opt, actor_opt, member_threads: 1, pre_tanh_penalty: 0.0 }
     }
 
     /// Spread `update` over `threads` groups of members (CPU only; 1 or a single member:
     /// no spreading).
     pub fn with_member_threads(mut self, threads: usize) -> Workers {
         self.set_member_threads(threads);
+        self
+    }
+
+    /// The actors' losses with `ddpg.pre_tanh_penalty` = `lambda` (default 0, the paper's).
+    pub fn with_pre_tanh_penalty(mut self, lambda: f64) -> Workers {
+        self.pre_tanh_penalty = lambda;
         self
     }
 
@@ -174,10 +182,10 @@ impl Workers {
         critic_losses(&self.net.layers, &self.target.layers, b, e, gamma)
     }
 
-    /// Per member, -Q(s, mu(s)) on the detached features of the critic's pass: the actor
-    /// loss trains mu only (the encoder belongs to the critic). [N]
+    /// Per member, -Q(s, mu(s)) (+ the pre-tanh penalty) on the detached features of the
+    /// critic's pass: the actor loss trains mu only (the encoder belongs to the critic). [N]
     pub fn actor_losses(&self, b: &GroupBatch, e: &Encoded) -> Tensor {
-        actor_losses(&self.net.layers, b, e)
+        actor_losses(&self.net.layers, b, e, self.pre_tanh_penalty)
     }
 
     /// One DDPG update of every worker on its part of the batch; `active` (default: all)
@@ -220,6 +228,7 @@ impl Workers {
                     target: self.target.member_slice(first, end - first, false),
                     batch: b.members(first, end - first),
                     weight: weight.as_ref().map(|w| w.narrow(0, first as i64, (end - first) as i64)),
+                    pre_tanh_penalty: self.pre_tanh_penalty,
                 }
             })
             .collect();
@@ -303,9 +312,25 @@ fn critic_losses(net: &WorkerLayers, target: &WorkerLayers, b: &GroupBatch, e: &
 }
 
 /// `Workers::actor_losses` on any layers.
-fn actor_losses(net: &WorkerLayers, b: &GroupBatch, e: &Encoded) -> Tensor {
-    let q = net.q(&e.detached, &net.act(&e.detached));
-    -masked_means(&q, &b.live)
+fn actor_losses(net: &WorkerLayers, b: &GroupBatch, e: &Encoded, pre_tanh_penalty: f64) -> Tensor {
+    let pre = net.actor.forward(&e.detached);
+    let q = net.q(&e.detached, &pre.tanh());
+    let loss = -masked_means(&q, &b.live);
+    if pre_tanh_penalty > 0.0 { loss + masked_means(&pre_tanh_term(&pre, pre_tanh_penalty), &b.live) } else { loss }
+}
+
+/// `ddpg.pre_tanh_penalty`'s term per row: lambda * mean(u^2) over the action components
+/// of pre-tanh outputs u [.., A] -> [.., 1].
+fn pre_tanh_term(pre: &Tensor, lambda: f64) -> Tensor {
+    pre.square().mean_dim(-1, true, Kind::Float) * lambda
+}
+
+/// A deterministic actor's loss on features x: -mean Q(x, tanh(u)) with u = mu(x), plus
+/// `ddpg.pre_tanh_penalty`'s term (mu^c, FT-COMB's actor).
+fn deterministic_actor_loss(critic: &Mlp, actor: &Mlp, x: &Tensor, pre_tanh_penalty: f64) -> Tensor {
+    let pre = actor.forward(x);
+    let loss = -value(critic, x, &pre.tanh()).mean(Kind::Float);
+    if pre_tanh_penalty > 0.0 { loss + pre_tanh_term(&pre, pre_tanh_penalty).mean(Kind::Float) } else { loss }
 }
 
 /// The sum of per-member losses [N], each weighted where `weight` [N] is given.
@@ -323,6 +348,7 @@ struct MemberGroupUpdate {
     target: MemberSlice,
     batch: GroupBatch,
     weight: Option<Tensor>,
+    pre_tanh_penalty: f64,
 }
 
 impl MemberGroupUpdate {
@@ -337,7 +363,7 @@ impl MemberGroupUpdate {
         // every other group's; the stores' `Adam`s outlive the scope these groups run in,
         // and nothing else uses the stores until every group is done.
         unsafe { self.net.critic_vars.iter().for_each(|v| critic_step.step(v)) };
-        let la = actor_losses(net, b, &e);
+        let la = actor_losses(net, b, &e, self.pre_tanh_penalty);
         weighted_sum(&la, self.weight.as_ref()).backward();
         // SAFETY: as for the critic's step.
         unsafe { self.net.actor_vars.iter().for_each(|v| actor_step.step(v)) };
@@ -485,6 +511,8 @@ pub struct GlobalLearner {
     pub critic_opt: Adam,
     pub actor_opt: Adam,
     pub pooling: Pooling,
+    /// `ddpg.pre_tanh_penalty` of the global actor's loss.
+    pub pre_tanh_penalty: f64,
 }
 
 #[derive(Debug, Clone, Default, serde::Serialize)]
@@ -511,7 +539,13 @@ impl GlobalLearner {
         soft_update(&target.actor_flat, &net.actor_flat, 1.0);
         let critic_opt = Adam::new(&net.critic_flat, sorted_variables(&net.critic_vs, ""), critic_lr);
         let actor_opt = Adam::new(&net.actor_flat, sorted_variables(&net.actor_vs, ""), actor_lr);
-        GlobalLearner { net, target, critic_opt, actor_opt, pooling }
+        GlobalLearner { net, target, critic_opt, actor_opt, pooling, pre_tanh_penalty: 0.0 }
+    }
+
+    /// The global actor's loss with `ddpg.pre_tanh_penalty` = `lambda` (default 0).
+    pub fn with_pre_tanh_penalty(mut self, lambda: f64) -> GlobalLearner {
+        self.pre_tanh_penalty = lambda;
+        self
     }
 
     /// Networks, targets and Adam states under `prefix` (checkpoints).
@@ -612,7 +646,7 @@ impl GlobalLearner {
         // Phase 2: actors. The workers' actor gradients of phase 1 stay and add up.
         let la = workers.actor_losses(&gb, &e);
         let xa = Self::actor_input(workers, &e, b, &self.net.g, stage, &x);
-        let lga = -value(&self.net.critic, &xa, &policy(&self.net.actor, &xa)).mean(Kind::Float);
+        let lga = deterministic_actor_loss(&self.net.critic, &self.net.actor, &xa, self.pre_tanh_penalty);
         (la.sum(Kind::Float) + &lga).backward();
         workers.actor_opt.step();
         workers.soft_update(tau);
@@ -672,7 +706,7 @@ impl GlobalLearner {
         self.critic_opt.step();
         self.actor_opt.zero_grad();
         let xd = x.detach();
-        let la = -value(&self.net.critic, &xd, &policy(&self.net.actor, &xd)).mean(Kind::Float);
+        let la = deterministic_actor_loss(&self.net.critic, &self.net.actor, &xd, self.pre_tanh_penalty);
         la.backward();
         self.actor_opt.step();
         soft_update(&workers.target.critic_flat, &workers.net.critic_flat, tau);
@@ -1000,6 +1034,66 @@ mod tests {
         let b = GroupBatch::of_own(&[r.sample(256, None, &mut rng, Device::Cpu).unwrap()]);
         let q = tch::no_grad(|| w.net.q(&w.net.features(&b.obs), &b.action)).mean(Kind::Float).double_value(&[]);
         assert!((q - 10.0).abs() < 0.5, "Q = {q}, the discounted return is 10");
+    }
+
+    #[test]
+    fn the_pre_tanh_penalty_adds_lambda_times_the_mean_square_of_u_to_every_actor_loss() {
+        let lambda = 0.3;
+        let workers = Workers::new(&spec(), 2, Device::Cpu, 1e-3, 1e-3);
+        let mut rng = rand::rngs::StdRng::seed_from_u64(8);
+        let b = lockstep_replay(2).sample(8, None, &mut rng, Device::Cpu).unwrap();
+        let gb = GroupBatch::of_views(&b, &b.reward);
+        let e = workers.encode(&gb);
+        let plain = adrl_common::nets::to_vec(&workers.actor_losses(&gb, &e));
+        let penalised = adrl_common::nets::to_vec(&actor_losses(&workers.net.layers, &gb, &e, lambda));
+        let u = workers.net.layers.actor.forward(&e.detached);
+        for m in 0..2 {
+            let term = lambda * u.get(m).square().mean(Kind::Float).double_value(&[]);
+            let added = (penalised[m as usize] - plain[m as usize]) as f64;
+            assert!((added - term).abs() < 1e-5, "worker {m}: added {added}, lambda mean u^2 = {term}");
+        }
+        let global = GlobalLearner::new(&spec(), 2, 0.1, Pooling::Concat, Device::Cpu, (1e-3, 1e-3));
+        let x = GlobalLearner::concat(&workers.net, &views_of(&b.obs), &b.live).detach();
+        let (c, a) = (&global.net.critic, &global.net.actor);
+        let added =
+            (deterministic_actor_loss(c, a, &x, lambda) - deterministic_actor_loss(c, a, &x, 0.0)).double_value(&[]);
+        let term = lambda * a.forward(&x).square().mean(Kind::Float).double_value(&[]);
+        assert!((added - term).abs() < 1e-5, "mu^c: added {added}, lambda mean u^2 = {term}");
+    }
+
+    /// The reason for the penalty: past |u| ~ 9, tanh'(u) is 0 in f32, so a saturated actor
+    /// gets no gradient from its critic and stays at the bounds for good (here: exactly);
+    /// the penalty's gradient brings it back towards the interior.
+    #[test]
+    fn the_pre_tanh_penalty_brings_a_saturated_actor_back_from_the_bounds() {
+        let mut rng = rand::rngs::StdRng::seed_from_u64(9);
+        let b = GroupBatch::of_own(&[lockstep_replay(1).sample(16, None, &mut rng, Device::Cpu).unwrap()]);
+        let mut saturated = Workers::new(&spec(), 1, Device::Cpu, 1e-2, 0.0);
+        tch::no_grad(|| {
+            // The output layer's bias deep in both bounds, as a long-trained saturated actor.
+            for (name, t) in saturated.net.named_variables() {
+                if name.starts_with("actor/") && name.ends_with("out.bias") {
+                    t.shallow_clone().copy_(&Tensor::from_slice(&[20f32, -20.0]).view([1, 1, 2]));
+                }
+            }
+        });
+        let mean_u = |w: &Workers| {
+            tch::no_grad(|| {
+                w.net.layers.actor.forward(&w.net.features(&b.obs)).abs().mean(Kind::Float).double_value(&[])
+            })
+        };
+        let start = mean_u(&saturated);
+        let mut penalised = Workers::new(&spec(), 1, Device::Cpu, 1e-2, 0.0).with_pre_tanh_penalty(1e-2);
+        penalised.net.copy_from(&saturated.net);
+        penalised.target.copy_from(&saturated.target);
+        for _ in 0..200 {
+            saturated.update(&b, 0.9, 0.0, None);
+            penalised.update(&b, 0.9, 0.0, None);
+        }
+        let (plain, pulled) = (mean_u(&saturated), mean_u(&penalised));
+        assert!(start > 5.0, "the scaled actor starts saturated: mean |u| = {start}");
+        assert!(plain > 0.99 * start, "without the penalty a dead tanh stays: mean |u| {start} -> {plain}");
+        assert!(pulled < 0.5 * start, "mean |u|: {start} -> {pulled} penalised");
     }
 
     #[test]

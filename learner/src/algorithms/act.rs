@@ -45,7 +45,8 @@ impl MethodKind for Act {
             cfg: cfg.clone(),
             rule,
             workers: Workers::new(&spec, ctx.views(), ctx.device, d.actor_lr, d.critic_lr)
-                .with_member_threads(ctx.cfg.net.member_threads()),
+                .with_member_threads(ctx.cfg.net.member_threads())
+                .with_pre_tanh_penalty(d.pre_tanh_penalty),
             book: Bookkeeping::new(vec![ctx.replay(ctx.views())]),
         })
     }

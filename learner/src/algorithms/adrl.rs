@@ -67,7 +67,8 @@ impl MethodKind for Adrl {
         Ok(Adrl {
             cfg: cfg.clone(),
             workers: Workers::new(&spec, views, ctx.device, d.actor_lr, d.critic_lr)
-                .with_member_threads(ctx.cfg.net.member_threads()),
+                .with_member_threads(ctx.cfg.net.member_threads())
+                .with_pre_tanh_penalty(d.pre_tanh_penalty),
             global: GlobalLearner::new(
                 &spec,
                 views,
@@ -75,7 +76,8 @@ impl MethodKind for Adrl {
                 Pooling::Attention(cfg.adrl.global_stage),
                 ctx.device,
                 (d.actor_lr, d.critic_lr),
-            ),
+            )
+            .with_pre_tanh_penalty(d.pre_tanh_penalty),
             worker_replays: (0..views).map(|_| ctx.replay(1)).collect(),
             global_replay: ctx.replay(views),
             state: AdrlState {

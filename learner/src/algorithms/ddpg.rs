@@ -35,7 +35,8 @@ impl MethodKind for Ddpg {
         let d = &ctx.cfg.ddpg;
         Ok(Ddpg {
             cfg: ctx.cfg.clone(),
-            learner: Workers::new(&ctx.spec(), 1, ctx.device, d.actor_lr, d.critic_lr),
+            learner: Workers::new(&ctx.spec(), 1, ctx.device, d.actor_lr, d.critic_lr)
+                .with_pre_tanh_penalty(d.pre_tanh_penalty),
             book: Bookkeeping::new((0..ctx.views()).map(|_| ctx.replay(1)).collect()),
         })
     }

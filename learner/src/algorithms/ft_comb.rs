@@ -47,7 +47,8 @@ impl MethodKind for FtComb {
                 Pooling::Concat,
                 ctx.device,
                 (d.actor_lr, d.critic_lr),
-            ),
+            )
+            .with_pre_tanh_penalty(d.pre_tanh_penalty),
             book: Bookkeeping::new(vec![ctx.replay(views)]),
         })
     }
