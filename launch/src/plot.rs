@@ -175,6 +175,11 @@ fn plot_diagnostics(train: &[serde_json::Value], out: &Path) -> Result<Vec<PathB
         q.push((format!("{n}: Q(s, a)"), series(n, "q")));
         q.push((format!("{n}: discounted return"), series(n, "mc_return")));
         sat.push((format!("{n}: share of |a| > 0.99"), series(n, "saturated")));
+        // Older runs have no "dead" field: the series is then empty and left out.
+        let dead = series(n, "dead");
+        if !dead.is_empty() {
+            sat.push((format!("{n}: share with no gradient (|u| > {})", adrl_learner::training::DEAD_TANH), dead));
+        }
     }
     let (qp, sp) = (out.join("diagnostics.png"), out.join("saturation.png"));
     line_chart(&qp, "Critic: mean Q of stored transitions vs the return that followed", "value", &q)?;

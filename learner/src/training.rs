@@ -386,14 +386,21 @@ fn losses_of(critic: &Tensor, actor: &Tensor) -> Vec<Losses> {
 /// What makes a myopic critic or a saturated actor visible in any run: on stored
 /// transitions of finished episodes, the critic's mean Q(s, a) of the stored action against
 /// the mean discounted return that followed, and the policy's actions on those states: the
-/// share of components at the bounds (|a| > 0.99) and the mean |pre-tanh| value.
+/// share of components at the bounds (|a| > 0.99), the share past `DEAD_TANH` (no gradient
+/// at all) and the mean |pre-tanh| value.
 #[derive(Debug, Clone, Copy, Default, serde::Serialize)]
 pub struct Diagnostics {
     pub q: f64,
     pub mc_return: f64,
     pub saturated: f64,
     pub pre_tanh: f64,
+    /// Share of components with |u| > `DEAD_TANH`: an actor's critic cannot move them.
+    pub dead: f64,
 }
+
+/// The |pre-tanh| beyond which tanh'(u) is exactly 0 in f32 (libtorch: 1.2e-7 at 9.0, 0 at
+/// 9.1), so the actor loss passes no gradient to that component.
+pub const DEAD_TANH: f64 = 9.1;
 
 impl Diagnostics {
     fn of(q: &Tensor, mc: &Tensor, pre_tanh: &Tensor) -> Diagnostics {
@@ -403,6 +410,7 @@ impl Diagnostics {
             mc_return: mean(mc),
             saturated: mean(&pre_tanh.tanh().abs().gt(0.99).to_kind(Kind::Float)),
             pre_tanh: mean(&pre_tanh.abs()),
+            dead: mean(&pre_tanh.abs().gt(DEAD_TANH).to_kind(Kind::Float)),
         }
     }
 }
@@ -1094,6 +1102,21 @@ mod tests {
         assert!(start > 5.0, "the scaled actor starts saturated: mean |u| = {start}");
         assert!(plain > 0.99 * start, "without the penalty a dead tanh stays: mean |u| {start} -> {plain}");
         assert!(pulled < 0.5 * start, "mean |u|: {start} -> {pulled} penalised");
+    }
+
+    #[test]
+    fn diagnostics_count_a_component_past_the_dead_tanh_as_saturated_and_dead() {
+        let u = Tensor::from_slice(&[0.0f32, 3.0, -10.0, 9.0]);
+        let q = Tensor::from_slice(&[1.0f32]);
+        let d = Diagnostics::of(&q, &q, &u);
+        assert_eq!((d.saturated, d.dead), (0.75, 0.25), "{d:?}");
+        // The threshold is where the gradient really vanishes.
+        let at = |x: f32| {
+            let v = Tensor::from_slice(&[x]).set_requires_grad(true);
+            v.tanh().sum(Kind::Float).backward();
+            v.grad().double_value(&[0])
+        };
+        assert!(at(9.0) > 0.0 && at(DEAD_TANH as f32) == 0.0, "{} {}", at(9.0), at(DEAD_TANH as f32));
     }
 
     #[test]

@@ -228,7 +228,10 @@ impl Learner {
         // The progress line shows the method's main network: the global one where it has one.
         let main = diagnostics.get("global").or_else(|| diagnostics.get("net")).or_else(|| diagnostics.values().next());
         let diag_note = main
-            .map(|d| format!(" | Q {:.1} vs return {:.1} | saturated {:.0}%", d.q, d.mc_return, 100.0 * d.saturated))
+            .map(|d| {
+                let (q, ret, sat, dead) = (d.q, d.mc_return, 100.0 * d.saturated, 100.0 * d.dead);
+                format!(" | Q {q:.1} vs return {ret:.1} | saturated {sat:.0}% (no gradient {dead:.0}%)")
+            })
             .unwrap_or_default();
         let mean_ret = self.recent_returns.iter().sum::<f64>() / self.recent_returns.len().max(1) as f64;
         let live = self.live_mask().count_ones();
