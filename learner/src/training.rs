@@ -405,12 +405,13 @@ pub const DEAD_TANH: f64 = 9.1;
 impl Diagnostics {
     fn of(q: &Tensor, mc: &Tensor, pre_tanh: &Tensor) -> Diagnostics {
         let mean = |t: &Tensor| t.mean(Kind::Float).double_value(&[]);
+        let magnitude = pre_tanh.abs();
         Diagnostics {
             q: mean(q),
             mc_return: mean(mc),
             saturated: mean(&pre_tanh.tanh().abs().gt(0.99).to_kind(Kind::Float)),
-            pre_tanh: mean(&pre_tanh.abs()),
-            dead: mean(&pre_tanh.abs().gt(DEAD_TANH).to_kind(Kind::Float)),
+            pre_tanh: mean(&magnitude),
+            dead: mean(&magnitude.gt(DEAD_TANH).to_kind(Kind::Float)),
         }
     }
 }
@@ -895,7 +896,7 @@ mod tests {
             let e = workers.encode(&GroupBatch::of_views(&b, &b.reward_c));
             let (x, _) = GlobalLearner::pool(&workers.net, &e.detached, &b.live, &global.net.g, stage, true);
             let xa = GlobalLearner::actor_input(&workers, &e, &b, &global.net.g, stage, &x);
-            (-value(&global.net.critic, &xa, &policy(&global.net.actor, &xa)).mean(Kind::Float)).backward();
+            deterministic_actor_loss(&global.net.critic, &global.net.actor, &xa, 0.0).backward();
             let actor_fc = grad_sum(&workers.net, "actor/mu.");
             let mu_c: f64 = sorted_variables(&global.net.actor_vs, "")
                 .iter()
