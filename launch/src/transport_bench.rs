@@ -344,29 +344,65 @@ fn zenoh_rows(n: usize, frame_bytes: usize, ticks: usize, blob_floats: usize) ->
             bail!("zenoh echo actors never answered");
         }
     }
+    // Controls and blobs go out with CongestionControl::Drop (a hung remote actor must not
+    // stall the learner), so on a starved machine a control can be dropped behind a blob in
+    // the send queue and its tick never answered. The runtime masks such a tick by its
+    // deadline; the bench retries it under a new tick, leaves it out of the round trips, and
+    // says how many it retried.
+    const PATIENCE: Duration = Duration::from_secs(1);
+    const MAX_LOST: usize = 25;
+    let mut lost = 0usize;
+    let lose = |lost_now: &mut usize| -> Result<()> {
+        *lost_now += 1;
+        if *lost_now > MAX_LOST {
+            bail!("zenoh echo actors left {MAX_LOST} ticks unanswered for {PATIENCE:?} each; is the machine starved?");
+        }
+        Ok(())
+    };
     let mut rt = Vec::new();
-    for k in 0..ticks + 50 {
+    let mut k = 0;
+    while k < ticks + 50 {
         tick += 1;
-        let r = exchange(tick, None, Duration::from_secs(5))?.context("a zenoh echo actor stopped answering")?;
-        if k >= 50 {
-            rt.push(r);
+        match exchange(tick, None, PATIENCE)? {
+            Some(r) => {
+                if k >= 50 {
+                    rt.push(r);
+                }
+                k += 1;
+            }
+            None => lose(&mut lost)?,
         }
     }
     let blob = vec![0.25f32; blob_floats];
     let mut bc = Vec::new();
     for v in 1..=20u64 {
         let t0 = Instant::now();
-        for w in 0..n {
-            learner.send_params(w, w, v, &blob)?;
-        }
+        let send = || -> Result<()> {
+            for w in 0..n {
+                learner.send_params(w, w, v, &blob)?;
+            }
+            Ok(())
+        };
+        send()?;
+        // A dropped blob is replaced by the next broadcast in the runtime; here by a resend
+        // after 50 ticks without it, its time counted in the row.
+        let mut waited = 0;
         loop {
             tick += 1;
-            if exchange(tick, Some(v), Duration::from_secs(5))?.context("a zenoh echo actor stopped answering")? >= 0.0
-            {
-                break;
+            match exchange(tick, Some(v), PATIENCE)? {
+                Some(r) if r >= 0.0 => break,
+                Some(_) => waited += 1,
+                None => lose(&mut lost)?,
+            }
+            if waited == 50 {
+                send()?;
+                waited = 0;
             }
         }
         bc.push(t0.elapsed().as_secs_f64() * 1e3);
+    }
+    if lost > 0 {
+        println!("transport  zenoh: {lost} ticks unanswered within {PATIENCE:?} (a control dropped), retried");
     }
     let bye =
         Control { version: PROTOCOL_VERSION, kind: ControlKind::Shutdown, expect_mask: u32::MAX, ..Default::default() };
