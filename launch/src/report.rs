@@ -47,6 +47,17 @@ pub struct RunInfo {
     pub env_steps: u64,
     pub updates: u64,
     pub ticks: u64,
+    /// The noise the run was trained under (its config's `env` noise settings), None where
+    /// it trained on clean observations. Table 1 and the sections after Table 2 compare runs
+    /// trained clean; Table 2 keeps each training scenario apart.
+    pub trained_under: Option<crate::eval::Scenario>,
+}
+
+impl RunInfo {
+    /// "none", or the training scenario's name (`noise0.05`, ...).
+    pub fn trained_under_name(&self) -> String {
+        self.trained_under.as_ref().map_or_else(|| "none".to_string(), |s| s.name())
+    }
 }
 
 /// The method as a table row names it: the paper's label, with N_w where a multi-view
@@ -119,6 +130,16 @@ pub fn load_run(dir: &Path) -> Result<RunInfo> {
         .and_then(|b| serde_json::from_slice(&b).ok())
         .unwrap_or(serde_json::Value::Null);
     let count = |k: &str| summary[k].as_u64().unwrap_or(0);
+    let e = &cfg.env;
+    let trained = crate::eval::Scenario {
+        env_noise_var: e.env_noise_var,
+        perturbed_view_var: e.perturbed_view_var,
+        perturbed_view: e.perturbed_view,
+        irrelevant_views: e.irrelevant_views,
+        track: None,
+    };
+    let trained_under =
+        (e.env_noise_var > 0.0 || e.perturbed_view_var > 0.0 || e.irrelevant_views > 0).then_some(trained);
     Ok(RunInfo {
         dir: dir.to_path_buf(),
         algo: cfg.run.algo,
@@ -129,6 +150,7 @@ pub fn load_run(dir: &Path) -> Result<RunInfo> {
         env_steps: count("env_steps"),
         updates: count("updates"),
         ticks: count("tick"),
+        trained_under,
     })
 }
 
@@ -206,20 +228,18 @@ pub fn normalised_cells(rows: &[(String, Vec<&EvalResult>)]) -> Vec<(String, Cel
 
 /// What every method's training cost, mean over its runs: the same environment steps for
 /// all (the budget), and the learner updates and ticks that came with them.
-fn budget_table(runs: &[RunInfo], methods: &[(Algo, usize)]) -> String {
+fn budget_table(runs: &[RunInfo]) -> String {
     let mut t = String::from(
         "Training budget per run (mean over the method's runs): environment steps (the same for every method), \
-         learner updates and ticks.\n\n| Method | runs | environment steps | updates | ticks |\n|---|---|---|---|---|\n",
+         learner updates and ticks.\n\n| Method | trained under | runs | environment steps | updates | ticks |\n|---|---|---|---|---|---|\n",
     );
-    for &(a, n) in methods {
-        let rs: Vec<&RunInfo> = runs.iter().filter(|r| r.algo == a && r.actors == n).collect();
-        if rs.is_empty() {
-            continue;
-        }
+    for (a, n, trained) in training_groups(runs) {
+        let rs: Vec<&RunInfo> =
+            runs.iter().filter(|r| r.algo == a && r.actors == n && r.trained_under_name() == trained).collect();
         let mean = |f: fn(&RunInfo) -> u64| rs.iter().map(|r| f(r) as f64).sum::<f64>() / rs.len() as f64;
         let _ = writeln!(
             t,
-            "| **{}** | {} | {:.0} | {:.0} | {:.0} |",
+            "| **{}** | {trained} | {} | {:.0} | {:.0} | {:.0} |",
             method_label(a, n),
             rs.len(),
             mean(|r| r.env_steps),
@@ -228,6 +248,15 @@ fn budget_table(runs: &[RunInfo], methods: &[(Algo, usize)]) -> String {
         );
     }
     t
+}
+
+/// Every (method, N_w, training scenario) among `runs`, in the paper's method order, runs
+/// trained clean first.
+fn training_groups(runs: &[RunInfo]) -> Vec<(Algo, usize, String)> {
+    let mut g: Vec<(Algo, usize, String)> = runs.iter().map(|r| (r.algo, r.actors, r.trained_under_name())).collect();
+    g.sort_by_key(|(a, n, t)| (method_key(*a, *n), t != "none", t.clone()));
+    g.dedup();
+    g
 }
 
 fn pair((m, s): (f64, f64)) -> String {
@@ -274,14 +303,17 @@ pub fn write_report(runs: &[RunInfo], out: &Path, table1_scenario: &str) -> Resu
          policy, so the seeds are the unit of replication.\n",
         crate::stats::REPLICATES
     )?;
-    let mut methods: Vec<(Algo, usize)> = runs.iter().map(|r| (r.algo, r.actors)).collect();
+    // Table 1 and the sections after Table 2 compare methods trained on clean observations;
+    // runs trained under a scenario (Table 2's) would otherwise join their method's rows.
+    let trained_clean: Vec<&RunInfo> = runs.iter().filter(|r| r.trained_under.is_none()).collect();
+    let mut methods: Vec<(Algo, usize)> = trained_clean.iter().map(|r| (r.algo, r.actors)).collect();
     methods.sort_by_key(|&(a, n)| method_key(a, n));
     methods.dedup();
     for &task in &tasks {
         let rows: Vec<(String, Vec<&EvalResult>)> = methods
             .iter()
             .map(|&(a, n)| {
-                let rs: Vec<&EvalResult> = runs
+                let rs: Vec<&EvalResult> = trained_clean
                     .iter()
                     .filter(|r| r.task == task && r.algo == a && r.actors == n)
                     .flat_map(|r| r.evals.iter().filter(|e| e.scenario.name() == table1_scenario))
@@ -323,7 +355,7 @@ pub fn write_report(runs: &[RunInfo], out: &Path, table1_scenario: &str) -> Resu
         }
         writeln!(md, "\nThe same in seconds and metres (mean / std):\n\n{raw}")?;
     }
-    writeln!(md, "{}", budget_table(runs, &methods))?;
+    writeln!(md, "{}", budget_table(runs))?;
 
     // Table 2 (and the sections after it) only where the runs have something to show.
     let mut t2 = String::new();
@@ -333,30 +365,38 @@ pub fn write_report(runs: &[RunInfo], out: &Path, table1_scenario: &str) -> Resu
             for e in r.evals.iter().filter(|e| e.scenario.irrelevant_views == 0) {
                 let s = &e.scenario;
                 let key = (s.env_noise_var, s.perturbed_view_var, r.actors, method_key(r.algo, r.actors).0);
-                match rows.iter_mut().find(|row| row.0 == key) {
+                let trained = r.trained_under_name();
+                match rows.iter_mut().find(|row| row.0 == key && row.3 == trained) {
                     Some(row) => row.2.push(e),
-                    None => rows.push(Table2Row(key, r.algo.label().to_string(), vec![e])),
+                    None => rows.push(Table2Row(key, r.algo.label().to_string(), vec![e], trained)),
                 }
             }
         }
         if rows.is_empty() {
             continue;
         }
-        rows.sort_by(|a, b| (a.0.2, a.0.1, a.0.0, a.0.3).partial_cmp(&(b.0.2, b.0.1, b.0.0, b.0.3)).expect("finite"));
+        // Runs trained clean first within a scenario ("none" sorts before "noise...").
+        rows.sort_by(|a, b| {
+            (a.0.2, a.0.1, a.0.0, &a.3, a.0.3).partial_cmp(&(b.0.2, b.0.1, b.0.0, &b.3, b.0.3)).expect("finite")
+        });
         let named: Vec<(String, Vec<&EvalResult>)> =
             rows.iter().enumerate().map(|(i, row)| (i.to_string(), row.2.clone())).collect();
         let cells = normalised_cells(&named);
         writeln!(t2, "### {} (normalised over the rows of this table)\n", task.name())?;
         writeln!(
             t2,
-            "| Method | sigma_E^2 | sigma_P^2 | N_w | return | time | distance | time (s) | distance (m) | ADRL - ACT-AVG, return | ADRL - ACT-AVG, time | ADRL - ACT-AVG, distance | seeds |"
+            "| Method | trained under | sigma_E^2 | sigma_P^2 | N_w | return | time | distance | time (s) | distance (m) | ADRL - ACT-AVG, return | ADRL - ACT-AVG, time | ADRL - ACT-AVG, distance | seeds |"
         )?;
-        writeln!(t2, "|---|---|---|---|---|---|---|---|---|---|---|---|---|")?;
-        for (i, (Table2Row(key, label, _), (_, c))) in rows.iter().zip(&cells).enumerate() {
+        writeln!(t2, "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")?;
+        for (i, (Table2Row(key, label, _, trained), (_, c))) in rows.iter().zip(&cells).enumerate() {
             let sp = if key.1 > 0.0 { format!("{}", key.1) } else { "---".into() };
-            // ADRL's row of a scenario is compared with ACT-AVG's at the same noise and N_w.
+            // ADRL's row of a scenario is compared with ACT-AVG's at the same noise and N_w,
+            // trained the same way.
             let rival = rows.iter().zip(&cells).enumerate().find(|(j, (r, _))| {
-                *j != i && (r.0.0, r.0.1, r.0.2) == (key.0, key.1, key.2) && r.1 == Algo::ActAvg.label()
+                *j != i
+                    && (r.0.0, r.0.1, r.0.2) == (key.0, key.1, key.2)
+                    && &r.3 == trained
+                    && r.1 == Algo::ActAvg.label()
             });
             let (dr, dt, dd) = match rival {
                 Some((_, (_, (_, other)))) if label == Algo::Adrl.label() => (
@@ -368,7 +408,7 @@ pub fn write_report(runs: &[RunInfo], out: &Path, table1_scenario: &str) -> Resu
             };
             writeln!(
                 t2,
-                "| **{label}** | {} | {sp} | {} | {} | {} | {} | {} | {} | {dr} | {dt} | {dd} | {} |",
+                "| **{label}** | {trained} | {} | {sp} | {} | {} | {} | {} | {} | {} | {dr} | {dt} | {dd} | {} |",
                 key.0,
                 key.2,
                 c.return_text(),
@@ -385,8 +425,10 @@ pub fn write_report(runs: &[RunInfo], out: &Path, table1_scenario: &str) -> Resu
     if !t2.is_empty() {
         writeln!(
             md,
-            "## Table 2: noise scenarios, ADRL vs ACT-AVG\n\nMean / std [95% CI] as in Table 1; the \
-             differences compare ADRL with ACT-AVG under the same scenario and N_w (`*`: significant at 5%).\n\n{t2}"
+            "## Table 2: noise scenarios, ADRL vs ACT-AVG\n\nMean / std [95% CI] as in Table 1; \
+             `trained under` is the scenario a run was trained in (`none`: clean observations, the \
+             paper's Table 1 runs evaluated under noise). The differences compare ADRL with ACT-AVG \
+             under the same scenario and N_w, trained the same way (`*`: significant at 5%).\n\n{t2}"
         )?;
     }
 
@@ -402,7 +444,7 @@ pub fn write_report(runs: &[RunInfo], out: &Path, table1_scenario: &str) -> Resu
         // One series per view count: N_w = 1 and N_w = 4 runs do not average together.
         // k irrelevant views -> one group of episodes per seed.
         let mut by_n: BTreeMap<usize, BTreeMap<usize, Vec<&Vec<EpisodeResult>>>> = BTreeMap::new();
-        for r in runs.iter().filter(|r| r.task == task && r.algo == Algo::Adrl) {
+        for r in trained_clean.iter().filter(|r| r.task == task && r.algo == Algo::Adrl) {
             for e in r.evals.iter().filter(|e| table1_with_irrelevant(&e.scenario)) {
                 by_n.entry(r.actors).or_default().entry(e.scenario.irrelevant_views).or_default().push(&e.episodes);
             }
@@ -472,7 +514,11 @@ pub fn write_report(runs: &[RunInfo], out: &Path, table1_scenario: &str) -> Resu
         let mut by_scenario: BTreeMap<String, Vec<&Vec<f64>>> = BTreeMap::new();
         for r in runs.iter().filter(|r| r.task == task && r.algo == Algo::Adrl && r.actors == 4) {
             for e in r.evals.iter().filter(|e| e.attention.len() == 4) {
-                by_scenario.entry(e.scenario.name()).or_default().push(&e.attention);
+                let name = match &r.trained_under {
+                    None => e.scenario.name(),
+                    Some(t) => format!("{} (trained under {})", e.scenario.name(), t.name()),
+                };
+                by_scenario.entry(name).or_default().push(&e.attention);
             }
         }
         if by_scenario.is_empty() {
@@ -497,13 +543,18 @@ pub fn write_report(runs: &[RunInfo], out: &Path, table1_scenario: &str) -> Resu
     writeln!(md, "## Training curves: average episode return, mean over seeds\n")?;
     for &task in &tasks {
         let mut series = Vec::new();
-        for &(a, n) in &methods {
+        for (a, n, trained) in training_groups(runs) {
             let rs: Vec<&RunInfo> = runs
                 .iter()
-                .filter(|r| r.task == task && r.algo == a && r.actors == n && !r.training.is_empty())
+                .filter(|r| r.task == task && r.algo == a && r.actors == n && r.trained_under_name() == trained)
+                .filter(|r| !r.training.is_empty())
                 .collect();
+            let label = match trained.as_str() {
+                "none" => method_label(a, n),
+                t => format!("{}, trained under {t}", method_label(a, n)),
+            };
             if let Some(curve) = mean_curve(&rs, 20) {
-                series.push((format!("{} ({} seeds)", method_label(a, n), rs.len()), curve));
+                series.push((format!("{label} ({} seeds)", rs.len()), curve));
             }
         }
         if series.is_empty() {
@@ -518,8 +569,9 @@ pub fn write_report(runs: &[RunInfo], out: &Path, table1_scenario: &str) -> Resu
     Ok(path)
 }
 
-/// A Table 2 row: (sigma_E^2, sigma_P^2, N_w, method order), the method, its evaluations.
-struct Table2Row<'a>((f64, f64, usize, usize), String, Vec<&'a EvalResult>);
+/// A Table 2 row: (sigma_E^2, sigma_P^2, N_w, method order), the method, its evaluations,
+/// the scenario its runs were trained under ("none": clean).
+struct Table2Row<'a>((f64, f64, usize, usize), String, Vec<&'a EvalResult>, String);
 
 /// Mean return per tick bin for each run, then the mean over runs, bin by bin.
 fn mean_curve(runs: &[&RunInfo], bins: usize) -> Option<Vec<(f64, f64)>> {
@@ -614,6 +666,45 @@ mod tests {
         // The best episode of all is exactly 1.
         let best = normalised_cells(&[("B".to_string(), vec![&b1])]);
         assert_eq!(best[0].1.time, (1.0, 0.0));
+    }
+
+    fn run_info(dir: &str, trained_under: Option<Scenario>, eval: EvalResult) -> RunInfo {
+        RunInfo {
+            dir: PathBuf::from(dir),
+            algo: Algo::Adrl,
+            task: Task::HopperStairs,
+            actors: 4,
+            evals: vec![eval],
+            training: vec![],
+            env_steps: 100,
+            updates: 10,
+            ticks: 25,
+            trained_under,
+        }
+    }
+
+    #[test]
+    fn runs_trained_under_a_scenario_stay_out_of_table_1_and_apart_in_table_2() {
+        // The same method evaluated under the same scenario, once trained clean (Table 1) and
+        // once trained under that scenario (Table 2): the report must not pool them.
+        let clean = run_info("adrl-n4-hopper-stairs-s1", None, result(&[4.0, 4.0], &[2.0, 2.0]));
+        let noisy = result(&[1.0], &[0.5]).scenario;
+        let trained = run_info("adrl-n4-hopper-stairs-s1-trained-noise0.01", Some(noisy), result(&[1.0], &[0.5]));
+        assert_eq!((clean.trained_under_name(), trained.trained_under_name()), ("none".into(), "noise0.01".into()));
+        let out = std::env::temp_dir().join(format!("adrl-report-test-{}", std::process::id()));
+        let md = std::fs::read_to_string(write_report(&[clean, trained], &out, "noise0.01").unwrap()).unwrap();
+        let _ = std::fs::remove_dir_all(&out);
+        let table1 = &md[md.find("## Table 1").unwrap()..md.find("## Table 2").unwrap()];
+        // Only the clean run: return 40 over 1 seed and 2 episodes, not 30 over 2 seeds.
+        assert!(table1.contains("| **ADRL** | 40.0 / 0.0 ["), "{table1}");
+        assert!(table1.contains("| 1 | 2 |"), "{table1}");
+        assert!(
+            table1.contains("| **ADRL** | none | 1 |") && table1.contains("| **ADRL** | noise0.01 | 1 |"),
+            "{table1}"
+        );
+        let table2 = &md[md.find("## Table 2").unwrap()..];
+        assert!(table2.contains("| **ADRL** | none | 0.01 | --- | 4 | 40.0 / 0.0 ["), "{table2}");
+        assert!(table2.contains("| **ADRL** | noise0.01 | 0.01 | --- | 4 | 10.0 / 0.0 ["), "{table2}");
     }
 
     #[test]
