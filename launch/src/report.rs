@@ -361,7 +361,7 @@ pub fn write_report(runs: &[RunInfo], out: &Path, table1_scenario: &str) -> Resu
     let mut t2 = String::new();
     for &task in &tasks {
         let mut rows: Vec<Table2Row> = Vec::new();
-        for r in runs.iter().filter(|r| r.task == task && matches!(r.algo, Algo::Adrl | Algo::ActAvg)) {
+        for r in runs.iter().filter(|r| r.task == task && matches!(r.algo, Algo::Adrl | Algo::ActAvg | Algo::Ddpg)) {
             for e in r.evals.iter().filter(|e| e.scenario.irrelevant_views == 0) {
                 let s = &e.scenario;
                 let key = (s.env_noise_var, s.perturbed_view_var, r.actors, method_key(r.algo, r.actors).0);
@@ -375,9 +375,10 @@ pub fn write_report(runs: &[RunInfo], out: &Path, table1_scenario: &str) -> Resu
         if rows.is_empty() {
             continue;
         }
-        // Runs trained clean first within a scenario ("none" sorts before "noise...").
+        // The paper's order (N_w, then sigma_P^2, then sigma_E^2), runs trained clean first.
         rows.sort_by(|a, b| {
-            (a.0.2, a.0.1, a.0.0, &a.3, a.0.3).partial_cmp(&(b.0.2, b.0.1, b.0.0, &b.3, b.0.3)).expect("finite")
+            let key = |r: &Table2Row| (r.0.2, r.0.1, r.0.0, r.3 != "none", r.3.clone(), r.0.3);
+            key(a).partial_cmp(&key(b)).expect("finite")
         });
         let named: Vec<(String, Vec<&EvalResult>)> =
             rows.iter().enumerate().map(|(i, row)| (i.to_string(), row.2.clone())).collect();
@@ -425,7 +426,8 @@ pub fn write_report(runs: &[RunInfo], out: &Path, table1_scenario: &str) -> Resu
     if !t2.is_empty() {
         writeln!(
             md,
-            "## Table 2: noise scenarios, ADRL vs ACT-AVG\n\nMean / std [95% CI] as in Table 1; \
+            "## Table 2: noise scenarios, ADRL vs ACT-AVG\n\nMean / std [95% CI] as in Table 1; DDPG \
+             is the paper's ADRL with N_w = 1. \
              `trained under` is the scenario a run was trained in (`none`: clean observations, the \
              paper's Table 1 runs evaluated under noise). The differences compare ADRL with ACT-AVG \
              under the same scenario and N_w, trained the same way (`*`: significant at 5%).\n\n{t2}"
@@ -705,6 +707,7 @@ mod tests {
         let table2 = &md[md.find("## Table 2").unwrap()..];
         assert!(table2.contains("| **ADRL** | none | 0.01 | --- | 4 | 40.0 / 0.0 ["), "{table2}");
         assert!(table2.contains("| **ADRL** | noise0.01 | 0.01 | --- | 4 | 10.0 / 0.0 ["), "{table2}");
+        assert!(table2.find("| **ADRL** | none").unwrap() < table2.find("| **ADRL** | noise0.01").unwrap(), "{table2}");
     }
 
     #[test]
