@@ -543,28 +543,39 @@ pub fn write_report(runs: &[RunInfo], out: &Path, table1_scenario: &str) -> Resu
 
     // Training curves.
     writeln!(md, "## Training curves: average episode return, mean over seeds\n")?;
+    // Runs trained clean (Table 1's) and runs trained under a scenario (Table 2's) in two
+    // charts: together they are too many curves to read.
     for &task in &tasks {
-        let mut series = Vec::new();
-        for (a, n, trained) in training_groups(runs) {
-            let rs: Vec<&RunInfo> = runs
-                .iter()
-                .filter(|r| r.task == task && r.algo == a && r.actors == n && r.trained_under_name() == trained)
-                .filter(|r| !r.training.is_empty())
-                .collect();
-            let label = match trained.as_str() {
-                "none" => method_label(a, n),
-                t => format!("{}, trained under {t}", method_label(a, n)),
-            };
-            if let Some(curve) = mean_curve(&rs, 20) {
-                series.push((format!("{label} ({} seeds)", rs.len()), curve));
+        for clean in [true, false] {
+            let mut series = Vec::new();
+            for (a, n, trained) in training_groups(runs).into_iter().filter(|g| (g.2 == "none") == clean) {
+                let rs: Vec<&RunInfo> = runs
+                    .iter()
+                    .filter(|r| r.task == task && r.algo == a && r.actors == n && r.trained_under_name() == trained)
+                    .filter(|r| !r.training.is_empty())
+                    .collect();
+                let label = match trained.as_str() {
+                    "none" => method_label(a, n),
+                    t => format!("{}, trained under {t}", method_label(a, n)),
+                };
+                if let Some(curve) = mean_curve(&rs, 20) {
+                    series.push((format!("{label} ({} seeds)", rs.len()), curve));
+                }
             }
+            if series.is_empty() {
+                continue;
+            }
+            let (file, title) = if clean {
+                (format!("training-{}.png", task.name()), format!("{}: training return", task.name()))
+            } else {
+                (
+                    format!("training-{}-under-noise.png", task.name()),
+                    format!("{}: training return, runs trained under noise", task.name()),
+                )
+            };
+            crate::plot::line_chart(&out.join(&file), &title, "return", &series)?;
+            writeln!(md, "![{title}]({file})\n")?;
         }
-        if series.is_empty() {
-            continue;
-        }
-        let file = format!("training-{}.png", task.name());
-        crate::plot::line_chart(&out.join(&file), &format!("{}: training return", task.name()), "return", &series)?;
-        writeln!(md, "![{} training curves]({file})\n", task.name())?;
     }
     let path = out.join("report.md");
     std::fs::write(&path, md)?;
@@ -677,7 +688,7 @@ mod tests {
             task: Task::HopperStairs,
             actors: 4,
             evals: vec![eval],
-            training: vec![],
+            training: vec![(10.0, 5.0), (20.0, 6.0)],
             env_steps: 100,
             updates: 10,
             ticks: 25,
@@ -695,7 +706,11 @@ mod tests {
         assert_eq!((clean.trained_under_name(), trained.trained_under_name()), ("none".into(), "noise0.01".into()));
         let out = std::env::temp_dir().join(format!("adrl-report-test-{}", std::process::id()));
         let md = std::fs::read_to_string(write_report(&[clean, trained], &out, "noise0.01").unwrap()).unwrap();
+        // Their training curves go into two charts.
+        let charts = ["training-hopper-stairs.png", "training-hopper-stairs-under-noise.png"];
+        let drawn: Vec<bool> = charts.iter().map(|c| out.join(c).exists() && md.contains(&format!("]({c})"))).collect();
         let _ = std::fs::remove_dir_all(&out);
+        assert_eq!(drawn, [true, true], "{md}");
         let table1 = &md[md.find("## Table 1").unwrap()..md.find("## Table 2").unwrap()];
         // Only the clean run: return 40 over 1 seed and 2 episodes, not 30 over 2 seeds.
         assert!(table1.contains("| **ADRL** | 40.0 / 0.0 ["), "{table1}");
