@@ -233,9 +233,7 @@ fn budget_table(runs: &[RunInfo]) -> String {
         "Training budget per run (mean over the method's runs): environment steps (the same for every method), \
          learner updates and ticks.\n\n| Method | trained under | runs | environment steps | updates | ticks |\n|---|---|---|---|---|---|\n",
     );
-    for (a, n, trained) in training_groups(runs) {
-        let rs: Vec<&RunInfo> =
-            runs.iter().filter(|r| r.algo == a && r.actors == n && r.trained_under_name() == trained).collect();
+    for ((a, n, trained), rs) in training_groups(runs) {
         let mean = |f: fn(&RunInfo) -> u64| rs.iter().map(|r| f(r) as f64).sum::<f64>() / rs.len() as f64;
         let _ = writeln!(
             t,
@@ -250,13 +248,17 @@ fn budget_table(runs: &[RunInfo]) -> String {
     t
 }
 
-/// Every (method, N_w, training scenario) among `runs`, in the paper's method order, runs
-/// trained clean first.
-fn training_groups(runs: &[RunInfo]) -> Vec<(Algo, usize, String)> {
-    let mut g: Vec<(Algo, usize, String)> = runs.iter().map(|r| (r.algo, r.actors, r.trained_under_name())).collect();
-    g.sort_by_key(|(a, n, t)| (method_key(*a, *n), t != "none", t.clone()));
-    g.dedup();
-    g
+/// (method, N_w, the training scenario's name or "none").
+type TrainingGroup = (Algo, usize, String);
+
+/// `runs` grouped by [`TrainingGroup`], in the paper's method order, runs trained clean first.
+fn training_groups(runs: &[RunInfo]) -> Vec<(TrainingGroup, Vec<&RunInfo>)> {
+    let mut groups = BTreeMap::<_, Vec<&RunInfo>>::new();
+    for r in runs {
+        let order = (method_key(r.algo, r.actors), r.trained_under.is_some(), r.trained_under_name());
+        groups.entry(order).or_default().push(r);
+    }
+    groups.into_values().map(|rs| ((rs[0].algo, rs[0].actors, rs[0].trained_under_name()), rs)).collect()
 }
 
 fn pair((m, s): (f64, f64)) -> String {
@@ -548,12 +550,9 @@ pub fn write_report(runs: &[RunInfo], out: &Path, table1_scenario: &str) -> Resu
     for &task in &tasks {
         for clean in [true, false] {
             let mut series = Vec::new();
-            for (a, n, trained) in training_groups(runs).into_iter().filter(|g| (g.2 == "none") == clean) {
-                let rs: Vec<&RunInfo> = runs
-                    .iter()
-                    .filter(|r| r.task == task && r.algo == a && r.actors == n && r.trained_under_name() == trained)
-                    .filter(|r| !r.training.is_empty())
-                    .collect();
+            for ((a, n, trained), group) in training_groups(runs).into_iter().filter(|g| (g.0.2 == "none") == clean) {
+                let rs: Vec<&RunInfo> =
+                    group.into_iter().filter(|r| r.task == task && !r.training.is_empty()).collect();
                 let label = match trained.as_str() {
                     "none" => method_label(a, n),
                     t => format!("{}, trained under {t}", method_label(a, n)),

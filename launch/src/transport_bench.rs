@@ -352,9 +352,9 @@ fn zenoh_rows(n: usize, frame_bytes: usize, ticks: usize, blob_floats: usize) ->
     const PATIENCE: Duration = Duration::from_secs(1);
     const MAX_LOST: usize = 25;
     let mut lost = 0usize;
-    let lose = |lost_now: &mut usize| -> Result<()> {
-        *lost_now += 1;
-        if *lost_now > MAX_LOST {
+    let mut lose = || -> Result<()> {
+        lost += 1;
+        if lost > MAX_LOST {
             bail!("zenoh echo actors left {MAX_LOST} ticks unanswered for {PATIENCE:?} each; is the machine starved?");
         }
         Ok(())
@@ -370,7 +370,7 @@ fn zenoh_rows(n: usize, frame_bytes: usize, ticks: usize, blob_floats: usize) ->
                 }
                 k += 1;
             }
-            None => lose(&mut lost)?,
+            None => lose()?,
         }
     }
     let blob = vec![0.25f32; blob_floats];
@@ -392,7 +392,7 @@ fn zenoh_rows(n: usize, frame_bytes: usize, ticks: usize, blob_floats: usize) ->
             match exchange(tick, Some(v), PATIENCE)? {
                 Some(r) if r >= 0.0 => break,
                 Some(_) => waited += 1,
-                None => lose(&mut lost)?,
+                None => lose()?,
             }
             if waited == 50 {
                 send()?;
