@@ -51,6 +51,10 @@ pub struct RunInfo {
     /// it trained on clean observations. Table 1 and the sections after Table 2 compare runs
     /// trained clean; Table 2 keeps each training scenario apart.
     pub trained_under: Option<crate::eval::Scenario>,
+    /// The critics at the end of training, from the last progress line with diagnostics:
+    /// network ("global", "worker0", ...) -> (mean Q(s, a) of stored transitions of finished
+    /// episodes, the mean discounted return that followed them). Empty for older runs.
+    pub critics: BTreeMap<String, (f64, f64)>,
 }
 
 impl RunInfo {
@@ -140,6 +144,8 @@ pub fn load_run(dir: &Path) -> Result<RunInfo> {
     };
     let trained_under =
         (e.env_noise_var > 0.0 || e.perturbed_view_var > 0.0 || e.irrelevant_views > 0).then_some(trained);
+    let train = dir.join("metrics/train.jsonl");
+    let critics = if train.exists() { last_critics(&crate::plot::read_jsonl(&train)?) } else { BTreeMap::new() };
     Ok(RunInfo {
         dir: dir.to_path_buf(),
         algo: cfg.run.algo,
@@ -151,7 +157,17 @@ pub fn load_run(dir: &Path) -> Result<RunInfo> {
         updates: count("updates"),
         ticks: count("tick"),
         trained_under,
+        critics,
     })
+}
+
+/// Q and the return that followed, per network, from the last progress line that has them.
+fn last_critics(train: &[serde_json::Value]) -> BTreeMap<String, (f64, f64)> {
+    let critics = |line: &serde_json::Value| -> BTreeMap<String, (f64, f64)> {
+        let Some(nets) = line["diagnostics"].as_object() else { return BTreeMap::new() };
+        nets.iter().filter_map(|(name, d)| Some((name.clone(), (d["q"].as_f64()?, d["mc_return"].as_f64()?)))).collect()
+    };
+    train.iter().rev().map(critics).find(|c| !c.is_empty()).unwrap_or_default()
 }
 
 /// One table cell: mean / std of the evaluation return, and of time and distance
@@ -543,6 +559,19 @@ pub fn write_report(runs: &[RunInfo], out: &Path, table1_scenario: &str) -> Resu
         writeln!(md, "## ADRL's attention weights during evaluation\n\n{att}")?;
     }
 
+    let critics = critics_table(runs, &tasks);
+    if !critics.is_empty() {
+        writeln!(
+            md,
+            "## ADRL's critics at the end of training: Q against the return that followed\n\n\
+             Each network's mean Q(s, a) over stored transitions of finished episodes, divided by the mean \
+             discounted return of r^c that followed them (the run's last progress line): 1 is calibrated, \
+             above 1 overestimates. Mean over seeds, the seeds' range in brackets. eq:pool weights view w by \
+             exp(g_w f_w), f_w its worker's Q (eq:critic), so a worker whose critic overestimates more draws \
+             weight to its view; compare with the attention table above.\n\n{critics}"
+        )?;
+    }
+
     // Training curves.
     writeln!(md, "## Training curves: average episode return, mean over seeds\n")?;
     // Runs trained clean (Table 1's) and runs trained under a scenario (Table 2's) in two
@@ -579,6 +608,52 @@ pub fn write_report(runs: &[RunInfo], out: &Path, table1_scenario: &str) -> Resu
     let path = out.join("report.md");
     std::fs::write(&path, md)?;
     Ok(path)
+}
+
+/// Q over the return that followed, per network of ADRL's 4-view runs, one row per training
+/// scenario (see the section's text).
+fn critics_table(runs: &[RunInfo], tasks: &[Task]) -> String {
+    let mut t = String::new();
+    for &task in tasks {
+        let names = adrl_common::envs::camera_names(task);
+        let nets: Vec<String> =
+            std::iter::once("global".to_string()).chain((0..names.len()).map(|w| format!("worker{w}"))).collect();
+        let mut rows = String::new();
+        for ((_, _, trained), group) in training_groups(runs) {
+            let rs: Vec<&RunInfo> = group
+                .into_iter()
+                .filter(|r| r.task == task && r.algo == Algo::Adrl && r.actors == names.len() && !r.critics.is_empty())
+                .collect();
+            if rs.is_empty() {
+                continue;
+            }
+            let cells: Vec<String> = nets
+                .iter()
+                .map(|net| {
+                    let ratios: Vec<f64> = rs
+                        .iter()
+                        .filter_map(|r| r.critics.get(net).filter(|(_, g)| g.abs() > 1e-6).map(|(q, g)| q / g))
+                        .collect();
+                    if ratios.is_empty() {
+                        return "-".to_string();
+                    }
+                    let mean = ratios.iter().sum::<f64>() / ratios.len() as f64;
+                    let (lo, hi) = ratios.iter().fold((f64::MAX, f64::MIN), |(l, h), &x| (l.min(x), h.max(x)));
+                    format!("{mean:.1} [{lo:.1}, {hi:.1}]")
+                })
+                .collect();
+            let _ = writeln!(rows, "| {trained} | {} | {} |", cells.join(" | "), rs.len());
+        }
+        if rows.is_empty() {
+            continue;
+        }
+        let heads: Vec<String> =
+            std::iter::once("global".to_string()).chain(names.iter().map(|n| format!("worker ({n})"))).collect();
+        let _ = writeln!(t, "### {}, ADRL\n", task.name());
+        let _ = writeln!(t, "| trained under | {} | seeds |", heads.join(" | "));
+        let _ = writeln!(t, "|---|{}---|\n{rows}", "---|".repeat(heads.len()));
+    }
+    t
 }
 
 /// A Table 2 row: (sigma_E^2, sigma_P^2, N_w, method order), the method, its evaluations,
@@ -692,6 +767,7 @@ mod tests {
             updates: 10,
             ticks: 25,
             trained_under,
+            critics: BTreeMap::from([("global".into(), (20.0, 10.0)), ("worker2".into(), (60.0, 10.0))]),
         }
     }
 
@@ -722,6 +798,10 @@ mod tests {
         assert!(table2.contains("| **ADRL** | none | 0.01 | --- | 4 | 40.0 / 0.0 ["), "{table2}");
         assert!(table2.contains("| **ADRL** | noise0.01 | 0.01 | --- | 4 | 10.0 / 0.0 ["), "{table2}");
         assert!(table2.find("| **ADRL** | none").unwrap() < table2.find("| **ADRL** | noise0.01").unwrap(), "{table2}");
+        // The critics: Q / return per network and training scenario; worker0 has none.
+        let critics = &md[md.find("## ADRL's critics").unwrap()..];
+        assert!(critics.contains("| none | 2.0 [2.0, 2.0] | - | - | 6.0 [6.0, 6.0] | - | 1 |"), "{critics}");
+        assert!(critics.contains("| noise0.01 | 2.0 [2.0, 2.0] |"), "{critics}");
     }
 
     #[test]
