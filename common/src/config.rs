@@ -212,6 +212,10 @@ pub struct RunConfig {
     pub total_steps: u64,
     /// Print a progress line every this many ticks.
     pub log_every: u64,
+    /// A name for runs that change a method's settings (an ablation or a control, e.g.
+    /// "eps0.1"); empty for the method as it is. Experiments put it in the run id, and
+    /// reports keep such runs apart from the method's own ("ADRL [eps0.1]").
+    pub variant: String,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -493,6 +497,7 @@ impl Default for RunConfig {
             actors: 4,
             total_steps: 30_000_000,
             log_every: 1000,
+            variant: String::new(),
         }
     }
 }
@@ -745,7 +750,11 @@ impl Config {
         if let Some(msg) = v.first {
             return Err(msg);
         }
-        let checks: [(bool, String); 12] = [
+        let checks: [(bool, String); 13] = [
+            (
+                r.variant.chars().all(|c| c.is_ascii_lowercase() || c.is_ascii_digit() || c == '.' || c == '-'),
+                format!("run.variant = '{}': use lowercase letters, digits, '.' and '-' (it names folders)", r.variant),
+            ),
             (
                 r.actors <= MAX_VIEWS,
                 format!("run.actors = {} but a task has only {MAX_VIEWS} cameras; use 1 to {MAX_VIEWS}", r.actors),

@@ -67,6 +67,10 @@ pub struct Method {
     pub actors: Option<usize>,
     #[serde(default)]
     pub set: Vec<String>,
+    /// A name for this method's `set` (`run.variant`): an ablation or control beside the
+    /// method itself, e.g. "eps0.1". It joins the run id and the report's label.
+    #[serde(default)]
+    pub variant: Option<String>,
 }
 
 #[derive(Debug, Clone, Deserialize)]
@@ -149,6 +153,17 @@ impl Experiment {
                 for &variant in &variants {
                     for &task in &self.tasks {
                         if let Some(p) = self.planned(m, variant, task, seed)? {
+                            // Two methods of one algorithm would share a run folder, and the
+                            // second would silently reuse the first's results.
+                            if out.iter().any(|q: &PlannedRun| q.run_id == p.run_id) {
+                                bail!(
+                                    "experiment {}: two methods make the same run {}; give each {} method but one a \
+                                     `variant` name (it joins the run id)",
+                                    self.name,
+                                    p.run_id,
+                                    m.algo.name()
+                                );
+                            }
                             out.push(p);
                         }
                     }
@@ -172,6 +187,9 @@ impl Experiment {
         }
         ov.extend(self.set.iter().cloned());
         ov.extend(m.set.iter().cloned());
+        if let Some(v) = &m.variant {
+            ov.push(format!("run.variant=\"{v}\""));
+        }
         if let Some(s) = variant {
             ov.extend([
                 format!("env.env_noise_var={}", s.env_noise_var),
@@ -185,6 +203,10 @@ impl Experiment {
         let config = Config::load(self.config.as_deref(), &ov)
             .with_context(|| format!("experiment {}: method {} on {}", self.name, m.algo.name(), task.name()))?;
         let n = config.run.actors;
+        let method = match config.run.variant.as_str() {
+            "" => m.algo.name().to_string(),
+            v => format!("{}-{v}", m.algo.name()),
+        };
         let applies =
             |s: &&ScenarioSpec| s.algos.as_ref().is_none_or(|a| a.contains(&m.algo)) && s.actors.is_none_or(|k| k == n);
         let as_scenario = |s: &ScenarioSpec| Scenario {
@@ -197,11 +219,11 @@ impl Experiment {
         let (run_id, scenarios) = match variant {
             Some(s) if !applies(&s) => return Ok(None),
             Some(s) => (
-                format!("{}-n{n}-{}-s{seed}-trained-{}", m.algo.name(), task.name(), as_scenario(s).name()),
+                format!("{method}-n{n}-{}-s{seed}-trained-{}", task.name(), as_scenario(s).name()),
                 vec![as_scenario(s)],
             ),
             None => (
-                format!("{}-n{n}-{}-s{seed}", m.algo.name(), task.name()),
+                format!("{method}-n{n}-{}-s{seed}", task.name()),
                 self.scenarios.iter().filter(applies).map(as_scenario).collect(),
             ),
         };
@@ -310,7 +332,15 @@ pub fn run(args: ExperimentArgs) -> Result<()> {
     if args.dry_run {
         for p in &plan {
             let names: Vec<String> = p.scenarios.iter().map(|s| s.name()).collect();
-            println!("  {} -> eval {}", p.run_id, names.join(", "));
+            let done = if finished(&p.dir) && missing_evaluations(&p.dir, p).is_empty() {
+                " (done)"
+            } else if !p.dir.exists() && exp.archive.as_ref().is_some_and(|a| archive::holds_all(&a.join(&p.run_id), p))
+            {
+                " (done, in the archive)"
+            } else {
+                ""
+            };
+            println!("  {} -> eval {}{done}", p.run_id, names.join(", "));
         }
         return Ok(());
     }
@@ -441,6 +471,31 @@ mod tests {
             n += 1;
         }
         assert!(n >= 6, "expected the paper-scale and CPU variants of three experiments, found {n}");
+    }
+
+    #[test]
+    fn a_variant_names_its_runs_and_two_methods_with_one_run_id_are_refused() {
+        let dir = std::env::temp_dir().join(format!("adrl-variant-test-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let file = dir.join("e.toml");
+        let head = "name = \"v\"\nout_dir = \"runs-v\"\ntasks = [\"hopper-stairs\"]\nseeds = [1]\n\
+                    [[scenarios]]\nenv_noise_var = 0.01\n[[methods]]\nalgo = \"adrl\"\n";
+        let control = "[[methods]]\nalgo = \"adrl\"\nvariant = \"eps0.1\"\nset = [\"adrl.eps_max=0.1\"]\n";
+        std::fs::write(&file, format!("{head}{control}")).unwrap();
+        let plan = Experiment::load(&file).unwrap().plan().unwrap();
+        let ids: Vec<&str> = plan.iter().map(|p| p.run_id.as_str()).collect();
+        assert_eq!(ids, ["adrl-n4-hopper-stairs-s1", "adrl-eps0.1-n4-hopper-stairs-s1"]);
+        assert_eq!((plan[1].config.run.variant.as_str(), plan[1].config.adrl.eps_max), ("eps0.1", 0.1));
+        assert_eq!(plan[0].config.run.variant, "");
+        // Without the name the control would reuse the first method's folder and results.
+        std::fs::write(&file, format!("{head}{}", control.replace("variant = \"eps0.1\"\n", ""))).unwrap();
+        let err = format!("{:#}", Experiment::load(&file).unwrap().plan().unwrap_err());
+        assert!(err.contains("same run adrl-n4-hopper-stairs-s1") && err.contains("`variant`"), "{err}");
+        // A variant names folders.
+        std::fs::write(&file, format!("{head}{}", control.replace("eps0.1\"\nset", "Eps 0.1\"\nset"))).unwrap();
+        let err = format!("{:#}", Experiment::load(&file).unwrap().plan().unwrap_err());
+        assert!(err.contains("run.variant = 'Eps 0.1'"), "{err}");
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 
     #[test]

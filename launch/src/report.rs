@@ -55,6 +55,8 @@ pub struct RunInfo {
     /// network ("global", "worker0", ...) -> (mean Q(s, a) of stored transitions of finished
     /// episodes, the mean discounted return that followed them). Empty for older runs.
     pub critics: BTreeMap<String, (f64, f64)>,
+    /// The run's `run.variant`: "" for the method itself, else an ablation or control of it.
+    pub variant: String,
 }
 
 impl RunInfo {
@@ -62,6 +64,21 @@ impl RunInfo {
     pub fn trained_under_name(&self) -> String {
         self.trained_under.as_ref().map_or_else(|| "none".to_string(), |s| s.name())
     }
+
+    /// What tells methods apart, in row order: the paper's method order, fewer views first,
+    /// the method itself before its variants.
+    fn method(&self) -> (usize, usize, String) {
+        (method_key(self.algo, self.actors).0, self.actors, self.variant.clone())
+    }
+
+    /// The row label: [`method_label`], and the variant in brackets.
+    pub fn label(&self) -> String {
+        with_variant(method_label(self.algo, self.actors), &self.variant)
+    }
+}
+
+fn with_variant(label: String, variant: &str) -> String {
+    if variant.is_empty() { label } else { format!("{label} [{variant}]") }
 }
 
 /// The method as a table row names it: the paper's label, with N_w where a multi-view
@@ -158,6 +175,7 @@ pub fn load_run(dir: &Path) -> Result<RunInfo> {
         ticks: count("tick"),
         trained_under,
         critics,
+        variant: cfg.run.variant.clone(),
     })
 }
 
@@ -249,12 +267,13 @@ fn budget_table(runs: &[RunInfo]) -> String {
         "Training budget per run (mean over the method's runs): environment steps (the same for every method), \
          learner updates and ticks.\n\n| Method | trained under | runs | environment steps | updates | ticks |\n|---|---|---|---|---|---|\n",
     );
-    for ((a, n, trained), rs) in training_groups(runs) {
+    for rs in training_groups(runs) {
         let mean = |f: fn(&RunInfo) -> u64| rs.iter().map(|r| f(r) as f64).sum::<f64>() / rs.len() as f64;
         let _ = writeln!(
             t,
-            "| **{}** | {trained} | {} | {:.0} | {:.0} | {:.0} |",
-            method_label(a, n),
+            "| **{}** | {} | {} | {:.0} | {:.0} | {:.0} |",
+            rs[0].label(),
+            rs[0].trained_under_name(),
             rs.len(),
             mean(|r| r.env_steps),
             mean(|r| r.updates),
@@ -264,17 +283,15 @@ fn budget_table(runs: &[RunInfo]) -> String {
     t
 }
 
-/// (method, N_w, the training scenario's name or "none").
-type TrainingGroup = (Algo, usize, String);
-
-/// `runs` grouped by [`TrainingGroup`], in the paper's method order, runs trained clean first.
-fn training_groups(runs: &[RunInfo]) -> Vec<(TrainingGroup, Vec<&RunInfo>)> {
+/// `runs` grouped by method (with its N_w and variant) and training scenario, in the
+/// paper's method order, runs trained clean first. No group is empty.
+fn training_groups(runs: &[RunInfo]) -> Vec<Vec<&RunInfo>> {
     let mut groups = BTreeMap::<_, Vec<&RunInfo>>::new();
     for r in runs {
-        let order = (method_key(r.algo, r.actors), r.trained_under.is_some(), r.trained_under_name());
+        let order = (r.method(), r.trained_under.is_some(), r.trained_under_name());
         groups.entry(order).or_default().push(r);
     }
-    groups.into_values().map(|rs| ((rs[0].algo, rs[0].actors, rs[0].trained_under_name()), rs)).collect()
+    groups.into_values().collect()
 }
 
 fn pair((m, s): (f64, f64)) -> String {
@@ -324,19 +341,20 @@ pub fn write_report(runs: &[RunInfo], out: &Path, table1_scenario: &str) -> Resu
     // Table 1 and the sections after Table 2 compare methods trained on clean observations;
     // runs trained under a scenario (Table 2's) would otherwise join their method's rows.
     let trained_clean: Vec<&RunInfo> = runs.iter().filter(|r| r.trained_under.is_none()).collect();
-    let mut methods: Vec<(Algo, usize)> = trained_clean.iter().map(|r| (r.algo, r.actors)).collect();
-    methods.sort_by_key(|&(a, n)| method_key(a, n));
+    let mut methods: Vec<((usize, usize, String), String)> =
+        trained_clean.iter().map(|r| (r.method(), r.label())).collect();
+    methods.sort();
     methods.dedup();
     for &task in &tasks {
         let rows: Vec<(String, Vec<&EvalResult>)> = methods
             .iter()
-            .map(|&(a, n)| {
+            .map(|(m, label)| {
                 let rs: Vec<&EvalResult> = trained_clean
                     .iter()
-                    .filter(|r| r.task == task && r.algo == a && r.actors == n)
+                    .filter(|r| r.task == task && &r.method() == m)
                     .flat_map(|r| r.evals.iter().filter(|e| e.scenario.name() == table1_scenario))
                     .collect();
-                (method_label(a, n), rs)
+                (label.clone(), rs)
             })
             .filter(|(_, rs)| !rs.is_empty())
             .collect();
@@ -384,9 +402,11 @@ pub fn write_report(runs: &[RunInfo], out: &Path, table1_scenario: &str) -> Resu
                 let s = &e.scenario;
                 let key = (s.env_noise_var, s.perturbed_view_var, r.actors, method_key(r.algo, r.actors).0);
                 let trained = r.trained_under_name();
-                match rows.iter_mut().find(|row| row.0 == key && row.3 == trained) {
+                // N_w has its own column.
+                let label = with_variant(r.algo.label().to_string(), &r.variant);
+                match rows.iter_mut().find(|row| row.0 == key && row.1 == label && row.3 == trained) {
                     Some(row) => row.2.push(e),
-                    None => rows.push(Table2Row(key, r.algo.label().to_string(), vec![e], trained)),
+                    None => rows.push(Table2Row(key, label, vec![e], trained)),
                 }
             }
         }
@@ -395,7 +415,7 @@ pub fn write_report(runs: &[RunInfo], out: &Path, table1_scenario: &str) -> Resu
         }
         // The paper's order (N_w, then sigma_P^2, then sigma_E^2), runs trained clean first.
         rows.sort_by(|a, b| {
-            let key = |r: &Table2Row| (r.0.2, r.0.1, r.0.0, r.3 != "none", r.3.clone(), r.0.3);
+            let key = |r: &Table2Row| (r.0.2, r.0.1, r.0.0, r.3 != "none", r.3.clone(), r.0.3, r.1.clone());
             key(a).partial_cmp(&key(b)).expect("finite")
         });
         let named: Vec<(String, Vec<&EvalResult>)> =
@@ -464,7 +484,7 @@ pub fn write_report(runs: &[RunInfo], out: &Path, table1_scenario: &str) -> Resu
         // One series per view count: N_w = 1 and N_w = 4 runs do not average together.
         // k irrelevant views -> one group of episodes per seed.
         let mut by_n: BTreeMap<usize, BTreeMap<usize, Vec<&Vec<EpisodeResult>>>> = BTreeMap::new();
-        for r in trained_clean.iter().filter(|r| r.task == task && r.algo == Algo::Adrl) {
+        for r in trained_clean.iter().filter(|r| r.task == task && r.algo == Algo::Adrl && r.variant.is_empty()) {
             for e in r.evals.iter().filter(|e| table1_with_irrelevant(&e.scenario)) {
                 by_n.entry(r.actors).or_default().entry(e.scenario.irrelevant_views).or_default().push(&e.episodes);
             }
@@ -538,6 +558,7 @@ pub fn write_report(runs: &[RunInfo], out: &Path, table1_scenario: &str) -> Resu
                     None => e.scenario.name(),
                     Some(t) => format!("{} (trained under {})", e.scenario.name(), t.name()),
                 };
+                let name = with_variant(name, &r.variant);
                 by_scenario.entry(name).or_default().push(&e.attention);
             }
         }
@@ -579,13 +600,13 @@ pub fn write_report(runs: &[RunInfo], out: &Path, table1_scenario: &str) -> Resu
     for &task in &tasks {
         for clean in [true, false] {
             let mut series = Vec::new();
-            for ((a, n, trained), group) in training_groups(runs).into_iter().filter(|g| (g.0.2 == "none") == clean) {
+            for group in training_groups(runs).into_iter().filter(|g| g[0].trained_under.is_none() == clean) {
+                let label = match &group[0].trained_under {
+                    None => group[0].label(),
+                    Some(t) => format!("{}, trained under {}", group[0].label(), t.name()),
+                };
                 let rs: Vec<&RunInfo> =
                     group.into_iter().filter(|r| r.task == task && !r.training.is_empty()).collect();
-                let label = match trained.as_str() {
-                    "none" => method_label(a, n),
-                    t => format!("{}, trained under {t}", method_label(a, n)),
-                };
                 if let Some(curve) = mean_curve(&rs, 20) {
                     series.push((format!("{label} ({} seeds)", rs.len()), curve));
                 }
@@ -619,7 +640,8 @@ fn critics_table(runs: &[RunInfo], tasks: &[Task]) -> String {
         let nets: Vec<String> =
             std::iter::once("global".to_string()).chain((0..names.len()).map(|w| format!("worker{w}"))).collect();
         let mut rows = String::new();
-        for ((_, _, trained), group) in training_groups(runs) {
+        for group in training_groups(runs) {
+            let (label, trained) = (group[0].label(), group[0].trained_under_name());
             let rs: Vec<&RunInfo> = group
                 .into_iter()
                 .filter(|r| r.task == task && r.algo == Algo::Adrl && r.actors == names.len() && !r.critics.is_empty())
@@ -642,16 +664,16 @@ fn critics_table(runs: &[RunInfo], tasks: &[Task]) -> String {
                     format!("{mean:.1} [{lo:.1}, {hi:.1}]")
                 })
                 .collect();
-            let _ = writeln!(rows, "| {trained} | {} | {} |", cells.join(" | "), rs.len());
+            let _ = writeln!(rows, "| {label} | {trained} | {} | {} |", cells.join(" | "), rs.len());
         }
         if rows.is_empty() {
             continue;
         }
         let heads: Vec<String> =
             std::iter::once("global".to_string()).chain(names.iter().map(|n| format!("worker ({n})"))).collect();
-        let _ = writeln!(t, "### {}, ADRL\n", task.name());
-        let _ = writeln!(t, "| trained under | {} | seeds |", heads.join(" | "));
-        let _ = writeln!(t, "|---|{}---|\n{rows}", "---|".repeat(heads.len()));
+        let _ = writeln!(t, "### {}\n", task.name());
+        let _ = writeln!(t, "| method | trained under | {} | seeds |", heads.join(" | "));
+        let _ = writeln!(t, "|---|---|{}---|\n{rows}", "---|".repeat(heads.len()));
     }
     t
 }
@@ -768,6 +790,7 @@ mod tests {
             ticks: 25,
             trained_under,
             critics: BTreeMap::from([("global".into(), (20.0, 10.0)), ("worker2".into(), (60.0, 10.0))]),
+            variant: String::new(),
         }
     }
 
@@ -800,8 +823,30 @@ mod tests {
         assert!(table2.find("| **ADRL** | none").unwrap() < table2.find("| **ADRL** | noise0.01").unwrap(), "{table2}");
         // The critics: Q / return per network and training scenario; worker0 has none.
         let critics = &md[md.find("## ADRL's critics").unwrap()..];
-        assert!(critics.contains("| none | 2.0 [2.0, 2.0] | - | - | 6.0 [6.0, 6.0] | - | 1 |"), "{critics}");
-        assert!(critics.contains("| noise0.01 | 2.0 [2.0, 2.0] |"), "{critics}");
+        assert!(critics.contains("| ADRL | none | 2.0 [2.0, 2.0] | - | - | 6.0 [6.0, 6.0] | - | 1 |"), "{critics}");
+        assert!(critics.contains("| ADRL | noise0.01 | 2.0 [2.0, 2.0] |"), "{critics}");
+    }
+
+    #[test]
+    fn a_variant_of_a_method_gets_rows_of_its_own_compared_with_the_method() {
+        let plain = run_info("adrl-n4-hopper-stairs-s1", None, result(&[4.0, 4.0], &[2.0, 2.0]));
+        let mut control = run_info("adrl-eps0.1-n4-hopper-stairs-s1", None, result(&[1.0], &[0.5]));
+        control.variant = "eps0.1".into();
+        assert_eq!(control.label(), "ADRL [eps0.1]");
+        let out = std::env::temp_dir().join(format!("adrl-report-variant-test-{}", std::process::id()));
+        let md = std::fs::read_to_string(write_report(&[control, plain], &out, "noise0.01").unwrap()).unwrap();
+        let _ = std::fs::remove_dir_all(&out);
+        let table1 = &md[md.find("## Table 1").unwrap()..md.find("## Table 2").unwrap()];
+        let row = |label: &str| table1.lines().find(|l| l.starts_with(&format!("| **{label}** | "))).unwrap_or("");
+        // The method first, then its variant, each with its own runs only.
+        assert!(row("ADRL").starts_with("| **ADRL** | 40.0 / 0.0 ["), "{table1}");
+        assert!(row("ADRL [eps0.1]").starts_with("| **ADRL [eps0.1]** | 10.0 / 0.0 ["), "{table1}");
+        assert!(table1.find("| **ADRL** |").unwrap() < table1.find("| **ADRL [eps0.1]** |").unwrap());
+        // ADRL minus the variant: 40 - 10.
+        assert_eq!(row("ADRL [eps0.1]").split(" | ").nth(4).map(|c| c.starts_with("+30.0")), Some(true), "{table1}");
+        assert!(table1.contains("| **ADRL [eps0.1]** | none | 1 |"), "{table1}");
+        let table2 = &md[md.find("## Table 2").unwrap()..];
+        assert!(table2.contains("| **ADRL [eps0.1]** | none | 0.01 |"), "{table2}");
     }
 
     #[test]
