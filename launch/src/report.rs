@@ -584,12 +584,13 @@ pub fn write_report(runs: &[RunInfo], out: &Path, table1_scenario: &str) -> Resu
     if !critics.is_empty() {
         writeln!(
             md,
-            "## ADRL's critics at the end of training: Q against the return that followed\n\n\
+            "## Critics at the end of training: Q against the return that followed\n\n\
              Each network's mean Q(s, a) over stored transitions of finished episodes, divided by the mean \
-             discounted return of r^c that followed them (the run's last progress line): 1 is calibrated, \
-             above 1 overestimates. Mean over seeds, the seeds' range in brackets. eq:pool weights view w by \
-             exp(g_w f_w), f_w its worker's Q (eq:critic), so a worker whose critic overestimates more draws \
-             weight to its view; compare with the attention table above.\n\n{critics}"
+             discounted return that followed them (of r^c for ADRL; the run's last progress line): 1 is \
+             calibrated, above 1 overestimates (a little is expected: the return is the exploring policy's). \
+             Mean over seeds, the seeds' range in brackets. ADRL's eq:pool weights view w by exp(g_w f_w), \
+             f_w its worker's Q (eq:critic), so a worker whose critic overestimates more draws weight to its \
+             view; compare with the attention table above.\n\n{critics}"
         )?;
     }
 
@@ -631,30 +632,33 @@ pub fn write_report(runs: &[RunInfo], out: &Path, table1_scenario: &str) -> Resu
     Ok(path)
 }
 
-/// Q over the return that followed, per network of ADRL's 4-view runs, one row per training
-/// scenario (see the section's text).
+/// Q over the return that followed, per network (ADRL's global one or a single-network
+/// method's, then each worker's), one row per method and training scenario (see the
+/// section's text).
 fn critics_table(runs: &[RunInfo], tasks: &[Task]) -> String {
     let mut t = String::new();
     for &task in tasks {
         let names = adrl_common::envs::camera_names(task);
-        let nets: Vec<String> =
-            std::iter::once("global".to_string()).chain((0..names.len()).map(|w| format!("worker{w}"))).collect();
+        // "global" (ADRL) and "net" (one network) share the first column.
+        let nets: Vec<Vec<String>> = std::iter::once(vec!["global".to_string(), "net".to_string()])
+            .chain((0..names.len()).map(|w| vec![format!("worker{w}")]))
+            .collect();
         let mut rows = String::new();
         for group in training_groups(runs) {
             let (label, trained) = (group[0].label(), group[0].trained_under_name());
-            let rs: Vec<&RunInfo> = group
-                .into_iter()
-                .filter(|r| r.task == task && r.algo == Algo::Adrl && r.actors == names.len() && !r.critics.is_empty())
-                .collect();
+            let rs: Vec<&RunInfo> = group.into_iter().filter(|r| r.task == task && !r.critics.is_empty()).collect();
             if rs.is_empty() {
                 continue;
             }
             let cells: Vec<String> = nets
                 .iter()
-                .map(|net| {
+                .map(|column| {
                     let ratios: Vec<f64> = rs
                         .iter()
-                        .filter_map(|r| r.critics.get(net).filter(|(_, g)| g.abs() > 1e-6).map(|(q, g)| q / g))
+                        .filter_map(|r| {
+                            let (q, g) = column.iter().find_map(|net| r.critics.get(net))?;
+                            (g.abs() > 1e-6).then(|| q / g)
+                        })
                         .collect();
                     if ratios.is_empty() {
                         return "-".to_string();
@@ -669,8 +673,9 @@ fn critics_table(runs: &[RunInfo], tasks: &[Task]) -> String {
         if rows.is_empty() {
             continue;
         }
-        let heads: Vec<String> =
-            std::iter::once("global".to_string()).chain(names.iter().map(|n| format!("worker ({n})"))).collect();
+        let heads: Vec<String> = std::iter::once("global or one network".to_string())
+            .chain(names.iter().map(|n| format!("worker ({n})")))
+            .collect();
         let _ = writeln!(t, "### {}\n", task.name());
         let _ = writeln!(t, "| method | trained under | {} | seeds |", heads.join(" | "));
         let _ = writeln!(t, "|---|---|{}---|\n{rows}", "---|".repeat(heads.len()));
@@ -822,7 +827,7 @@ mod tests {
         assert!(table2.contains("| **ADRL** | noise0.01 | 0.01 | --- | 4 | 10.0 / 0.0 ["), "{table2}");
         assert!(table2.find("| **ADRL** | none").unwrap() < table2.find("| **ADRL** | noise0.01").unwrap(), "{table2}");
         // The critics: Q / return per network and training scenario; worker0 has none.
-        let critics = &md[md.find("## ADRL's critics").unwrap()..];
+        let critics = &md[md.find("## Critics").unwrap()..];
         assert!(critics.contains("| ADRL | none | 2.0 [2.0, 2.0] | - | - | 6.0 [6.0, 6.0] | - | 1 |"), "{critics}");
         assert!(critics.contains("| ADRL | noise0.01 | 2.0 [2.0, 2.0] |"), "{critics}");
     }
