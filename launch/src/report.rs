@@ -4,7 +4,7 @@
 //!   the time and the distance moved before termination over all evaluation episodes of all
 //!   seeds, normalised by the maximum over all runs of the task in the table (as the paper
 //!   does), and in raw seconds and metres;
-//! - Table 2: ADRL vs ACT-AVG under noise scenarios (sigma_E^2, sigma_P^2, N_w), normalised
+//! - Table 2: ADRL vs ACT-AVG and DDPG under noise scenarios (sigma_E^2, sigma_P^2, N_w), normalised
 //!   the same way over the table's rows;
 //! - irrelevant views: ADRL's evaluation return (with its 95% interval) with 0..3 cameras
 //!   turned away;
@@ -333,7 +333,8 @@ pub fn write_report(runs: &[RunInfo], out: &Path, table1_scenario: &str) -> Resu
          of the task's table (the paper's normalisation; the paper gives these two, not the return), with \
          the 95% confidence interval of the mean in brackets. \
          The last columns give ADRL's mean minus the method's, with its 95% interval; `*` marks a \
-         difference whose interval excludes 0 (significant at 5%). Intervals come from a hierarchical \
+         difference whose interval excludes 0 (significant at 5%); `(1 seed)` marks one that is not tested, \
+         since a side has one seed. Intervals come from a hierarchical \
          bootstrap over seeds, then episodes within a seed ({} replicates): episodes of one seed share its \
          policy, so the seeds are the unit of replication.\n",
         crate::stats::REPLICATES
@@ -424,24 +425,24 @@ pub fn write_report(runs: &[RunInfo], out: &Path, table1_scenario: &str) -> Resu
         writeln!(t2, "### {} (normalised over the rows of this table)\n", task.name())?;
         writeln!(
             t2,
-            "| Method | trained under | sigma_E^2 | sigma_P^2 | N_w | return | time | distance | time (s) | distance (m) | ADRL - ACT-AVG, return | ADRL - ACT-AVG, time | ADRL - ACT-AVG, distance | seeds |"
+            "| Method | trained under | sigma_E^2 | sigma_P^2 | N_w | return | time | distance | time (s) | distance (m) | ADRL - method, return | ADRL - method, time | ADRL - method, distance | seeds |"
         )?;
         writeln!(t2, "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")?;
         for (i, (Table2Row(key, label, _, trained), (_, c))) in rows.iter().zip(&cells).enumerate() {
             let sp = if key.1 > 0.0 { format!("{}", key.1) } else { "---".into() };
-            // ADRL's row of a scenario is compared with ACT-AVG's at the same noise and N_w,
-            // trained the same way.
-            let rival = rows.iter().zip(&cells).enumerate().find(|(j, (r, _))| {
-                *j != i
-                    && (r.0.0, r.0.1, r.0.2) == (key.0, key.1, key.2)
-                    && &r.3 == trained
-                    && r.1 == Algo::ActAvg.label()
-            });
-            let (dr, dt, dd) = match rival {
-                Some((_, (_, (_, other)))) if label == Algo::Adrl.label() => (
-                    fmt_difference_to(&c.ret_by_seed, &other.ret_by_seed, 1),
-                    fmt_difference(&c.time_by_seed, &other.time_by_seed),
-                    fmt_difference(&c.distance_by_seed, &other.distance_by_seed),
+            // Every other row of a scenario is compared with ADRL's (the most views) at the
+            // same noise, trained the same way: ACT-AVG, DDPG (ADRL with N_w = 1), variants.
+            let reference = rows
+                .iter()
+                .zip(&cells)
+                .enumerate()
+                .filter(|(_, (r, _))| (r.0.0, r.0.1) == (key.0, key.1) && &r.3 == trained && r.1 == Algo::Adrl.label())
+                .max_by_key(|(_, (r, _))| r.0.2);
+            let (dr, dt, dd) = match reference {
+                Some((j, (_, (_, adrl)))) if j != i => (
+                    fmt_difference_to(&adrl.ret_by_seed, &c.ret_by_seed, 1),
+                    fmt_difference(&adrl.time_by_seed, &c.time_by_seed),
+                    fmt_difference(&adrl.distance_by_seed, &c.distance_by_seed),
                 ),
                 _ => ("-".into(), "-".into(), "-".into()),
             };
@@ -464,11 +465,11 @@ pub fn write_report(runs: &[RunInfo], out: &Path, table1_scenario: &str) -> Resu
     if !t2.is_empty() {
         writeln!(
             md,
-            "## Table 2: noise scenarios, ADRL vs ACT-AVG\n\nMean / std [95% CI] as in Table 1; DDPG \
-             is the paper's ADRL with N_w = 1. \
+            "## Table 2: noise scenarios, ADRL vs ACT-AVG and DDPG\n\nMean / std [95% CI] as in Table 1; \
+             DDPG is the paper's ADRL with N_w = 1. \
              `trained under` is the scenario a run was trained in (`none`: clean observations, the \
-             paper's Table 1 runs evaluated under noise). The differences compare ADRL with ACT-AVG \
-             under the same scenario and N_w, trained the same way (`*`: significant at 5%).\n\n{t2}"
+             paper's Table 1 runs evaluated under noise). The differences are ADRL's (with the most views) \
+             minus the row's, under the same scenario, trained the same way (`*`: significant at 5%).\n\n{t2}"
         )?;
     }
 
@@ -851,7 +852,11 @@ mod tests {
         assert_eq!(row("ADRL [eps0.1]").split(" | ").nth(4).map(|c| c.starts_with("+30.0")), Some(true), "{table1}");
         assert!(table1.contains("| **ADRL [eps0.1]** | none | 1 |"), "{table1}");
         let table2 = &md[md.find("## Table 2").unwrap()..];
-        assert!(table2.contains("| **ADRL [eps0.1]** | none | 0.01 |"), "{table2}");
+        let row2 = |label: &str| table2.lines().find(|l| l.starts_with(&format!("| **{label}** | "))).unwrap_or("");
+        // Table 2 compares it with ADRL too (ADRL - method, return: the 11th cell).
+        assert!(row2("ADRL [eps0.1]").starts_with("| **ADRL [eps0.1]** | none | 0.01 |"), "{table2}");
+        assert_eq!(row2("ADRL [eps0.1]").split(" | ").nth(10).map(|c| c.starts_with("+30.0")), Some(true), "{table2}");
+        assert_eq!(row2("ADRL").split(" | ").nth(10), Some("-"), "{table2}");
     }
 
     #[test]

@@ -61,7 +61,9 @@ pub fn difference_ci(a: &Seeds, b: &Seeds) -> (f64, f64) {
     interval((0..REPLICATES).map(|_| replicate(a, &mut rng) - replicate(b, &mut rng)).collect())
 }
 
-/// "+0.12 [0.03, 0.20]*" with a star where the interval excludes 0.
+/// "+0.12 [0.03, 0.20]*" with a star where the interval excludes 0, and no star but
+/// "(1 seed)" where a side has a single seed: its interval then covers that one policy's
+/// episodes, so it can tell two policies apart, not two methods.
 pub fn fmt_difference(a: &Seeds, b: &Seeds) -> String {
     fmt_difference_to(a, b, 2)
 }
@@ -71,7 +73,14 @@ pub fn fmt_difference_to(a: &Seeds, b: &Seeds, decimals: usize) -> String {
     let all = |g: &Seeds| g.iter().flatten().copied().collect::<Vec<_>>();
     let (ma, mb) = (crate::eval::mean_std(&all(a)).0, crate::eval::mean_std(&all(b)).0);
     let (lo, hi) = difference_ci(a, b);
-    let star = if lo > 0.0 || hi < 0.0 { "*" } else { "" };
+    let seeds = |g: &Seeds| g.iter().filter(|episodes| !episodes.is_empty()).count();
+    let star = if seeds(a).min(seeds(b)) < 2 {
+        " (1 seed)"
+    } else if lo > 0.0 || hi < 0.0 {
+        "*"
+    } else {
+        ""
+    };
     let d = decimals;
     format!("{:+.d$} [{lo:+.d$}, {hi:+.d$}]{star}", ma - mb)
 }
@@ -79,6 +88,16 @@ pub fn fmt_difference_to(a: &Seeds, b: &Seeds, decimals: usize) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_difference_with_a_one_seed_side_is_not_called_significant() {
+        let two: Seeds = vec![vec![10.0, 10.5, 9.5], vec![11.0, 10.0, 10.5]];
+        let other: Seeds = vec![vec![1.0, 1.5, 0.5], vec![2.0, 1.0, 1.5]];
+        assert!(fmt_difference_to(&two, &other, 1).ends_with("]*"), "{}", fmt_difference_to(&two, &other, 1));
+        let one: Seeds = vec![vec![1.0, 1.6, 0.5], vec![]];
+        let text = fmt_difference_to(&two, &one, 1);
+        assert!(text.starts_with("+9.2 [") && text.ends_with("] (1 seed)"), "{text}");
+    }
 
     #[test]
     fn a_seed_without_episodes_does_not_pull_the_interval_to_zero() {
