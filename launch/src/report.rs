@@ -469,7 +469,8 @@ pub fn write_report(runs: &[RunInfo], out: &Path, table1_scenario: &str) -> Resu
              DDPG is the paper's ADRL with N_w = 1. \
              `trained under` is the scenario a run was trained in (`none`: clean observations, the \
              paper's Table 1 runs evaluated under noise). The differences are ADRL's (with the most views) \
-             minus the row's, under the same scenario, trained the same way (`*`: significant at 5%).\n\n{t2}"
+             minus the row's, under the same scenario, trained the same way (`*`: significant at 5%; \
+             `(1 seed)`: not tested).\n\n{t2}"
         )?;
     }
 
