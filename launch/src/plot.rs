@@ -22,10 +22,23 @@ pub(crate) fn read_jsonl(path: &Path) -> Result<Vec<serde_json::Value>> {
     let text = std::fs::read_to_string(path).with_context(|| {
         format!("cannot read {}; is this a run folder that has trained for a while?", path.display())
     })?;
-    text.lines()
+    // A running learner appends a line at a time: a last line without its newline may be
+    // half written, so it is left for the next read rather than failing the whole file.
+    let lines: Vec<&str> = text.lines().collect();
+    let being_written = (!text.ends_with('\n')).then(|| lines.len().saturating_sub(1));
+    lines
+        .iter()
         .enumerate()
         .filter(|(_, l)| !l.trim().is_empty())
-        .map(|(i, l)| serde_json::from_str(l).with_context(|| format!("{} line {}: not JSON", path.display(), i + 1)))
+        .filter_map(|(i, l)| match serde_json::from_str(l) {
+            Ok(v) => Some(Ok(v)),
+            Err(_) if Some(i) == being_written => None,
+            Err(e) => Some(Err(anyhow::anyhow!(
+                "{} line {}: not JSON ({e}); delete or mend that line",
+                path.display(),
+                i + 1
+            ))),
+        })
         .collect()
 }
 
@@ -281,4 +294,25 @@ pub fn run(args: PlotArgs) -> Result<()> {
         println!("wrote {}", p.display());
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_half_written_last_line_is_skipped_and_a_broken_line_before_it_is_an_error() {
+        let dir = std::env::temp_dir().join(format!("adrl-jsonl-test-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let file = dir.join("train.jsonl");
+        // A running learner's file: two whole lines and a third being appended.
+        std::fs::write(&file, "{\"tick\": 1}\n{\"tick\": 2}\n{\"tick\": 3, \"ret").unwrap();
+        let lines = read_jsonl(&file).unwrap();
+        assert_eq!(lines.iter().map(|l| l["tick"].as_u64().unwrap()).collect::<Vec<_>>(), [1, 2]);
+        // A broken line with lines after it is corrupt, not being written.
+        std::fs::write(&file, "{\"tick\": 1}\n{\"tick\": 3, \"ret\n{\"tick\": 2}\n").unwrap();
+        let err = format!("{:#}", read_jsonl(&file).unwrap_err());
+        assert!(err.contains("train.jsonl line 2: not JSON"), "{err}");
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
 }
