@@ -10,7 +10,54 @@ fn four_actors_both_modes_every_step_received_lockstep_identical_params_everywhe
 
 #[test]
 fn keypoint_views_run_both_stages_with_four_actors_and_end_cleanly() {
-    four_actor_run("runtime-keypoints", &["env.observation=\"keypoints\"", "net.vector_encoder=[32]"]);
+    four_actor_run(
+        "runtime-keypoints",
+        &[
+            "env.observation=\"keypoints\"",
+            "env.keypoint_velocity=true",
+            "net.vector_encoder=[32]",
+            "net.input_norm=true",
+        ],
+    );
+}
+
+/// `ddpg.update_during_random = false`: no update while the actor acts at random, then one
+/// per tick; true: updates from `warmup` stored steps on. With `net.input_norm` the
+/// running statistics are in the checkpoint, learnt from the data (not the initial 0 / 1).
+#[test]
+fn updates_wait_for_the_end_of_the_random_steps_and_input_statistics_are_learnt() {
+    let updates = |gate: bool| {
+        let name = format!("random-steps-{gate}");
+        let out = scratch(&name);
+        let ov: Vec<String> = vec![
+            format!("run.out_dir=\"{}\"", out.display()),
+            "run.algo=\"ddpg\"".into(),
+            "env.task=\"hopper\"".into(),
+            "env.observation=\"state\"".into(),
+            "env.frame_stack=1".into(),
+            "env.action_repeat=1".into(),
+            "net.vector_encoder=[]".into(),
+            "net.fc=[32, 32]".into(),
+            "net.input_norm=true".into(),
+            "ddpg.batch_size=32".into(),
+            "ddpg.warmup=50".into(),
+            "ddpg.random_steps=300".into(),
+            format!("ddpg.update_during_random={}", !gate),
+            "run.total_steps=600".into(),
+            "run.log_every=100".into(),
+        ];
+        assert!(run_to_end(train_command(1, &name, &ov)).status.success(), "{name} failed");
+        let run_dir = out.join(&name);
+        let saved = adrl_learner::checkpoint::load_tensors(&run_dir).unwrap();
+        let mean = saved.iter().find(|(n, _)| n.ends_with("net.critic/enc.input_norm.mean")).map(|(_, t)| t);
+        let mean = mean.unwrap_or_else(|| panic!("no input statistics in {:?}", saved.keys().collect::<Vec<_>>()));
+        // The torso's height (the first state dimension) is ~1.25, its initial mean 0.
+        assert!(mean.double_value(&[0, 0, 0]) > 0.5, "{mean}");
+        summary(&run_dir)["updates"].as_u64().unwrap()
+    };
+    let (gated, free) = (updates(true), updates(false));
+    assert!((299..=301).contains(&gated), "{gated} updates: one per tick after the 300 random steps");
+    assert!(free >= 545, "{free} updates: one per tick from the 50th stored step");
 }
 
 #[test]

@@ -243,6 +243,12 @@ pub struct EnvConfig {
     /// Car-Track: the track of every episode (0-4 train, 5 is the held-out test track);
     /// absent: each episode drives one of the five training tracks, chosen by its seed.
     pub track: Option<usize>,
+    /// Keypoint views: each step also carries every point's image velocity (du/dt, dv/dt
+    /// in frame heights per second, from this step's and the previous step's noisy
+    /// projections; 0 where the point was not visible in both). Motion read from a stack
+    /// of positions is ~0.004 frame heights per step per m/s, below what an MLP on raw
+    /// coordinates picks up (docs/ladder/). false: positions only (the layout before).
+    pub keypoint_velocity: bool,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -271,6 +277,12 @@ pub struct NetConfig {
     /// kernels, each kernel split over the threads by libtorch). The same computation
     /// either way; which is faster depends on what the actors leave idle (docs/bench.md).
     pub learner_parallelism: LearnerParallelism,
+    /// Vector views (keypoints, state): standardise every input dimension with its running
+    /// mean and standard deviation over the training batches (clipped to +-10), as
+    /// state-based RL libraries normalise observations. The statistics are part of the
+    /// worker's parameters: saved in checkpoints, sent to the actors with the weights, and
+    /// fixed in evaluation. false: raw inputs (the paper's pixels are already in [0, 1]).
+    pub input_norm: bool,
 }
 
 /// `net.learner_parallelism`.
@@ -349,6 +361,12 @@ pub struct DdpgConfig {
     pub updates_per_tick: f64,
     /// The first this many environment steps act uniformly at random (warm-up data).
     pub random_steps: u64,
+    /// Whether the networks may train while the actors still act at random (the first
+    /// `random_steps`). false: the first update waits for the end of the random steps
+    /// (and for `warmup` stored transitions), so no network trains for thousands of updates
+    /// on data its policy never produced; true: only `warmup` gates them (the behaviour of
+    /// the runs before 2026-12-20).
+    pub update_during_random: bool,
     /// lambda of lambda * mean(u^2) over a deterministic actor's pre-tanh outputs u, added
     /// to its loss: every DDPG-family actor (DDPG, D3PG, the workers of ACT-* and ADRL,
     /// ADRL's mu^c, FT-COMB's actor). 0 is the paper's DDPG. Why it exists: Adam divides
@@ -517,6 +535,7 @@ impl Default for EnvConfig {
             perturbed_view: None,
             irrelevant_views: 0,
             track: None,
+            keypoint_velocity: false,
         }
     }
 }
@@ -533,6 +552,7 @@ impl Default for NetConfig {
             device: "cpu".into(),
             learner_threads: 0,
             learner_parallelism: LearnerParallelism::Members,
+            input_norm: false,
         }
     }
 }
@@ -549,6 +569,7 @@ impl Default for DdpgConfig {
             warmup: 1000,
             updates_per_tick: 1.0,
             random_steps: 0,
+            update_during_random: true,
             pre_tanh_penalty: 0.0,
         }
     }
@@ -750,7 +771,16 @@ impl Config {
         if let Some(msg) = v.first {
             return Err(msg);
         }
-        let checks: [(bool, String); 13] = [
+        let checks: [(bool, String); 15] = [
+            (
+                !e.keypoint_velocity || e.observation == Observation::Keypoints,
+                "env.keypoint_velocity is for keypoint views: set env.observation = \"keypoints\" or leave it false"
+                    .into(),
+            ),
+            (
+                !n.input_norm || e.observation != Observation::Pixels,
+                "net.input_norm is for vector views (keypoints, state); pixels are already in [0, 1]".into(),
+            ),
             (
                 r.variant.chars().all(|c| c.is_ascii_lowercase() || c.is_ascii_digit() || c == '.' || c == '-'),
                 format!("run.variant = '{}': use lowercase letters, digits, '.' and '-' (it names folders)", r.variant),

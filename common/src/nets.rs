@@ -34,6 +34,8 @@ pub struct NetSpec {
     pub vector_encoder: Vec<i64>,
     pub fc: Vec<i64>,
     pub action_dim: i64,
+    /// `net.input_norm`: vector inputs standardised by their running statistics.
+    pub input_norm: bool,
 }
 
 impl NetSpec {
@@ -52,6 +54,7 @@ impl NetSpec {
             vector_encoder: cfg.net.vector_encoder.clone(),
             fc: cfg.net.fc.clone(),
             action_dim: task.action_dim as i64,
+            input_norm: cfg.net.input_norm,
         }
     }
 
@@ -98,6 +101,8 @@ pub struct Encoder {
     convs: Vec<nn::Conv2D>,
     layers: Vec<nn::Linear>,
     bottleneck: Option<(nn::Linear, nn::LayerNorm)>,
+    /// `net.input_norm` on a vector input.
+    pub input_norm: Option<RunningNorm>,
 }
 
 impl Encoder {
@@ -128,12 +133,15 @@ impl Encoder {
                 nn::layer_norm(p / "bottleneck_norm", vec![spec.bottleneck], Default::default()),
             )
         });
-        Encoder { convs, layers, bottleneck }
+        Encoder { convs, layers, bottleneck, input_norm: RunningNorm::of_spec(p, spec, 1) }
     }
 
     /// Observations ([B, 3*stack, H, W] in [0,1], or [B, dim]) -> z [B, feature_dim].
     pub fn forward(&self, obs: &Tensor) -> Tensor {
-        let mut x = obs.shallow_clone();
+        let mut x = match &self.input_norm {
+            Some(norm) => norm.apply(&obs.unsqueeze(0)).squeeze_dim(0),
+            None => obs.shallow_clone(),
+        };
         for c in &self.convs {
             x = x.apply(c).relu();
         }
@@ -317,6 +325,8 @@ pub struct EnsembleEncoder {
     convs: Vec<(Tensor, Tensor, i64)>,
     layers: Vec<EnsembleLinear>,
     bottleneck: Option<(EnsembleLinear, Tensor, Tensor)>,
+    /// `net.input_norm` on vector inputs.
+    pub input_norm: Option<RunningNorm>,
 }
 
 impl EnsembleEncoder {
@@ -353,7 +363,7 @@ impl EnsembleEncoder {
                 q.var("bias", &[n, 1, spec.bottleneck], nn::Init::Const(0.0)),
             )
         });
-        EnsembleEncoder { input: spec.input, convs, layers, bottleneck }
+        EnsembleEncoder { input: spec.input, convs, layers, bottleneck, input_norm: RunningNorm::of_spec(p, spec, n) }
     }
 
     /// Each member's own observations ([B, ...] each, N of them) -> z [N, B, feature_dim].
@@ -378,7 +388,13 @@ impl EnsembleEncoder {
                     .collect();
                 Tensor::stack(&outs, 0)
             }
-            NetInput::Vector { .. } => Tensor::stack(obs, 0),
+            NetInput::Vector { .. } => {
+                let x = Tensor::stack(obs, 0);
+                match &self.input_norm {
+                    Some(norm) => norm.apply(&x),
+                    None => x,
+                }
+            }
         };
         for l in &self.layers {
             x = l.forward(&x).relu();
@@ -400,7 +416,82 @@ impl EnsembleEncoder {
             convs: self.convs.iter().map(|(w, b, stride)| (f(w), f(b), *stride)).collect(),
             layers: self.layers.iter().map(|l| l.map(f)).collect(),
             bottleneck: self.bottleneck.as_ref().map(|(l, w, b)| (l.map(f), f(w), f(b))),
+            input_norm: self.input_norm.as_ref().map(|r| r.map(f)),
         }
+    }
+}
+
+/// Running per-dimension mean and variance of N members' vector inputs, which `apply`
+/// standardises them with. The statistics are variables of the encoder's store, so they
+/// travel with the weights (parameter blobs, checkpoints, targets); no loss reaches them
+/// (`apply` reads them detached, so Adam sees zero gradients and leaves them), and only
+/// `observe` moves them: the learner folds in each training batch. Shapes: mean and var
+/// [N, 1, D], count [N, 1, 1].
+#[derive(Debug)]
+pub struct RunningNorm {
+    pub mean: Tensor,
+    pub var: Tensor,
+    pub count: Tensor,
+}
+
+/// Standardised inputs are clipped to this many standard deviations (as in Stable
+/// Baselines' VecNormalize): a point seen for the first time cannot blow up a layer.
+const NORM_CLIP: f64 = 10.0;
+/// Samples the statistics remember: past it they follow the data as an exponential
+/// average over the last ~1e6 inputs (and the count stays exact in f32).
+const NORM_MEMORY: f64 = 1e6;
+
+impl RunningNorm {
+    /// The statistics of `spec`'s vector input for `n` members, if `net.input_norm` asks.
+    fn of_spec(p: &nn::Path, spec: &NetSpec, n: i64) -> Option<RunningNorm> {
+        let NetInput::Vector { dim } = spec.input else { return None };
+        spec.input_norm.then(|| {
+            let q = p / "input_norm";
+            RunningNorm {
+                mean: q.var("mean", &[n, 1, dim], nn::Init::Const(0.0)),
+                var: q.var("var", &[n, 1, dim], nn::Init::Const(1.0)),
+                count: q.var("count", &[n, 1, 1], nn::Init::Const(0.0)),
+            }
+        })
+    }
+
+    /// [N, B, D] -> the same standardised and clipped.
+    pub fn apply(&self, x: &Tensor) -> Tensor {
+        let (mean, var) = (self.mean.detach(), self.var.detach());
+        ((x - mean) / (var + 1e-8).sqrt()).clamp(-NORM_CLIP, NORM_CLIP)
+    }
+
+    /// Fold a batch of each member's inputs ([N, B, D]) into its statistics (Chan et al.'s
+    /// parallel update); with `weight` ([N] of 0 or 1) only the members marked 1.
+    pub fn observe(&self, x: &Tensor, weight: Option<&Tensor>) {
+        tch::no_grad(|| {
+            let x = x.to_kind(Kind::Float);
+            let b = x.size()[1] as f64;
+            let batch_mean = x.mean_dim(1, true, Kind::Float);
+            let batch_var = x.var_dim(1, false, true);
+            let old = self.count.clamp_max((NORM_MEMORY - b).max(0.0));
+            let total = &old + b;
+            let delta = &batch_mean - &self.mean;
+            let mean = &self.mean + &delta * b / &total;
+            let m2 = &self.var * &old + batch_var * b + delta.square() * &old * b / &total;
+            let var = m2 / &total;
+            let keep = |new: Tensor, now: &Tensor| match weight {
+                Some(w) => {
+                    let w = w.view([-1, 1, 1]).to_kind(Kind::Float);
+                    &w * new + (1.0 - &w) * now
+                }
+                None => new,
+            };
+            let (mean, var, count) = (keep(mean, &self.mean), keep(var, &self.var), keep(total, &self.count));
+            self.mean.shallow_clone().copy_(&mean);
+            self.var.shallow_clone().copy_(&var);
+            self.count.shallow_clone().copy_(&count);
+        });
+    }
+
+    /// The same statistics with `f` applied to each (mean, var, count).
+    pub fn map(&self, f: &mut dyn FnMut(&Tensor) -> Tensor) -> RunningNorm {
+        RunningNorm { mean: f(&self.mean), var: f(&self.var), count: f(&self.count) }
     }
 }
 
@@ -541,6 +632,15 @@ impl WorkerNet {
                 .map(|m| (x[m * dx..(m + 1) * dx].to_vec(), a[m * da..(m + 1) * da].to_vec(), f[m]))
                 .collect()
         })
+    }
+
+    /// Fold each member's batch of inputs ([B, D] each, N of them) into its running input
+    /// statistics (`net.input_norm`; nothing without it), for the members `weight` ([N] of
+    /// 0 or 1) marks.
+    pub fn observe_inputs(&self, obs: &[Tensor], weight: Option<&Tensor>) {
+        if let Some(norm) = &self.layers.encoder.input_norm {
+            norm.observe(&Tensor::stack(obs, 0), weight);
+        }
     }
 
     /// `evaluate_members` of a one-member network (an actor's copy).
@@ -1018,6 +1118,7 @@ mod tests {
             vector_encoder: vec![],
             fc: vec![32, 16],
             action_dim: 3,
+            input_norm: false,
         }
     }
 
@@ -1121,6 +1222,50 @@ mod tests {
             let worst = excess.max().double_value(&[]);
             assert!(worst <= 1e-12, "an element is off by {worst} more than float rounding allows");
         }
+    }
+
+    #[test]
+    fn input_norm_learns_each_members_statistics_and_travels_with_its_parameters() {
+        let spec = NetSpec { input: NetInput::Vector { dim: 4 }, vector_encoder: vec![8], input_norm: true, ..spec() };
+        let net = WorkerNet::new(&spec, 2, Device::Cpu);
+        let (mean, sd) = ([1.0f32, -2.0, 0.0, 5.0], [0.5f32, 2.0, 1.0, 0.1]);
+        let (mean_t, sd_t) = (Tensor::from_slice(&mean), Tensor::from_slice(&sd));
+        tch::manual_seed(3);
+        // Member 0 sees its data in batches of 100; member 1's batches are left out.
+        let only_first = Tensor::from_slice(&[1f32, 0.0]);
+        for _ in 0..60 {
+            let x = Tensor::randn([100, 4], (Kind::Float, Device::Cpu)) * &sd_t + &mean_t;
+            net.observe_inputs(&[x, Tensor::zeros([100, 4], (Kind::Float, Device::Cpu))], Some(&only_first));
+        }
+        let norm = net.layers.encoder.input_norm.as_ref().expect("input_norm");
+        let (m, v, c) = (to_vec(&norm.mean), to_vec(&norm.var), to_vec(&norm.count));
+        for d in 0..4 {
+            assert!((m[d] - mean[d]).abs() < 0.05 * sd[d].max(1.0), "mean {d}: {}", m[d]);
+            assert!((v[d] / (sd[d] * sd[d]) - 1.0).abs() < 0.1, "variance {d}: {}", v[d]);
+            assert_eq!((m[4 + d], v[4 + d]), (0.0, 1.0), "member 1 was not observed");
+        }
+        assert_eq!((c[0], c[1]), (6000.0, 0.0));
+        // Standardised inputs: mean 0, unit variance, for the member that learnt them.
+        let x = Tensor::randn([2000, 4], (Kind::Float, Device::Cpu)) * &sd_t + &mean_t;
+        let z = norm.apply(&Tensor::stack(&[x.shallow_clone(), x.shallow_clone()], 0)).get(0);
+        let (zm, zs) = (to_vec(&z.mean_dim(0, false, Kind::Float)), to_vec(&z.std_dim(0, true, false)));
+        assert!(zm.iter().all(|x| x.abs() < 0.1) && zs.iter().all(|s| (s - 1.0).abs() < 0.1), "{zm:?} {zs:?}");
+        // An actor's one-member copy gets them with the weights and acts the same.
+        let mut actor = WorkerNet::new(&spec, 1, Device::Cpu);
+        actor.load_member_params(0, &net.member_params(0)).unwrap();
+        let obs = vec![1.5f32, -1.0, 0.3, 5.05];
+        let (_, a_actor, q_actor) = actor.evaluate(&obs, FeatureSource::Encoder);
+        let (_, a_net, q_net) = net.evaluate_members(&[obs.clone(), obs], FeatureSource::Encoder).remove(0);
+        assert_eq!((a_actor, q_actor), (a_net, q_net));
+        // No loss moves them: Adam steps on a loss through the normalised input leave them.
+        let mut opt = Adam::new(&net.critic_flat, sorted_variables(&net.critic_vs, ""), 1e-2);
+        for _ in 0..5 {
+            opt.zero_grad();
+            let z = net.features(&[x.shallow_clone(), x.shallow_clone()]);
+            net.q(&z, &Tensor::zeros([2, 2000, 3], (Kind::Float, Device::Cpu))).square().mean(Kind::Float).backward();
+            opt.step();
+        }
+        assert_eq!((to_vec(&norm.mean), to_vec(&norm.var)), (m, v));
     }
 
     #[test]

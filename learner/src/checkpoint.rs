@@ -63,7 +63,7 @@ pub fn validate(run_dir: &Path, compat: &Compatibility) -> Result<()> {
 
 const FIX: &str = "delete the run folder's checkpoint/ to start over, or resume another run";
 
-fn load_tensors(run_dir: &Path) -> Result<HashMap<String, Tensor>> {
+pub fn load_tensors(run_dir: &Path) -> Result<HashMap<String, Tensor>> {
     let dir = checkpoint_dir(run_dir);
     let t = Tensor::load_multi(dir.join("tensors.ot")).map_err(|e| {
         let first = e.to_string().lines().next().unwrap_or("").to_string();

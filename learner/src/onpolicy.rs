@@ -73,6 +73,13 @@ impl GaussianPolicy {
         (self.mean.forward(&x).tanh(), self.value.forward(&x).squeeze_dim(1))
     }
 
+    /// Fold a batch of inputs [B, D] into the encoder's running statistics (`net.input_norm`).
+    pub fn observe_inputs(&self, obs: &Tensor) {
+        if let Some(norm) = &self.encoder.input_norm {
+            norm.observe(&obs.unsqueeze(0), None);
+        }
+    }
+
     /// log N(action; mean, sigma), summed over action dimensions: [B].
     pub fn log_prob(&self, mean: &Tensor, action: &Tensor) -> Tensor {
         let z = (action - mean) / self.log_std.exp();
@@ -372,6 +379,12 @@ impl OnPolicyLearner {
             *l /= count;
         }
         losses.clip_fraction /= count;
+        // The rollout's inputs join the running statistics (`net.input_norm`) after the
+        // update, whose ratios compare with the log-probabilities they were collected with.
+        if self.net.encoder.input_norm.is_some() {
+            let obs = self.obs_tensor(&steps.iter().map(|s| s.obs.as_slice()).collect::<Vec<_>>());
+            self.net.observe_inputs(&obs);
+        }
         for t in self.tracks.iter_mut() {
             t.steps.clear();
         }
@@ -529,6 +542,7 @@ mod tests {
             vector_encoder: vec![],
             fc: vec![16],
             action_dim: 2,
+            input_norm: false,
         }
     }
 

@@ -195,6 +195,7 @@ impl Workers {
             Tensor::from_slice(&a.iter().map(|&x| if x { 1f32 } else { 0.0 }).collect::<Vec<_>>())
                 .to_device(self.net.device())
         });
+        self.observe_inputs(&b.obs, weight.as_ref());
         if self.member_threads > 1 {
             return self.update_member_groups(b, gamma, tau, weight);
         }
@@ -256,6 +257,14 @@ impl Workers {
         tch::set_num_threads(outer_threads);
         let (lc, la): (Vec<Tensor>, Vec<Tensor>) = results.into_iter().unzip();
         losses_of(&Tensor::cat(&lc, 0), &Tensor::cat(&la, 0))
+    }
+
+    /// Fold a batch's observations into the running input statistics (`net.input_norm`) of
+    /// the networks and their targets alike: the target applies the same standardisation
+    /// as the network it follows (and the soft update then leaves the statistics as they are).
+    pub fn observe_inputs(&self, obs: &[Tensor], weight: Option<&Tensor>) {
+        self.net.observe_inputs(obs, weight);
+        self.target.observe_inputs(obs, weight);
     }
 
     pub fn soft_update(&mut self, tau: f64) {
@@ -632,6 +641,7 @@ impl GlobalLearner {
         let views = workers.members();
         let worker_reward = if stage.pools_actor_hidden() { &b.reward_c } else { &b.reward };
         let gb = GroupBatch::of_views(b, worker_reward);
+        workers.observe_inputs(&gb.obs, None);
         workers.critic_opt.zero_grad();
         workers.actor_opt.zero_grad();
         self.critic_opt.zero_grad();
@@ -698,6 +708,7 @@ impl GlobalLearner {
     /// FT-COMB: one DDPG update of the network on the concatenated features; the critic
     /// loss trains Q, and through the features every view's encoder.
     pub fn update_concat(&mut self, workers: &mut Workers, b: &Batch, gamma: f64, tau: f64) -> Losses {
+        workers.observe_inputs(&views_of(&b.obs), None);
         workers.critic_opt.zero_grad();
         self.critic_opt.zero_grad();
         let x = Self::concat(&workers.net, &views_of(&b.obs), &b.live);
@@ -778,6 +789,7 @@ mod tests {
             vector_encoder: vec![],
             fc: vec![16],
             action_dim: 2,
+            input_norm: false,
         }
     }
 
@@ -1025,6 +1037,7 @@ mod tests {
             vector_encoder: vec![],
             fc: vec![32, 32],
             action_dim: 2,
+            input_norm: false,
         };
         let mut r = Replay::new(1, adrl_common::envs::ObsShape::Vector { dim: 3 }, 1, 2, 512);
         let mut rng = rand::rngs::StdRng::seed_from_u64(11);

@@ -179,3 +179,24 @@ pub fn observe(data: &Data, cam: usize, points: &[[f64; 3]], noise_var: f64, rng
     }
     out
 }
+
+/// Image velocities of the points of a keypoint view: (du/dt, dv/dt) per point, in frame
+/// heights per second, from the previous observation `prev` (the same layout as `now`:
+/// (u, v, visible) per point) `dt` simulated seconds earlier. A point not visible in both
+/// has no velocity (0, 0), and neither has any point without a previous observation (the
+/// first step of an episode) or over no time.
+pub fn image_velocities(now: &[f32], prev: &[f32], dt: f64) -> Vec<f32> {
+    let points = now.len() / 3;
+    if prev.len() != now.len() || dt <= 0.0 {
+        return vec![0.0; 2 * points];
+    }
+    let rate = (1.0 / dt) as f32;
+    now.chunks_exact(3)
+        .zip(prev.chunks_exact(3))
+        .flat_map(
+            |(p, q)| {
+                if p[2] == 1.0 && q[2] == 1.0 { [(p[0] - q[0]) * rate, (p[1] - q[1]) * rate] } else { [0.0, 0.0] }
+            },
+        )
+        .collect()
+}

@@ -96,7 +96,8 @@ pub struct MultiViewEnv {
     steps: usize,
     start_x: f64,
     start_goal_dist: f64,
-    noise_rng: StdRng,
+    /// Simulated time of the previous observation (keypoint velocities).
+    last_obs_time: f64,
     /// What making the views' observations has cost (rendering, or projecting keypoints).
     render_cost: PhaseCost,
 }
@@ -113,10 +114,27 @@ struct CarState {
 /// One camera this instance observes through: its stack of observations (frames, or
 /// vectors as f32 bytes) and the newest one.
 struct RenderedView {
+    /// Which of the task's cameras (0 front, 1 left, 2 right, 3 top).
+    view: usize,
     camera_id: usize,
     noise_var: f64,
+    /// This camera's own noise stream, reseeded from the episode seed and the camera at
+    /// every reset (`view_noise_seed`): the views of one lockstep world see the same scene
+    /// with independent errors, and a camera's errors repeat with its seed in any process.
+    noise_rng: StdRng,
     stack: FrameStack,
     last_frame: Vec<u8>,
+    /// Keypoint views: the previous step's observed (u, v, visible) of every point.
+    last_points: Vec<f32>,
+}
+
+/// The seed of camera `view`'s noise stream in the episode reset with `seed` (a SplitMix64
+/// finaliser of both, so that nearby seeds and cameras give unrelated streams).
+pub fn view_noise_seed(seed: u64, view: usize) -> u64 {
+    let mut z = seed ^ 0x05ee_d0f4_015e ^ (view as u64 + 1).wrapping_mul(0x9e37_79b9_7f4a_7c15);
+    z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+    z ^ (z >> 31)
 }
 
 /// The views of the run that are turned away from the robot: the last `irrelevant_views`.
@@ -196,10 +214,13 @@ impl MultiViewEnv {
             .iter()
             .zip(camera_ids)
             .map(|(&view, camera_id)| RenderedView {
+                view,
                 camera_id,
                 noise_var: noise[view],
+                noise_rng: StdRng::seed_from_u64(view_noise_seed(0, view)),
                 stack: FrameStack::new(ecfg.frame_stack),
                 last_frame: Vec::new(),
+                last_points: Vec::new(),
             })
             .collect();
         let keypoints = match ecfg.observation {
@@ -220,7 +241,7 @@ impl MultiViewEnv {
             steps: 0,
             start_x: 0.0,
             start_goal_dist: 0.0,
-            noise_rng: StdRng::seed_from_u64(0),
+            last_obs_time: 0.0,
             render_cost: PhaseCost::default(),
         })
     }
@@ -241,7 +262,7 @@ impl MultiViewEnv {
     pub fn shape(&self) -> TaskShape {
         let obs = match self.cfg.observation {
             Observation::Pixels => ObsShape::Pixels { side: self.cfg.frame_size },
-            Observation::Keypoints => ObsShape::Vector { dim: 3 * self.keypoints.len() },
+            Observation::Keypoints => ObsShape::Vector { dim: self.keypoint_dim() },
             Observation::State => ObsShape::Vector { dim: self.state_vector().len() },
         };
         TaskShape { action_dim: self.action_dim, obs }
@@ -271,6 +292,12 @@ impl MultiViewEnv {
             v.extend([0.0; 4]);
         }
         v
+    }
+
+    /// Floats of one keypoint observation: (u, v, visible) per point, then (du/dt, dv/dt)
+    /// per point with `env.keypoint_velocity`.
+    fn keypoint_dim(&self) -> usize {
+        (if self.cfg.keypoint_velocity { 5 } else { 3 }) * self.keypoints.len()
     }
 
     /// The car's heading in the ground plane (the chassis's forward axis), unit length.
@@ -340,8 +367,13 @@ impl MultiViewEnv {
         self.steps = 0;
         self.start_x = self.torso_pos()[0];
         self.start_goal_dist = self.goal_distance();
-        // Pixel noise has its own stream so that physics never depends on which views render.
-        self.noise_rng = StdRng::seed_from_u64(seed ^ 0x05ee_d0f4_015e);
+        // Each camera's noise has its own stream, apart from the physics' (which never
+        // depends on which views render) and from the other cameras'.
+        self.last_obs_time = self.data.time();
+        for v in &mut self.views {
+            v.noise_rng = StdRng::seed_from_u64(view_noise_seed(seed, v.view));
+            v.last_points.clear();
+        }
         for i in 0..self.views.len() {
             let f = self.render_timed(i)?;
             self.views[i].stack.reset(&f);
@@ -421,6 +453,7 @@ impl MultiViewEnv {
             self.views[i].stack.push(&f);
             self.views[i].last_frame = f;
         }
+        self.last_obs_time = self.data.time();
         Ok(StepOutcome { reward, terminated, truncated, time: self.data.time(), distance: self.distance() })
     }
 
@@ -525,21 +558,29 @@ impl MultiViewEnv {
     }
 
     fn render_index(&mut self, i: usize) -> Result<Vec<u8>> {
-        let v = &self.views[i];
         match self.cfg.observation {
             // sigma^2 of the view on the visible points' coordinates.
             Observation::Keypoints => {
-                let (cam, var, points) = (v.camera_id, v.noise_var, self.keypoint_positions());
-                let k = keypoints::observe(&self.data, cam, &points, var, &mut self.noise_rng);
-                return Ok(f32_bytes(&k));
+                let points = self.keypoint_positions();
+                let dt = self.data.time() - self.last_obs_time;
+                let velocity = self.cfg.keypoint_velocity;
+                let v = &mut self.views[i];
+                let k = keypoints::observe(&self.data, v.camera_id, &points, v.noise_var, &mut v.noise_rng);
+                let mut out = k.clone();
+                if velocity {
+                    out.extend(keypoints::image_velocities(&k, &v.last_points, dt));
+                }
+                v.last_points = k;
+                return Ok(f32_bytes(&out));
             }
             // sigma^2 of the view on every value.
             Observation::State => {
                 let mut s = self.state_vector();
+                let v = &mut self.views[i];
                 let sd = v.noise_var.sqrt() as f32;
                 if sd > 0.0 {
                     for x in s.iter_mut() {
-                        *x += sd * self.noise_rng.sample::<f32, _>(StandardNormal);
+                        *x += sd * v.noise_rng.sample::<f32, _>(StandardNormal);
                     }
                 }
                 return Ok(f32_bytes(&s));
@@ -547,13 +588,13 @@ impl MultiViewEnv {
             Observation::Pixels => {}
         }
         let renderer = self.renderer.as_mut().expect("pixel views imply a renderer");
-        let v = &self.views[i];
+        let v = &mut self.views[i];
         renderer.set_camera(MjvCamera::new_fixed(v.camera_id));
         renderer.sync_data(&mut self.data).map_err(|e| anyhow::anyhow!("render (scene update) failed: {e:?}"))?;
         renderer.render().map_err(|e| anyhow::anyhow!("render failed: {e:?}"))?;
         let rgb = renderer.rgb_flat().context("renderer has no RGB buffer")?;
         let mut f = downsample_rgb(rgb, self.cfg.frame_size, self.cfg.render_scale);
-        add_pixel_noise(&mut f, v.noise_var, &mut self.noise_rng);
+        add_pixel_noise(&mut f, v.noise_var, &mut v.noise_rng);
         Ok(f)
     }
 
@@ -934,6 +975,104 @@ mod render_tests {
         }
         let var = diffs.iter().map(|d| d * d).sum::<f64>() / diffs.len() as f64;
         assert!(diffs.len() >= 20 && (var - 0.01).abs() < 0.006, "variance {var} over {} coordinates", diffs.len());
+    }
+
+    /// The noise of view `i` of `env` now: observed minus clean, over the visible coordinates
+    /// (point index, coordinate) -> error.
+    fn keypoint_noise(env: &MultiViewEnv, i: usize) -> Vec<((usize, usize), f64)> {
+        let (clean, noisy) = (env.keypoint_view(i), bytes_f32(env.frame(i)));
+        let mut out = Vec::new();
+        for (k, (p, q)) in clean.chunks(3).zip(noisy.chunks(3)).enumerate() {
+            if p[2] == 1.0 {
+                out.extend([((k, 0), (q[0] - p[0]) as f64), ((k, 1), (q[1] - p[1]) as f64)]);
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn every_view_draws_its_own_noise_and_a_view_repeats_its_own_with_the_seed() {
+        let mut c = cfg(Task::HopperStairs);
+        c.run.actors = 4;
+        c.env.observation = Observation::Keypoints;
+        c.env.env_noise_var = 0.01;
+        // As the system runs a lockstep episode: one instance per camera (the actors), all
+        // reset with one seed and stepped with the same actions; and one instance with all
+        // four cameras (an evaluation world).
+        let mut actors: Vec<MultiViewEnv> = (0..4).map(|v| MultiViewEnv::new(&c, &[v]).unwrap()).collect();
+        let mut all = MultiViewEnv::new(&c, &[0, 1, 2, 3]).unwrap();
+        let (mut x, mut y) = (Vec::new(), Vec::new());
+        for env in actors.iter_mut().chain([&mut all]) {
+            env.reset(9).unwrap();
+        }
+        for k in 0..40 {
+            let (front, left) = (keypoint_noise(&actors[0], 0), keypoint_noise(&actors[1], 0));
+            for (at, e) in &front {
+                if let Some((_, f)) = left.iter().find(|(b, _)| b == at) {
+                    x.push(*e);
+                    y.push(*f);
+                }
+            }
+            for v in 0..4 {
+                assert_eq!(
+                    actors[v].frame(0),
+                    all.frame(v),
+                    "camera {v} at step {k}: its noise depends on the process"
+                );
+            }
+            let a = [0.3 * (k as f32 * 0.7).sin(), -0.2, 0.1];
+            for env in actors.iter_mut().chain([&mut all]) {
+                env.step(&a).unwrap();
+            }
+        }
+        let n = x.len() as f64;
+        let (mx, my) = (x.iter().sum::<f64>() / n, y.iter().sum::<f64>() / n);
+        let cov: f64 = x.iter().zip(&y).map(|(a, b)| (a - mx) * (b - my)).sum::<f64>() / n;
+        let sd = |v: &[f64], m: f64| (v.iter().map(|a| (a - m).powi(2)).sum::<f64>() / n).sqrt();
+        let corr = cov / (sd(&x, mx) * sd(&y, my));
+        assert!(n >= 500.0 && corr.abs() < 0.12, "front and left noise correlate: r = {corr:.3} over {n} pairs");
+        // The same camera with the same seed draws the same noise; another seed other noise.
+        let mut again = MultiViewEnv::new(&c, &[0]).unwrap();
+        again.reset(9).unwrap();
+        let mut other = MultiViewEnv::new(&c, &[0]).unwrap();
+        other.reset(10).unwrap();
+        actors[0].reset(9).unwrap();
+        assert_eq!(again.frame(0), actors[0].frame(0));
+        assert_ne!(keypoint_noise(&other, 0), keypoint_noise(&again, 0));
+    }
+
+    #[test]
+    fn keypoint_velocities_follow_the_points_and_vanish_where_a_point_is_not_seen_twice() {
+        let mut c = cfg(Task::HopperStairs);
+        c.env.observation = Observation::Keypoints;
+        c.env.keypoint_velocity = true;
+        let mut env = MultiViewEnv::new(&c, &[0]).unwrap();
+        let points = env.keypoints.len();
+        assert_eq!(env.shape().obs, ObsShape::Vector { dim: 5 * points });
+        env.reset(3).unwrap();
+        let first = bytes_f32(env.frame(0));
+        assert!(first[3 * points..].iter().all(|&v| v == 0.0), "no velocity before the first step");
+        let before = env.keypoint_view(0);
+        // Pushed forward at 2 m/s: the ground markers move against the tracking camera.
+        env.data.qvel_mut()[0] = 2.0;
+        let t0 = env.data.time();
+        env.step(&[0.0; 3]).unwrap();
+        let (after, obs) = (env.keypoint_view(0), bytes_f32(env.frame(0)));
+        assert_eq!(&obs[..3 * points], &after[..], "positions come first, as without velocities");
+        let dt = env.data.time() - t0;
+        let mut moving = 0;
+        for k in 0..points {
+            let (du, dv) = (obs[3 * points + 2 * k], obs[3 * points + 2 * k + 1]);
+            if before[3 * k + 2] == 1.0 && after[3 * k + 2] == 1.0 {
+                let want =
+                    ((after[3 * k] - before[3 * k]) / dt as f32, (after[3 * k + 1] - before[3 * k + 1]) / dt as f32);
+                assert!((du - want.0).abs() < 1e-3 && (dv - want.1).abs() < 1e-3, "point {k}: {du}, {dv} vs {want:?}");
+                moving += (du.abs() > 0.2) as usize;
+            } else {
+                assert_eq!((du, dv), (0.0, 0.0), "point {k} was not visible in both steps");
+            }
+        }
+        assert!(moving >= 2, "only {moving} points move in the image at 2 m/s");
     }
 
     #[test]
