@@ -4,20 +4,41 @@
 //! cameras turned away from the robot (irrelevant views); time and distance moved before
 //! termination are recorded per episode in `<run>/eval/<scenario>.json`.
 
+use std::cell::RefCell;
 use std::path::{Path, PathBuf};
 
-use adrl_common::config::{MAX_VIEWS, Task};
+use adrl_common::config::{Config, MAX_VIEWS, Task};
 use adrl_common::envs::{MultiViewEnv, car};
 use adrl_learner::evaluation::play_episodes;
 pub use adrl_learner::evaluation::{EpisodeResult, mean_std};
 use adrl_learner::policy::TrainedPolicy;
 use anyhow::{Context, Result, bail};
+use rand::{RngExt, SeedableRng, rngs::StdRng};
 use serde::{Deserialize, Serialize};
 
 #[derive(clap::Args, Debug)]
 pub struct EvalArgs {
     /// The run folder `adrl train` wrote (runs/<id>).
-    pub run_dir: PathBuf,
+    #[arg(required_unless_present = "policy")]
+    pub run_dir: Option<PathBuf>,
+    /// Evaluate a reference policy instead of a trained run, with the same protocol: `zero`
+    /// (the constant zero action) or `random` (uniform actions). Every table reads a
+    /// method's number against these (`adrl experiment` evaluates them for its report).
+    #[arg(long, conflicts_with = "run_dir")]
+    pub policy: Option<ReferencePolicy>,
+    /// With --policy: the task (default: the config's).
+    #[arg(long, requires = "policy")]
+    pub task: Option<String>,
+    /// With --policy: the config whose environment settings (episode length, action repeat)
+    /// the episodes follow (default: the embedded one).
+    #[arg(long, requires = "policy")]
+    pub config: Option<PathBuf>,
+    /// With --policy: config overrides, as for `adrl train`.
+    #[arg(long = "set", value_name = "KEY=VALUE", requires = "policy")]
+    pub overrides: Vec<String>,
+    /// With --policy: results go to <out>/reference/<policy>-<task>-<scenario>.json.
+    #[arg(long, requires = "policy", default_value = "runs")]
+    pub out: PathBuf,
     /// Episodes (default: the run's eval.episodes).
     #[arg(long)]
     pub episodes: Option<usize>,
@@ -98,30 +119,50 @@ pub fn result_path(run_dir: &Path, scenario: &Scenario) -> PathBuf {
     run_dir.join("eval").join(format!("{}.json", scenario.name()))
 }
 
-/// Evaluate a run's policy (`TrainedPolicy::load(run_dir)`, loaded once for any number of
-/// scenarios) under `scenario` and write its result file.
-pub fn evaluate(
-    policy: &TrainedPolicy,
-    run_dir: &Path,
-    scenario: &Scenario,
-    episodes: Option<usize>,
-) -> Result<EvalResult> {
-    let mut cfg = policy.cfg.clone();
-    let cameras = policy.cameras();
-    if scenario.irrelevant_views >= cameras.len() {
-        bail!(
-            "--irrelevant-views {} leaves no relevant camera: {} uses {} camera(s); use 0..{}",
-            scenario.irrelevant_views,
-            cfg.run.algo.name(),
-            cameras.len(),
-            cameras.len() - 1
-        );
+/// A policy that needs no training, evaluated with the paper's protocol beside the methods:
+/// a method's return means something only above these (a learner that found a constant
+/// action has found one of the first).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum ReferencePolicy {
+    /// The constant zero action (the robot holds still until it falls).
+    Zero,
+    /// Every action component uniform in [-1, 1], every step.
+    Random,
+}
+
+impl ReferencePolicy {
+    pub const ALL: [ReferencePolicy; 2] = [ReferencePolicy::Zero, ReferencePolicy::Random];
+
+    /// The `algo` of its results, and the first part of their file names.
+    pub fn name(self) -> &'static str {
+        match self {
+            ReferencePolicy::Zero => "zero",
+            ReferencePolicy::Random => "random",
+        }
     }
-    if let Some(v) = scenario.perturbed_view
-        && v >= cameras.len().min(MAX_VIEWS)
-    {
-        bail!("--perturbed-view {v}: the policy sees cameras 0..{}", cameras.len());
+
+    /// The reference a result's `algo` names, if it is one.
+    pub fn of_name(name: &str) -> Option<ReferencePolicy> {
+        ReferencePolicy::ALL.into_iter().find(|p| p.name() == name)
     }
+
+    /// Its row label in reports.
+    pub fn label(self) -> &'static str {
+        match self {
+            ReferencePolicy::Zero => "zero action (reference)",
+            ReferencePolicy::Random => "uniform random (reference)",
+        }
+    }
+}
+
+/// Where a reference policy's results under `scenario` go: `<dir>/reference/...`.
+pub fn reference_path(dir: &Path, policy: ReferencePolicy, task: Task, scenario: &Scenario) -> PathBuf {
+    dir.join("reference").join(format!("{}-{}-{}.json", policy.name(), task.name(), scenario.name()))
+}
+
+/// `cfg` with `scenario`'s noise, views and track: the conditions an evaluation plays in.
+fn scenario_config(cfg: &Config, scenario: &Scenario) -> Result<Config> {
+    let mut cfg = cfg.clone();
     cfg.env.env_noise_var = scenario.env_noise_var;
     cfg.env.perturbed_view_var = scenario.perturbed_view_var;
     cfg.env.perturbed_view = scenario.perturbed_view;
@@ -136,6 +177,84 @@ pub fn evaluate(
         cfg.eval.track = Some(t);
     }
     cfg.env = cfg.eval.env(&cfg.env);
+    Ok(cfg)
+}
+
+/// Evaluate a reference policy in `cfg`'s task and environment settings under `scenario`
+/// (the same episodes, seeds and figures as a trained run's evaluation) and write its
+/// result under `dir` (`reference_path`). It looks at no camera, so nothing is rendered and
+/// observation noise cannot change its episodes: its rows are the same in every scenario.
+pub fn evaluate_reference(
+    cfg: &Config,
+    policy: ReferencePolicy,
+    dir: &Path,
+    scenario: &Scenario,
+    episodes: Option<usize>,
+) -> Result<EvalResult> {
+    let cfg = scenario_config(cfg, scenario)?;
+    let n = episodes.unwrap_or(cfg.eval.episodes);
+    let mut env = MultiViewEnv::new(&cfg, &[]).context("building the evaluation environment")?;
+    let dim = env.action_dim();
+    let rng = RefCell::new(StdRng::seed_from_u64(cfg.eval.seed ^ 0x7a4d_0a55));
+    let act = |_: &[Vec<f32>]| -> (Vec<f32>, Vec<f64>) {
+        let a = match policy {
+            ReferencePolicy::Zero => vec![0.0; dim],
+            ReferencePolicy::Random => (0..dim).map(|_| rng.borrow_mut().random_range(-1.0..=1.0)).collect(),
+        };
+        (a, Vec::new())
+    };
+    let (results, stats) = play_episodes(&mut env, n, cfg.eval.seed, 0, &act, |_| {})?;
+    let col = |f: fn(&EpisodeResult) -> f64| mean_std(&results.iter().map(f).collect::<Vec<_>>()).0;
+    let result = EvalResult {
+        run: format!("reference-{}", policy.name()),
+        algo: policy.name().to_string(),
+        task: cfg.env.task.name().to_string(),
+        actors: 0,
+        seed: cfg.eval.seed,
+        scenario: scenario.clone(),
+        mean_return: col(|r| r.ret),
+        mean_time: col(|r| r.time),
+        mean_distance: col(|r| r.distance),
+        episodes: results,
+        attention: Vec::new(),
+        saturated_actions: stats.saturated_actions,
+    };
+    write_result(&reference_path(dir, policy, cfg.env.task, scenario), &result)?;
+    Ok(result)
+}
+
+/// Write an evaluation result atomically (a reader never sees half a file).
+fn write_result(path: &Path, result: &EvalResult) -> Result<()> {
+    std::fs::create_dir_all(path.parent().expect("a result file has a folder"))?;
+    let tmp = path.with_extension("json.tmp");
+    std::fs::write(&tmp, serde_json::to_vec_pretty(result)?)?;
+    std::fs::rename(&tmp, path).with_context(|| format!("cannot write {}", path.display()))
+}
+
+/// Evaluate a run's policy (`TrainedPolicy::load(run_dir)`, loaded once for any number of
+/// scenarios) under `scenario` and write its result file.
+pub fn evaluate(
+    policy: &TrainedPolicy,
+    run_dir: &Path,
+    scenario: &Scenario,
+    episodes: Option<usize>,
+) -> Result<EvalResult> {
+    let cameras = policy.cameras();
+    if scenario.irrelevant_views >= cameras.len() {
+        bail!(
+            "--irrelevant-views {} leaves no relevant camera: {} uses {} camera(s); use 0..{}",
+            scenario.irrelevant_views,
+            policy.cfg.run.algo.name(),
+            cameras.len(),
+            cameras.len() - 1
+        );
+    }
+    if let Some(v) = scenario.perturbed_view
+        && v >= cameras.len().min(MAX_VIEWS)
+    {
+        bail!("--perturbed-view {v}: the policy sees cameras 0..{}", cameras.len());
+    }
+    let cfg = scenario_config(&policy.cfg, scenario)?;
     let n = episodes.unwrap_or(cfg.eval.episodes);
     let mut env = MultiViewEnv::new(&cfg, &cameras).context("building the evaluation environment")?;
     let name = run_dir.file_name().and_then(|s| s.to_str()).unwrap_or("run").to_string();
@@ -172,18 +291,28 @@ pub fn evaluate(
         attention: stats.attention,
         saturated_actions: stats.saturated_actions,
     };
-    let path = result_path(run_dir, scenario);
-    std::fs::create_dir_all(path.parent().expect("eval folder"))?;
-    let tmp = path.with_extension("json.tmp");
-    std::fs::write(&tmp, serde_json::to_vec_pretty(&result)?)?;
-    std::fs::rename(&tmp, &path)?;
+    write_result(&result_path(run_dir, scenario), &result)?;
     Ok(result)
 }
 
 pub fn run(args: EvalArgs) -> Result<()> {
-    let policy = TrainedPolicy::load(&args.run_dir)?;
+    let trained = match (&args.run_dir, args.policy) {
+        (Some(dir), None) => Some(TrainedPolicy::load(dir)?),
+        _ => None,
+    };
+    let cfg = match &trained {
+        Some(p) => p.cfg.clone(),
+        None => {
+            let mut ov = args.overrides.clone();
+            if let Some(t) = &args.task {
+                let task = Task::parse(t).map_err(|e| anyhow::anyhow!("--task: {e}"))?;
+                ov.push(format!("env.task=\"{}\"", task.name()));
+            }
+            Config::load(args.config.as_deref(), &ov)?
+        }
+    };
     let scenario = Scenario {
-        env_noise_var: args.env_noise.unwrap_or(policy.cfg.eval.env_noise_var),
+        env_noise_var: args.env_noise.unwrap_or(cfg.eval.env_noise_var),
         perturbed_view_var: args.perturbed_var,
         perturbed_view: args.perturbed_view,
         irrelevant_views: args.irrelevant_views,
@@ -192,7 +321,14 @@ pub fn run(args: EvalArgs) -> Result<()> {
     if scenario.env_noise_var < 0.0 || scenario.perturbed_view_var < 0.0 {
         bail!("--env-noise and --perturbed-var are variances: use values >= 0");
     }
-    let r = evaluate(&policy, &args.run_dir, &scenario, args.episodes)?;
+    let (r, path) = match (&trained, &args.run_dir, args.policy) {
+        (Some(policy), Some(dir), _) => (evaluate(policy, dir, &scenario, args.episodes)?, result_path(dir, &scenario)),
+        (_, _, Some(p)) => (
+            evaluate_reference(&cfg, p, &args.out, &scenario, args.episodes)?,
+            reference_path(&args.out, p, cfg.env.task, &scenario),
+        ),
+        _ => bail!("give a run folder, or --policy zero|random for a reference policy"),
+    };
     let (t, td) = mean_std(&r.episodes.iter().map(|e| e.time).collect::<Vec<_>>());
     let (d, dd) = mean_std(&r.episodes.iter().map(|e| e.distance).collect::<Vec<_>>());
     println!(
@@ -202,7 +338,7 @@ pub fn run(args: EvalArgs) -> Result<()> {
         r.mean_return,
         r.episodes.len(),
         100.0 * r.saturated_actions,
-        result_path(&args.run_dir, &scenario).display()
+        path.display()
     );
     Ok(())
 }

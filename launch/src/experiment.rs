@@ -11,7 +11,7 @@ use adrl_common::config::{Algo, Config, Task};
 use anyhow::{Context, Result, bail};
 use serde::Deserialize;
 
-use crate::eval::{self, Scenario};
+use crate::eval::{self, EvalResult, Scenario};
 
 #[derive(clap::Args, Debug)]
 pub struct ExperimentArgs {
@@ -231,6 +231,41 @@ impl Experiment {
     }
 }
 
+impl Experiment {
+    /// The reference policies (zero action, uniform random) on every task under every
+    /// scenario of the plan, in the experiment's environment settings (its base config and
+    /// `set`), with its evaluation episodes: read from `<archive or out_dir>/reference/`, and
+    /// evaluated where missing (physics only, a second or two each).
+    fn reference_evaluations(&self, plan: &[PlannedRun]) -> Result<Vec<EvalResult>> {
+        let dir = self.archive.as_ref().unwrap_or(&self.out_dir);
+        let mut scenarios: Vec<&Scenario> = Vec::new();
+        for s in plan.iter().flat_map(|p| p.scenarios.iter()) {
+            if !scenarios.contains(&s) {
+                scenarios.push(s);
+            }
+        }
+        let mut out = Vec::new();
+        for &task in &self.tasks {
+            let mut ov = self.set.clone();
+            ov.push(format!("env.task=\"{}\"", task.name()));
+            let cfg = Config::load(self.config.as_deref(), &ov)
+                .with_context(|| format!("experiment {}: the reference policies on {}", self.name, task.name()))?;
+            for s in &scenarios {
+                for policy in eval::ReferencePolicy::ALL {
+                    let path = eval::reference_path(dir, policy, task, s);
+                    let known = std::fs::read(&path).ok().and_then(|b| serde_json::from_slice::<EvalResult>(&b).ok());
+                    let wanted = self.eval_episodes.unwrap_or(cfg.eval.episodes);
+                    match known.filter(|r| r.episodes.len() == wanted) {
+                        Some(r) => out.push(r),
+                        None => out.push(eval::evaluate_reference(&cfg, policy, dir, s, Some(wanted))?),
+                    }
+                }
+            }
+        }
+        Ok(out)
+    }
+}
+
 /// The folder an experiment file's relative paths start from (see `Experiment::load`).
 fn repository_of(file: &Path) -> PathBuf {
     let dir = std::fs::canonicalize(file).ok().and_then(|f| f.parent().map(Path::to_path_buf)).unwrap_or_default();
@@ -441,8 +476,10 @@ pub fn run(args: ExperimentArgs) -> Result<()> {
     }
     let runs: Vec<crate::report::RunInfo> =
         results.iter().map(|d| crate::report::load_run(d)).collect::<Result<_>>()?;
+    let references = exp.reference_evaluations(&plan)?;
     let out = exp.out_dir.join("reports").join(&exp.name);
-    let md = crate::report::write_report(&runs, &out, exp.table1_scenario.as_deref().unwrap_or("noise0.01"))?;
+    let table1 = exp.table1_scenario.as_deref().unwrap_or("noise0.01");
+    let md = crate::report::write_report(&runs, &references, &out, table1)?;
     println!("[experiment] {} done in {:.0} s; report: {}", exp.name, t0.elapsed().as_secs_f64(), md.display());
     Ok(())
 }

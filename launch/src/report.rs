@@ -10,6 +10,10 @@
 //!   turned away;
 //! - training curves: average episode return against environment steps, mean over seeds.
 //!
+//! Every table carries the reference policies (`eval::ReferencePolicy`: the constant zero
+//! action, uniform random actions) evaluated with the same protocol, where their results
+//! are found (`<folder>/reference/`, written by `adrl experiment` and `adrl eval --policy`).
+//!
 //! Everything lands in `<out>/report.md` with PNG figures next to it.
 
 use std::collections::BTreeMap;
@@ -19,7 +23,7 @@ use std::path::{Path, PathBuf};
 use adrl_common::config::{Algo, Config, Task};
 use anyhow::{Context, Result, bail};
 
-use crate::eval::{EpisodeResult, EvalResult, mean_std};
+use crate::eval::{EpisodeResult, EvalResult, ReferencePolicy, mean_std};
 use crate::stats::{Seeds, fmt_difference, fmt_difference_to};
 
 #[derive(clap::Args, Debug)]
@@ -301,13 +305,67 @@ fn pair((m, s): (f64, f64)) -> String {
 pub fn run(args: ReportArgs) -> Result<()> {
     let dirs = find_runs(&args.runs)?;
     let runs: Vec<RunInfo> = dirs.iter().map(|d| load_run(d)).collect::<Result<_>>()?;
-    let md = write_report(&runs, &args.out, &args.table1_scenario)?;
+    let references = find_references(&args.runs)?;
+    let md = write_report(&runs, &references, &args.out, &args.table1_scenario)?;
     println!("wrote {}", md.display());
     Ok(())
 }
 
+/// The reference policies' results in `<path>/reference/` of every path (and of the folder
+/// holding a run folder given directly), each file once.
+pub fn find_references(paths: &[PathBuf]) -> Result<Vec<EvalResult>> {
+    let mut folders: Vec<PathBuf> = Vec::new();
+    for p in paths {
+        let folder = if is_run(p) { p.parent().unwrap_or(p).join("reference") } else { p.join("reference") };
+        if !folders.contains(&folder) {
+            folders.push(folder);
+        }
+    }
+    let mut out = Vec::new();
+    for folder in folders {
+        let Ok(entries) = std::fs::read_dir(&folder) else { continue };
+        let mut files: Vec<PathBuf> = entries
+            .filter_map(|e| e.ok().map(|e| e.path()))
+            .filter(|p| p.extension().is_some_and(|x| x == "json"))
+            .collect();
+        files.sort();
+        for f in files {
+            let r: EvalResult = serde_json::from_slice(&std::fs::read(&f)?).with_context(|| {
+                format!("{} is not a reference result; delete it and rerun adrl eval --policy", f.display())
+            })?;
+            if ReferencePolicy::of_name(&r.algo).is_some() {
+                out.push(r);
+            }
+        }
+    }
+    Ok(out)
+}
+
+/// The reference policies' rows of one table: per policy (zero, then random) its result on
+/// `task` under the first scenario `fits`, split into one group per episode. A reference
+/// policy is not trained, so its episodes are independent draws of one fixed policy: each
+/// is a unit of the bootstrap (a method's unit is a seed).
+fn reference_rows(
+    refs: &[EvalResult],
+    task: Task,
+    fits: impl Fn(&crate::eval::Scenario) -> bool,
+) -> Vec<(String, Vec<EvalResult>)> {
+    ReferencePolicy::ALL
+        .iter()
+        .filter_map(|&p| {
+            let r = refs.iter().find(|r| r.algo == p.name() && r.task == task.name() && fits(&r.scenario))?;
+            let split = r.episodes.iter().map(|e| EvalResult { episodes: vec![e.clone()], ..r.clone() }).collect();
+            Some((p.label().to_string(), split))
+        })
+        .collect()
+}
+
+fn is_reference_label(label: &str) -> bool {
+    ReferencePolicy::ALL.iter().any(|p| p.label() == label)
+}
+
 /// Write report.md and the figures; returns report.md's path.
-pub fn write_report(runs: &[RunInfo], out: &Path, table1_scenario: &str) -> Result<PathBuf> {
+pub fn write_report(runs: &[RunInfo], references: &[EvalResult], out: &Path, table1_scenario: &str) -> Result<PathBuf> {
     std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
     let mut md = String::new();
     let tasks: Vec<Task> = {
@@ -336,7 +394,10 @@ pub fn write_report(runs: &[RunInfo], out: &Path, table1_scenario: &str) -> Resu
          difference whose interval excludes 0 (significant at 5%); `(1 seed)` marks one that is not tested, \
          since a side has one seed. Intervals come from a hierarchical \
          bootstrap over seeds, then episodes within a seed ({} replicates): episodes of one seed share its \
-         policy, so the seeds are the unit of replication.\n",
+         policy, so the seeds are the unit of replication. The last rows are the reference policies (the \
+         constant zero action, uniform random actions) under the same protocol: a method's number means \
+         something only above them; their episodes are independent draws of one fixed policy, each its own \
+         unit of the bootstrap.\n",
         crate::stats::REPLICATES
     )?;
     // Table 1 and the sections after Table 2 compare methods trained on clean observations;
@@ -347,7 +408,8 @@ pub fn write_report(runs: &[RunInfo], out: &Path, table1_scenario: &str) -> Resu
     methods.sort();
     methods.dedup();
     for &task in &tasks {
-        let rows: Vec<(String, Vec<&EvalResult>)> = methods
+        let reference = reference_rows(references, task, |s| s.name() == table1_scenario);
+        let mut rows: Vec<(String, Vec<&EvalResult>)> = methods
             .iter()
             .map(|(m, label)| {
                 let rs: Vec<&EvalResult> = trained_clean
@@ -362,6 +424,7 @@ pub fn write_report(runs: &[RunInfo], out: &Path, table1_scenario: &str) -> Resu
         if rows.is_empty() {
             continue;
         }
+        rows.extend(reference.iter().map(|(label, rs)| (label.clone(), rs.iter().collect())));
         let cells = normalised_cells(&rows);
         let adrl = cells.iter().find(|(l, _)| l == Algo::Adrl.label()).map(|(_, c)| c.clone());
         writeln!(md, "### {}\n", task.name())?;
@@ -379,13 +442,13 @@ pub fn write_report(runs: &[RunInfo], out: &Path, table1_scenario: &str) -> Resu
                 ),
                 _ => ("-".to_string(), "-".to_string(), "-".to_string()),
             };
+            let seeds = if is_reference_label(label) { "-".to_string() } else { c.seeds.to_string() };
             writeln!(
                 md,
-                "| **{label}** | {} | {} | {} | {dr} | {dt} | {dd} | {} | {} |",
+                "| **{label}** | {} | {} | {} | {dr} | {dt} | {dd} | {seeds} | {} |",
                 c.return_text(),
                 c.time_text(),
                 c.distance_text(),
-                c.seeds,
                 c.episodes
             )?;
             writeln!(raw, "| **{label}** | {} | {} |", pair(c.raw_time), pair(c.raw_distance))?;
@@ -396,9 +459,32 @@ pub fn write_report(runs: &[RunInfo], out: &Path, table1_scenario: &str) -> Resu
 
     // Table 2 (and the sections after it) only where the runs have something to show.
     let mut t2 = String::new();
+    let table2_runs = |task: Task| {
+        runs.iter().filter(move |r| r.task == task && matches!(r.algo, Algo::Adrl | Algo::ActAvg | Algo::Ddpg))
+    };
     for &task in &tasks {
+        // The reference policies under each scenario of the table, as rows with N_w = 0 (they
+        // look at no camera), so that they lead it.
+        let mut scenarios: Vec<(f64, f64)> = table2_runs(task)
+            .flat_map(|r| r.evals.iter().filter(|e| e.scenario.irrelevant_views == 0))
+            .map(|e| (e.scenario.env_noise_var, e.scenario.perturbed_view_var))
+            .collect();
+        scenarios.sort_by(|a, b| a.partial_cmp(b).expect("finite"));
+        scenarios.dedup();
+        let reference_splits: Vec<(Table2Key, String, Vec<EvalResult>)> = scenarios
+            .iter()
+            .flat_map(|&(e, pv)| {
+                let fits = move |s: &crate::eval::Scenario| {
+                    s.env_noise_var == e && s.perturbed_view_var == pv && s.irrelevant_views == 0
+                };
+                reference_rows(references, task, fits)
+                    .into_iter()
+                    .enumerate()
+                    .map(move |(i, (label, split))| ((e, pv, 0, 100 + i), label, split))
+            })
+            .collect();
         let mut rows: Vec<Table2Row> = Vec::new();
-        for r in runs.iter().filter(|r| r.task == task && matches!(r.algo, Algo::Adrl | Algo::ActAvg | Algo::Ddpg)) {
+        for r in table2_runs(task) {
             for e in r.evals.iter().filter(|e| e.scenario.irrelevant_views == 0) {
                 let s = &e.scenario;
                 let key = (s.env_noise_var, s.perturbed_view_var, r.actors, method_key(r.algo, r.actors).0);
@@ -413,6 +499,9 @@ pub fn write_report(runs: &[RunInfo], out: &Path, table1_scenario: &str) -> Resu
         }
         if rows.is_empty() {
             continue;
+        }
+        for (key, label, split) in &reference_splits {
+            rows.push(Table2Row(*key, label.clone(), split.iter().collect(), "-".into()));
         }
         // The paper's order (N_w, then sigma_P^2, then sigma_E^2), runs trained clean first.
         rows.sort_by(|a, b| {
@@ -446,17 +535,19 @@ pub fn write_report(runs: &[RunInfo], out: &Path, table1_scenario: &str) -> Resu
                 ),
                 _ => ("-".into(), "-".into(), "-".into()),
             };
+            let (n_w, seeds) = match is_reference_label(label) {
+                true => ("-".to_string(), "-".to_string()),
+                false => (key.2.to_string(), c.seeds.to_string()),
+            };
             writeln!(
                 t2,
-                "| **{label}** | {trained} | {} | {sp} | {} | {} | {} | {} | {} | {} | {dr} | {dt} | {dd} | {} |",
+                "| **{label}** | {trained} | {} | {sp} | {n_w} | {} | {} | {} | {} | {} | {dr} | {dt} | {dd} | {seeds} |",
                 key.0,
-                key.2,
                 c.return_text(),
                 c.time_text(),
                 c.distance_text(),
                 pair(c.raw_time),
                 pair(c.raw_distance),
-                c.seeds
             )?;
         }
         writeln!(t2)?;
@@ -468,7 +559,9 @@ pub fn write_report(runs: &[RunInfo], out: &Path, table1_scenario: &str) -> Resu
             "## Table 2: noise scenarios, ADRL vs ACT-AVG and DDPG\n\nMean / std [95% CI] as in Table 1; \
              DDPG is the paper's ADRL with N_w = 1. \
              `trained under` is the scenario a run was trained in (`none`: clean observations, the \
-             paper's Table 1 runs evaluated under noise). The differences are ADRL's (with the most views) \
+             paper's Table 1 runs evaluated under noise); the reference policies (zero action, uniform \
+             random) lead each scenario, the same in all of them since they look at no camera. The \
+             differences are ADRL's (with the most views) \
              minus the row's, under the same scenario, trained the same way (`*`: significant at 5%; \
              `(1 seed)`: not tested).\n\n{t2}"
         )?;
@@ -519,6 +612,19 @@ pub fn write_report(runs: &[RunInfo], out: &Path, table1_scenario: &str) -> Resu
                     per_step.1,
                     ret.len()
                 )?;
+            }
+            let refs = reference_rows(references, task, |s| s.name() == table1_scenario);
+            if !refs.is_empty() {
+                let text: Vec<String> = refs
+                    .iter()
+                    .map(|(label, split)| {
+                        let seeds: Seeds = split.iter().map(|r| r.episodes.iter().map(|e| e.ret).collect()).collect();
+                        let (lo, hi) = crate::stats::mean_ci(&seeds);
+                        let m = mean_std(&seeds.iter().flatten().copied().collect::<Vec<_>>()).0;
+                        format!("{label} {m:.1} [{lo:.1}, {hi:.1}]")
+                    })
+                    .collect();
+                writeln!(iv, "\nAgainst: {} (they look at no camera: the same for every k).", text.join("; "))?;
             }
             writeln!(iv)?;
             irrelevant_series.push((
@@ -687,7 +793,9 @@ fn critics_table(runs: &[RunInfo], tasks: &[Task]) -> String {
 
 /// A Table 2 row: (sigma_E^2, sigma_P^2, N_w, method order), the method, its evaluations,
 /// the scenario its runs were trained under ("none": clean).
-struct Table2Row<'a>((f64, f64, usize, usize), String, Vec<&'a EvalResult>, String);
+/// Table 2's row key: (sigma_E^2, sigma_P^2, N_w, the method's place in the paper's order).
+type Table2Key = (f64, f64, usize, usize);
+struct Table2Row<'a>(Table2Key, String, Vec<&'a EvalResult>, String);
 
 /// Mean return per tick bin for each run, then the mean over runs, bin by bin.
 fn mean_curve(runs: &[&RunInfo], bins: usize) -> Option<Vec<(f64, f64)>> {
@@ -810,7 +918,7 @@ mod tests {
         let trained = run_info("adrl-n4-hopper-stairs-s1-trained-noise0.01", Some(noisy), result(&[1.0], &[0.5]));
         assert_eq!((clean.trained_under_name(), trained.trained_under_name()), ("none".into(), "noise0.01".into()));
         let out = std::env::temp_dir().join(format!("adrl-report-test-{}", std::process::id()));
-        let md = std::fs::read_to_string(write_report(&[clean, trained], &out, "noise0.01").unwrap()).unwrap();
+        let md = std::fs::read_to_string(write_report(&[clean, trained], &[], &out, "noise0.01").unwrap()).unwrap();
         // Their training curves go into two charts.
         let charts = ["training-hopper-stairs.png", "training-hopper-stairs-under-noise.png"];
         let drawn: Vec<bool> = charts.iter().map(|c| out.join(c).exists() && md.contains(&format!("]({c})"))).collect();
@@ -841,7 +949,7 @@ mod tests {
         control.variant = "eps0.1".into();
         assert_eq!(control.label(), "ADRL [eps0.1]");
         let out = std::env::temp_dir().join(format!("adrl-report-variant-test-{}", std::process::id()));
-        let md = std::fs::read_to_string(write_report(&[control, plain], &out, "noise0.01").unwrap()).unwrap();
+        let md = std::fs::read_to_string(write_report(&[control, plain], &[], &out, "noise0.01").unwrap()).unwrap();
         let _ = std::fs::remove_dir_all(&out);
         let table1 = &md[md.find("## Table 1").unwrap()..md.find("## Table 2").unwrap()];
         let row = |label: &str| table1.lines().find(|l| l.starts_with(&format!("| **{label}** | "))).unwrap_or("");
