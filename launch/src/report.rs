@@ -943,6 +943,32 @@ mod tests {
     }
 
     #[test]
+    fn the_reference_policies_are_rows_of_table_1_and_table_2_each_episode_a_unit() {
+        let run = run_info("adrl-n4-hopper-stairs-s1", None, result(&[4.0, 4.0], &[2.0, 2.0]));
+        let reference = |algo: &str, times: &[f64]| EvalResult { algo: algo.into(), actors: 0, ..result(times, times) };
+        // Zero: returns 20 and 30 (two independent episodes); random: 5; another task's: left out.
+        let refs = vec![
+            reference("zero", &[2.0, 3.0]),
+            reference("random", &[0.5]),
+            EvalResult { task: "walker-wall".into(), ..reference("zero", &[9.0]) },
+        ];
+        let out = std::env::temp_dir().join(format!("adrl-report-ref-test-{}", std::process::id()));
+        let md = std::fs::read_to_string(write_report(&[run], &refs, &out, "noise0.01").unwrap()).unwrap();
+        let _ = std::fs::remove_dir_all(&out);
+        let table1 = &md[md.find("## Table 1").unwrap()..md.find("## Table 2").unwrap()];
+        assert!(table1.contains("| **zero action (reference)** | 25.0 / 7.1 ["), "{table1}");
+        assert!(table1.contains("| **uniform random (reference)** | 5.0 / 0.0 ["), "{table1}");
+        // ADRL (40) minus zero (25): the zero policy's two episodes are two units, so the
+        // difference is tested (ADRL's one seed still marks it).
+        let zero_row = table1.lines().find(|l| l.starts_with("| **zero action")).unwrap();
+        assert!(zero_row.contains("| +15.0 [") && zero_row.ends_with("| - | 2 |"), "{zero_row}");
+        assert!(!table1.contains("90.0"), "another task's reference joined: {table1}");
+        let table2 = &md[md.find("## Table 2").unwrap()..];
+        assert!(table2.contains("| **zero action (reference)** | - | 0.01 | --- | - | 25.0 / 7.1 ["), "{table2}");
+        assert!(table2.find("zero action").unwrap() < table2.find("| **ADRL**").unwrap(), "{table2}");
+    }
+
+    #[test]
     fn a_variant_of_a_method_gets_rows_of_its_own_compared_with_the_method() {
         let plain = run_info("adrl-n4-hopper-stairs-s1", None, result(&[4.0, 4.0], &[2.0, 2.0]));
         let mut control = run_info("adrl-eps0.1-n4-hopper-stairs-s1", None, result(&[1.0], &[0.5]));
