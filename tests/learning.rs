@@ -1,70 +1,103 @@
-//! Does it learn? A tiny config (24x24 frames, small nets, 2 views, Hopper-Stairs with
-//! 40-step episodes) trains for half a minute through the real processes; its learning
-//! curve (mean return over 20 consecutive episodes) must rise well above both a uniformly
-//! random policy and its own first episodes. The best window is asserted, not the last:
-//! with this little data the global policy can still collapse late in a run (seen once in
-//! a few runs); the run is not bit-reproducible because parameter broadcasts reach the
-//! actors at timing-dependent ticks.
+//! Does it learn? DDPG trains through the real processes (learner + one actor over
+//! iceoryx2) on Hopper-Stairs for 10,000 environment steps, with episodes of 100 steps:
+//! long enough that the forward dive (every action at +1: ~93, it falls after 48 steps)
+//! earns less than standing still (the zero action, ~102: it does not fall within 100),
+//! so a learner that found a constant action fails. Its best deterministic evaluation during
+//! training must beat the zero action and the best of the 8 constant corner actions over
+//! the same evaluation episodes (same reset seeds) by a clear margin. The best evaluation,
+//! not the last: DDPG's evaluations swing between consecutive ones (docs/ladder/); the run
+//! is not bit-reproducible because parameter broadcasts reach the actor at timing-dependent
+//! ticks. From state: a keypoint run of this length leaves the dive later and less surely
+//! (the ladder's L2 measures keypoints at full length).
 
-use adrl_common::config::{Config, Task};
+use adrl_common::config::{Config, Observation, Task};
 use adrl_common::envs::MultiViewEnv;
 use adrl_system_tests::*;
-use rand::{RngExt, SeedableRng};
 
-fn random_policy_return(episodes: usize, max_steps: usize) -> f64 {
+const EPISODE_STEPS: usize = 100;
+const EVAL_EPISODES: usize = 5;
+
+/// Mean return of a constant action over the evaluation episodes the learner plays (reset
+/// seeds eval.seed, eval.seed + 1, ...).
+fn constant_action_return(action: [f32; 3]) -> f64 {
     let mut cfg = Config::default();
     cfg.env.task = Task::HopperStairs;
-    cfg.env.max_episode_steps = max_steps;
+    cfg.env.observation = Observation::State;
+    cfg.env.action_repeat = 1;
+    cfg.env.max_episode_steps = EPISODE_STEPS;
     let mut env = MultiViewEnv::new(&cfg, &[]).unwrap();
-    let mut rng = rand::rngs::StdRng::seed_from_u64(1);
     let mut total = 0.0;
-    for e in 0..episodes {
-        env.reset(e as u64).unwrap();
+    for e in 0..EVAL_EPISODES as u64 {
+        env.reset(cfg.eval.seed + e).unwrap();
         loop {
-            let a: Vec<f32> = (0..3).map(|_| rng.random_range(-1.0..1.0)).collect();
-            let out = env.step(&a).unwrap();
+            let out = env.step(&action).unwrap();
             total += out.reward;
             if out.done() {
                 break;
             }
         }
     }
-    total / episodes as f64
+    total / EVAL_EPISODES as f64
 }
 
 #[test]
-fn the_return_goes_up_against_a_random_policy() {
+fn ddpg_beats_standing_still_and_every_constant_corner_action() {
+    let zero = constant_action_return([0.0; 3]);
+    let corners: Vec<([f32; 3], f64)> = (0..8)
+        .map(|k| {
+            let a = [0, 1, 2].map(|i| if k & (1 << i) != 0 { 1.0 } else { -1.0 });
+            (a, constant_action_return(a))
+        })
+        .collect();
+    let (best_corner, corner) =
+        corners.iter().copied().fold(([0.0; 3], f64::NEG_INFINITY), |b, c| if c.1 > b.1 { c } else { b });
+    let dive = constant_action_return([1.0; 3]);
+    assert!(zero > dive, "the setting must make standing beat the dive: zero {zero:.1}, dive {dive:.1}");
+
     let run_id = "learning";
     let out = scratch(run_id);
     let ov: Vec<String> = [
         format!("run.out_dir=\"{}\"", out.display()),
+        "run.algo=\"ddpg\"".into(),
         "run.seed=1".into(),
-        "env.frame_size=24".into(),
-        "env.max_episode_steps=40".into(),
-        "net.conv_filters=8".into(),
-        "net.bottleneck=16".into(),
+        "env.task=\"hopper-stairs\"".into(),
+        "env.observation=\"state\"".into(),
+        "env.frame_stack=1".into(),
+        "env.action_repeat=1".into(),
+        format!("env.max_episode_steps={EPISODE_STEPS}"),
+        "net.vector_encoder=[]".into(),
+        "net.bottleneck=0".into(),
         "net.fc=[64, 64]".into(),
-        "ddpg.warmup=100".into(),
-        "ddpg.updates_per_tick=1.0".into(),
-        "ddpg.tau=0.01".into(),
-        "adrl.iterations=2".into(),
-        "run.total_steps=3000".into(),
-        "run.log_every=250".into(),
+        "ddpg.batch_size=64".into(),
+        "ddpg.actor_lr=0.001".into(),
+        "ddpg.critic_lr=0.001".into(),
+        "ddpg.random_steps=1000".into(),
+        "ddpg.warmup=1000".into(),
+        "ddpg.update_during_random=false".into(),
+        "ddpg.replay_capacity=20000".into(),
+        "run.total_steps=10000".into(),
+        "run.log_every=1000".into(),
+        "eval.every_steps=1000".into(),
+        format!("eval.during_training_episodes={EVAL_EPISODES}"),
+        "eval.env_noise_var=0.0".into(),
     ]
     .into();
-    assert!(run_to_end(train_command(2, run_id, &ov)).status.success());
-    let text = std::fs::read_to_string(out.join(run_id).join("metrics/episodes.jsonl")).unwrap();
-    let returns: Vec<f64> = text
+    assert!(run_to_end(train_command(1, run_id, &ov)).status.success());
+    let text = std::fs::read_to_string(out.join(run_id).join("metrics/eval.jsonl")).unwrap();
+    let evals: Vec<(u64, f64)> = text
         .lines()
-        .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap()["return"].as_f64().unwrap())
+        .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap())
+        .map(|e| (e["env_steps"].as_u64().unwrap(), e["mean_return"].as_f64().unwrap()))
         .collect();
-    assert!(returns.len() >= 60, "only {} episodes", returns.len());
-    let mean = |r: &[f64]| r.iter().sum::<f64>() / r.len() as f64;
-    let first = mean(&returns[..20]);
-    let last = mean(&returns[returns.len() - 20..]);
-    let best = returns.windows(20).map(mean).fold(f64::NEG_INFINITY, f64::max);
-    let random = random_policy_return(40, 40);
-    println!("random policy {random:.1} | first 20 episodes {first:.1} | best 20 {best:.1} | last 20 {last:.1}");
-    assert!(best > 2.0 * random.max(1.0), "best {best:.1} vs random {random:.1}");
-    assert!(best > first + 25.0, "best {best:.1} vs first {first:.1}");
+    assert!(evals.len() >= 9, "only {} evaluations: {text}", evals.len());
+    let best = evals.iter().map(|e| e.1).fold(f64::NEG_INFINITY, f64::max);
+    println!(
+        "zero action {zero:.1} | dive {dive:.1} | best corner {best_corner:?} {corner:.1} | evaluations {:?}",
+        evals.iter().map(|e| format!("{}: {:.1}", e.0, e.1)).collect::<Vec<_>>()
+    );
+    let bar = zero.max(corner);
+    assert!(
+        best > bar + 25.0,
+        "best evaluation {best:.1} does not clearly beat doing nothing or a constant action ({bar:.1})"
+    );
 }
