@@ -468,7 +468,9 @@ impl RunningNorm {
             let x = x.to_kind(Kind::Float);
             let b = x.size()[1] as f64;
             let batch_mean = x.mean_dim(1, true, Kind::Float);
-            let batch_var = x.var_dim(1, false, true);
+            // (libtorch's var_dim runs a Welford pass in double: measured 3% of a keypoint
+            // DDPG update; two float passes do.)
+            let batch_var = (&x - &batch_mean).square().mean_dim(1, true, Kind::Float);
             let old = self.count.clamp_max((NORM_MEMORY - b).max(0.0));
             let total = &old + b;
             let delta = &batch_mean - &self.mean;
@@ -486,6 +488,15 @@ impl RunningNorm {
             self.mean.shallow_clone().copy_(&mean);
             self.var.shallow_clone().copy_(&var);
             self.count.shallow_clone().copy_(&count);
+        });
+    }
+
+    /// Take `other`'s statistics (a target network's from the network it follows).
+    pub fn copy_from(&self, other: &RunningNorm) {
+        tch::no_grad(|| {
+            self.mean.shallow_clone().copy_(&other.mean);
+            self.var.shallow_clone().copy_(&other.var);
+            self.count.shallow_clone().copy_(&other.count);
         });
     }
 

@@ -25,6 +25,7 @@ use anyhow::{Context, Result, bail};
 
 use crate::eval::{EpisodeResult, EvalResult, ReferencePolicy, mean_std};
 use crate::stats::{Seeds, fmt_difference, fmt_difference_to};
+use adrl_learner::evaluation::EvaluationLine;
 
 #[derive(clap::Args, Debug)]
 pub struct ReportArgs {
@@ -61,6 +62,10 @@ pub struct RunInfo {
     pub critics: BTreeMap<String, (f64, f64)>,
     /// The run's `run.variant`: "" for the method itself, else an ablation or control of it.
     pub variant: String,
+    /// The in-training evaluations (`metrics/eval.jsonl`; empty without `eval.every_steps`).
+    pub evaluations: Vec<EvaluationLine>,
+    /// The run's budget, `run.total_steps`.
+    pub total_steps: u64,
 }
 
 impl RunInfo {
@@ -167,6 +172,19 @@ pub fn load_run(dir: &Path) -> Result<RunInfo> {
         (e.env_noise_var > 0.0 || e.perturbed_view_var > 0.0 || e.irrelevant_views > 0).then_some(trained);
     let train = dir.join("metrics/train.jsonl");
     let critics = if train.exists() { last_critics(&crate::plot::read_jsonl(&train)?) } else { BTreeMap::new() };
+    let eval_lines = dir.join("metrics/eval.jsonl");
+    let evaluations = if eval_lines.exists() {
+        crate::plot::read_jsonl(&eval_lines)?
+            .into_iter()
+            .enumerate()
+            .map(|(i, v)| {
+                serde_json::from_value(v)
+                    .with_context(|| format!("{} line {}: not an evaluation line", eval_lines.display(), i + 1))
+            })
+            .collect::<Result<_>>()?
+    } else {
+        Vec::new()
+    };
     Ok(RunInfo {
         dir: dir.to_path_buf(),
         algo: cfg.run.algo,
@@ -180,6 +198,8 @@ pub fn load_run(dir: &Path) -> Result<RunInfo> {
         trained_under,
         critics,
         variant: cfg.run.variant.clone(),
+        evaluations,
+        total_steps: cfg.run.total_steps,
     })
 }
 
@@ -285,6 +305,85 @@ fn budget_table(runs: &[RunInfo]) -> String {
         );
     }
     t
+}
+
+/// The share of the budget whose in-training evaluations make a run's late mean.
+pub const LATE_SHARE: f64 = 0.2;
+
+/// A run's late mean: the mean return of its in-training evaluations due in the last
+/// `LATE_SHARE` of its budget (at 100k steps every 5k: 80k to 100k, five evaluations); None
+/// without evaluations there.
+pub fn late_mean(r: &RunInfo) -> Option<f64> {
+    let from = ((1.0 - LATE_SHARE) * r.total_steps as f64).round() as u64;
+    let late: Vec<f64> = r.evaluations.iter().filter(|e| e.due_step >= from).map(|e| e.mean_return).collect();
+    (!late.is_empty()).then(|| late.iter().sum::<f64>() / late.len() as f64)
+}
+
+/// Beside the paper's protocol (many episodes of the final policy), what the in-training
+/// evaluations say, per method and training scenario: each seed's late mean (`late_mean`),
+/// their mean and std, the final evaluation, and how saturated its actions were. A
+/// DDPG-family policy's return swings by hundreds between consecutive evaluations, so the
+/// final policy alone is a draw; the late mean is the steadier figure. The reference
+/// policies' return under the table-1 scenario closes each task.
+fn in_training_table(runs: &[RunInfo], references: &[EvalResult], table1_scenario: &str) -> String {
+    let mut t = String::new();
+    let mut tasks: Vec<Task> = runs.iter().filter(|r| !r.evaluations.is_empty()).map(|r| r.task).collect();
+    tasks.sort();
+    tasks.dedup();
+    for task in tasks {
+        let _ = writeln!(
+            t,
+            "### {}\n\n| Method | trained under | seeds | late mean per seed | late mean: mean / std | final evaluation: mean / std | actions at a bound, final | evaluation steps |\n|---|---|---|---|---|---|---|---|",
+            task.name()
+        );
+        for rs in training_groups(runs) {
+            let rs: Vec<&RunInfo> = rs.into_iter().filter(|r| r.task == task && !r.evaluations.is_empty()).collect();
+            if rs.is_empty() {
+                continue;
+            }
+            let late: Vec<f64> = rs.iter().filter_map(|r| late_mean(r)).collect();
+            let finals: Vec<&EvaluationLine> = rs.iter().filter_map(|r| r.evaluations.last()).collect();
+            let fin = mean_std(&finals.iter().map(|e| e.mean_return).collect::<Vec<_>>());
+            let sat = finals.iter().map(|e| e.saturated_actions).sum::<f64>() / finals.len() as f64;
+            let steps = finals.iter().map(|e| e.due_step).max().unwrap_or(0);
+            let _ = writeln!(
+                t,
+                "| **{}** | {} | {} | {} | {} | {:.1} / {:.1} | {:.0}% | to {steps} |",
+                rs[0].label(),
+                rs[0].trained_under_name(),
+                rs.len(),
+                late.iter().map(|x| format!("{x:.1}")).collect::<Vec<_>>().join(", "),
+                if late.is_empty() {
+                    "-".into()
+                } else {
+                    format!("{:.1} / {:.1}", mean_std(&late).0, mean_std(&late).1)
+                },
+                fin.0,
+                fin.1,
+                100.0 * sat
+            );
+        }
+        for (label, split) in reference_rows(references, task, |s| s.name() == table1_scenario) {
+            let rets: Vec<f64> = split.iter().flat_map(|r| r.episodes.iter().map(|e| e.ret)).collect();
+            let (m, sd) = mean_std(&rets);
+            let sat = split.first().map_or(0.0, |r| r.saturated_actions);
+            let _ =
+                writeln!(t, "| **{label}** | - | - | - | {m:.1} / {sd:.1} (episodes) | - | {:.0}% | - |", 100.0 * sat);
+        }
+        let _ = writeln!(t);
+    }
+    if t.is_empty() {
+        return t;
+    }
+    format!(
+        "## In-training evaluations: the late mean beside the final policy\n\nEvery run's deterministic \
+         evaluations during training (`eval.every_steps`): the late mean is the mean return of those due in the \
+         last {:.0}% of its environment steps, per seed, then mean / std over seeds; the final evaluation is the \
+         last of them. A DDPG-family policy's return swings by hundreds between consecutive evaluations, so the \
+         final policy alone (the paper's protocol, Table 1) is one draw of it. The reference policies' return \
+         under `{table1_scenario}` (mean / std over episodes) closes each task.\n\n{t}",
+        100.0 * LATE_SHARE
+    )
 }
 
 /// `runs` grouped by method (with its N_w and variant) and training scenario, in the
@@ -456,6 +555,10 @@ pub fn write_report(runs: &[RunInfo], references: &[EvalResult], out: &Path, tab
         writeln!(md, "\nThe same in seconds and metres (mean / std):\n\n{raw}")?;
     }
     writeln!(md, "{}", budget_table(runs))?;
+    let curves = in_training_table(runs, references, table1_scenario);
+    if !curves.is_empty() {
+        writeln!(md, "{curves}")?;
+    }
 
     // Table 2 (and the sections after it) only where the runs have something to show.
     let mut t2 = String::new();
@@ -906,6 +1009,8 @@ mod tests {
             trained_under,
             critics: BTreeMap::from([("global".into(), (20.0, 10.0)), ("worker2".into(), (60.0, 10.0))]),
             variant: String::new(),
+            evaluations: Vec::new(),
+            total_steps: 100,
         }
     }
 
@@ -966,6 +1071,36 @@ mod tests {
         let table2 = &md[md.find("## Table 2").unwrap()..];
         assert!(table2.contains("| **zero action (reference)** | - | 0.01 | --- | - | 25.0 / 7.1 ["), "{table2}");
         assert!(table2.find("zero action").unwrap() < table2.find("| **ADRL**").unwrap(), "{table2}");
+    }
+
+    #[test]
+    fn the_late_mean_averages_the_evaluations_of_the_last_fifth_of_the_budget() {
+        let line = |step: u64, ret: f64| EvaluationLine {
+            env_steps: step + 3,
+            due_step: step,
+            tick: step,
+            updates: step,
+            episodes: 10,
+            mean_return: ret,
+            std_return: 0.0,
+            returns: vec![],
+            mean_length: 0.0,
+            mean_time: 0.0,
+            mean_distance: 0.0,
+            saturated_actions: 0.25,
+            attention: vec![],
+        };
+        let mut a = run_info("adrl-n4-hopper-stairs-s1", None, result(&[4.0], &[2.0]));
+        a.evaluations = (1..=10).map(|k| line(10 * k, k as f64 * 100.0)).collect();
+        let mut b = run_info("adrl-n4-hopper-stairs-s2", None, result(&[4.0], &[2.0]));
+        b.evaluations = (1..=10).map(|k| line(10 * k, 50.0)).collect();
+        // Due at 80, 90, 100 of a 100-step budget: (800 + 900 + 1000) / 3.
+        assert_eq!(late_mean(&a), Some(900.0));
+        let table = in_training_table(&[a, b], &[], "noise0.01");
+        assert!(
+            table.contains("| **ADRL** | none | 2 | 900.0, 50.0 | 475.0 / 601.0 | 525.0 / 671.8 | 25% | to 100 |"),
+            "{table}"
+        );
     }
 
     #[test]

@@ -18,6 +18,36 @@ pub struct EpisodeResult {
     pub terminated: bool,
 }
 
+/// One line of `metrics/eval.jsonl`: an in-training evaluation of the deterministic policy
+/// (`eval.during_training_episodes` episodes every `eval.every_steps`). The learner writes
+/// it, reports and tests read it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EvaluationLine {
+    pub env_steps: u64,
+    /// The step the evaluation was due at (the first tick at or past it may overshoot by a
+    /// few steps); seeds of one experiment share these.
+    #[serde(default)]
+    pub due_step: u64,
+    #[serde(default)]
+    pub tick: u64,
+    #[serde(default)]
+    pub updates: u64,
+    pub episodes: usize,
+    pub mean_return: f64,
+    pub std_return: f64,
+    #[serde(default)]
+    pub returns: Vec<f64>,
+    pub mean_length: f64,
+    pub mean_time: f64,
+    pub mean_distance: f64,
+    /// Share of action components at the bounds (|a| > 0.99).
+    #[serde(default)]
+    pub saturated_actions: f64,
+    /// Mean attention weight of each view (ADRL; empty otherwise).
+    #[serde(default)]
+    pub attention: Vec<f64>,
+}
+
 /// What a batch of episodes showed besides the episodes themselves.
 #[derive(Debug, Clone, Default)]
 pub struct PolicyStats {

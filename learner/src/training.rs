@@ -264,7 +264,9 @@ impl Workers {
     /// as the network it follows (and the soft update then leaves the statistics as they are).
     pub fn observe_inputs(&self, obs: &[Tensor], weight: Option<&Tensor>) {
         self.net.observe_inputs(obs, weight);
-        self.target.observe_inputs(obs, weight);
+        if let (Some(t), Some(n)) = (&self.target.layers.encoder.input_norm, &self.net.layers.encoder.input_norm) {
+            t.copy_from(n);
+        }
     }
 
     pub fn soft_update(&mut self, tau: f64) {

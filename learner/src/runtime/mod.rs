@@ -32,7 +32,7 @@ use tch::Device;
 
 use crate::algorithms::{self, Replies, TickProgress};
 use crate::checkpoint::{self, Compatibility};
-use crate::evaluation::{EpisodeResult, mean_std, play_episodes};
+use crate::evaluation::{EpisodeResult, EvaluationLine, mean_std, play_episodes};
 use liveness::{Io, Slot};
 use lockstep::LockEpisode;
 pub use report::{ActorStats, LatencySummary, LearnerState, RejectCounts, RunCounters, Summary};
@@ -714,16 +714,23 @@ impl Learner {
             col(|e| e.length as f64).0,
             100.0 * stats.saturated_actions
         );
-        let line = serde_json::json!({
-            "env_steps": self.counters.env_steps, "due_step": due_step, "tick": self.counters.tick,
-            "updates": self.counters.updates, "episodes": n, "mean_return": ret, "std_return": ret_sd,
-            "returns": episodes.iter().map(|e| e.ret).collect::<Vec<_>>(),
-            "mean_length": col(|e| e.length as f64).0, "mean_time": col(|e| e.time).0,
-            "mean_distance": col(|e| e.distance).0, "saturated_actions": stats.saturated_actions,
-            "attention": stats.attention,
-        });
+        let line = EvaluationLine {
+            env_steps: self.counters.env_steps,
+            due_step,
+            tick: self.counters.tick,
+            updates: self.counters.updates,
+            episodes: n,
+            mean_return: ret,
+            std_return: ret_sd,
+            returns: episodes.iter().map(|e| e.ret).collect(),
+            mean_length: col(|e| e.length as f64).0,
+            mean_time: col(|e| e.time).0,
+            mean_distance: col(|e| e.distance).0,
+            saturated_actions: stats.saturated_actions,
+            attention: stats.attention,
+        };
         let mut log = open_append(&self.run_dir.join("metrics/eval.jsonl"))?;
-        writeln!(log, "{line}")?;
+        writeln!(log, "{}", serde_json::to_string(&line)?)?;
         let step = self.counters.env_steps;
         self.tensorboard.scalar("eval/mean_return", step, ret)?;
         self.tensorboard.scalar("eval/mean_length", step, col(|e| e.length as f64).0)?;
