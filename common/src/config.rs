@@ -336,6 +336,17 @@ impl NetConfig {
         }
     }
 
+    /// libtorch's intra-op threads in the learner: 1 where the workers' updates spread over
+    /// threads of their own ("members"), the learner's threads otherwise. Measured on the
+    /// keypoint DDPG run (one network, batch 100): 100 updates/s on one intra-op thread
+    /// against 61 on two, whose OpenMP wake-ups took a fifth of the learner's CPU (perf).
+    pub fn intra_op_threads(&self) -> i32 {
+        match self.learner_parallelism {
+            LearnerParallelism::Members => 1,
+            LearnerParallelism::IntraOp => self.learner_threads(),
+        }
+    }
+
     /// Threads the workers' update spreads its members over (`learner_parallelism`).
     pub fn member_threads(&self) -> usize {
         match self.learner_parallelism {

@@ -128,7 +128,7 @@ impl Learner {
         let device = device_of(cfg)?;
         // Before libtorch starts its threads: they inherit the setting.
         adrl_common::nets::flush_denormals();
-        tch::set_num_threads(cfg.net.learner_threads());
+        tch::set_num_threads(cfg.net.intra_op_threads());
         let views = cfg.run.actors;
         let task = MultiViewEnv::new(cfg, &[])?.shape();
         let action_dim = task.action_dim;
@@ -258,7 +258,7 @@ impl Learner {
         let params = Outbox { local, remote };
         let blobs = lock(&self.trainee)?.method.worker_params();
         self.publish_params(&params, &blobs)?;
-        self.trainer = Some(TrainingThread::spawn(self.trainee.clone(), self.device, self.cfg.net.learner_threads())?);
+        self.trainer = Some(TrainingThread::spawn(self.trainee.clone(), self.device, self.cfg.net.intra_op_threads())?);
         eprintln!(
             "learner: run {} | {} | {} actors on {} | {} params per worker | {}",
             self.run_id,

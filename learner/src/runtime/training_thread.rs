@@ -73,7 +73,7 @@ pub struct TrainingThread {
 }
 
 impl TrainingThread {
-    /// `threads`: libtorch's intra-op threads (`net.learner_threads()`), set again on this
+    /// `threads`: libtorch's intra-op threads (`net.intra_op_threads()`), set again on this
     /// thread, which also flushes denormals (both are per-thread settings).
     pub fn spawn(trainee: SharedTrainee, device: Device, threads: i32) -> Result<TrainingThread> {
         let (jobs, job_rx) = mpsc::channel::<Job>();
