@@ -34,8 +34,13 @@ pub struct BenchArgs {
     pub no_system: bool,
     /// Also run the Python peer (mujoco + torch + multiprocessing) side by side with the
     /// system section; installs its venv on first use (launch/setup-peer.sh, ~2.7 GB).
-    #[arg(long, conflicts_with = "no_system")]
+    #[arg(long)]
     pub peer: bool,
+    /// Only the experiment section: the experiments' runs (the state anchor, DDPG and ADRL
+    /// on keypoints) against their update alone and, with --peer, the same update in
+    /// PyTorch (`--quick` runs this section too, shorter, after the others).
+    #[arg(long)]
+    pub experiment: bool,
 }
 
 #[derive(Serialize, Debug, Clone)]
@@ -118,7 +123,7 @@ fn synthetic_observation(obs: ObsShape, w: usize) -> Vec<u8> {
 
 /// `replay_views` views per arrival (1: a worker's replay; 4: a lockstep replay), 512
 /// arrivals in episodes of 50.
-fn synthetic_replay(cfg: &Config, obs: ObsShape, replay_views: usize, seed: usize) -> Replay {
+pub(crate) fn synthetic_replay(cfg: &Config, obs: ObsShape, replay_views: usize, seed: usize) -> Replay {
     let mut r = Replay::new(replay_views, obs, cfg.env.frame_stack, 3, 512);
     let frames: Vec<u8> = (0..replay_views).flat_map(|v| synthetic_observation(obs, seed + v)).collect();
     for k in 0..512 {
@@ -324,6 +329,10 @@ fn net_cost_floats(cfg: &Config) -> usize {
 }
 
 pub fn run(args: BenchArgs) -> Result<()> {
+    if args.experiment {
+        let (out, ratios) = crate::bench_experiment::run(&args)?;
+        return write_results(&args, &out, &ratios.into_iter().collect());
+    }
     tch::set_num_threads(1);
     let reps = args.reps;
     let scale = if args.quick { 1 } else { 4 };
@@ -555,8 +564,22 @@ pub fn run(args: BenchArgs) -> Result<()> {
         }
         out.extend(sys);
     }
-    let ratios = ratios(&out);
-    for (k, v) in &ratios {
+    let mut ratios = ratios(&out);
+    if args.quick {
+        let (rows, experiment_ratios) = crate::bench_experiment::run(&args)?;
+        out.extend(rows);
+        ratios.extend(experiment_ratios);
+    }
+    write_results(&args, &out, &ratios)
+}
+
+/// Print the ratios and write `bench.json` and `bench.md`.
+fn write_results(
+    args: &BenchArgs,
+    out: &[Measurement],
+    ratios: &std::collections::BTreeMap<String, Option<f64>>,
+) -> Result<()> {
+    for (k, v) in ratios {
         match v {
             Some(v) => println!("{:<10} {:<44} {:>12.2} {:<14}", "ratio", k, v, "x"),
             None => println!("{:<10} {:<44} {:>12} {:<14}", "ratio", k, "-", "(not measured)"),
@@ -568,14 +591,14 @@ pub fn run(args: BenchArgs) -> Result<()> {
     std::fs::write(args.out.join("bench.json"), serde_json::to_vec_pretty(&json)?)?;
     let mut md =
         String::from("| section | what | median | unit | min | max (transport: p99) |\n|---|---|---:|---|---:|---:|\n");
-    for m in &out {
+    for m in out {
         md.push_str(&format!(
             "| {} | {} | {:.1} | {} | {:.1} | {:.1} |\n",
             m.section, m.name, m.median, m.unit, m.min, m.max
         ));
     }
     md.push_str("\n| ratio (same run) | value |\n|---|---:|\n");
-    for (k, v) in &ratios {
+    for (k, v) in ratios {
         md.push_str(&format!("| {k} | {} |\n", v.map_or("-".to_string(), |v| format!("{v:.2}"))));
     }
     std::fs::write(args.out.join("bench.md"), md)?;
@@ -851,7 +874,7 @@ enum Variant {
 }
 
 /// Median and spread of repeated measurements, printed as a table row.
-fn summarise(section: &str, name: &str, unit: &str, mut v: Vec<f64>) -> Measurement {
+pub(crate) fn summarise(section: &str, name: &str, unit: &str, mut v: Vec<f64>) -> Measurement {
     v.sort_by(|a, b| a.partial_cmp(b).unwrap());
     let m = Measurement {
         section: section.into(),

@@ -5,6 +5,7 @@
 //! tables and figures; `adrl render` writes every camera of a task to PNG files.
 
 mod bench;
+mod bench_experiment;
 mod eval;
 mod experiment;
 mod plot;

@@ -9,6 +9,7 @@ pub mod combine;
 pub mod evaluation;
 pub mod onpolicy;
 pub mod policy;
+pub mod records;
 pub mod replay;
 pub mod runtime;
 pub mod schedule;

@@ -399,7 +399,7 @@ fn losses_of(critic: &Tensor, actor: &Tensor) -> Vec<Losses> {
 /// the mean discounted return that followed, and the policy's actions on those states: the
 /// share of components at the bounds (|a| > 0.99), the share past `DEAD_TANH` (no gradient
 /// at all) and the mean |pre-tanh| value.
-#[derive(Debug, Clone, Copy, Default, serde::Serialize)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct Diagnostics {
     pub q: f64,
     pub mc_return: f64,

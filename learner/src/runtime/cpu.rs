@@ -21,7 +21,7 @@ pub struct CpuMark {
 }
 
 /// What one window used, in CPU seconds per wall second (1.0 = one core all the time).
-#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize)]
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct CpuShares {
     /// The cores `machine_busy` is a share of: those `/proc/stat` counts, not this thread's
     /// affinity (a pinned tick loop would read 1 of 2).

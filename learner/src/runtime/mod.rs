@@ -33,6 +33,7 @@ use tch::Device;
 use crate::algorithms::{self, Replies, TickProgress};
 use crate::checkpoint::{self, Compatibility};
 use crate::evaluation::{EpisodeResult, EvaluationLine, mean_std, play_episodes};
+pub use cpu::CpuShares;
 use liveness::{Io, Slot};
 use lockstep::LockEpisode;
 pub use report::{ActorStats, LatencySummary, LearnerState, RejectCounts, RunCounters, Summary};

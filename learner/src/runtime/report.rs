@@ -10,6 +10,7 @@ use serde::{Deserialize, Serialize};
 
 use super::Learner;
 use super::cpu::CpuMark;
+use crate::records::{EpisodeLine, ProgressLine, TimeShares};
 
 /// What the learner knows of each actor; the counters go into `summary.json`.
 #[derive(Debug, Clone, Default, Serialize, Deserialize)]
@@ -194,13 +195,21 @@ impl Learner {
             self.recent_returns.pop_front();
         }
         self.recent_returns.push_back(ret);
-        let line = serde_json::json!({
-            "tick": self.counters.tick, "env_steps": self.counters.env_steps, "who": who, "stage": if who == "global" { "global" } else { "workers" },
-            "iteration": self.position.map(|p| p.iteration), "return": ret, "return_c": ret_c, "length": len,
-            "time": h.time, "distance": h.distance, "terminated": h.flags & flags::TERMINATED != 0,
-        });
-        writeln!(self.episodes_log, "{line}")?;
         let kind = if who == "global" { "global" } else { "workers" };
+        let line = EpisodeLine {
+            tick: self.counters.tick,
+            env_steps: Some(self.counters.env_steps),
+            who: who.to_string(),
+            stage: kind.to_string(),
+            iteration: self.position.map(|p| p.iteration),
+            ret,
+            return_c: ret_c,
+            length: len,
+            time: h.time,
+            distance: h.distance,
+            terminated: h.flags & flags::TERMINATED != 0,
+        };
+        writeln!(self.episodes_log, "{}", serde_json::to_string(&line)?)?;
         self.tensorboard.scalar(&format!("episode/return_{kind}"), self.counters.env_steps, ret)?;
         self.tensorboard.scalar(&format!("episode/length_{kind}"), self.counters.env_steps, len as f64)?;
         Ok(())
@@ -254,20 +263,32 @@ impl Learner {
         );
         let pos = t.method.schedule_position();
         drop(t);
-        let line = serde_json::json!({
-            "tick": self.counters.tick, "env_steps": self.counters.env_steps, "updates": self.counters.updates,
-            "iteration": pos.map(|p| p.iteration), "lockstep": pos.map(|p| p.lockstep),
-            "ticks_per_s": ticks_s, "updates_per_s": updates_s, "live": live,
-            "time_shares": {"waiting_for_actors": wait_actors, "waiting_for_updates": wait_updates, "training": training}, "cpu": cpu, "mean_return": mean_ret,
-            "eps": m.eps, "attention": m.attention, "attention_g": m.attention_g, "deviation": deviation,
-            "losses": m.losses, "worker_replay": m.worker_replay,
-            "global_replay": m.global_replay, "param_version": self.counters.param_version,
-            "diagnostics": diagnostics,
-        });
-        writeln!(self.train_log, "{line}")?;
+        let line = ProgressLine {
+            tick: self.counters.tick,
+            env_steps: self.counters.env_steps,
+            updates: self.counters.updates,
+            iteration: pos.map(|p| p.iteration),
+            lockstep: pos.map(|p| p.lockstep),
+            ticks_per_s: ticks_s,
+            updates_per_s: updates_s,
+            live,
+            time_shares: TimeShares { waiting_for_actors: wait_actors, waiting_for_updates: wait_updates, training },
+            cpu: Some(cpu),
+            mean_return: mean_ret,
+            eps: m.eps,
+            attention: m.attention,
+            attention_g: m.attention_g,
+            deviation,
+            losses: m.losses,
+            worker_replay: m.worker_replay,
+            global_replay: m.global_replay,
+            param_version: self.counters.param_version,
+            diagnostics,
+        };
+        writeln!(self.train_log, "{}", serde_json::to_string(&line)?)?;
         // TensorBoard: the same line's numbers, against environment steps.
         let step = self.counters.env_steps;
-        let mut scalars = line.clone();
+        let mut scalars = serde_json::to_value(&line)?;
         if let Some(m) = scalars.as_object_mut() {
             for k in ["tick", "env_steps", "iteration", "lockstep"] {
                 m.remove(k);
