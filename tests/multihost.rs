@@ -3,7 +3,8 @@
 //! (zenoh over TCP to the learner's `runtime.listen`). A remote actor is SIGKILLed mid-run:
 //! it is masked, restarted (by hand, as a remote host's service manager would) and rejoins;
 //! nothing received is lost; the run ends cleanly and leaves no namespace, process or
-//! shared-memory file behind.
+//! shared-memory file behind. Network peers claiming a local view, or a live remote one,
+//! are refused.
 
 use std::process::Command;
 use std::time::Duration;
@@ -116,6 +117,14 @@ fn remote_actors_in_another_namespace_train_with_local_ones_and_one_killed_rejoi
         .wait_for("live 4/4", 0, MINUTE)
         .unwrap_or_else(|| panic!("never four views:\n{}\nactor 2:\n{}", run.text(), r2.text()));
     run.wait_for("/100000 (tick", at + 1, MINUTE).expect("progress with four views");
+    // Views are granted, not claimed: a network peer claiming local view 0, and a second
+    // claimant of remote view 3 while its actor is alive, are refused (and counted).
+    let rogue0 = remote_actor(&hosts, endpoint, run_id, 0);
+    let rogue3 = remote_actor(&hosts, endpoint, run_id, 3);
+    for what in ["refused view 0's messages", "refused a second claimant of view 3"] {
+        run.wait_for(what, at, MINUTE).unwrap_or_else(|| panic!("not refused ({what}):\n{}", run.text()));
+    }
+    let (_, _) = (rogue0.stop(), rogue3.stop());
     sigkill(pid2);
     let _ = r2.stop();
     let (i, died) = run
@@ -150,6 +159,9 @@ fn remote_actors_in_another_namespace_train_with_local_ones_and_one_killed_rejoi
     }
     for k in ["wrong_version", "unknown_actor", "wrong_size", "malformed"] {
         assert_eq!(s["rejected"][k], 0, "{k}: {}", s["rejected"]);
+    }
+    for k in ["not_granted", "view_taken"] {
+        assert!(s["rejected"][k].as_u64().unwrap() >= 1, "{k}: {}", s["rejected"]);
     }
     assert_eq!(s["lockstep_divergences"], 0);
     // Nothing left: no namespace, no process of the run, no shared-memory file.

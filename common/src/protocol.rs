@@ -156,6 +156,11 @@ pub enum Rejected {
     WrongSize,
     /// A remote (zenoh) message that does not decode as a step message.
     Malformed,
+    /// A message for a view its transport was not granted: a network peer claiming a view
+    /// outside `runtime.remote_views` (a local one, say), or a local process one of them.
+    NotGranted,
+    /// A second remote claimant of a view whose actor is alive.
+    ViewTaken,
 }
 
 impl StepHeader {

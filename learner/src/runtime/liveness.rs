@@ -86,6 +86,31 @@ pub fn unknown_episodes(slots: &[Slot], addressed: u32) -> u32 {
     mask_of(slots, |s| s.episode.is_none()) & addressed
 }
 
+/// Which transport a message came by.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Via {
+    /// iceoryx2: a process on this host (the supervisor's actors).
+    Local,
+    /// zenoh: a peer on the network.
+    Remote,
+}
+
+/// Whether a message of view `w` that came `via` may be used, given which transport the
+/// view is granted to (`remote`: listed in `runtime.remote_views`) and, for a hello, whether
+/// another incarnation holds the view and is alive. Views are granted, not claimed: a
+/// network peer never speaks for a local view (nor a local process for a remote one), and
+/// a remote view's actor is displaced only once it is dead (a local one's by its restart,
+/// which only the supervisor makes).
+pub fn admission(via: Via, remote: bool, hello_of_another: Option<bool>) -> Result<(), Rejected> {
+    if (via == Via::Remote) != remote {
+        return Err(Rejected::NotGranted);
+    }
+    match hello_of_another {
+        Some(true) if via == Via::Remote => Err(Rejected::ViewTaken),
+        _ => Ok(()),
+    }
+}
+
 /// Bit mask of the slots in `state`.
 pub fn mask_of(slots: &[Slot], pred: impl Fn(&Slot) -> bool) -> u32 {
     slots.iter().enumerate().filter(|(_, s)| pred(s)).fold(0, |m, (w, _)| m | (1 << w))
@@ -130,13 +155,14 @@ impl Learner {
             io.wait(wait)?;
         }
         while let Some(sample) = io.steps.receive().map_err(|e| anyhow::anyhow!("iceoryx2: receive: {e:?}"))? {
-            self.accept(*sample.user_header(), sample.payload(), pending.as_mut().map(|(c, r)| (*c, &mut **r)));
+            let (h, payload) = (*sample.user_header(), sample.payload());
+            self.accept(Via::Local, h, payload, pending.as_mut().map(|(c, r)| (*c, &mut **r)));
         }
         if let Some(remote) = io.remote {
             while let Some(msg) = io.held.take().or_else(|| remote.try_receive()) {
                 match protocol::remote::decode::<StepHeader>(&msg) {
                     Some((h, payload)) => {
-                        self.accept(h, payload, pending.as_mut().map(|(c, r)| (*c, &mut **r)));
+                        self.accept(Via::Remote, h, payload, pending.as_mut().map(|(c, r)| (*c, &mut **r)));
                     }
                     None => self.reject(Rejected::Malformed, &StepHeader::default(), msg.len()),
                 }
@@ -147,28 +173,59 @@ impl Learner {
 
     fn reject(&mut self, why: Rejected, h: &StepHeader, len: usize) {
         let r = &mut self.counters.rejected;
-        match why {
-            Rejected::WrongVersion => r.wrong_version += 1,
-            Rejected::UnknownActor => r.unknown_actor += 1,
-            Rejected::WrongSize => r.wrong_size += 1,
-            Rejected::Malformed => r.malformed += 1,
+        let count = match why {
+            Rejected::WrongVersion => &mut r.wrong_version,
+            Rejected::UnknownActor => &mut r.unknown_actor,
+            Rejected::WrongSize => &mut r.wrong_size,
+            Rejected::Malformed => &mut r.malformed,
+            Rejected::NotGranted => &mut r.not_granted,
+            Rejected::ViewTaken => &mut r.view_taken,
+        };
+        *count += 1;
+        let first_of_its_kind = *count == 1;
+        let total = r.total();
+        if !(first_of_its_kind || total.is_power_of_two()) {
+            return;
         }
-        let total = r.wrong_version + r.unknown_actor + r.wrong_size + r.malformed;
-        if total.is_power_of_two() {
-            eprintln!(
-                "learner: rejected a step message ({why:?}: version {}, actor {}, {len} bytes); {total} rejected so far",
-                h.version, h.actor_id,
-            );
+        let (w, pid) = (h.actor_id, h.incarnation);
+        match why {
+            Rejected::NotGranted => eprintln!(
+                "learner: refused view {w}'s messages from pid {pid}: that transport is not granted the view (runtime.remote_views = {:?} are the network's); {total} rejected so far",
+                self.cfg.runtime.remote_views
+            ),
+            Rejected::ViewTaken => eprintln!(
+                "learner: refused a second claimant of view {w} (pid {pid}): its actor (pid {}) is alive; {total} rejected so far",
+                self.slots.get(w as usize).map_or(0, |s| s.incarnation)
+            ),
+            _ => eprintln!(
+                "learner: rejected a step message ({why:?}: version {}, actor {w}, {len} bytes); {total} rejected so far",
+                h.version,
+            ),
         }
     }
 
     /// One received step message, from either transport.
-    fn accept(&mut self, h: StepHeader, payload: &[u8], pending: Option<(&Control, &mut BTreeMap<usize, Reply>)>) {
+    fn accept(
+        &mut self,
+        via: Via,
+        h: StepHeader,
+        payload: &[u8],
+        pending: Option<(&Control, &mut BTreeMap<usize, Reply>)>,
+    ) {
         if let Err(why) = h.check(payload.len(), self.views, self.frame_len) {
             self.reject(why, &h, payload.len());
             return;
         }
         let w = h.actor_id as usize;
+        let slot = &self.slots[w];
+        let deadline = Duration::from_millis(self.cfg.runtime.actor_deadline_ms);
+        let another_alive = (h.flags & flags::HELLO != 0).then(|| {
+            slot.state != SlotState::Absent && slot.incarnation != h.incarnation && slot.last_seen.elapsed() < deadline
+        });
+        if let Err(why) = admission(via, self.cfg.runtime.remote_views.contains(&w), another_alive) {
+            self.reject(why, &h, payload.len());
+            return;
+        }
         if h.flags & flags::HELLO != 0 {
             self.hello(w, h.incarnation);
             return;
@@ -208,7 +265,8 @@ impl Learner {
     fn hello(&mut self, w: usize, incarnation: u32) {
         let slot = &mut self.slots[w];
         if slot.incarnation == incarnation && slot.state != SlotState::Absent {
-            return; // a repeated hello
+            slot.last_seen = Instant::now();
+            return; // a repeated hello: it is alive
         }
         if slot.state != SlotState::Absent && slot.incarnation != incarnation {
             // A new process took the id before the deadline caught the old one's death.
@@ -287,6 +345,20 @@ impl Learner {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_view_is_spoken_for_only_by_the_transport_it_is_granted_to_and_a_live_remote_actor_keeps_it() {
+        // A network peer never speaks for a local view, a local process never for a remote one.
+        assert_eq!(admission(Via::Remote, false, None), Err(Rejected::NotGranted));
+        assert_eq!(admission(Via::Remote, false, Some(false)), Err(Rejected::NotGranted));
+        assert_eq!(admission(Via::Local, true, None), Err(Rejected::NotGranted));
+        assert_eq!(admission(Via::Remote, true, None), Ok(()));
+        assert_eq!(admission(Via::Local, false, None), Ok(()));
+        // A second remote claimant waits until the first is dead; a local restart takes over.
+        assert_eq!(admission(Via::Remote, true, Some(true)), Err(Rejected::ViewTaken));
+        assert_eq!(admission(Via::Remote, true, Some(false)), Ok(()));
+        assert_eq!(admission(Via::Local, false, Some(true)), Ok(()));
+    }
 
     #[test]
     fn only_addressed_actors_without_a_known_episode_are_reset() {

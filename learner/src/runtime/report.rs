@@ -48,6 +48,18 @@ pub struct RejectCounts {
     /// Remote (zenoh) messages that do not decode as a step message at all.
     #[serde(default)]
     pub malformed: u64,
+    /// Messages for a view their transport was not granted (`runtime.remote_views`).
+    #[serde(default)]
+    pub not_granted: u64,
+    /// Hellos of a second remote claimant of a view whose actor is alive.
+    #[serde(default)]
+    pub view_taken: u64,
+}
+
+impl RejectCounts {
+    pub fn total(&self) -> u64 {
+        self.wrong_version + self.unknown_actor + self.wrong_size + self.malformed + self.not_granted + self.view_taken
+    }
 }
 
 /// Where the run is and what it has seen; in checkpoints and in `summary.json`.
