@@ -46,6 +46,11 @@ fn config_errors_are_one_line_and_create_no_run() {
     ] {
         fails_with(&["train", "--set", &set_out, "--set", set], needle);
     }
+    // A port other hosts can reach, with nothing to authenticate the actors.
+    let open = ["train", "--set", &set_out, "--actors", "2", "--set", "runtime.listen=\"tcp/0.0.0.0:7447\""];
+    let mut args = open.to_vec();
+    args.extend(["--set", "runtime.remote_views=[1]"]);
+    fails_with(&args, "runtime.insecure = true");
     fails_with(&["train", "--set", &set_out, "--actors", "0"], "run.actors");
     fails_with(&["train", "--set", &set_out, "--actors", "5"], "only 4 cameras");
     fails_with(&["train", "--resume", out.to_str().unwrap()], "not a run folder");

@@ -4,7 +4,8 @@
 //! it is masked, restarted (by hand, as a remote host's service manager would) and rejoins;
 //! nothing received is lost; the run ends cleanly and leaves no namespace, process or
 //! shared-memory file behind. Network peers claiming a local view, or a live remote one,
-//! are refused.
+//! are refused, and so is an actor with a wrong password (the learner admits only the
+//! credentials in its file).
 
 use std::process::Command;
 use std::time::Duration;
@@ -71,11 +72,36 @@ impl Drop for Hosts {
     }
 }
 
-fn remote_actor(hosts: &Hosts, endpoint: &str, run_id: &str, view: usize) -> LiveRun {
+fn remote_actor(hosts: &Hosts, endpoint: &str, run_id: &str, view: usize, credentials: &std::path::Path) -> LiveRun {
+    let creds = credentials.to_str().unwrap();
     LiveRun::start(hosts.exec(
         &hosts.remote,
-        &["actor", "--connect", endpoint, "--run-id", run_id, "--view", &view.to_string(), "--connect-timeout", "60"],
+        &[
+            "actor",
+            "--connect",
+            endpoint,
+            "--run-id",
+            run_id,
+            "--view",
+            &view.to_string(),
+            "--connect-timeout",
+            "60",
+            "--credentials",
+            creds,
+        ],
     ))
+}
+
+/// The credentials files: the learner's (every actor it admits) and one per actor.
+fn credentials(dir: &std::path::Path) -> impl Fn(&str) -> std::path::PathBuf + '_ {
+    let lines = [("actor2", "pw-two"), ("actor3", "pw-three"), ("probe", "pw-probe")];
+    let all: String = lines.iter().map(|(u, p)| format!("{u}:{p}\n")).collect();
+    std::fs::write(dir.join("learner.txt"), all).unwrap();
+    for (u, p) in lines {
+        std::fs::write(dir.join(format!("{u}.txt")), format!("{u}:{p}\n")).unwrap();
+    }
+    std::fs::write(dir.join("wrong.txt"), "actor2:guessed\n").unwrap();
+    move |who: &str| dir.join(format!("{who}.txt"))
 }
 
 #[test]
@@ -103,15 +129,26 @@ fn remote_actors_in_another_namespace_train_with_local_ones_and_one_killed_rejoi
         ]
         .map(String::from),
     );
+    let creds = credentials(&out);
     let mut train = hosts.exec(&hosts.learner, &["train", "--actors", "4", "--run-id", run_id]);
+    train.env(adrl_common::protocol::remote::CREDENTIALS_ENV, creds("learner"));
     for s in &o {
         train.args(["--set", s]);
     }
     let run = LiveRun::start(train);
     run.wait_for("listening on tcp/10.231.7.1:7447", 0, MINUTE)
         .unwrap_or_else(|| panic!("the learner does not listen:\n{}", run.text()));
-    let r2 = remote_actor(&hosts, endpoint, run_id, 2);
-    let r3 = remote_actor(&hosts, endpoint, run_id, 3);
+    // Authenticated: an actor with a wrong password is not admitted at all.
+    let mut wrong = hosts.exec(
+        &hosts.remote,
+        &["actor", "--connect", endpoint, "--run-id", run_id, "--view", "2", "--connect-timeout", "3"],
+    );
+    wrong.arg("--credentials").arg(creds("wrong"));
+    let o = wrong.output().unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && err.contains("credentials"), "a wrong password was admitted:\n{err}");
+    let r2 = remote_actor(&hosts, endpoint, run_id, 2, &creds("actor2"));
+    let r3 = remote_actor(&hosts, endpoint, run_id, 3, &creds("actor3"));
     let (_, pid2) = r2.actor_pid(2, 0, MINUTE).unwrap_or_else(|| panic!("remote actor 2 never up:\n{}", r2.text()));
     let (at, _) = run
         .wait_for("live 4/4", 0, MINUTE)
@@ -119,8 +156,11 @@ fn remote_actors_in_another_namespace_train_with_local_ones_and_one_killed_rejoi
     run.wait_for("/100000 (tick", at + 1, MINUTE).expect("progress with four views");
     // Views are granted, not claimed: a network peer claiming local view 0, and a second
     // claimant of remote view 3 while its actor is alive, are refused (and counted).
-    let rogue0 = remote_actor(&hosts, endpoint, run_id, 0);
-    let rogue3 = remote_actor(&hosts, endpoint, run_id, 3);
+    let mut claim0 = hosts
+        .exec(&hosts.remote, &["claim", "--connect", endpoint, "--run-id", run_id, "--view", "0", "--seconds", "5"]);
+    claim0.env(adrl_common::protocol::remote::CREDENTIALS_ENV, creds("probe"));
+    let rogue0 = LiveRun::start(claim0);
+    let rogue3 = remote_actor(&hosts, endpoint, run_id, 3, &creds("probe"));
     for what in ["refused view 0's messages", "refused a second claimant of view 3"] {
         run.wait_for(what, at, MINUTE).unwrap_or_else(|| panic!("not refused ({what}):\n{}", run.text()));
     }
@@ -130,7 +170,7 @@ fn remote_actors_in_another_namespace_train_with_local_ones_and_one_killed_rejoi
     let (i, died) = run
         .wait_for_any(&["actor 2 silent for", "actor 2 restarted"], at, MINUTE)
         .unwrap_or_else(|| panic!("the remote actor's death was not detected:\n{}", run.text()));
-    let r2 = remote_actor(&hosts, endpoint, run_id, 2);
+    let r2 = remote_actor(&hosts, endpoint, run_id, 2, &creds("actor2"));
     let (k, back) = run
         .wait_for("actor 2 rejoined", i, MINUTE)
         .unwrap_or_else(|| panic!("not rejoined:\n{}\n{}", run.text(), r2.text()));

@@ -307,6 +307,7 @@ impl Config {
             c.runtime.listen = None;
             c.runtime.remote_views.clear();
             c.runtime.zenoh_config = None;
+            c.runtime.insecure = false;
             c
         };
         let (a, b) = (normal(self), normal(other));
@@ -515,6 +516,10 @@ pub struct RuntimeConfig {
     /// A zenoh config file (JSON5) for the learner's session: TLS, user/password
     /// authentication, interfaces. The endpoint and scouting settings are ours.
     pub zenoh_config: Option<PathBuf>,
+    /// Listen beyond loopback without authenticating the actors. Off by default: a
+    /// `listen` address other hosts can reach needs credentials (`ADRL_ZENOH_CREDENTIALS`,
+    /// never this file, which the learner serves to its actors) or this set to true.
+    pub insecure: bool,
 }
 
 impl Default for RunConfig {
@@ -660,6 +665,7 @@ impl Default for RuntimeConfig {
             listen: None,
             remote_views: Vec::new(),
             zenoh_config: None,
+            insecure: false,
         }
     }
 }

@@ -63,6 +63,23 @@ enum Command {
         /// How long to keep trying to reach the learner, in seconds.
         #[arg(long, default_value_t = 60.0, requires = "connect")]
         connect_timeout: f64,
+        /// This actor's credentials, `user:password` on the first line (default:
+        /// $ADRL_ZENOH_CREDENTIALS); the learner admits those its own file lists.
+        #[arg(long, requires = "connect")]
+        credentials: Option<PathBuf>,
+    },
+    /// A network peer that claims a view: it sends hellos for it for a while (the tests of
+    /// the learner's refusals; a real actor refuses a view it is not granted by itself).
+    #[command(hide = true)]
+    Claim {
+        #[arg(long)]
+        connect: String,
+        #[arg(long)]
+        run_id: String,
+        #[arg(long)]
+        view: usize,
+        #[arg(long, default_value_t = 5.0)]
+        seconds: f64,
     },
     /// Render every camera of a task to PNG files.
     Render(render::RenderArgs),
@@ -148,7 +165,19 @@ fn run(cli: Cli) -> Result<i32> {
             learner.run(stop)?;
             Ok(0)
         }
-        Command::Actor { run_dir, connect, run_id, id, zenoh_config, connect_timeout } => {
+        Command::Claim { connect, run_id, view, seconds } => {
+            let auth = adrl_common::protocol::remote::Auth::actor(None)?;
+            let timeout = std::time::Duration::from_secs(30);
+            let (e, _) =
+                adrl_common::protocol::remote::ActorEndpoint::connect(&connect, None, &auth, &run_id, view, timeout)?;
+            let t0 = std::time::Instant::now();
+            while t0.elapsed().as_secs_f64() < seconds {
+                e.send_hello(view)?;
+                std::thread::sleep(std::time::Duration::from_millis(100));
+            }
+            Ok(0)
+        }
+        Command::Actor { run_dir, connect, run_id, id, zenoh_config, connect_timeout, credentials } => {
             let (cfg, run_id, transport) = match (run_dir.as_ref(), connect) {
                 (Some(dir), _) => {
                     let (cfg, run_id) = run_folder(dir)?;
@@ -160,9 +189,11 @@ fn run(cli: Cli) -> Result<i32> {
                         connect_timeout.is_finite() && connect_timeout > 0.0,
                         "--connect-timeout must be a positive number of seconds"
                     );
+                    let auth = adrl_common::protocol::remote::Auth::actor(credentials.as_deref())?;
                     let (e, text) = adrl_common::protocol::remote::ActorEndpoint::connect(
                         &endpoint,
                         zenoh_config.as_deref(),
+                        &auth,
                         &run_id,
                         id,
                         std::time::Duration::from_secs_f64(connect_timeout),

@@ -207,6 +207,11 @@ fn wait_for(p: &mut Proc, timeout: Duration) -> Option<ExitStatus> {
 /// Run a whole training: returns the process exit code.
 pub fn train(args: TrainArgs) -> Result<i32> {
     let (cfg, run_id, run_dir) = prepare_run(&args)?;
+    // Before anything is written or started: a port the network reaches admits only
+    // authenticated actors (or says it is meant to be open).
+    if let Some(endpoint) = &cfg.runtime.listen {
+        protocol::remote::Admission::of(&cfg.runtime)?.check(endpoint)?;
+    }
     let resume = args.resume.is_some();
     if resume {
         // Refuse a corrupt or incompatible checkpoint here, before any process starts.

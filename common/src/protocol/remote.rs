@@ -91,9 +91,123 @@ pub fn encode_step(header: StepHeader, frame: &[u8], features: &[f32]) -> Vec<u8
     encode(&h, &[frame, super::bytemuck_cast(features)])
 }
 
+/// The environment variable naming the credentials file of remote actors' authentication
+/// (zenoh's user/password): for the learner a dictionary, one `user:password` per line
+/// (every actor it admits); for an actor its own `user:password` (the first line). Read
+/// from the environment or the command line, never from the run's config, which the
+/// learner serves to every actor.
+pub const CREDENTIALS_ENV: &str = "ADRL_ZENOH_CREDENTIALS";
+
+/// Who authenticates how on a zenoh session.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Auth {
+    /// No user/password of ours (the user's zenoh config file may still set some).
+    None,
+    /// The learner: admit the `user:password` lines of this file.
+    Dictionary(std::path::PathBuf),
+    /// An actor: present these.
+    User { user: String, password: String },
+}
+
+impl Auth {
+    /// The credentials file: `--credentials FILE` if given, else `$ADRL_ZENOH_CREDENTIALS`.
+    pub fn credentials_file(given: Option<&Path>) -> Option<std::path::PathBuf> {
+        given.map(Path::to_path_buf).or_else(|| std::env::var_os(CREDENTIALS_ENV).map(Into::into))
+    }
+
+    /// The learner's side: the dictionary file, checked to hold at least one `user:password`.
+    pub fn learner(file: Option<&Path>) -> Result<Auth> {
+        let Some(f) = Self::credentials_file(file) else { return Ok(Auth::None) };
+        let entries = read_credentials(&f)?;
+        if entries.is_empty() {
+            bail!("credentials file {} has no user:password line; write one per actor it admits", f.display());
+        }
+        Ok(Auth::Dictionary(f))
+    }
+
+    /// An actor's side: the first `user:password` of the file.
+    pub fn actor(file: Option<&Path>) -> Result<Auth> {
+        let Some(f) = Self::credentials_file(file) else { return Ok(Auth::None) };
+        let (user, password) = read_credentials(&f)?.into_iter().next().ok_or_else(|| {
+            anyhow!("credentials file {} has no user:password line; write this actor's on the first line", f.display())
+        })?;
+        Ok(Auth::User { user, password })
+    }
+}
+
+/// How a learner's session admits peers: the user's zenoh config file (TLS, interfaces),
+/// our authentication, and whether listening off this host unauthenticated is intended
+/// (`runtime.insecure`).
+pub struct Admission<'a> {
+    pub zenoh_config: Option<&'a Path>,
+    pub auth: Auth,
+    pub insecure: bool,
+}
+
+impl Admission<'_> {
+    /// The learner's admission for `runtime` (credentials from the environment).
+    pub fn of(runtime: &crate::config::RuntimeConfig) -> Result<Admission<'_>> {
+        Ok(Admission {
+            zenoh_config: runtime.zenoh_config.as_deref(),
+            auth: Auth::learner(None)?,
+            insecure: runtime.insecure,
+        })
+    }
+
+    /// Refuse to listen on `endpoint` where other hosts can reach it and nothing would
+    /// authenticate them: no credentials, no authentication or TLS in the user's zenoh
+    /// file, and `runtime.insecure` not set. Returns the session config otherwise.
+    pub fn check(&self, endpoint: &str) -> Result<zenoh::Config> {
+        check_endpoint(endpoint).map_err(|e| anyhow!("runtime.listen: {e}"))?;
+        let c = session_config(self.zenoh_config, "peer", &[endpoint], &[], &self.auth)?;
+        if !is_loopback(endpoint) && !self.insecure && self.auth == Auth::None && !file_secures(&c) {
+            bail!(
+                "runtime.listen = \"{endpoint}\" is reachable from the network and nothing authenticates the actors: give credentials ({CREDENTIALS_ENV}=FILE, one user:password per remote actor) or set runtime.insecure = true"
+            );
+        }
+        Ok(c)
+    }
+}
+
+/// The `user:password` lines of a credentials file (blank lines and `#` comments skipped).
+fn read_credentials(f: &Path) -> Result<Vec<(String, String)>> {
+    let text = std::fs::read_to_string(f)
+        .map_err(|e| anyhow!("cannot read credentials file {} ({e}); give an existing file", f.display()))?;
+    text.lines()
+        .map(str::trim)
+        .enumerate()
+        .filter(|(_, l)| !l.is_empty() && !l.starts_with('#'))
+        .map(|(i, l)| match l.split_once(':') {
+            Some((u, p)) if !u.is_empty() && !p.is_empty() => Ok((u.to_string(), p.to_string())),
+            _ => Err(anyhow!("credentials file {} line {}: write user:password", f.display(), i + 1)),
+        })
+        .collect()
+}
+
+/// Whether `endpoint`'s host is this host's loopback (nothing off the host can reach it).
+pub fn is_loopback(endpoint: &str) -> bool {
+    let host = endpoint.strip_prefix("tcp/").and_then(|a| a.rsplit_once(':')).map(|(h, _)| h).unwrap_or("");
+    let host = host.trim_start_matches('[').trim_end_matches(']');
+    host == "localhost" || host.parse::<std::net::IpAddr>().is_ok_and(|ip| ip.is_loopback())
+}
+
+/// Whether a zenoh config file of the user's sets up authentication or encryption itself.
+fn file_secures(c: &zenoh::Config) -> bool {
+    ["transport/auth/usrpwd/dictionary_file", "transport/link/tls/listen_private_key"]
+        .iter()
+        .any(|k| c.get_json(k).is_ok_and(|v| v != "null" && v != "\"\""))
+}
+
 /// A zenoh session's config: the user's file (TLS, authentication) if given, our mode
-/// and endpoints, and no multicast scouting or gossip (only the endpoints we are told).
-fn session_config(file: Option<&Path>, mode: &str, listen: &[&str], connect: &[&str]) -> Result<zenoh::Config> {
+/// and endpoints, our authentication, and no multicast scouting or gossip (only the
+/// endpoints we are told).
+fn session_config(
+    file: Option<&Path>,
+    mode: &str,
+    listen: &[&str],
+    connect: &[&str],
+    auth: &Auth,
+) -> Result<zenoh::Config> {
     let mut c = match file {
         Some(f) => zenoh::Config::from_file(f)
             .map_err(|e| anyhow!("zenoh config {}: {e}; fix the file or leave the option out", f.display()))?,
@@ -107,6 +221,17 @@ fn session_config(file: Option<&Path>, mode: &str, listen: &[&str], connect: &[&
         ("scouting/gossip/enabled", "false".into()),
     ];
     for (k, v) in settings {
+        c.insert_json5(k, &v).map_err(|e| anyhow!("zenoh config {k}: {e}"))?;
+    }
+    let auth_settings = match auth {
+        Auth::None => vec![],
+        Auth::Dictionary(f) => vec![("transport/auth/usrpwd/dictionary_file", serde_json::to_string(f)?)],
+        Auth::User { user, password } => vec![
+            ("transport/auth/usrpwd/user", serde_json::to_string(user)?),
+            ("transport/auth/usrpwd/password", serde_json::to_string(password)?),
+        ],
+    };
+    for (k, v) in auth_settings {
         c.insert_json5(k, &v).map_err(|e| anyhow!("zenoh config {k}: {e}"))?;
     }
     Ok(c)
@@ -138,14 +263,13 @@ impl LearnerEndpoint {
     /// remote actors; `param_actors` are the remote actors that get parameter blobs.
     pub fn open(
         endpoint: &str,
-        zenoh_config: Option<&Path>,
+        admission: &Admission,
         run_id: &str,
         views: usize,
         config_toml: String,
         param_actors: &[usize],
     ) -> Result<LearnerEndpoint> {
-        check_endpoint(endpoint).map_err(|e| anyhow!("runtime.listen: {e}"))?;
-        let c = session_config(zenoh_config, "peer", &[endpoint], &[])?;
+        let c = admission.check(endpoint)?;
         let session = zenoh::open(c).wait().map_err(|e| {
             anyhow!("zenoh: cannot listen on {endpoint} ({e}); is the address this host's and the port free? (runtime.listen)")
         })?;
@@ -257,18 +381,21 @@ impl ActorEndpoint {
     pub fn connect(
         endpoint: &str,
         zenoh_config: Option<&Path>,
+        auth: &Auth,
         run_id: &str,
         view: usize,
         timeout: Duration,
     ) -> Result<(ActorEndpoint, String)> {
         check_endpoint(endpoint).map_err(|e| anyhow!("--connect: {e}"))?;
-        let mut c = session_config(zenoh_config, "client", &[], &[endpoint])?;
+        let mut c = session_config(zenoh_config, "client", &[], &[endpoint], auth)?;
         // Keep trying to reach the learner for `timeout` (it may start after us).
         let ms = timeout.as_millis().max(1000) as u64;
         c.insert_json5("connect/timeout_ms", &ms.to_string()).map_err(|e| anyhow!("zenoh config timeout: {e}"))?;
         let t0 = Instant::now();
         let session = zenoh::open(c).wait().map_err(|e| {
-            anyhow!("zenoh: cannot reach the learner at {endpoint} ({e}); is it running with runtime.listen = \"{endpoint}\"?")
+            anyhow!(
+                "zenoh: cannot reach the learner at {endpoint} ({e}); is it running with runtime.listen = \"{endpoint}\", and are this actor's credentials ({CREDENTIALS_ENV} or --credentials) among those it admits?"
+            )
         })?;
         let steps = session
             .declare_publisher(key(run_id, "steps"))
@@ -316,6 +443,19 @@ impl ActorEndpoint {
             })
             .map(|(h, f)| (h.version, f));
         Ok((ActorEndpoint { session, steps, control, params, first_params: Mutex::new(first_params) }, config))
+    }
+
+    /// A hello for `view` from this process, and nothing else (a peer that only claims a
+    /// view: the tests of the learner's refusals).
+    pub fn send_hello(&self, view: usize) -> Result<()> {
+        let h = StepHeader {
+            version: PROTOCOL_VERSION,
+            actor_id: view as u32,
+            incarnation: std::process::id(),
+            flags: super::flags::HELLO,
+            ..Default::default()
+        };
+        self.send_step(h, &[], &[])
     }
 
     pub fn send_step(&self, header: StepHeader, frame: &[u8], features: &[f32]) -> Result<()> {
@@ -411,13 +551,71 @@ mod tests {
     }
 
     #[test]
+    fn listening_beyond_loopback_needs_credentials_or_an_explicit_insecure() {
+        for (ep, lo) in [
+            ("tcp/127.0.0.1:7447", true),
+            ("tcp/127.8.0.1:7447", true),
+            ("tcp/localhost:7447", true),
+            ("tcp/[::1]:7447", true),
+            ("tcp/0.0.0.0:7447", false),
+            ("tcp/10.231.7.1:7447", false),
+            ("tcp/[::]:7447", false),
+        ] {
+            assert_eq!(is_loopback(ep), lo, "{ep}");
+        }
+        let open = |insecure| Admission { zenoh_config: None, auth: Auth::None, insecure };
+        let e = open(false).check("tcp/0.0.0.0:7447").unwrap_err().to_string();
+        assert!(e.contains("ADRL_ZENOH_CREDENTIALS") && e.contains("runtime.insecure = true"), "{e}");
+        assert!(open(true).check("tcp/0.0.0.0:7447").is_ok());
+        assert!(open(false).check("tcp/127.0.0.1:7447").is_ok());
+        let dir = std::env::temp_dir().join(format!("adrl-credentials-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let file = dir.join("actors.txt");
+        std::fs::write(&file, "# one line per remote actor\nactor2:s3cret\n\nactor3:other\n").unwrap();
+        let with = Admission { zenoh_config: None, auth: Auth::learner(Some(&file)).unwrap(), insecure: false };
+        assert!(with.check("tcp/0.0.0.0:7447").is_ok());
+        assert_eq!(Auth::actor(Some(&file)).unwrap(), Auth::User { user: "actor2".into(), password: "s3cret".into() });
+        std::fs::write(&file, "actor2\n").unwrap();
+        let e = Auth::learner(Some(&file)).unwrap_err().to_string();
+        assert!(e.contains("line 1: write user:password"), "{e}");
+        std::fs::write(&file, "# nothing\n").unwrap();
+        assert!(Auth::learner(Some(&file)).unwrap_err().to_string().contains("no user:password line"));
+        assert!(Auth::actor(Some(&dir.join("missing"))).unwrap_err().to_string().contains("cannot read credentials"));
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn a_learner_with_credentials_admits_an_actor_that_has_them_and_refuses_a_wrong_password() {
+        let port = 18447 + (std::process::id() % 1000) as u16;
+        let ep = format!("tcp/127.0.0.1:{port}");
+        let run = format!("a{}", std::process::id());
+        let dir = std::env::temp_dir().join(format!("adrl-auth-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let dictionary = dir.join("learner.txt");
+        std::fs::write(&dictionary, "actor2:s3cret\n").unwrap();
+        let admission =
+            Admission { zenoh_config: None, auth: Auth::learner(Some(&dictionary)).unwrap(), insecure: false };
+        let _learner = LearnerEndpoint::open(&ep, &admission, &run, 4, "[run]\nactors = 4\n".into(), &[2]).unwrap();
+        let right = Auth::User { user: "actor2".into(), password: "s3cret".into() };
+        let (_, config) = ActorEndpoint::connect(&ep, None, &right, &run, 2, Duration::from_secs(10)).unwrap();
+        assert!(config.contains("actors = 4"));
+        for wrong in [Auth::User { user: "actor2".into(), password: "guess".into() }, Auth::None] {
+            let e = ActorEndpoint::connect(&ep, None, &wrong, &run, 2, Duration::from_secs(2));
+            let e = e.err().unwrap_or_else(|| panic!("{wrong:?} was admitted")).to_string();
+            assert!(e.contains("credentials"), "{e}");
+        }
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
     fn an_actor_and_a_learner_exchange_steps_controls_config_and_params_over_loopback() {
         let port = 17447 + (std::process::id() % 1000) as u16;
         let ep = format!("tcp/127.0.0.1:{port}");
         let run = format!("t{}", std::process::id());
-        let learner = LearnerEndpoint::open(&ep, None, &run, 4, "[run]\nactors = 4\n".into(), &[2]).unwrap();
+        let open = Admission { zenoh_config: None, auth: Auth::None, insecure: false };
+        let learner = LearnerEndpoint::open(&ep, &open, &run, 4, "[run]\nactors = 4\n".into(), &[2]).unwrap();
         learner.send_params(2, 0, 5, &[1.0, 2.0, 3.0]).unwrap();
-        let (actor, config) = ActorEndpoint::connect(&ep, None, &run, 2, Duration::from_secs(10)).unwrap();
+        let (actor, config) = ActorEndpoint::connect(&ep, None, &Auth::None, &run, 2, Duration::from_secs(10)).unwrap();
         assert!(config.contains("actors = 4"));
         assert_eq!(actor.receive_params(), Some((5, vec![1.0, 2.0, 3.0])), "the newest blob for a late joiner");
         // Subscriptions propagate asynchronously: retry the first control until it lands.

@@ -240,9 +240,10 @@ impl Learner {
                 // The remote ones among the actors that run a network.
                 let with_network: Vec<usize> =
                     local.iter().map(|(a, _, _)| *a).filter(|a| rt.remote_views.contains(a)).collect();
+                let admission = protocol::remote::Admission::of(rt)?;
                 let e = protocol::remote::LearnerEndpoint::open(
                     endpoint,
-                    rt.zenoh_config.as_deref(),
+                    &admission,
                     &self.run_id,
                     self.views,
                     self.cfg.to_toml(),
