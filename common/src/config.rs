@@ -989,6 +989,20 @@ mod tests {
     use super::*;
 
     #[test]
+    fn every_config_file_loads_and_validates() {
+        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs");
+        let mut n = 0;
+        for e in std::fs::read_dir(&dir).unwrap().flatten() {
+            let p = e.path();
+            if p.extension().is_some_and(|x| x == "toml") {
+                Config::load(Some(&p), &[]).unwrap_or_else(|err| panic!("{}: {err}", p.display()));
+                n += 1;
+            }
+        }
+        assert!(n >= 6, "only {n} configs in {}", dir.display());
+    }
+
+    #[test]
     fn embedded_default_loads_and_paper_config_matches_struct_defaults() {
         Config::load(None, &[]).unwrap();
         let paper = Config::from_toml(include_str!("../../configs/paper.toml"), "paper.toml").unwrap();
