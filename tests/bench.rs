@@ -16,7 +16,7 @@ fn bench_quick_writes_json_and_markdown_with_every_section() {
     let json: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(out.join("bench.json")).unwrap()).unwrap();
     let rows = json["measurements"].as_array().unwrap();
-    for section in ["physics", "render", "actor", "network", "learner", "transport", "limit"] {
+    for section in ["physics", "render", "actor", "network", "learner", "transport", "limit", "experiment"] {
         let n = rows.iter().filter(|r| r["section"] == section).count();
         assert!(n >= 1, "no {section} rows");
     }
@@ -38,6 +38,14 @@ fn bench_quick_writes_json_and_markdown_with_every_section() {
     for k in ["training_vs_peer", "training_vs_limit", "acting_vs_peer", "acting_vs_limit"] {
         assert!(json["ratios"][k].is_null(), "{k}: {}", json["ratios"]);
     }
+    // The experiment section's trainings ran: each case's run against its update alone.
+    for case in ["anchor", "keypoints-ddpg", "keypoints-adrl"] {
+        let r = json["ratios"][format!("experiment_vs_update/{case}")].as_f64();
+        assert!(r.is_some_and(|r| r > 0.0), "experiment_vs_update/{case}: {}", json["ratios"]);
+    }
+    // The measurements' table (a header of two lines), a blank line, the ratios' table.
+    let ratios = json["ratios"].as_object().unwrap().len();
     let md = std::fs::read_to_string(out.join("bench.md")).unwrap();
-    assert!(md.starts_with("| section |") && md.lines().count() == rows.len() + 2 + 7);
+    assert!(md.starts_with("| section |"), "{md}");
+    assert_eq!(md.lines().count(), rows.len() + 2 + 1 + 2 + ratios, "{md}");
 }
