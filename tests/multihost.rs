@@ -213,3 +213,115 @@ fn remote_actors_in_another_namespace_train_with_local_ones_and_one_killed_rejoi
     assert!(left.stdout.is_empty(), "processes left: {}", String::from_utf8_lossy(&left.stdout));
     assert!(shm_left(run_id).is_empty(), "shared memory left: {:?}", shm_left(run_id));
 }
+
+/// The pid of the learner process of `run_id` inside the namespaces (the supervisor's child).
+fn learner_pid(run_id: &str) -> Option<u32> {
+    let o = Command::new("pgrep").args(["-f", &format!("learner --run-dir .*{run_id}")]).output().ok()?;
+    String::from_utf8_lossy(&o.stdout).lines().next()?.trim().parse().ok()
+}
+
+/// Faults across hosts, each masked like a local one and healed by itself: the link goes
+/// down for longer than the deadline and comes back (the remote views are masked, the local
+/// ones go on, the remote actors rejoin with the newest parameters); a remote actor is
+/// SIGSTOPped and continued; the learner is killed and restarted from its checkpoint by the
+/// supervisor while the remote actors wait. Every step the learner stored is counted once,
+/// no episode is joined to another, no lockstep world diverges, and the run finishes.
+#[test]
+fn a_partition_a_hung_remote_actor_and_a_learner_restart_are_survived_and_healed() {
+    let run_id = "multihost-faults";
+    let hosts = match Hosts::create("mf") {
+        Ok(h) => h,
+        Err(why) => {
+            println!("skipped: network namespaces are not available here ({why}); run as root with iproute2");
+            return;
+        }
+    };
+    let out = scratch(run_id);
+    let creds = credentials(&out);
+    let endpoint = "tcp/10.231.7.1:7447";
+    let mut o = tiny_overrides(&out);
+    o.extend(
+        [
+            &format!("runtime.listen=\"{endpoint}\""),
+            "runtime.remote_views=[2, 3]",
+            "runtime.actor_deadline_ms=1500",
+            "runtime.checkpoint_every_ticks=200",
+            "env.observation=\"keypoints\"",
+            "net.vector_encoder=[32]",
+            "adrl.iterations=12",
+            "adrl.stage_ratio_first=1.0",
+            "run.total_steps=12000",
+            "run.log_every=50",
+        ]
+        .map(String::from),
+    );
+    let mut train = hosts.exec(&hosts.learner, &["train", "--actors", "4", "--run-id", run_id]);
+    train.env(adrl_common::protocol::remote::CREDENTIALS_ENV, creds("learner"));
+    for s in &o {
+        train.args(["--set", s]);
+    }
+    let run = LiveRun::start(train);
+    run.wait_for("listening on", 0, MINUTE).unwrap_or_else(|| panic!("the learner does not listen:\n{}", run.text()));
+    let r2 = remote_actor(&hosts, endpoint, run_id, 2, &creds("actor2"));
+    let r3 = remote_actor(&hosts, endpoint, run_id, 3, &creds("actor3"));
+    let (_, pid3) = r3.actor_pid(3, 0, MINUTE).unwrap_or_else(|| panic!("remote actor 3 never up:\n{}", r3.text()));
+    let (at, _) = run.wait_for("live 4/4", 0, MINUTE).unwrap_or_else(|| panic!("never four views:\n{}", run.text()));
+
+    // 1. A partition: the remote host's link down for 4 s (the deadline is 1.5 s).
+    let link = |state: &str| {
+        let out = ip(&["-n", &hosts.remote, "link", "set", "vb-mf", state]).unwrap();
+        assert!(out.status.success(), "ip link set {state}: {}", String::from_utf8_lossy(&out.stderr));
+    };
+    link("down");
+    for w in [2, 3] {
+        run.wait_for(&format!("actor {w} silent for"), at, MINUTE)
+            .unwrap_or_else(|| panic!("the partition was not noticed for actor {w}:\n{}", run.text()));
+    }
+    let (i, _) = run.wait_for("live 2/4", at, MINUTE).expect("the local views go on alone");
+    std::thread::sleep(Duration::from_secs(2));
+    link("up");
+    for w in [2, 3] {
+        run.wait_for(&format!("actor {w} rejoined"), i, 2 * MINUTE).unwrap_or_else(|| {
+            panic!("actor {w} did not rejoin after the partition:\n{}\nactor:\n{}", run.text(), r2.text())
+        });
+    }
+    let (j, _) = run.wait_for("live 4/4", i, MINUTE).expect("four views again");
+
+    // 2. A hung remote actor: stopped for 4 s, then continued.
+    let _ = Command::new("kill").args(["-STOP", &pid3.to_string()]).status();
+    run.wait_for("actor 3 silent for", j, MINUTE)
+        .unwrap_or_else(|| panic!("the hang was not noticed:\n{}", run.text()));
+    std::thread::sleep(Duration::from_secs(3));
+    let _ = Command::new("kill").args(["-CONT", &pid3.to_string()]).status();
+    let (k, _) = run
+        .wait_for("actor 3 rejoined", j, MINUTE)
+        .unwrap_or_else(|| panic!("actor 3 did not rejoin after SIGCONT:\n{}\n{}", run.text(), r3.text()));
+
+    // 3. The learner killed: the supervisor restarts it from its checkpoint, the remote
+    // actors wait for it and say hello to the new one.
+    let pid = learner_pid(run_id).expect("the learner's pid");
+    sigkill(pid);
+    let (m, _) = run
+        .wait_for("restarting it from the last checkpoint", k, MINUTE)
+        .unwrap_or_else(|| panic!("the learner was not restarted:\n{}", run.text()));
+    run.wait_for("live 4/4", m, 2 * MINUTE).unwrap_or_else(|| {
+        panic!("the remote actors did not come back to the new learner:\n{}\n{}", run.text(), r2.text())
+    });
+    let (status, text) = run.wait_exit(5 * MINUTE);
+    let status = status.unwrap_or_else(|| panic!("the run did not finish:\n{text}"));
+    assert!(status.success(), "{text}");
+    let s = summary(&out.join(run_id));
+    assert_eq!(s["finished"], true, "{s}");
+    for w in 0..4 {
+        let a = &s["actors"][w];
+        assert_eq!(a["stored"], a["received"], "actor {w}: a received step was not stored once: {a}");
+        assert_eq!(a["episode_breaks"], 0, "actor {w}: {a}");
+    }
+    assert_eq!(s["lockstep_divergences"], 0);
+    for (w, r) in [(2, r2), (3, r3)] {
+        let (status, log) = r.wait_exit(Duration::from_secs(30));
+        assert!(status.is_some_and(|s| s.success()), "remote actor {w} did not end with the run:\n{log}");
+    }
+    drop(hosts);
+    assert!(shm_left(run_id).is_empty(), "shared memory left: {:?}", shm_left(run_id));
+}
