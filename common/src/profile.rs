@@ -85,17 +85,20 @@ mod tests {
     #[test]
     fn a_busy_phase_costs_cpu_and_a_sleeping_one_only_wall() {
         let (mut busy, mut asleep) = (PhaseCost::default(), PhaseCost::default());
+        // Busy until the thread itself has used 20 ms of CPU (however loaded the machine is,
+        // and it may be: wall time would only bound what the thread got).
+        let start = thread_cpu_time().expect("thread CPU time on Linux");
         busy.time(|| {
-            let t0 = Instant::now();
             let mut x = 0u64;
-            while t0.elapsed() < Duration::from_millis(50) {
-                x = std::hint::black_box(x.wrapping_mul(6364136223846793005).wrapping_add(1));
+            while thread_cpu_time().unwrap() - start < Duration::from_millis(20) {
+                for _ in 0..1000 {
+                    x = std::hint::black_box(x.wrapping_mul(6364136223846793005).wrapping_add(1));
+                }
             }
         });
         asleep.time(|| std::thread::sleep(Duration::from_millis(50)));
         assert_eq!((busy.count, asleep.count), (1, 1));
-        // A loaded machine may take some of the 50 ms from the busy thread; it never gives more.
-        assert!(busy.cpu > Duration::from_millis(10) && busy.cpu <= busy.wall, "{busy:?}");
+        assert!(busy.cpu >= Duration::from_millis(20) && busy.cpu <= busy.wall, "{busy:?}");
         assert!(asleep.wall >= Duration::from_millis(50) && asleep.cpu < Duration::from_millis(5), "{asleep:?}");
         let rest = busy.less(&asleep);
         assert_eq!(rest.cpu, busy.cpu.saturating_sub(asleep.cpu));
