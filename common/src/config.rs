@@ -187,6 +187,17 @@ pub enum GlobalStage {
     Encoder,
 }
 
+/// ADRL's attention (`adrl.attention`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum AttentionMode {
+    /// eq:pool with g learnt (the paper).
+    Learned,
+    /// The control that isolates eq:pool: p^(w) = 1 / (live views), g never used, the
+    /// rest of ADRL unchanged.
+    Uniform,
+}
+
 impl GlobalStage {
     /// Whether x^(w) is the workers' actor hidden layers (the paper's routings) rather than
     /// their encoders' output.
@@ -277,6 +288,10 @@ pub struct NetConfig {
     /// kernels, each kernel split over the threads by libtorch). The same computation
     /// either way; which is faster depends on what the actors leave idle (docs/bench.md).
     pub learner_parallelism: LearnerParallelism,
+    /// Intra-op threads of the updates that run while the actors wait for a lockstep
+    /// action (ADRL's joint update, FT-COMB's); 0 = `learner_threads`: the actors' cores
+    /// are idle then.
+    pub lockstep_update_threads: i32,
     /// Vector views (keypoints, state): standardise every input dimension with its running
     /// mean and standard deviation over the training batches (clipped to +-10), as
     /// state-based RL libraries normalise observations. The statistics are part of the
@@ -303,6 +318,7 @@ impl Config {
             let mut c = c.clone();
             c.net.learner_threads = 0;
             c.net.learner_parallelism = LearnerParallelism::Members;
+            c.net.lockstep_update_threads = 0;
             c.runtime.start_wait_ms = 0;
             c.runtime.listen = None;
             c.runtime.remote_views.clear();
@@ -345,6 +361,14 @@ impl NetConfig {
         match self.learner_parallelism {
             LearnerParallelism::Members => 1,
             LearnerParallelism::IntraOp => self.learner_threads(),
+        }
+    }
+
+    /// `lockstep_update_threads` with 0 resolved to `learner_threads()`.
+    pub fn lockstep_threads(&self) -> i32 {
+        match self.lockstep_update_threads {
+            0 => self.learner_threads(),
+            n => n,
         }
     }
 
@@ -416,6 +440,14 @@ pub struct AdrlConfig {
     /// How the global stage trains the workers: "paper", "paper-actor-through-x" or
     /// "encoder" (see `GlobalStage`).
     pub global_stage: GlobalStage,
+    /// The global network's warm-up: its first this many lockstep steps act uniformly at
+    /// random (0: none, the paper's). `ddpg.random_steps` gives the workers' replays their
+    /// random-action cover; the global replay only ever holds lockstep steps, which come
+    /// after it, so without this mu^c's critic sees nothing but its own first policy.
+    pub global_random_steps: u64,
+    /// "learned" (eq:pool, the paper) or "uniform" (p = 1/N: the control that isolates
+    /// the attention).
+    pub attention: AttentionMode,
 }
 
 /// PPO (Schulman et al. 2017); the paper gives no values, these are the usual MuJoCo ones.
@@ -568,6 +600,7 @@ impl Default for NetConfig {
             device: "cpu".into(),
             learner_threads: 0,
             learner_parallelism: LearnerParallelism::Members,
+            lockstep_update_threads: 0,
             input_norm: false,
         }
     }
@@ -605,6 +638,8 @@ impl Default for AdrlConfig {
             eps_max: 0.5,
             eps_init: 0.3,
             global_stage: GlobalStage::Paper,
+            global_random_steps: 0,
+            attention: AttentionMode::Learned,
         }
     }
 }
@@ -746,6 +781,7 @@ impl Config {
         v.at_least("net.conv_kernel", n.conv_kernel, 1);
         v.at_least("net.bottleneck", n.bottleneck, 0);
         v.at_least("net.learner_threads", n.learner_threads, 0);
+        v.at_least("net.lockstep_update_threads", n.lockstep_update_threads, 0);
         v.positive("ddpg.actor_lr", d.actor_lr);
         v.positive("ddpg.critic_lr", d.critic_lr);
         v.in_unit("ddpg.gamma", d.gamma);

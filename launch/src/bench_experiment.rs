@@ -37,6 +37,8 @@ struct Case {
     origin: &'static str,
     algo: Algo,
     actors: usize,
+    /// `net.lockstep_update_threads` (0: the config's).
+    lockstep_threads: i32,
 }
 
 const CASES: [Case; 3] = [
@@ -47,6 +49,7 @@ const CASES: [Case; 3] = [
         origin: "configs/anchor-hopper-ddpg.toml",
         algo: Algo::Ddpg,
         actors: 1,
+        lockstep_threads: 0,
     },
     Case {
         key: "keypoints-ddpg",
@@ -55,6 +58,7 @@ const CASES: [Case; 3] = [
         origin: "configs/keypoints.toml",
         algo: Algo::Ddpg,
         actors: 1,
+        lockstep_threads: 0,
     },
     Case {
         key: "keypoints-adrl",
@@ -63,8 +67,21 @@ const CASES: [Case; 3] = [
         origin: "configs/keypoints.toml",
         algo: Algo::Adrl,
         actors: 4,
+        lockstep_threads: 0,
     },
 ];
+
+/// The A/B of `net.lockstep_update_threads` (the full section only): ADRL's run with the
+/// joint update on one thread, as before the lockstep threads.
+const LOCKSTEP_ON_ONE_THREAD: Case = Case {
+    key: "keypoints-adrl-lockstep-1-thread",
+    what: "keypoints ADRL (4 views), joint update on 1 thread",
+    toml: include_str!("../../configs/keypoints.toml"),
+    origin: "configs/keypoints.toml",
+    algo: Algo::Adrl,
+    actors: 4,
+    lockstep_threads: 1,
+};
 
 /// What the training of one case did while it trained: wall seconds and environment steps,
 /// and the updates made in each stage (independent, lockstep).
@@ -86,7 +103,8 @@ pub fn run(args: &BenchArgs) -> Result<(Vec<Measurement>, Ratios)> {
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir)?;
     let (mut rows, mut ratios) = (Vec::new(), Vec::new());
-    for case in &CASES {
+    let ab = if args.quick { None } else { Some(&LOCKSTEP_ON_ONE_THREAD) };
+    for case in CASES.iter().chain(ab) {
         let cfg = case_config(case)?;
         let trained = train(case, &cfg, steps, &dir)?;
         let rate = trained.env_steps / trained.wall_s.max(1e-9);
@@ -129,6 +147,9 @@ fn case_config(case: &Case) -> Result<Config> {
     let mut cfg = Config::from_toml(case.toml, case.origin)?;
     cfg.run.algo = case.algo;
     cfg.run.actors = case.actors;
+    if case.lockstep_threads > 0 {
+        cfg.net.lockstep_update_threads = case.lockstep_threads;
+    }
     cfg.validate().map_err(|e| anyhow::anyhow!("{}: {e}", case.origin))?;
     Ok(cfg)
 }
@@ -139,7 +160,7 @@ fn case_config(case: &Case) -> Result<Config> {
 /// updates includes the warm-up).
 fn train(case: &Case, cfg: &Config, steps: u64, dir: &Path) -> Result<Trained> {
     let file = dir.join(format!("{}.toml", case.key));
-    std::fs::write(&file, case.toml)?;
+    std::fs::write(&file, cfg.to_toml())?;
     let log_every = if case.actors == 4 { 100 } else { 250 };
     let sets = [
         format!("run.out_dir=\"{}\"", dir.display()),
@@ -224,15 +245,24 @@ fn update_alone(case: &Case, cfg: &Config, reps: usize) -> Result<([f64; 2], Vec
             tch::Device::Cpu,
             (d.actor_lr, d.critic_lr),
         );
-        let mut v = Vec::new();
+        // On the lockstep threads (what the run does) and, interleaved in the same reps, on
+        // one thread (what it did before): the A/B of `net.lockstep_update_threads`.
+        let threads = cfg.net.lockstep_threads();
+        let (mut on_all, mut on_one) = (Vec::new(), Vec::new());
         for _ in 0..reps.max(1) {
-            v.push(per(&mut || {
-                global.update(&mut workers, &lb, d.gamma, d.tau);
-            })?);
+            for (t, v) in [(threads, &mut on_all), (1, &mut on_one)] {
+                global.update_threads = t;
+                v.push(per(&mut || {
+                    global.update(&mut workers, &lb, d.gamma, d.tau);
+                })?);
+            }
         }
-        let m = summarise("experiment", &format!("{}: {} update alone", case.what, stage_name(case, 1)), "ms", v);
+        let m = summarise("experiment", &format!("{}: {} update alone", case.what, stage_name(case, 1)), "ms", on_all);
         times[1] = m.median;
         rows.push(m);
+        let what =
+            format!("{}: {} update alone on 1 thread (before the lockstep threads)", case.what, stage_name(case, 1));
+        rows.push(summarise("experiment", &what, "ms", on_one));
     }
     tch::set_num_threads(outer);
     Ok((times, rows))

@@ -533,6 +533,35 @@ pub struct GlobalLearner {
     pub pooling: Pooling,
     /// `ddpg.pre_tanh_penalty` of the global actor's loss.
     pub pre_tanh_penalty: f64,
+    /// libtorch's intra-op threads for this learner's updates (0: the caller's). Its
+    /// updates run in the lockstep stages, while the actors wait for the next global
+    /// action: their cores are the learner's then.
+    pub update_threads: i32,
+    /// `adrl.attention = "uniform"`: p = 1/N over the live views (g is multiplied by 0,
+    /// so softmax(0 * f) is uniform and g gets no gradient).
+    pub uniform_attention: bool,
+}
+
+/// libtorch's intra-op threads of this thread set for a scope (0: left as they are), and
+/// set back when the scope ends.
+struct IntraOpThreads(i32);
+
+impl IntraOpThreads {
+    fn set(threads: i32) -> IntraOpThreads {
+        let before = tch::get_num_threads();
+        if threads > 0 && threads != before {
+            tch::set_num_threads(threads);
+        }
+        IntraOpThreads(before)
+    }
+}
+
+impl Drop for IntraOpThreads {
+    fn drop(&mut self) {
+        if tch::get_num_threads() != self.0 {
+            tch::set_num_threads(self.0);
+        }
+    }
 }
 
 #[derive(Debug, Clone, Default, serde::Serialize)]
@@ -559,7 +588,33 @@ impl GlobalLearner {
         soft_update(&target.actor_flat, &net.actor_flat, 1.0);
         let critic_opt = Adam::new(&net.critic_flat, sorted_variables(&net.critic_vs, ""), critic_lr);
         let actor_opt = Adam::new(&net.actor_flat, sorted_variables(&net.actor_vs, ""), actor_lr);
-        GlobalLearner { net, target, critic_opt, actor_opt, pooling, pre_tanh_penalty: 0.0 }
+        GlobalLearner {
+            net,
+            target,
+            critic_opt,
+            actor_opt,
+            pooling,
+            pre_tanh_penalty: 0.0,
+            update_threads: 0,
+            uniform_attention: false,
+        }
+    }
+
+    /// p = 1/N instead of eq:pool's learnt weights (`uniform_attention`).
+    pub fn with_uniform_attention(mut self, uniform: bool) -> GlobalLearner {
+        self.uniform_attention = uniform;
+        self
+    }
+
+    /// g of eq:pool as the pooling uses it: zeros under uniform attention.
+    fn attention_g(&self) -> Tensor {
+        if self.uniform_attention { self.net.g.zeros_like() } else { self.net.g.shallow_clone() }
+    }
+
+    /// Its updates on `threads` intra-op threads (`update_threads`).
+    pub fn with_update_threads(mut self, threads: i32) -> GlobalLearner {
+        self.update_threads = threads;
+        self
     }
 
     /// The global actor's loss with `ddpg.pre_tanh_penalty` = `lambda` (default 0).
@@ -639,6 +694,7 @@ impl GlobalLearner {
     ///
     /// The workers' own losses use r^c under the paper routing and r under the encoder one.
     pub fn update(&mut self, workers: &mut Workers, b: &Batch, gamma: f64, tau: f64) -> GlobalLosses {
+        let _threads = IntraOpThreads::set(self.update_threads);
         let stage = self.stage().expect("the joint update pools with attention");
         let views = workers.members();
         let worker_reward = if stage.pools_actor_hidden() { &b.reward_c } else { &b.reward };
@@ -652,7 +708,8 @@ impl GlobalLearner {
 
         // Phase 1: critics.
         let lc = workers.critic_losses(&gb, &e, gamma);
-        let (x, p) = Self::pool(&workers.net, &e.detached, &b.live, &self.net.g, stage, true);
+        let g = self.attention_g();
+        let (x, p) = Self::pool(&workers.net, &e.detached, &b.live, &g, stage, true);
         let qc = value(&self.net.critic, &x, &b.action);
         let y: Tensor = tch::no_grad(|| {
             let (xn, _) = Self::pool(&workers.target, &e.z_next, &b.next_live, &self.target.g, stage, false);
@@ -666,7 +723,7 @@ impl GlobalLearner {
 
         // Phase 2: actors. The workers' actor gradients of phase 1 stay and add up.
         let la = workers.actor_losses(&gb, &e);
-        let xa = Self::actor_input(workers, &e, b, &self.net.g, stage, &x);
+        let xa = Self::actor_input(workers, &e, b, &g, stage, &x);
         let lga = deterministic_actor_loss(&self.net.critic, &self.net.actor, &xa, self.pre_tanh_penalty);
         (la.sum(Kind::Float) + &lga).backward();
         workers.actor_opt.step();
@@ -689,7 +746,7 @@ impl GlobalLearner {
             let x = match self.stage() {
                 Some(stage) => {
                     let z = workers.net.features(&views_of(&b.obs));
-                    Self::pool(&workers.net, &z, &b.live, &self.net.g, stage, false).0
+                    Self::pool(&workers.net, &z, &b.live, &self.attention_g(), stage, false).0
                 }
                 None => Self::concat(&workers.net, &views_of(&b.obs), &b.live),
             };
@@ -710,6 +767,7 @@ impl GlobalLearner {
     /// FT-COMB: one DDPG update of the network on the concatenated features; the critic
     /// loss trains Q, and through the features every view's encoder.
     pub fn update_concat(&mut self, workers: &mut Workers, b: &Batch, gamma: f64, tau: f64) -> Losses {
+        let _threads = IntraOpThreads::set(self.update_threads);
         workers.observe_inputs(&views_of(&b.obs), None);
         workers.critic_opt.zero_grad();
         self.critic_opt.zero_grad();
@@ -744,7 +802,8 @@ impl GlobalLearner {
         let dim = features.iter().find(|x| !x.is_empty()).map(|x| x.len()).unwrap_or(0);
         let (xk, p) = match self.pooling {
             Pooling::Attention(_) => {
-                let p = crate::attention::attention_weights_plain(&self.net.g_values(), f, live);
+                let g = if self.uniform_attention { vec![0.0; f.len()] } else { self.net.g_values() };
+                let p = crate::attention::attention_weights_plain(&g, f, live);
                 let mut xk = vec![0f32; dim];
                 for (w, x) in features.iter().enumerate() {
                     if live[w] && x.len() == dim {
@@ -846,6 +905,26 @@ mod tests {
             }
             assert!(global.net.g.grad().abs().sum(Kind::Float).double_value(&[]) > 0.0, "g must be trained");
         }
+    }
+
+    #[test]
+    fn uniform_attention_weighs_every_live_view_alike_and_leaves_g_alone() {
+        let views = 3;
+        let mut workers = Workers::new(&spec(), views, Device::Cpu, 1e-3, 1e-3);
+        let mut global =
+            GlobalLearner::new(&spec(), views, 0.1, Pooling::Attention(GlobalStage::Paper), Device::Cpu, (1e-3, 1e-3))
+                .with_uniform_attention(true);
+        let mut rng = rand::rngs::StdRng::seed_from_u64(5);
+        let b = lockstep_replay(views).sample(8, None, &mut rng, Device::Cpu).unwrap();
+        let g_before = global.net.g_values();
+        let losses = global.update(&mut workers, &b, 0.99, 0.01);
+        for p in &losses.attention {
+            assert!((p - 1.0 / 3.0).abs() < 1e-6, "uniform over the live views: {:?}", losses.attention);
+        }
+        assert_eq!(global.net.g_values(), g_before, "g is not trained under uniform attention");
+        let features = vec![vec![1.0f32; 16]; views];
+        let (_, p) = global.act(&features, &[5.0, -3.0, 0.5], &[true, false, true]);
+        assert_eq!(p, vec![0.5, 0.0, 0.5], "the acting path: 1/N over the live views only");
     }
 
     /// A copy of every member's networks and targets.
@@ -1058,6 +1137,18 @@ mod tests {
         let b = GroupBatch::of_own(&[r.sample(256, None, &mut rng, Device::Cpu).unwrap()]);
         let q = tch::no_grad(|| w.net.q(&w.net.features(&b.obs), &b.action)).mean(Kind::Float).double_value(&[]);
         assert!((q - 10.0).abs() < 0.5, "Q = {q}, the discounted return is 10");
+    }
+
+    #[test]
+    fn intra_op_threads_are_set_for_a_scope_and_set_back() {
+        let before = tch::get_num_threads();
+        {
+            let _threads = IntraOpThreads::set(before + 1);
+            assert_eq!(tch::get_num_threads(), before + 1);
+            let _unchanged = IntraOpThreads::set(0);
+            assert_eq!(tch::get_num_threads(), before + 1, "0 leaves them as they are");
+        }
+        assert_eq!(tch::get_num_threads(), before);
     }
 
     #[test]

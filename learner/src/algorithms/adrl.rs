@@ -12,7 +12,7 @@
 
 use std::collections::{BTreeMap, HashMap};
 
-use adrl_common::config::{Config, GlobalStage};
+use adrl_common::config::{AttentionMode, Config, GlobalStage};
 use adrl_common::nets::FeatureSource;
 use adrl_common::protocol::Stage;
 use anyhow::{Result, bail};
@@ -52,6 +52,9 @@ struct AdrlState {
     position: SchedulePosition,
     exploration: ExplorationLevels,
     update_budget: f64,
+    /// Lockstep actions chosen so far (`adrl.global_random_steps` counts them).
+    #[serde(default)]
+    global_actions: u64,
 }
 
 impl MethodKind for Adrl {
@@ -77,13 +80,16 @@ impl MethodKind for Adrl {
                 ctx.device,
                 (d.actor_lr, d.critic_lr),
             )
-            .with_pre_tanh_penalty(d.pre_tanh_penalty),
+            .with_pre_tanh_penalty(d.pre_tanh_penalty)
+            .with_update_threads(ctx.cfg.net.lockstep_threads())
+            .with_uniform_attention(cfg.adrl.attention == AttentionMode::Uniform),
             worker_replays: (0..views).map(|_| ctx.replay(1)).collect(),
             global_replay: ctx.replay(views),
             state: AdrlState {
                 position: schedule.position(0),
                 exploration: ExplorationLevels::new(views, ctx.task.action_dim, &cfg.adrl),
                 update_budget: 0.0,
+                global_actions: 0,
             },
             schedule,
             losses: BTreeMap::new(),
@@ -186,7 +192,13 @@ impl Method for Adrl {
     fn lockstep_action(&mut self, step: &LockstepStep, rng: &mut StdRng) -> LockstepAction {
         let r = step.view_reports(self.workers.members(), self.global_replay.action_dim);
         let (mut action, p) = self.global.act(&r.features, &r.q_values, &step.live);
-        add_noise(&mut action, self.state.exploration.eps_global(), rng);
+        if self.state.global_actions < self.cfg.adrl.global_random_steps {
+            // The global network's warm-up (adrl.global_random_steps).
+            action.iter_mut().for_each(|a| *a = rand::RngExt::random_range(rng, -1.0f32..=1.0));
+        } else {
+            add_noise(&mut action, self.state.exploration.eps_global(), rng);
+        }
+        self.state.global_actions += 1;
         for (acc, pw) in self.attention_sum.iter_mut().zip(&p) {
             *acc += pw;
         }

@@ -48,7 +48,8 @@ impl MethodKind for FtComb {
                 ctx.device,
                 (d.actor_lr, d.critic_lr),
             )
-            .with_pre_tanh_penalty(d.pre_tanh_penalty),
+            .with_pre_tanh_penalty(d.pre_tanh_penalty)
+            .with_update_threads(ctx.cfg.net.lockstep_threads()),
             book: Bookkeeping::new(vec![ctx.replay(views)]),
         })
     }
