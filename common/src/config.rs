@@ -289,8 +289,9 @@ pub struct NetConfig {
     /// either way; which is faster depends on what the actors leave idle (docs/bench.md).
     pub learner_parallelism: LearnerParallelism,
     /// Intra-op threads of the updates that run while the actors wait for a lockstep
-    /// action (ADRL's joint update, FT-COMB's); 0 = `learner_threads`: the actors' cores
-    /// are idle then.
+    /// action (ADRL's joint update, FT-COMB's); 0 = `learner_threads`. Default 1: two
+    /// threads made the joint update alone 1.26x faster, but a real 100k run's lockstep
+    /// stage ran at 7.7-16 ticks/s with them against 14-29 with one (docs/bench.md).
     pub lockstep_update_threads: i32,
     /// Vector views (keypoints, state): standardise every input dimension with its running
     /// mean and standard deviation over the training batches (clipped to +-10), as
@@ -318,7 +319,7 @@ impl Config {
             let mut c = c.clone();
             c.net.learner_threads = 0;
             c.net.learner_parallelism = LearnerParallelism::Members;
-            c.net.lockstep_update_threads = 0;
+            c.net.lockstep_update_threads = 1;
             c.runtime.start_wait_ms = 0;
             c.runtime.listen = None;
             c.runtime.remote_views.clear();
@@ -600,7 +601,7 @@ impl Default for NetConfig {
             device: "cpu".into(),
             learner_threads: 0,
             learner_parallelism: LearnerParallelism::Members,
-            lockstep_update_threads: 0,
+            lockstep_update_threads: 1,
             input_norm: false,
         }
     }

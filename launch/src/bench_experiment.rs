@@ -37,8 +37,8 @@ struct Case {
     origin: &'static str,
     algo: Algo,
     actors: usize,
-    /// `net.lockstep_update_threads` (0: the config's).
-    lockstep_threads: i32,
+    /// `net.lockstep_update_threads` (None: the config's).
+    lockstep_threads: Option<i32>,
 }
 
 const CASES: [Case; 3] = [
@@ -49,7 +49,7 @@ const CASES: [Case; 3] = [
         origin: "configs/anchor-hopper-ddpg.toml",
         algo: Algo::Ddpg,
         actors: 1,
-        lockstep_threads: 0,
+        lockstep_threads: None,
     },
     Case {
         key: "keypoints-ddpg",
@@ -58,7 +58,7 @@ const CASES: [Case; 3] = [
         origin: "configs/keypoints.toml",
         algo: Algo::Ddpg,
         actors: 1,
-        lockstep_threads: 0,
+        lockstep_threads: None,
     },
     Case {
         key: "keypoints-adrl",
@@ -67,20 +67,20 @@ const CASES: [Case; 3] = [
         origin: "configs/keypoints.toml",
         algo: Algo::Adrl,
         actors: 4,
-        lockstep_threads: 0,
+        lockstep_threads: None,
     },
 ];
 
 /// The A/B of `net.lockstep_update_threads` (the full section only): ADRL's run with the
-/// joint update on one thread, as before the lockstep threads.
-const LOCKSTEP_ON_ONE_THREAD: Case = Case {
-    key: "keypoints-adrl-lockstep-1-thread",
-    what: "keypoints ADRL (4 views), joint update on 1 thread",
+/// joint update on all the learner's threads (the default is one).
+const LOCKSTEP_ON_ALL_THREADS: Case = Case {
+    key: "keypoints-adrl-lockstep-all-threads",
+    what: "keypoints ADRL (4 views), joint update on all the learner's threads",
     toml: include_str!("../../configs/keypoints.toml"),
     origin: "configs/keypoints.toml",
     algo: Algo::Adrl,
     actors: 4,
-    lockstep_threads: 1,
+    lockstep_threads: Some(0),
 };
 
 /// What the training of one case did while it trained: wall seconds and environment steps,
@@ -103,7 +103,7 @@ pub fn run(args: &BenchArgs) -> Result<(Vec<Measurement>, Ratios)> {
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir)?;
     let (mut rows, mut ratios) = (Vec::new(), Vec::new());
-    let ab = if args.quick { None } else { Some(&LOCKSTEP_ON_ONE_THREAD) };
+    let ab = if args.quick { None } else { Some(&LOCKSTEP_ON_ALL_THREADS) };
     for case in CASES.iter().chain(ab) {
         let cfg = case_config(case)?;
         let trained = train(case, &cfg, steps, &dir)?;
@@ -147,8 +147,8 @@ fn case_config(case: &Case) -> Result<Config> {
     let mut cfg = Config::from_toml(case.toml, case.origin)?;
     cfg.run.algo = case.algo;
     cfg.run.actors = case.actors;
-    if case.lockstep_threads > 0 {
-        cfg.net.lockstep_update_threads = case.lockstep_threads;
+    if let Some(threads) = case.lockstep_threads {
+        cfg.net.lockstep_update_threads = threads;
     }
     cfg.validate().map_err(|e| anyhow::anyhow!("{}: {e}", case.origin))?;
     Ok(cfg)
@@ -246,23 +246,21 @@ fn update_alone(case: &Case, cfg: &Config, reps: usize) -> Result<([f64; 2], Vec
             (d.actor_lr, d.critic_lr),
         );
         // On the lockstep threads (what the run does) and, interleaved in the same reps, on
-        // one thread (what it did before): the A/B of `net.lockstep_update_threads`.
-        let threads = cfg.net.lockstep_threads();
-        let (mut on_all, mut on_one) = (Vec::new(), Vec::new());
+        // all the learner's threads: the A/B of `net.lockstep_update_threads`.
+        let (mut as_run, mut on_all) = (Vec::new(), Vec::new());
         for _ in 0..reps.max(1) {
-            for (t, v) in [(threads, &mut on_all), (1, &mut on_one)] {
+            for (t, v) in [(cfg.net.lockstep_threads(), &mut as_run), (cfg.net.learner_threads(), &mut on_all)] {
                 global.update_threads = t;
                 v.push(per(&mut || {
                     global.update(&mut workers, &lb, d.gamma, d.tau);
                 })?);
             }
         }
-        let m = summarise("experiment", &format!("{}: {} update alone", case.what, stage_name(case, 1)), "ms", on_all);
+        let m = summarise("experiment", &format!("{}: {} update alone", case.what, stage_name(case, 1)), "ms", as_run);
         times[1] = m.median;
         rows.push(m);
-        let what =
-            format!("{}: {} update alone on 1 thread (before the lockstep threads)", case.what, stage_name(case, 1));
-        rows.push(summarise("experiment", &what, "ms", on_one));
+        let what = format!("{}: {} update alone on all the learner's threads", case.what, stage_name(case, 1));
+        rows.push(summarise("experiment", &what, "ms", on_all));
     }
     tch::set_num_threads(outer);
     Ok((times, rows))
