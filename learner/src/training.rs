@@ -533,9 +533,9 @@ pub struct GlobalLearner {
     pub pooling: Pooling,
     /// `ddpg.pre_tanh_penalty` of the global actor's loss.
     pub pre_tanh_penalty: f64,
-    /// libtorch's intra-op threads for this learner's updates (0: the caller's). Its
-    /// updates run in the lockstep stages, while the actors wait for the next global
-    /// action: their cores are the learner's then.
+    /// libtorch's intra-op threads for this learner's updates (0: the caller's;
+    /// `net.lockstep_update_threads`). Its updates run in the lockstep stages, while the
+    /// actors wait for the next global action.
     pub update_threads: i32,
     /// `adrl.attention = "uniform"`: p = 1/N over the live views (g is multiplied by 0,
     /// so softmax(0 * f) is uniform and g gets no gradient).
@@ -606,9 +606,14 @@ impl GlobalLearner {
         self
     }
 
-    /// g of eq:pool as the pooling uses it: zeros under uniform attention.
+    /// g of eq:pool as the pooling uses it (the network's, or with `target` the target
+    /// network's): zeros under uniform attention.
     fn attention_g(&self) -> Tensor {
-        if self.uniform_attention { self.net.g.zeros_like() } else { self.net.g.shallow_clone() }
+        self.as_pooled(&self.net.g)
+    }
+
+    fn as_pooled(&self, g: &Tensor) -> Tensor {
+        if self.uniform_attention { g.zeros_like() } else { g.shallow_clone() }
     }
 
     /// Its updates on `threads` intra-op threads (`update_threads`).
@@ -712,7 +717,8 @@ impl GlobalLearner {
         let (x, p) = Self::pool(&workers.net, &e.detached, &b.live, &g, stage, true);
         let qc = value(&self.net.critic, &x, &b.action);
         let y: Tensor = tch::no_grad(|| {
-            let (xn, _) = Self::pool(&workers.target, &e.z_next, &b.next_live, &self.target.g, stage, false);
+            let (xn, _) =
+                Self::pool(&workers.target, &e.z_next, &b.next_live, &self.as_pooled(&self.target.g), stage, false);
             let an = policy(&self.target.actor, &xn);
             &b.reward_c + (1.0 - &b.terminated) * value(&self.target.critic, &xn, &an) * gamma
         });
@@ -922,6 +928,24 @@ mod tests {
             assert!((p - 1.0 / 3.0).abs() < 1e-6, "uniform over the live views: {:?}", losses.attention);
         }
         assert_eq!(global.net.g_values(), g_before, "g is not trained under uniform attention");
+        // Neither g of the network nor of its target enters the update: two learners that
+        // differ only in g compute the same losses.
+        let twin = |g: f64| {
+            tch::manual_seed(11);
+            let mut w = Workers::new(&spec(), views, Device::Cpu, 1e-3, 1e-3);
+            let mut l = GlobalLearner::new(
+                &spec(),
+                views,
+                g,
+                Pooling::Attention(GlobalStage::Paper),
+                Device::Cpu,
+                (1e-3, 1e-3),
+            )
+            .with_uniform_attention(true);
+            let _ = tch::no_grad(|| l.target.g.fill_(-g));
+            l.update(&mut w, &b, 0.99, 0.01).critic
+        };
+        assert_eq!(twin(0.1), twin(3.0));
         let features = vec![vec![1.0f32; 16]; views];
         let (_, p) = global.act(&features, &[5.0, -3.0, 0.5], &[true, false, true]);
         assert_eq!(p, vec![0.5, 0.0, 0.5], "the acting path: 1/N over the live views only");
