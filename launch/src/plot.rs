@@ -18,28 +18,10 @@ pub struct PlotArgs {
     pub out: Option<PathBuf>,
 }
 
+/// A metrics file's lines as JSON values (`records::read_lines`: a half-written last line
+/// is left for the next read).
 pub(crate) fn read_jsonl(path: &Path) -> Result<Vec<serde_json::Value>> {
-    let text = std::fs::read_to_string(path).with_context(|| {
-        format!("cannot read {}; is this a run folder that has trained for a while?", path.display())
-    })?;
-    // A running learner appends a line at a time: a last line without its newline may be
-    // half written, so it is left for the next read rather than failing the whole file.
-    let lines: Vec<&str> = text.lines().collect();
-    let being_written = (!text.ends_with('\n')).then(|| lines.len().saturating_sub(1));
-    lines
-        .iter()
-        .enumerate()
-        .filter(|(_, l)| !l.trim().is_empty())
-        .filter_map(|(i, l)| match serde_json::from_str(l) {
-            Ok(v) => Some(Ok(v)),
-            Err(_) if Some(i) == being_written => None,
-            Err(e) => Some(Err(anyhow::anyhow!(
-                "{} line {}: not JSON ({e}); delete or mend that line",
-                path.display(),
-                i + 1
-            ))),
-        })
-        .collect()
+    adrl_learner::records::read_lines(path)
 }
 
 /// The x of a metrics line: its environment step (older runs logged only ticks).

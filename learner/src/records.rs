@@ -121,11 +121,14 @@ pub fn read_lines<T: for<'de> Deserialize<'de>>(path: &std::path::Path) -> anyho
         .filter_map(|(i, l)| match serde_json::from_str(l) {
             Ok(v) => Some(Ok(v)),
             Err(_) if Some(i) == being_written => None,
-            Err(e) => Some(Err(anyhow::anyhow!(
-                "{} line {}: not a line of this file ({e}); delete or mend that line",
-                path.display(),
-                i + 1
-            ))),
+            Err(e) => {
+                let what = if serde_json::from_str::<serde_json::Value>(l).is_err() {
+                    "not JSON"
+                } else {
+                    "not a line of this file"
+                };
+                Some(Err(anyhow::anyhow!("{} line {}: {what} ({e}); delete or mend that line", path.display(), i + 1)))
+            }
         })
         .collect()
 }
