@@ -104,16 +104,20 @@ fn credentials(dir: &std::path::Path) -> impl Fn(&str) -> std::path::PathBuf + '
     move |who: &str| dir.join(format!("{who}.txt"))
 }
 
+/// The two hosts, or None (and a line saying why the test is skipped) where network
+/// namespaces are not available.
+fn hosts_or_skip(tag: &str) -> Option<Hosts> {
+    Hosts::create(tag)
+        .map_err(|why| {
+            println!("skipped: network namespaces are not available here ({why}); run as root with iproute2")
+        })
+        .ok()
+}
+
 #[test]
 fn remote_actors_in_another_namespace_train_with_local_ones_and_one_killed_rejoins() {
     let run_id = "multihost";
-    let hosts = match Hosts::create("mh") {
-        Ok(h) => h,
-        Err(why) => {
-            println!("skipped: network namespaces are not available here ({why}); run as root with iproute2");
-            return;
-        }
-    };
+    let Some(hosts) = hosts_or_skip("mh") else { return };
     let out = scratch(run_id);
     let endpoint = "tcp/10.231.7.1:7447";
     let mut o = tiny_overrides(&out);
@@ -229,13 +233,7 @@ fn learner_pid(run_id: &str) -> Option<u32> {
 #[test]
 fn a_partition_a_hung_remote_actor_and_a_learner_restart_are_survived_and_healed() {
     let run_id = "multihost-faults";
-    let hosts = match Hosts::create("mf") {
-        Ok(h) => h,
-        Err(why) => {
-            println!("skipped: network namespaces are not available here ({why}); run as root with iproute2");
-            return;
-        }
-    };
+    let Some(hosts) = hosts_or_skip("mf") else { return };
     let out = scratch(run_id);
     let creds = credentials(&out);
     let endpoint = "tcp/10.231.7.1:7447";
