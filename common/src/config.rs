@@ -277,8 +277,10 @@ pub struct NetConfig {
     pub vector_encoder: Vec<i64>,
     /// Task-dependent FC layers of every actor and critic (paper: 600, 400).
     pub fc: Vec<i64>,
-    /// "cpu" or "cuda" (falls back to a clear error when CUDA is absent).
-    pub device: String,
+    /// Where the learner trains: "cpu", or "cuda" (the first GPU; needs the CUDA build,
+    /// `. launch/setup.sh --cuda`, and refuses to start in one line without it or without a
+    /// device). The actors always act on the CPU.
+    pub device: TrainingDevice,
     /// Intra-op threads of libtorch in the learner (actors always use 1); 0 = one per CPU
     /// core: the learner's update runs while the actors wait for the next control, so the
     /// cores they leave idle then are the learner's (docs/bench.md).
@@ -299,6 +301,14 @@ pub struct NetConfig {
     /// worker's parameters: saved in checkpoints, sent to the actors with the weights, and
     /// fixed in evaluation. false: raw inputs (the paper's pixels are already in [0, 1]).
     pub input_norm: bool,
+}
+
+/// `net.device`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum TrainingDevice {
+    Cpu,
+    Cuda,
 }
 
 /// `net.learner_parallelism`.
@@ -598,7 +608,7 @@ impl Default for NetConfig {
             bottleneck: 0,
             vector_encoder: Vec::new(),
             fc: vec![600, 400],
-            device: "cpu".into(),
+            device: TrainingDevice::Cpu,
             learner_threads: 0,
             learner_parallelism: LearnerParallelism::Members,
             lockstep_update_threads: 1,
@@ -825,7 +835,7 @@ impl Config {
         if let Some(msg) = v.first {
             return Err(msg);
         }
-        let checks: [(bool, String); 15] = [
+        let checks: [(bool, String); 14] = [
             (
                 !e.keypoint_velocity || e.observation == Observation::Keypoints,
                 "env.keypoint_velocity is for keypoint views: set env.observation = \"keypoints\" or leave it false"
@@ -867,7 +877,6 @@ impl Config {
                 !n.fc.is_empty() && n.fc.iter().all(|&u| u >= 1) && n.vector_encoder.iter().all(|&u| u >= 1),
                 "net.fc needs >= 1 layer, and every layer of net.fc and net.vector_encoder >= 1 unit".into(),
             ),
-            (n.device == "cpu" || n.device == "cuda", format!("net.device = '{}': use \"cpu\" or \"cuda\"", n.device)),
             (
                 d.replay_capacity >= d.batch_size,
                 format!(
@@ -1044,7 +1053,10 @@ mod tests {
         Config::load(None, &[]).unwrap();
         let paper = Config::from_toml(include_str!("../../configs/paper.toml"), "paper.toml").unwrap();
         let defaults = Config::default();
-        assert_eq!(paper.net, defaults.net);
+        // The one difference: the paper's scale is a GPU run, the defaults train anywhere.
+        assert_eq!(paper.net.device, TrainingDevice::Cuda);
+        assert_eq!(defaults.net.device, TrainingDevice::Cpu);
+        assert_eq!(NetConfig { device: TrainingDevice::Cpu, ..paper.net.clone() }, defaults.net);
         assert_eq!(paper.ddpg, defaults.ddpg);
         assert_eq!(paper.adrl, defaults.adrl);
         assert_eq!(paper.env, defaults.env);

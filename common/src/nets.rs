@@ -881,7 +881,6 @@ impl Adam {
     pub fn step(&mut self) {
         self.home_gradients();
         let step = self.next_step();
-        let (b1, b2) = (self.beta1, self.beta2);
         if self.flat.device() == Device::Cpu {
             // SAFETY: the four buffers are distinct contiguous float tensors of one length
             // made in `new` (checked in `cpu_slice`), and nothing else uses them during the
@@ -894,11 +893,18 @@ impl Adam {
             }
             return;
         }
+        self.step_with_tensor_ops(&step);
+    }
+
+    /// The step on any device (a GPU store): the same arithmetic as the CPU kernel, in
+    /// tensor ops (the test below holds the two equal on CPU).
+    fn step_with_tensor_ops(&mut self, step: &AdamStep) {
+        let (b1, b2) = (self.beta1, self.beta2);
         tch::no_grad(|| {
             let _ = self.m.lerp_(&self.grad, 1.0 - b1);
             let _ = self.v.lerp_(&self.grad.square(), 1.0 - b2);
             // sqrt(max(v, 1e-30)) rather than sqrt(v): MKL's vectorised sqrt takes a slow path
-            // on zeros (the CPU path above does not use it).
+            // on zeros (the CPU kernel does not use it).
             let denom = self.v.clamp_min(1e-30).sqrt_().g_mul_scalar_(step.inv_sqrt_c2 as f64).g_add_scalar_(self.eps);
             let _ = self.flat.addcdiv_(&(&self.m * (-(step.lr_c1 as f64))), &denom);
         });
@@ -1277,6 +1283,36 @@ mod tests {
             opt.step();
         }
         assert_eq!((to_vec(&norm.mean), to_vec(&norm.var)), (m, v));
+    }
+
+    /// The tensor-op step (taken on a GPU) and the CPU kernel move the same parameters by
+    /// the same amounts over several steps, including a parameter without a gradient.
+    #[test]
+    fn adam_on_any_device_steps_as_the_cpu_kernel_does() {
+        let first = WorkerNet::new(&spec(), 1, Device::Cpu);
+        let (params, start) = (first.member_params(0), to_vec(&first.actor_flat));
+        let run = |tensor_ops: bool| {
+            let mut net = WorkerNet::new(&spec(), 1, Device::Cpu);
+            net.load_member_params(0, &params).unwrap();
+            let mut opt = Adam::new(&net.actor_flat, sorted_variables(&net.actor_vs, ""), 1e-2);
+            let x = Tensor::ones([1, 4, 16], (Kind::Float, Device::Cpu));
+            for _ in 0..5 {
+                opt.zero_grad();
+                (net.act(&x) - 0.5).square().mean(Kind::Float).backward();
+                if tensor_ops {
+                    opt.home_gradients();
+                    let step = opt.next_step();
+                    opt.step_with_tensor_ops(&step);
+                } else {
+                    opt.step();
+                }
+            }
+            to_vec(&net.actor_flat)
+        };
+        let (kernel, ops) = (run(false), run(true));
+        let gap = |a: &[f32], b: &[f32]| a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0f32, f32::max);
+        assert!(gap(&kernel, &start) > 1e-3, "the steps did not move the parameters");
+        assert!(gap(&kernel, &ops) < 1e-5, "the two steps differ by {}", gap(&kernel, &ops));
     }
 
     #[test]

@@ -6,6 +6,7 @@
 
 mod bench;
 mod bench_experiment;
+mod doctor;
 mod eval;
 mod experiment;
 mod plot;
@@ -118,6 +119,8 @@ enum Command {
     /// A stand-in actor for the transport benchmark.
     #[command(hide = true)]
     BenchEcho(transport_bench::EchoArgs),
+    /// What this build and machine can do: libtorch and CUDA, MuJoCo, headless rendering.
+    Doctor,
     /// Print the resolved config (embedded default, or a file, with --set overrides).
     Config {
         #[arg(long)]
@@ -227,6 +230,7 @@ fn run(cli: Cli) -> Result<i32> {
             })
         }
         Command::Render(a) => render::run(a).map(|_| 0),
+        Command::Doctor => doctor::run().map(|_| 0),
         Command::Bench(a) => bench::run(a).map(|_| 0),
         Command::Plot(a) => plot::run(a).map(|_| 0),
         Command::Eval(a) => eval::run(a).map(|_| 0),

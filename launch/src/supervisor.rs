@@ -212,6 +212,8 @@ pub fn train(args: TrainArgs) -> Result<i32> {
     if let Some(endpoint) = &cfg.runtime.listen {
         protocol::remote::Admission::of(&cfg.runtime)?.check(endpoint)?;
     }
+    // A device this build or machine does not have (net.device = "cuda").
+    adrl_learner::device::device_of(&cfg)?;
     let resume = args.resume.is_some();
     if resume {
         // Refuse a corrupt or incompatible checkpoint here, before any process starts.

@@ -6,6 +6,7 @@ pub mod algorithms;
 pub mod attention;
 pub mod checkpoint;
 pub mod combine;
+pub mod device;
 pub mod evaluation;
 pub mod onpolicy;
 pub mod policy;

@@ -80,6 +80,11 @@ impl StepOutcome {
     }
 }
 
+/// The linked MuJoCo library's version (`adrl doctor`).
+pub fn mujoco_version() -> &'static str {
+    mujoco_rs::mujoco_version()
+}
+
 pub struct MultiViewEnv {
     cfg: EnvConfig,
     scene: Scene,

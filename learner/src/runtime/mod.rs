@@ -26,7 +26,7 @@ use adrl_common::envs::MultiViewEnv;
 use adrl_common::protocol::{
     self, Control, ControlKind, MAX_ACTION, PROTOCOL_VERSION, ParamPublisher, RunChannels, Stage, flags,
 };
-use anyhow::{Context, Result, bail};
+use anyhow::{Context, Result};
 use rand::{SeedableRng, rngs::StdRng};
 use tch::Device;
 
@@ -103,15 +103,6 @@ fn open_append(path: &Path) -> Result<std::fs::File> {
         .with_context(|| format!("cannot open {}", path.display()))
 }
 
-/// The training device of `net.device`.
-pub fn device_of(cfg: &Config) -> Result<Device> {
-    Ok(match cfg.net.device.as_str() {
-        "cuda" if tch::Cuda::is_available() => Device::Cuda(0),
-        "cuda" => bail!("net.device = \"cuda\" but libtorch sees no CUDA device; set net.device = \"cpu\""),
-        _ => Device::Cpu,
-    })
-}
-
 /// eps of every actor, as the method sets it now.
 fn exploration_levels(method: &dyn algorithms::Method, views: usize) -> Vec<f64> {
     (0..views).map(|w| method.exploration(w)).collect()
@@ -126,7 +117,7 @@ struct Outbox {
 
 impl Learner {
     pub fn new(cfg: &Config, run_id: &str, run_dir: &Path, resume: bool) -> Result<Learner> {
-        let device = device_of(cfg)?;
+        let device = crate::device::device_of(cfg)?;
         // Before libtorch starts its threads: they inherit the setting.
         adrl_common::nets::flush_denormals();
         tch::set_num_threads(cfg.net.intra_op_threads());
