@@ -542,6 +542,10 @@ pub struct RuntimeConfig {
     /// How long an actor waits for the learner before it gives up and exits (long enough
     /// for a paper-scale checkpoint, during which the learner sends nothing).
     pub learner_deadline_ms: u64,
+    /// The same for an actor on another host (`adrl actor --connect`): it has no supervisor
+    /// to start it again, so it waits out a learner restart or a partition longer (zenoh
+    /// reconnects by itself when the link returns) and says what it waits for meanwhile.
+    pub remote_learner_deadline_ms: u64,
     /// Checkpoint every this many ticks (0 = only at the end).
     pub checkpoint_every_ticks: u64,
     /// Keep the replay memories in checkpoints (large at paper scale).
@@ -705,6 +709,7 @@ impl Default for RuntimeConfig {
             actor_deadline_ms: 3000,
             start_wait_ms: 30_000,
             learner_deadline_ms: 60_000,
+            remote_learner_deadline_ms: 600_000,
             checkpoint_every_ticks: 10_000,
             checkpoint_replay: false,
             overlap_updates: true,
@@ -832,6 +837,7 @@ impl Config {
         v.at_least("runtime.param_every_updates", rt.param_every_updates, 1);
         v.at_least("runtime.actor_deadline_ms", rt.actor_deadline_ms, 1);
         v.at_least("runtime.learner_deadline_ms", rt.learner_deadline_ms, 1);
+        v.at_least("runtime.remote_learner_deadline_ms", rt.remote_learner_deadline_ms, 1);
         if let Some(msg) = v.first {
             return Err(msg);
         }

@@ -413,6 +413,9 @@ impl ActorEndpoint {
             .with(zenoh::handlers::RingChannel::new(1))
             .wait()
             .map_err(zerr("params subscriber"))?;
+        // Retry with backoff (0.2 s doubling to 2 s), saying what it waits for when the wait
+        // has doubled since the last note (the learner may start or restart after us).
+        let (mut pause, mut next_note) = (Duration::from_millis(200), Duration::from_secs(5));
         let config = loop {
             let replies = session
                 .get(key(run_id, "config"))
@@ -431,7 +434,16 @@ impl ActorEndpoint {
                     timeout.as_secs_f64()
                 );
             }
-            std::thread::sleep(Duration::from_millis(200));
+            if t0.elapsed() >= next_note {
+                eprintln!(
+                    "actor {view}: waiting for the learner of run '{run_id}' at {endpoint} to answer ({:.0} s; gives up after {:.0} s)",
+                    t0.elapsed().as_secs_f64(),
+                    timeout.as_secs_f64()
+                );
+                next_note = t0.elapsed() * 2;
+            }
+            std::thread::sleep(pause);
+            pause = (pause * 2).min(Duration::from_secs(2));
         };
         let first_params = session
             .get(key(run_id, &format!("params/{view}")))
