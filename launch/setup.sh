@@ -105,7 +105,7 @@ if [ "$ADRL_CUDA" = 1 ]; then
   say "CUDA build: cargo builds into target/cuda/ (the CPU build in target/ is untouched); check it with target/cuda/release/adrl doctor"
 fi
 export MUJOCO_DYNAMIC_LINK_DIR="$MUJOCO_DIR/lib"
-# The binaries carry rpaths (see common/build.rs); this covers tools run outside cargo too.
+# The binaries carry rpaths (.cargo/config.toml, or RUSTFLAGS above); this covers tools run outside cargo too.
 export LD_LIBRARY_PATH="$LIBTORCH/lib:$MUJOCO_DYNAMIC_LINK_DIR${LD_LIBRARY_PATH:+:$LD_LIBRARY_PATH}"
 # Fewer malloc trims: measured ~30% faster large train steps with libtorch.
 export GLIBC_TUNABLES="${GLIBC_TUNABLES:-glibc.malloc.mmap_max=0:glibc.malloc.trim_threshold=17179869184}"

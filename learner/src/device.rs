@@ -33,7 +33,7 @@ impl TorchBuild {
     pub fn detect() -> TorchBuild {
         let maps = std::fs::read_to_string("/proc/self/maps").unwrap_or_default();
         let loaded = |name: &str| maps.lines().filter_map(|l| l.split_whitespace().nth(5)).find(|p| p.ends_with(name));
-        // Touch libtorch first so it is mapped even if nothing has called it yet.
+        // at::hasCUDA: libtorch_cuda loaded and registered its hooks (or the maps show it).
         let cuda_linked = tch::utils::has_cuda();
         let cpu_lib = loaded("/libtorch_cpu.so").map(str::to_owned);
         let lib_dir = cpu_lib.as_deref().and_then(|p| p.rsplit_once('/')).map(|(d, _)| d.to_owned());
