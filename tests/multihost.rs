@@ -323,3 +323,176 @@ fn a_partition_a_hung_remote_actor_and_a_learner_restart_are_survived_and_healed
     drop(hosts);
     assert!(shm_left(run_id).is_empty(), "shared memory left: {:?}", shm_left(run_id));
 }
+
+/// One fault of the chaos soak.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+enum Chaos {
+    KillLocalActor,
+    StopLocalActor,
+    KillRemoteActor,
+    StopRemoteActor,
+    Partition,
+    KillLearner,
+}
+
+const CHAOS: [Chaos; 6] = [
+    Chaos::KillLocalActor,
+    Chaos::StopLocalActor,
+    Chaos::KillRemoteActor,
+    Chaos::StopRemoteActor,
+    Chaos::Partition,
+    Chaos::KillLearner,
+];
+
+fn signal(pid: u32, sig: &str) {
+    let _ = Command::new("kill").args([sig, &pid.to_string()]).status();
+}
+
+/// A chaos soak across hosts: for `ADRL_SOAK_SECONDS` (default 600) it kills, stops and
+/// partitions local and remote actors and the learner at random moments (seed
+/// `ADRL_SOAK_SEED`, default 1), one fault at a time, each followed by the run healing
+/// back to four live views (a remote actor that is killed is started again, as its host's
+/// service manager would). Then the run is stopped: every received step was stored once,
+/// no episode breaks, no lockstep divergence, nothing left behind. It prints what it did.
+/// Ten minutes: not in the suite;
+/// `cargo test --release -p adrl-system-tests --test multihost -- --ignored --nocapture chaos`.
+#[test]
+#[ignore]
+fn chaos_soak_across_hosts() {
+    use rand::{RngExt, SeedableRng};
+    let env = |k: &str, d: u64| std::env::var(k).ok().and_then(|v| v.parse().ok()).unwrap_or(d);
+    let (seconds, seed) = (env("ADRL_SOAK_SECONDS", 600), env("ADRL_SOAK_SEED", 1));
+    let run_id = "multihost-chaos";
+    let Some(hosts) = hosts_or_skip("cs") else { return };
+    let out = scratch(run_id);
+    let creds = credentials(&out);
+    let endpoint = "tcp/10.231.7.1:7447";
+    let mut o = tiny_overrides(&out);
+    o.extend(
+        [
+            &format!("runtime.listen=\"{endpoint}\""),
+            "runtime.remote_views=[2, 3]",
+            "runtime.actor_deadline_ms=1500",
+            "runtime.checkpoint_every_ticks=200",
+            "env.observation=\"keypoints\"",
+            "net.vector_encoder=[32]",
+            "adrl.iterations=10000",
+            "adrl.stage_ratio_first=1.0",
+            "run.total_steps=100000000",
+            "run.log_every=50",
+        ]
+        .map(String::from),
+    );
+    let mut train = hosts.exec(&hosts.learner, &["train", "--actors", "4", "--run-id", run_id]);
+    train.env(adrl_common::protocol::remote::CREDENTIALS_ENV, creds("learner"));
+    for s in &o {
+        train.args(["--set", s]);
+    }
+    let run = LiveRun::start(train);
+    run.wait_for("listening on", 0, MINUTE).unwrap_or_else(|| panic!("the learner does not listen:\n{}", run.text()));
+    let start_remote = |w: usize| remote_actor(&hosts, endpoint, run_id, w, &creds(&format!("actor{w}")));
+    let mut remote = vec![(2, start_remote(2)), (3, start_remote(3))];
+    run.wait_for("live 4/4", 0, MINUTE).unwrap_or_else(|| panic!("never four views:\n{}", run.text()));
+    let link = |state: &str| {
+        let out = ip(&["-n", &hosts.remote, "link", "set", "vb-cs", state]).unwrap();
+        assert!(out.status.success(), "ip link set {state}: {}", String::from_utf8_lossy(&out.stderr));
+    };
+    let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
+    let mut done: Vec<(f64, Chaos)> = Vec::new();
+    let t0 = std::time::Instant::now();
+    while t0.elapsed().as_secs() < seconds {
+        std::thread::sleep(Duration::from_secs_f64(rng.random_range(3.0..10.0)));
+        let fault = CHAOS[rng.random_range(0..CHAOS.len())];
+        let (w_local, w_remote) = (rng.random_range(0..2usize), rng.random_range(0..2usize));
+        let from = run.len();
+        // Each fault waits until the run has noticed it; the healing is looked for after that.
+        let noticed = |what: &str| {
+            run.wait_for(what, from, MINUTE)
+                .unwrap_or_else(|| panic!("{fault:?} not noticed ({what}):\n{}", run.text()))
+                .0
+        };
+        let seen = match fault {
+            Chaos::KillLocalActor | Chaos::StopLocalActor => {
+                let (_, pid) = run.actor_pid_newest(w_local).expect("a local actor's pid");
+                if fault == Chaos::KillLocalActor {
+                    signal(pid, "-KILL");
+                    noticed(&format!("actor {w_local} silent for"))
+                } else {
+                    signal(pid, "-STOP");
+                    let i = noticed(&format!("actor {w_local} silent for"));
+                    signal(pid, "-CONT");
+                    i
+                }
+            }
+            Chaos::KillRemoteActor | Chaos::StopRemoteActor => {
+                let (w, r) = &remote[w_remote];
+                let (w, (_, pid)) = (*w, r.actor_pid_newest(*w).expect("a remote actor's pid"));
+                signal(pid, if fault == Chaos::KillRemoteActor { "-KILL" } else { "-STOP" });
+                let i = noticed(&format!("actor {w} silent for"));
+                if fault == Chaos::KillRemoteActor {
+                    // Started again once the learner has masked the dead one (a second
+                    // claimant of a live view is refused).
+                    let _ = std::mem::replace(&mut remote[w_remote], (w, start_remote(w))).1.stop();
+                } else {
+                    signal(pid, "-CONT");
+                }
+                i
+            }
+            Chaos::Partition => {
+                link("down");
+                let i = noticed("live 2/4");
+                std::thread::sleep(Duration::from_secs(2));
+                link("up");
+                i
+            }
+            Chaos::KillLearner => {
+                sigkill(learner_pid(run_id).expect("the learner's pid"));
+                noticed("restarting it from")
+            }
+        };
+        done.push((t0.elapsed().as_secs_f64(), fault));
+        // A remote actor that gave up is started again (its host's service manager).
+        for (w, r) in remote.iter_mut() {
+            if let Ok(Some(_)) = r.child.try_wait() {
+                let w = *w;
+                let _ = std::mem::replace(r, start_remote(w)).stop();
+            }
+        }
+        run.wait_for("live 4/4", seen, 2 * MINUTE).unwrap_or_else(|| {
+            panic!("not healed after {fault:?} at {:.0} s:\n{}", t0.elapsed().as_secs_f64(), run.text())
+        });
+    }
+    let (status, text) = run.stop();
+    assert!(status.success(), "{text}");
+    for (w, r) in remote {
+        let (status, log) = r.wait_exit(Duration::from_secs(30));
+        assert!(status.is_some(), "remote actor {w} did not exit after the run:\n{log}");
+    }
+    let s = summary(&out.join(run_id));
+    for w in 0..4 {
+        let a = &s["actors"][w];
+        assert_eq!(a["stored"], a["received"], "actor {w}: a received step was not stored once: {a}");
+        assert_eq!(a["episode_breaks"], 0, "actor {w}: {a}");
+    }
+    assert_eq!(s["lockstep_divergences"], 0, "{s}");
+    let names = [hosts.learner.clone(), hosts.remote.clone()];
+    drop(hosts);
+    let list = ip(&["netns", "list"]).map(|o| String::from_utf8_lossy(&o.stdout).to_string()).unwrap_or_default();
+    assert!(!list.lines().any(|l| names.iter().any(|n| l.starts_with(n.as_str()))), "a namespace is left: {list}");
+    let left = Command::new("pgrep").args(["-f", &format!("run-id {run_id}")]).output().unwrap();
+    assert!(left.stdout.is_empty(), "processes left: {}", String::from_utf8_lossy(&left.stdout));
+    assert!(shm_left(run_id).is_empty(), "shared memory left: {:?}", shm_left(run_id));
+    let mut counts = std::collections::BTreeMap::new();
+    for (_, f) in &done {
+        *counts.entry(format!("{f:?}")).or_insert(0) += 1;
+    }
+    println!(
+        "chaos soak, seed {seed}, {:.0} s: {} faults {counts:?}; every one healed to 4 live views; env steps {}, ticks {}, updates {}; per actor stored = received {:?}; episode breaks 0; lockstep divergences 0; nothing left behind",
+        t0.elapsed().as_secs_f64(),
+        done.len(),
+        s["env_steps"],
+        s["tick"],
+        s["updates"],
+        (0..4).map(|w| s["actors"][w]["stored"].as_u64().unwrap_or(0)).collect::<Vec<_>>()
+    );
+}

@@ -165,11 +165,18 @@ impl LiveRun {
         self.lines.lock().unwrap().join("\n")
     }
 
-    /// Pid of actor `w`'s newest incarnation, from its "up (pid N" line.
+    /// Pid of actor `w`'s first incarnation from line `from` on, from its "up (pid N" line.
     pub fn actor_pid(&self, w: usize, from: usize, timeout: std::time::Duration) -> Option<(usize, u32)> {
         let (i, l) = self.wait_for(&format!("actor {w}: up (pid "), from, timeout)?;
-        let pid = l.split("(pid ").nth(1)?.split(',').next()?.trim().parse().ok()?;
-        Some((i, pid))
+        Some((i, pid_of_up_line(&l)?))
+    }
+
+    /// Pid of actor `w`'s newest incarnation so far (its last "up (pid N" line).
+    pub fn actor_pid_newest(&self, w: usize) -> Option<(usize, u32)> {
+        let needle = format!("actor {w}: up (pid ");
+        let lines = self.lines.lock().unwrap();
+        let (i, l) = lines.iter().enumerate().rev().find(|(_, l)| l.contains(&needle))?;
+        Some((i, pid_of_up_line(l)?))
     }
 
     /// Wait up to `timeout` for the process to exit by itself (None: it still ran, and was
@@ -195,6 +202,10 @@ impl LiveRun {
         std::thread::sleep(std::time::Duration::from_millis(100));
         (status, self.text())
     }
+}
+
+fn pid_of_up_line(l: &str) -> Option<u32> {
+    l.split("(pid ").nth(1)?.split(',').next()?.trim().parse().ok()
 }
 
 /// Every markdown table of `md` renders: a heading or a paragraph before it, then a header
