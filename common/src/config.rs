@@ -332,6 +332,8 @@ impl Config {
             c.net.lockstep_update_threads = 1;
             c.runtime.start_wait_ms = 0;
             c.runtime.listen = None;
+            c.runtime.tls_certificate = None;
+            c.runtime.tls_private_key = None;
             c.runtime.remote_views.clear();
             c.runtime.zenoh_config = None;
             c.runtime.insecure = false;
@@ -554,9 +556,15 @@ pub struct RuntimeConfig {
     /// update's worth of `ddpg.updates_per_tick`); false: each tick waits for the updates
     /// due before it (the update of one tick still overlaps the actors' next step).
     pub overlap_updates: bool,
-    /// Endpoint (`tcp/HOST:PORT`) the learner listens on for actors on other hosts, over
-    /// zenoh; absent = no port is opened (all actors local, over iceoryx2).
+    /// Endpoint (`tcp/HOST:PORT`, or `tls/HOST:PORT` encrypted) the learner listens on for
+    /// actors on other hosts, over zenoh; absent = no port is opened (all actors local,
+    /// over iceoryx2).
     pub listen: Option<String>,
+    /// A `tls/` listen endpoint's certificate (PEM; its subject names the learner's host as
+    /// the actors connect to it) and private key (PEM). Actors check it with
+    /// `adrl actor --tls-root-ca` (the CA that signed it).
+    pub tls_certificate: Option<PathBuf>,
+    pub tls_private_key: Option<PathBuf>,
     /// Views whose actors run on other hosts (`adrl actor --connect`): the supervisor does
     /// not start them here. Needs `listen`.
     pub remote_views: Vec<usize>,
@@ -714,6 +722,8 @@ impl Default for RuntimeConfig {
             checkpoint_replay: false,
             overlap_updates: true,
             listen: None,
+            tls_certificate: None,
+            tls_private_key: None,
             remote_views: Vec::new(),
             zenoh_config: None,
             insecure: false,
@@ -910,6 +920,21 @@ impl Config {
         }
         if let Some(l) = &rt.listen {
             crate::protocol::remote::check_endpoint(l).map_err(|e| format!("runtime.listen: {e}"))?;
+        }
+        let tls_listen = rt.listen.as_deref().is_some_and(|l| l.starts_with("tls/"));
+        match (&rt.tls_certificate, &rt.tls_private_key) {
+            (Some(_), Some(_)) if !tls_listen => {
+                return Err("runtime.tls_certificate is set but runtime.listen is not a tls/HOST:PORT endpoint: write tls/ there, or leave the TLS keys out".into());
+            }
+            (None, None) if tls_listen && rt.zenoh_config.is_none() => {
+                return Err("runtime.listen is a tls/ endpoint: set runtime.tls_certificate and runtime.tls_private_key (PEM files), or give them in runtime.zenoh_config".into());
+            }
+            (Some(_), None) | (None, Some(_)) => {
+                return Err(
+                    "runtime.tls_certificate and runtime.tls_private_key go together: set both or neither".into()
+                );
+            }
+            _ => {}
         }
         if let Some(&v) = rt.remote_views.iter().find(|&&v| v >= r.actors) {
             return Err(format!("runtime.remote_views has view {v}, but the run has views 0..{}", r.actors));
@@ -1118,6 +1143,22 @@ mod tests {
         b.ddpg.batch_size = 64;
         let d = a.learning_difference(&b).expect("a learning setting differs");
         assert!(d.contains("ddpg") && d.contains("batch_size"), "{d}");
+    }
+
+    #[test]
+    fn a_tls_endpoint_and_its_certificate_go_together() {
+        let load = |sets: &[&str]| Config::load(None, &sets.iter().map(|s| s.to_string()).collect::<Vec<_>>());
+        let (cert, key) = ("runtime.tls_certificate=\"c.pem\"", "runtime.tls_private_key=\"k.pem\"");
+        let tls = "runtime.listen=\"tls/127.0.0.1:7447\"";
+        assert!(load(&[tls, cert, key]).is_ok());
+        for (sets, needle) in [
+            (vec![tls], "runtime.tls_certificate"),
+            (vec!["runtime.listen=\"tcp/127.0.0.1:7447\"", cert, key], "tls/HOST:PORT"),
+            (vec![tls, cert], "set both or neither"),
+        ] {
+            let err = load(&sets).unwrap_err().to_string();
+            assert!(err.contains(needle) && err.lines().count() == 1, "{sets:?}: {err}");
+        }
     }
 
     #[test]

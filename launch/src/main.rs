@@ -47,7 +47,7 @@ enum Command {
     /// on another host (--connect to a learner with runtime.listen; see the README).
     Actor {
         /// The run's folder (local actors, started by `train`).
-        #[arg(long, required_unless_present = "connect", conflicts_with_all = ["connect", "run_id", "zenoh_config"])]
+        #[arg(long, required_unless_present = "connect", conflicts_with_all = ["connect", "run_id", "zenoh_config", "tls_root_ca"])]
         run_dir: Option<PathBuf>,
         /// The learner's endpoint, tcp/HOST:PORT (its runtime.listen).
         #[arg(long, requires = "run_id", value_name = "tcp/HOST:PORT")]
@@ -68,6 +68,9 @@ enum Command {
         /// $ADRL_ZENOH_CREDENTIALS); the learner admits those its own file lists.
         #[arg(long, requires = "connect")]
         credentials: Option<PathBuf>,
+        /// The CA (PEM) that signed the learner's certificate, for a tls/HOST:PORT learner.
+        #[arg(long, requires = "connect")]
+        tls_root_ca: Option<PathBuf>,
     },
     /// A network peer that claims a view: it sends hellos for it for a while (the tests of
     /// the learner's refusals; a real actor refuses a view it is not granted by itself).
@@ -171,8 +174,10 @@ fn run(cli: Cli) -> Result<i32> {
         Command::Claim { connect, run_id, view, seconds } => {
             let auth = adrl_common::protocol::remote::Auth::actor(None)?;
             let timeout = std::time::Duration::from_secs(30);
-            let (e, _) =
-                adrl_common::protocol::remote::ActorEndpoint::connect(&connect, None, &auth, &run_id, view, timeout)?;
+            let tls = adrl_common::protocol::remote::Tls::None;
+            let (e, _) = adrl_common::protocol::remote::ActorEndpoint::connect(
+                &connect, None, &auth, &tls, &run_id, view, timeout,
+            )?;
             let t0 = std::time::Instant::now();
             while t0.elapsed().as_secs_f64() < seconds {
                 e.send_hello(view)?;
@@ -180,7 +185,7 @@ fn run(cli: Cli) -> Result<i32> {
             }
             Ok(0)
         }
-        Command::Actor { run_dir, connect, run_id, id, zenoh_config, connect_timeout, credentials } => {
+        Command::Actor { run_dir, connect, run_id, id, zenoh_config, connect_timeout, credentials, tls_root_ca } => {
             let (cfg, run_id, transport) = match (run_dir.as_ref(), connect) {
                 (Some(dir), _) => {
                     let (cfg, run_id) = run_folder(dir)?;
@@ -193,10 +198,16 @@ fn run(cli: Cli) -> Result<i32> {
                         "--connect-timeout must be a positive number of seconds"
                     );
                     let auth = adrl_common::protocol::remote::Auth::actor(credentials.as_deref())?;
+                    let tls = adrl_common::protocol::remote::Tls::actor(
+                        &endpoint,
+                        tls_root_ca.as_deref(),
+                        zenoh_config.as_deref(),
+                    )?;
                     let (e, text) = adrl_common::protocol::remote::ActorEndpoint::connect(
                         &endpoint,
                         zenoh_config.as_deref(),
                         &auth,
+                        &tls,
                         &run_id,
                         id,
                         std::time::Duration::from_secs_f64(connect_timeout),

@@ -8,7 +8,7 @@ use std::os::unix::net::{UnixListener, UnixStream};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
-use adrl_common::protocol::remote::{ActorEndpoint, Admission, Auth, LearnerEndpoint, decode};
+use adrl_common::protocol::remote::{ActorEndpoint, Admission, Auth, LearnerEndpoint, Tls, decode};
 use adrl_common::protocol::{self, Control, ControlKind, PROTOCOL_VERSION, RunChannels, StepHeader};
 use anyhow::{Context, Result, bail};
 
@@ -59,7 +59,8 @@ pub fn echo(a: EchoArgs) -> Result<()> {
         }
     }
     if let Some(endpoint) = a.zenoh {
-        let (e, _) = ActorEndpoint::connect(&endpoint, None, &Auth::None, &a.run_id, a.id, Duration::from_secs(30))?;
+        let (e, _) =
+            ActorEndpoint::connect(&endpoint, None, &Auth::None, &Tls::None, &a.run_id, a.id, Duration::from_secs(30))?;
         let mut param_version = 0;
         let t0 = Instant::now();
         while t0.elapsed() < Duration::from_secs(120) {
@@ -302,7 +303,7 @@ fn zenoh_rows(n: usize, frame_bytes: usize, ticks: usize, blob_floats: usize) ->
     let run_id = format!("bench-zenoh-{}", std::process::id());
     let endpoint = format!("tcp/127.0.0.1:{}", 20000 + std::process::id() % 20000);
     let all: Vec<usize> = (0..n).collect();
-    let loopback = Admission { zenoh_config: None, auth: Auth::None, insecure: false };
+    let loopback = Admission { zenoh_config: None, auth: Auth::None, tls: Tls::None, insecure: false };
     let learner = LearnerEndpoint::open(&endpoint, &loopback, &run_id, n.max(1), String::new(), &all)?;
     let extra = [
         "--run-id".to_string(),

@@ -16,7 +16,7 @@
 //! A message is [u32 LE header length | bincode header | payload]; anything that does not
 //! decode is rejected and counted like a foreign iceoryx2 sample.
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
@@ -51,12 +51,75 @@ pub fn key(run_id: &str, what: &str) -> String {
 
 /// Check an endpoint the way the config and the command line take it: `tcp/HOST:PORT`.
 pub fn check_endpoint(endpoint: &str) -> Result<(), String> {
-    let Some(addr) = endpoint.strip_prefix("tcp/") else {
-        return Err(format!("'{endpoint}' is not a TCP endpoint; write tcp/HOST:PORT (e.g. tcp/0.0.0.0:7447)"));
+    let Some(addr) = endpoint.strip_prefix("tcp/").or_else(|| endpoint.strip_prefix("tls/")) else {
+        return Err(format!(
+            "'{endpoint}' is not a TCP endpoint; write tcp/HOST:PORT (e.g. tcp/0.0.0.0:7447), or tls/HOST:PORT encrypted"
+        ));
     };
     match addr.rsplit_once(':') {
         Some((host, port)) if !host.is_empty() && port.parse::<u16>().is_ok_and(|p| p > 0) => Ok(()),
-        _ => Err(format!("'{endpoint}' has no HOST:PORT after tcp/; write tcp/HOST:PORT (e.g. tcp/10.0.0.1:7447)")),
+        _ => {
+            Err(format!("'{endpoint}' has no HOST:PORT after its scheme; write tcp/HOST:PORT (e.g. tcp/10.0.0.1:7447)"))
+        }
+    }
+}
+
+/// TLS on a zenoh session (a `tls/HOST:PORT` endpoint): the learner presents a certificate,
+/// an actor checks it against the CA that signed it. It encrypts and authenticates the
+/// learner; the actors are still authenticated by their credentials.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub enum Tls {
+    #[default]
+    None,
+    Listen {
+        certificate: PathBuf,
+        private_key: PathBuf,
+    },
+    Connect {
+        root_ca: PathBuf,
+    },
+}
+
+impl Tls {
+    /// The learner's, from `runtime.tls_certificate` and `runtime.tls_private_key`.
+    pub fn of(runtime: &crate::config::RuntimeConfig) -> Tls {
+        match (&runtime.tls_certificate, &runtime.tls_private_key) {
+            (Some(c), Some(k)) => Tls::Listen { certificate: c.clone(), private_key: k.clone() },
+            _ => Tls::None,
+        }
+    }
+
+    /// An actor's: `--tls-root-ca`, which a tls/ endpoint needs unless the user's zenoh
+    /// config file gives it.
+    pub fn actor(endpoint: &str, root_ca: Option<&Path>, zenoh_config: Option<&Path>) -> Result<Tls> {
+        match root_ca {
+            Some(f) if !endpoint.starts_with("tls/") => {
+                bail!("--tls-root-ca {} is for a tls/HOST:PORT learner; {endpoint} is not one", f.display())
+            }
+            Some(f) => Ok(Tls::Connect { root_ca: f.to_path_buf() }),
+            None if endpoint.starts_with("tls/") && zenoh_config.is_none() => bail!(
+                "--connect {endpoint} is encrypted: give --tls-root-ca FILE (the PEM of the CA that signed the learner's certificate)"
+            ),
+            None => Ok(Tls::None),
+        }
+    }
+
+    fn settings(&self) -> Result<Vec<(&'static str, String)>> {
+        let readable = |what: &str, f: &Path| -> Result<String> {
+            std::fs::metadata(f)
+                .map_err(|e| anyhow!("{what} {} cannot be read ({e}); give an existing PEM file", f.display()))?;
+            Ok(serde_json::to_string(f)?)
+        };
+        Ok(match self {
+            Tls::None => vec![],
+            Tls::Listen { certificate, private_key } => vec![
+                ("transport/link/tls/listen_certificate", readable("runtime.tls_certificate", certificate)?),
+                ("transport/link/tls/listen_private_key", readable("runtime.tls_private_key", private_key)?),
+            ],
+            Tls::Connect { root_ca } => {
+                vec![("transport/link/tls/root_ca_certificate", readable("--tls-root-ca", root_ca)?)]
+            }
+        })
     }
 }
 
@@ -141,6 +204,7 @@ impl Auth {
 pub struct Admission<'a> {
     pub zenoh_config: Option<&'a Path>,
     pub auth: Auth,
+    pub tls: Tls,
     pub insecure: bool,
 }
 
@@ -150,6 +214,7 @@ impl Admission<'_> {
         Ok(Admission {
             zenoh_config: runtime.zenoh_config.as_deref(),
             auth: Auth::learner(None)?,
+            tls: Tls::of(runtime),
             insecure: runtime.insecure,
         })
     }
@@ -159,7 +224,7 @@ impl Admission<'_> {
     /// file, and `runtime.insecure` not set. Returns the session config otherwise.
     pub fn check(&self, endpoint: &str) -> Result<zenoh::Config> {
         check_endpoint(endpoint).map_err(|e| anyhow!("runtime.listen: {e}"))?;
-        let c = session_config(self.zenoh_config, "peer", &[endpoint], &[], &self.auth)?;
+        let c = session_config(self.zenoh_config, "peer", &[endpoint], &[], &self.auth, &self.tls)?;
         if !is_loopback(endpoint) && !self.insecure && self.auth == Auth::None && !file_secures(&c) {
             bail!(
                 "runtime.listen = \"{endpoint}\" is reachable from the network and nothing authenticates the actors: give credentials ({CREDENTIALS_ENV}=FILE, one user:password per remote actor) or set runtime.insecure = true"
@@ -186,16 +251,19 @@ fn read_credentials(f: &Path) -> Result<Vec<(String, String)>> {
 
 /// Whether `endpoint`'s host is this host's loopback (nothing off the host can reach it).
 pub fn is_loopback(endpoint: &str) -> bool {
-    let host = endpoint.strip_prefix("tcp/").and_then(|a| a.rsplit_once(':')).map(|(h, _)| h).unwrap_or("");
+    let addr = endpoint.strip_prefix("tcp/").or_else(|| endpoint.strip_prefix("tls/"));
+    let host = addr.and_then(|a| a.rsplit_once(':')).map(|(h, _)| h).unwrap_or("");
     let host = host.trim_start_matches('[').trim_end_matches(']');
     host == "localhost" || host.parse::<std::net::IpAddr>().is_ok_and(|ip| ip.is_loopback())
 }
 
 /// Whether a zenoh config file of the user's sets up authentication or encryption itself.
 fn file_secures(c: &zenoh::Config) -> bool {
-    ["transport/auth/usrpwd/dictionary_file", "transport/link/tls/listen_private_key"]
-        .iter()
-        .any(|k| c.get_json(k).is_ok_and(|v| v != "null" && v != "\"\""))
+    let set = |k: &str| c.get_json(k).is_ok_and(|v| v != "null" && v != "\"\"" && v != "false");
+    // TLS authenticates the actors only with client certificates (mTLS); without, it
+    // encrypts, and any peer that reaches the port may still connect.
+    set("transport/auth/usrpwd/dictionary_file")
+        || (set("transport/link/tls/listen_private_key") && set("transport/link/tls/enable_mtls"))
 }
 
 /// A zenoh session's config: the user's file (TLS, authentication) if given, our mode
@@ -207,6 +275,7 @@ fn session_config(
     listen: &[&str],
     connect: &[&str],
     auth: &Auth,
+    tls: &Tls,
 ) -> Result<zenoh::Config> {
     let mut c = match file {
         Some(f) => zenoh::Config::from_file(f)
@@ -231,7 +300,7 @@ fn session_config(
             ("transport/auth/usrpwd/password", serde_json::to_string(password)?),
         ],
     };
-    for (k, v) in auth_settings {
+    for (k, v) in auth_settings.into_iter().chain(tls.settings()?) {
         c.insert_json5(k, &v).map_err(|e| anyhow!("zenoh config {k}: {e}"))?;
     }
     Ok(c)
@@ -382,12 +451,13 @@ impl ActorEndpoint {
         endpoint: &str,
         zenoh_config: Option<&Path>,
         auth: &Auth,
+        tls: &Tls,
         run_id: &str,
         view: usize,
         timeout: Duration,
     ) -> Result<(ActorEndpoint, String)> {
         check_endpoint(endpoint).map_err(|e| anyhow!("--connect: {e}"))?;
-        let mut c = session_config(zenoh_config, "client", &[], &[endpoint], auth)?;
+        let mut c = session_config(zenoh_config, "client", &[], &[endpoint], auth, tls)?;
         // Keep trying to reach the learner for `timeout` (it may start after us).
         let ms = timeout.as_millis().max(1000) as u64;
         c.insert_json5("connect/timeout_ms", &ms.to_string()).map_err(|e| anyhow!("zenoh config timeout: {e}"))?;
@@ -556,6 +626,7 @@ mod tests {
     fn endpoints_are_checked_with_a_fix() {
         assert!(check_endpoint("tcp/10.0.0.1:7447").is_ok());
         assert!(check_endpoint("tcp/[::1]:7447").is_ok());
+        assert!(check_endpoint("tls/10.0.0.1:7447").is_ok());
         for bad in ["10.0.0.1:7447", "udp/1.2.3.4:5", "tcp/1.2.3.4", "tcp/:7447", "tcp/h:0", "tcp/h:99999"] {
             let e = check_endpoint(bad).unwrap_err();
             assert!(e.contains("tcp/HOST:PORT"), "{bad}: {e}");
@@ -572,10 +643,12 @@ mod tests {
             ("tcp/0.0.0.0:7447", false),
             ("tcp/10.231.7.1:7447", false),
             ("tcp/[::]:7447", false),
+            ("tls/127.0.0.1:7447", true),
+            ("tls/10.231.7.1:7447", false),
         ] {
             assert_eq!(is_loopback(ep), lo, "{ep}");
         }
-        let open = |insecure| Admission { zenoh_config: None, auth: Auth::None, insecure };
+        let open = |insecure| Admission { zenoh_config: None, auth: Auth::None, tls: Tls::None, insecure };
         let e = open(false).check("tcp/0.0.0.0:7447").unwrap_err().to_string();
         assert!(e.contains("ADRL_ZENOH_CREDENTIALS") && e.contains("runtime.insecure = true"), "{e}");
         assert!(open(true).check("tcp/0.0.0.0:7447").is_ok());
@@ -584,7 +657,12 @@ mod tests {
         std::fs::create_dir_all(&dir).unwrap();
         let file = dir.join("actors.txt");
         std::fs::write(&file, "# one line per remote actor\nactor2:s3cret\n\nactor3:other\n").unwrap();
-        let with = Admission { zenoh_config: None, auth: Auth::learner(Some(&file)).unwrap(), insecure: false };
+        let with = Admission {
+            zenoh_config: None,
+            auth: Auth::learner(Some(&file)).unwrap(),
+            tls: Tls::None,
+            insecure: false,
+        };
         assert!(with.check("tcp/0.0.0.0:7447").is_ok());
         assert_eq!(Auth::actor(Some(&file)).unwrap(), Auth::User { user: "actor2".into(), password: "s3cret".into() });
         std::fs::write(&file, "actor2\n").unwrap();
@@ -605,17 +683,116 @@ mod tests {
         std::fs::create_dir_all(&dir).unwrap();
         let dictionary = dir.join("learner.txt");
         std::fs::write(&dictionary, "actor2:s3cret\n").unwrap();
-        let admission =
-            Admission { zenoh_config: None, auth: Auth::learner(Some(&dictionary)).unwrap(), insecure: false };
+        let admission = Admission {
+            zenoh_config: None,
+            auth: Auth::learner(Some(&dictionary)).unwrap(),
+            tls: Tls::None,
+            insecure: false,
+        };
         let _learner = LearnerEndpoint::open(&ep, &admission, &run, 4, "[run]\nactors = 4\n".into(), &[2]).unwrap();
         let right = Auth::User { user: "actor2".into(), password: "s3cret".into() };
-        let (_, config) = ActorEndpoint::connect(&ep, None, &right, &run, 2, Duration::from_secs(10)).unwrap();
+        let (_, config) =
+            ActorEndpoint::connect(&ep, None, &right, &Tls::None, &run, 2, Duration::from_secs(10)).unwrap();
         assert!(config.contains("actors = 4"));
         for wrong in [Auth::User { user: "actor2".into(), password: "guess".into() }, Auth::None] {
-            let e = ActorEndpoint::connect(&ep, None, &wrong, &run, 2, Duration::from_secs(2));
+            let e = ActorEndpoint::connect(&ep, None, &wrong, &Tls::None, &run, 2, Duration::from_secs(2));
             let e = e.err().unwrap_or_else(|| panic!("{wrong:?} was admitted")).to_string();
             assert!(e.contains("credentials"), "{e}");
         }
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    /// A CA and a learner certificate for 127.0.0.1 signed by it, made with the openssl
+    /// command; None (the test says it is skipped) where there is no openssl.
+    fn test_certificates(dir: &Path) -> Option<(PathBuf, PathBuf, PathBuf)> {
+        let openssl = |args: &[&str]| {
+            std::process::Command::new("openssl").args(args).current_dir(dir).output().is_ok_and(|o| o.status.success())
+        };
+        std::fs::write(dir.join("san.ext"), "subjectAltName=IP:127.0.0.1\n").unwrap();
+        let ok = openssl(&[
+            "req",
+            "-x509",
+            "-newkey",
+            "rsa:2048",
+            "-nodes",
+            "-keyout",
+            "ca.key",
+            "-out",
+            "ca.pem",
+            "-days",
+            "2",
+            "-subj",
+            "/CN=adrl-test-ca",
+        ]) && openssl(&[
+            "req",
+            "-newkey",
+            "rsa:2048",
+            "-nodes",
+            "-keyout",
+            "learner.key",
+            "-out",
+            "learner.csr",
+            "-subj",
+            "/CN=127.0.0.1",
+        ]) && openssl(&[
+            "x509",
+            "-req",
+            "-in",
+            "learner.csr",
+            "-CA",
+            "ca.pem",
+            "-CAkey",
+            "ca.key",
+            "-CAcreateserial",
+            "-out",
+            "learner.pem",
+            "-days",
+            "2",
+            "-extfile",
+            "san.ext",
+        ]) && openssl(&[
+            "req",
+            "-x509",
+            "-newkey",
+            "rsa:2048",
+            "-nodes",
+            "-keyout",
+            "other.key",
+            "-out",
+            "other-ca.pem",
+            "-days",
+            "2",
+            "-subj",
+            "/CN=someone-else",
+        ]);
+        ok.then(|| (dir.join("learner.pem"), dir.join("learner.key"), dir.join("ca.pem")))
+    }
+
+    #[test]
+    fn over_tls_an_actor_that_trusts_the_learners_ca_joins_and_one_that_does_not_is_refused() {
+        let dir = std::env::temp_dir().join(format!("adrl-tls-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let Some((certificate, private_key, ca)) = test_certificates(&dir) else {
+            println!("skipped: no openssl command to make the test's certificates");
+            return;
+        };
+        let port = 19447 + (std::process::id() % 1000) as u16;
+        let ep = format!("tls/127.0.0.1:{port}");
+        let run = format!("s{}", std::process::id());
+        let tls = Tls::Listen { certificate, private_key };
+        let admission = Admission { zenoh_config: None, auth: Auth::None, tls, insecure: false };
+        let _learner = LearnerEndpoint::open(&ep, &admission, &run, 4, "[run]\nactors = 4\n".into(), &[2]).unwrap();
+        let trusted = Tls::actor(&ep, Some(&ca), None).unwrap();
+        let (_, config) =
+            ActorEndpoint::connect(&ep, None, &Auth::None, &trusted, &run, 2, Duration::from_secs(10)).unwrap();
+        assert!(config.contains("actors = 4"), "the config over TLS: {config}");
+        let stranger = Tls::Connect { root_ca: dir.join("other-ca.pem") };
+        let e = ActorEndpoint::connect(&ep, None, &Auth::None, &stranger, &run, 2, Duration::from_secs(2));
+        assert!(e.is_err(), "an actor that does not trust the learner's CA connected");
+        // A tls/ endpoint without a CA, and a CA for a tcp/ one, are refused in one line.
+        let e = Tls::actor(&ep, None, None).unwrap_err().to_string();
+        assert!(e.contains("--tls-root-ca"), "{e}");
+        assert!(Tls::actor("tcp/127.0.0.1:7447", Some(&ca), None).is_err());
         std::fs::remove_dir_all(&dir).unwrap();
     }
 
@@ -624,10 +801,11 @@ mod tests {
         let port = 17447 + (std::process::id() % 1000) as u16;
         let ep = format!("tcp/127.0.0.1:{port}");
         let run = format!("t{}", std::process::id());
-        let open = Admission { zenoh_config: None, auth: Auth::None, insecure: false };
+        let open = Admission { zenoh_config: None, auth: Auth::None, tls: Tls::None, insecure: false };
         let learner = LearnerEndpoint::open(&ep, &open, &run, 4, "[run]\nactors = 4\n".into(), &[2]).unwrap();
         learner.send_params(2, 0, 5, &[1.0, 2.0, 3.0]).unwrap();
-        let (actor, config) = ActorEndpoint::connect(&ep, None, &Auth::None, &run, 2, Duration::from_secs(10)).unwrap();
+        let (actor, config) =
+            ActorEndpoint::connect(&ep, None, &Auth::None, &Tls::None, &run, 2, Duration::from_secs(10)).unwrap();
         assert!(config.contains("actors = 4"));
         assert_eq!(actor.receive_params(), Some((5, vec![1.0, 2.0, 3.0])), "the newest blob for a late joiner");
         // Subscriptions propagate asynchronously: retry the first control until it lands.
