@@ -16,8 +16,12 @@ use anyhow::{Context, Result, bail};
 
 /// Exit code of an actor that stopped because the learner went silent.
 pub const EXIT_LEARNER_SILENT: i32 = 3;
-/// A learner that keeps dying is a bug to report, not to hide behind restarts.
-const MAX_LEARNER_RESTARTS: u32 = 3;
+/// A learner that keeps dying is a bug to report, not to hide behind restarts: killed this
+/// many times within `LEARNER_RESTART_WINDOW`, it is crash-looping and the run stops. Killed
+/// less often it is restarted every time, so a long run outlives sporadic kills (an OOM
+/// killer, a host's maintenance) however many there are over its days.
+const MAX_LEARNER_RESTARTS: usize = 3;
+const LEARNER_RESTART_WINDOW: Duration = Duration::from_secs(60);
 
 #[derive(clap::Args, Debug)]
 pub struct TrainArgs {
@@ -293,7 +297,7 @@ pub fn train(args: TrainArgs) -> Result<i32> {
     let mut backoff = vec![Duration::from_millis(500); cfg.run.actors];
     let mut restart_at: Vec<Option<Instant>> = vec![None; cfg.run.actors];
     let mut restarts = 0u64;
-    let mut learner_restarts = 0u32;
+    let mut learner_restarts: std::collections::VecDeque<Instant> = std::collections::VecDeque::new();
 
     let learner_status = loop {
         if stop.load(Ordering::SeqCst) {
@@ -305,19 +309,29 @@ pub fn train(args: TrainArgs) -> Result<i32> {
             // Restart a learner that was killed (no exit code), never one that exited with an
             // error: that error (bad config, corrupt checkpoint) would only repeat.
             let killed = status.code().is_none();
-            if !killed || learner_restarts >= MAX_LEARNER_RESTARTS {
+            learner_restarts.retain(|t| t.elapsed() < LEARNER_RESTART_WINDOW);
+            if !killed || learner_restarts.len() >= MAX_LEARNER_RESTARTS {
+                if killed {
+                    println!(
+                        "[adrl] the learner was killed {} times within {} s: it is crash-looping, not restarted again (see logs/learner.log)",
+                        MAX_LEARNER_RESTARTS + 1,
+                        LEARNER_RESTART_WINDOW.as_secs()
+                    );
+                }
                 break Some(status);
             }
             // The actors keep running and say hello to the new learner; it resumes from the
             // last checkpoint (at most runtime.checkpoint_every_ticks of training lost), or,
             // killed before its first one, starts over (less than that interval lost).
-            learner_restarts += 1;
+            learner_restarts.push_back(Instant::now());
             adrl_learner::checkpoint::recover_interrupted_swap(&run_dir);
             let can_resume = run_dir.join("checkpoint/COMPLETE").exists();
             let from = if can_resume { "from the last checkpoint" } else { "from the start (no checkpoint yet)" };
             println!(
-                "[adrl] the learner was {}; restarting it {from} ({learner_restarts}/{MAX_LEARNER_RESTARTS})",
-                describe(&status)
+                "[adrl] the learner was {}; restarting it {from} ({} of {MAX_LEARNER_RESTARTS} restarts allowed within {} s)",
+                describe(&status),
+                learner_restarts.len(),
+                LEARNER_RESTART_WINDOW.as_secs()
             );
             let mut args = vec!["learner".to_string(), "--run-dir".into(), dir.clone()];
             if can_resume {
