@@ -350,7 +350,8 @@ fn signal(pid: u32, sig: &str) {
 
 /// A chaos soak across hosts: for `ADRL_SOAK_SECONDS` (default 600) it kills, stops and
 /// partitions local and remote actors and the learner at random moments (seed
-/// `ADRL_SOAK_SEED`, default 1), one fault at a time, each followed by the run healing
+/// `ADRL_SOAK_SEED`, default 1; the learner at most once a minute, below the supervisor's
+/// crash-loop limit), one fault at a time, each followed by the run healing
 /// back to four live views (a remote actor that is killed is started again, as its host's
 /// service manager would). Then the run is stopped: every received step was stored once,
 /// no episode breaks, no lockstep divergence, nothing left behind. It prints what it did.
@@ -399,24 +400,37 @@ fn chaos_soak_across_hosts() {
     };
     let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
     let mut done: Vec<(f64, Chaos)> = Vec::new();
+    let mut last_learner_kill = None;
     let t0 = std::time::Instant::now();
     while t0.elapsed().as_secs() < seconds {
         std::thread::sleep(Duration::from_secs_f64(rng.random_range(3.0..10.0)));
-        let fault = CHAOS[rng.random_range(0..CHAOS.len())];
+        let mut fault = CHAOS[rng.random_range(0..CHAOS.len())];
+        // Four learner kills within a minute are a crash loop the supervisor gives up on
+        // (by design): the soak kills the learner at most once a minute.
+        if fault == Chaos::KillLearner
+            && last_learner_kill.is_some_and(|t: std::time::Instant| t.elapsed().as_secs() < 65)
+        {
+            fault = Chaos::Partition;
+        }
+        if fault == Chaos::KillLearner {
+            last_learner_kill = Some(std::time::Instant::now());
+        }
         let (w_local, w_remote) = (rng.random_range(0..2usize), rng.random_range(0..2usize));
         let from = run.len();
         // Each fault waits until the run has noticed it; the healing is looked for after that.
-        let noticed = |what: &str| {
-            run.wait_for(what, from, MINUTE)
-                .unwrap_or_else(|| panic!("{fault:?} not noticed ({what}):\n{}", run.text()))
+        let noticed_any = |what: &[&str]| {
+            run.wait_for_any(what, from, MINUTE)
+                .unwrap_or_else(|| panic!("{fault:?} not noticed ({what:?}):\n{}", run.text()))
                 .0
         };
+        let noticed = |what: &str| noticed_any(&[what]);
         let seen = match fault {
             Chaos::KillLocalActor | Chaos::StopLocalActor => {
                 let (_, pid) = run.actor_pid_newest(w_local).expect("a local actor's pid");
                 if fault == Chaos::KillLocalActor {
                     signal(pid, "-KILL");
-                    noticed(&format!("actor {w_local} silent for"))
+                    // The supervisor may start it again before its deadline passes.
+                    noticed_any(&[&format!("actor {w_local} silent for"), &format!("actor {w_local} restarted")])
                 } else {
                     signal(pid, "-STOP");
                     let i = noticed(&format!("actor {w_local} silent for"));

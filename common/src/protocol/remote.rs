@@ -705,66 +705,18 @@ mod tests {
     /// A CA and a learner certificate for 127.0.0.1 signed by it, made with the openssl
     /// command; None (the test says it is skipped) where there is no openssl.
     fn test_certificates(dir: &Path) -> Option<(PathBuf, PathBuf, PathBuf)> {
-        let openssl = |args: &[&str]| {
+        let openssl = |command: &str| {
+            let args = command.split_whitespace();
             std::process::Command::new("openssl").args(args).current_dir(dir).output().is_ok_and(|o| o.status.success())
         };
         std::fs::write(dir.join("san.ext"), "subjectAltName=IP:127.0.0.1\n").unwrap();
-        let ok = openssl(&[
-            "req",
-            "-x509",
-            "-newkey",
-            "rsa:2048",
-            "-nodes",
-            "-keyout",
-            "ca.key",
-            "-out",
-            "ca.pem",
-            "-days",
-            "2",
-            "-subj",
-            "/CN=adrl-test-ca",
-        ]) && openssl(&[
-            "req",
-            "-newkey",
-            "rsa:2048",
-            "-nodes",
-            "-keyout",
-            "learner.key",
-            "-out",
-            "learner.csr",
-            "-subj",
-            "/CN=127.0.0.1",
-        ]) && openssl(&[
-            "x509",
-            "-req",
-            "-in",
-            "learner.csr",
-            "-CA",
-            "ca.pem",
-            "-CAkey",
-            "ca.key",
-            "-CAcreateserial",
-            "-out",
-            "learner.pem",
-            "-days",
-            "2",
-            "-extfile",
-            "san.ext",
-        ]) && openssl(&[
-            "req",
-            "-x509",
-            "-newkey",
-            "rsa:2048",
-            "-nodes",
-            "-keyout",
-            "other.key",
-            "-out",
-            "other-ca.pem",
-            "-days",
-            "2",
-            "-subj",
-            "/CN=someone-else",
-        ]);
+        let new_key = "-newkey rsa:2048 -nodes -days 2";
+        let ok = openssl(&format!("req -x509 {new_key} -keyout ca.key -out ca.pem -subj /CN=adrl-test-ca"))
+            && openssl(&format!("req {new_key} -keyout learner.key -out learner.csr -subj /CN=127.0.0.1"))
+            && openssl(
+                "x509 -req -in learner.csr -CA ca.pem -CAkey ca.key -CAcreateserial -days 2 -extfile san.ext -out learner.pem",
+            )
+            && openssl(&format!("req -x509 {new_key} -keyout other.key -out other-ca.pem -subj /CN=someone-else"));
         ok.then(|| (dir.join("learner.pem"), dir.join("learner.key"), dir.join("ca.pem")))
     }
 
