@@ -218,6 +218,40 @@ fn remote_actors_in_another_namespace_train_with_local_ones_and_one_killed_rejoi
     assert!(shm_left(run_id).is_empty(), "shared memory left: {:?}", shm_left(run_id));
 }
 
+/// The fault runs' learner (with actors 0-1) in the learner's namespace, listening on
+/// tcp/10.231.7.1:7447 for remote views 2 and 3: keypoints, a 1.5 s deadline, a checkpoint
+/// every 200 ticks; returned once it listens.
+fn start_keypoint_run(
+    hosts: &Hosts,
+    out: &std::path::Path,
+    run_id: &str,
+    learner_credentials: &std::path::Path,
+    iterations: usize,
+    total_steps: u64,
+) -> LiveRun {
+    let mut o = tiny_overrides(out);
+    o.extend([
+        "runtime.listen=\"tcp/10.231.7.1:7447\"".to_string(),
+        "runtime.remote_views=[2, 3]".into(),
+        "runtime.actor_deadline_ms=1500".into(),
+        "runtime.checkpoint_every_ticks=200".into(),
+        "env.observation=\"keypoints\"".into(),
+        "net.vector_encoder=[32]".into(),
+        format!("adrl.iterations={iterations}"),
+        "adrl.stage_ratio_first=1.0".into(),
+        format!("run.total_steps={total_steps}"),
+        "run.log_every=50".into(),
+    ]);
+    let mut train = hosts.exec(&hosts.learner, &["train", "--actors", "4", "--run-id", run_id]);
+    train.env(adrl_common::protocol::remote::CREDENTIALS_ENV, learner_credentials);
+    for s in &o {
+        train.args(["--set", s]);
+    }
+    let run = LiveRun::start(train);
+    run.wait_for("listening on", 0, MINUTE).unwrap_or_else(|| panic!("the learner does not listen:\n{}", run.text()));
+    run
+}
+
 /// The pid of the learner process of `run_id` inside the namespaces (the supervisor's child).
 fn learner_pid(run_id: &str) -> Option<u32> {
     let o = Command::new("pgrep").args(["-f", &format!("learner --run-dir .*{run_id}")]).output().ok()?;
@@ -237,29 +271,7 @@ fn a_partition_a_hung_remote_actor_and_a_learner_restart_are_survived_and_healed
     let out = scratch(run_id);
     let creds = credentials(&out);
     let endpoint = "tcp/10.231.7.1:7447";
-    let mut o = tiny_overrides(&out);
-    o.extend(
-        [
-            &format!("runtime.listen=\"{endpoint}\""),
-            "runtime.remote_views=[2, 3]",
-            "runtime.actor_deadline_ms=1500",
-            "runtime.checkpoint_every_ticks=200",
-            "env.observation=\"keypoints\"",
-            "net.vector_encoder=[32]",
-            "adrl.iterations=12",
-            "adrl.stage_ratio_first=1.0",
-            "run.total_steps=12000",
-            "run.log_every=50",
-        ]
-        .map(String::from),
-    );
-    let mut train = hosts.exec(&hosts.learner, &["train", "--actors", "4", "--run-id", run_id]);
-    train.env(adrl_common::protocol::remote::CREDENTIALS_ENV, creds("learner"));
-    for s in &o {
-        train.args(["--set", s]);
-    }
-    let run = LiveRun::start(train);
-    run.wait_for("listening on", 0, MINUTE).unwrap_or_else(|| panic!("the learner does not listen:\n{}", run.text()));
+    let run = start_keypoint_run(&hosts, &out, run_id, &creds("learner"), 12, 12000);
     let r2 = remote_actor(&hosts, endpoint, run_id, 2, &creds("actor2"));
     let r3 = remote_actor(&hosts, endpoint, run_id, 3, &creds("actor3"));
     let (_, pid3) = r3.actor_pid(3, 0, MINUTE).unwrap_or_else(|| panic!("remote actor 3 never up:\n{}", r3.text()));
@@ -368,29 +380,7 @@ fn chaos_soak_across_hosts() {
     let out = scratch(run_id);
     let creds = credentials(&out);
     let endpoint = "tcp/10.231.7.1:7447";
-    let mut o = tiny_overrides(&out);
-    o.extend(
-        [
-            &format!("runtime.listen=\"{endpoint}\""),
-            "runtime.remote_views=[2, 3]",
-            "runtime.actor_deadline_ms=1500",
-            "runtime.checkpoint_every_ticks=200",
-            "env.observation=\"keypoints\"",
-            "net.vector_encoder=[32]",
-            "adrl.iterations=10000",
-            "adrl.stage_ratio_first=1.0",
-            "run.total_steps=100000000",
-            "run.log_every=50",
-        ]
-        .map(String::from),
-    );
-    let mut train = hosts.exec(&hosts.learner, &["train", "--actors", "4", "--run-id", run_id]);
-    train.env(adrl_common::protocol::remote::CREDENTIALS_ENV, creds("learner"));
-    for s in &o {
-        train.args(["--set", s]);
-    }
-    let run = LiveRun::start(train);
-    run.wait_for("listening on", 0, MINUTE).unwrap_or_else(|| panic!("the learner does not listen:\n{}", run.text()));
+    let run = start_keypoint_run(&hosts, &out, run_id, &creds("learner"), 10000, 100000000);
     let start_remote = |w: usize| remote_actor(&hosts, endpoint, run_id, w, &creds(&format!("actor{w}")));
     let mut remote = vec![(2, start_remote(2)), (3, start_remote(3))];
     run.wait_for("live 4/4", 0, MINUTE).unwrap_or_else(|| panic!("never four views:\n{}", run.text()));
