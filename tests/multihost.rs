@@ -209,6 +209,12 @@ fn remote_actors_in_another_namespace_train_with_local_ones_and_one_killed_rejoi
     }
     assert_eq!(s["lockstep_divergences"], 0);
     // Nothing left: no namespace, no process of the run, no shared-memory file.
+    remove_and_check_nothing_left(hosts, run_id);
+}
+
+/// Remove the namespaces, then check nothing of the run is left: no namespace, no process
+/// of the run, no shared-memory file.
+fn remove_and_check_nothing_left(hosts: Hosts, run_id: &str) {
     let names = [hosts.learner.clone(), hosts.remote.clone()];
     drop(hosts);
     let list = ip(&["netns", "list"]).map(|o| String::from_utf8_lossy(&o.stdout).to_string()).unwrap_or_default();
@@ -479,13 +485,7 @@ fn chaos_soak_across_hosts() {
         assert_eq!(a["episode_breaks"], 0, "actor {w}: {a}");
     }
     assert_eq!(s["lockstep_divergences"], 0, "{s}");
-    let names = [hosts.learner.clone(), hosts.remote.clone()];
-    drop(hosts);
-    let list = ip(&["netns", "list"]).map(|o| String::from_utf8_lossy(&o.stdout).to_string()).unwrap_or_default();
-    assert!(!list.lines().any(|l| names.iter().any(|n| l.starts_with(n.as_str()))), "a namespace is left: {list}");
-    let left = Command::new("pgrep").args(["-f", &format!("run-id {run_id}")]).output().unwrap();
-    assert!(left.stdout.is_empty(), "processes left: {}", String::from_utf8_lossy(&left.stdout));
-    assert!(shm_left(run_id).is_empty(), "shared memory left: {:?}", shm_left(run_id));
+    remove_and_check_nothing_left(hosts, run_id);
     let mut counts = std::collections::BTreeMap::new();
     for (_, f) in &done {
         *counts.entry(format!("{f:?}")).or_insert(0) += 1;
