@@ -221,6 +221,18 @@ pub fn value(mlp: &Mlp, features: &Tensor, action: &Tensor) -> Tensor {
     mlp.forward(&Tensor::cat(&[features, action], 1))
 }
 
+/// What one actor process runs for a method.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ActorPlan {
+    /// The camera it renders (0 front, 1 left, 2 right, 3 top).
+    pub camera: usize,
+    /// The worker network whose copy it evaluates each step, fed on `params/<actor>`;
+    /// None when the learner picks its actions (central inference).
+    pub network: Option<usize>,
+    /// Which of that network's representations it reports as x^(w).
+    pub features: FeatureSource,
+}
+
 /// Which representation of a state a worker reports as x^(w).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum FeatureSource {

@@ -228,7 +228,9 @@ fn run(cli: Cli) -> Result<i32> {
                 cfg.run.actors
             );
             let stop = stop_flag()?;
-            let end = adrl_actor::run(&cfg, &run_id, id, transport, stop)?;
+            // The method says which camera this actor renders and whose network it runs.
+            let plan = adrl_learner::algorithms::actor_plan(&cfg, id);
+            let end = adrl_actor::run(&cfg, &run_id, id, plan, transport, stop)?;
             // A local actor's profile goes beside the learner's metrics (`adrl bench` reads it).
             if let Some(dir) = &run_dir
                 && let Err(e) = append_json_line(&dir.join("metrics/actors.jsonl"), &end.profile)

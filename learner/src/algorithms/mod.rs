@@ -33,17 +33,7 @@ use crate::replay::Replay;
 use crate::schedule::SchedulePosition;
 use crate::training::{Diagnostics, GroupBatch, UpdateClock};
 
-/// What one actor process runs for a method.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub struct ActorPlan {
-    /// The camera it renders (0 front, 1 left, 2 right, 3 top).
-    pub camera: usize,
-    /// The worker network whose copy it evaluates each step, fed on `params/<actor>`;
-    /// None when the learner picks its actions (central inference).
-    pub network: Option<usize>,
-    /// Which of that network's representations it reports as x^(w).
-    pub features: FeatureSource,
-}
+pub use adrl_common::nets::ActorPlan;
 
 /// One actor's answer to a tick, checked by the runtime.
 pub struct Reply {
