@@ -466,13 +466,13 @@ fn is_reference_label(label: &str) -> bool {
 /// Write report.md and the figures; returns report.md's path.
 pub fn write_report(runs: &[RunInfo], references: &[EvalResult], out: &Path, table1_scenario: &str) -> Result<PathBuf> {
     std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
+    let mut tasks: Vec<Task> = runs.iter().map(|r| r.task).collect();
+    tasks.sort();
+    tasks.dedup();
+    // Table 1 and the sections after Table 2 compare methods trained on clean observations;
+    // runs trained under a scenario (Table 2's) would otherwise join their method's rows.
+    let trained_clean: Vec<&RunInfo> = runs.iter().filter(|r| r.trained_under.is_none()).collect();
     let mut md = String::new();
-    let tasks: Vec<Task> = {
-        let mut t: Vec<Task> = runs.iter().map(|r| r.task).collect();
-        t.sort();
-        t.dedup();
-        t
-    };
     writeln!(md, "# Results\n")?;
     writeln!(
         md,
@@ -480,8 +480,43 @@ pub fn write_report(runs: &[RunInfo], references: &[EvalResult], out: &Path, tab
         runs.len(),
         runs.iter().map(|r| r.dir.file_name().unwrap_or_default().to_string_lossy()).collect::<Vec<_>>().join(", ")
     )?;
+    md += &table1_section(&trained_clean, references, &tasks, table1_scenario)?;
+    writeln!(md, "{}", budget_table(runs))?;
+    let curves = in_training_table(runs, references, table1_scenario);
+    if !curves.is_empty() {
+        writeln!(md, "{curves}")?;
+    }
+    // Table 2 (and the sections after it) only where the runs have something to show.
+    md += &table2_section(runs, references, &tasks)?;
+    md += &irrelevant_section(&trained_clean, references, &tasks, table1_scenario, out)?;
+    md += &attention_section(runs, &tasks)?;
+    let critics = critics_table(runs, &tasks);
+    if !critics.is_empty() {
+        writeln!(
+            md,
+            "## Critics at the end of training: Q against the return that followed\n\n\
+             Each network's mean Q(s, a) over stored transitions of finished episodes, divided by the mean \
+             discounted return that followed them (of r^c for ADRL; the run's last progress line): 1 is \
+             calibrated, above 1 overestimates (a little is expected: the return is the exploring policy's). \
+             Mean over seeds, the seeds' range in brackets. ADRL's eq:pool weights view w by exp(g_w f_w), \
+             f_w its worker's Q (eq:critic), so a worker whose critic overestimates more draws weight to its \
+             view; compare with the attention table above.\n\n{critics}"
+        )?;
+    }
+    md += &curves_section(runs, &tasks, out)?;
+    let path = out.join("report.md");
+    std::fs::write(&path, md)?;
+    Ok(path)
+}
 
-    // Table 1.
+/// Table 1: methods x tasks under `table1_scenario`, with the reference rows.
+fn table1_section(
+    trained_clean: &[&RunInfo],
+    references: &[EvalResult],
+    tasks: &[Task],
+    table1_scenario: &str,
+) -> Result<String> {
+    let mut md = String::new();
     writeln!(md, "## Table 1: methods x tasks (evaluation scenario `{table1_scenario}`)\n")?;
     writeln!(
         md,
@@ -499,14 +534,11 @@ pub fn write_report(runs: &[RunInfo], references: &[EvalResult], out: &Path, tab
          unit of the bootstrap.\n",
         crate::stats::REPLICATES
     )?;
-    // Table 1 and the sections after Table 2 compare methods trained on clean observations;
-    // runs trained under a scenario (Table 2's) would otherwise join their method's rows.
-    let trained_clean: Vec<&RunInfo> = runs.iter().filter(|r| r.trained_under.is_none()).collect();
     let mut methods: Vec<((usize, usize, String), String)> =
         trained_clean.iter().map(|r| (r.method(), r.label())).collect();
     methods.sort();
     methods.dedup();
-    for &task in &tasks {
+    for &task in tasks {
         let reference = reference_rows(references, task, |s| s.name() == table1_scenario);
         let mut rows: Vec<(String, Vec<&EvalResult>)> = methods
             .iter()
@@ -524,161 +556,202 @@ pub fn write_report(runs: &[RunInfo], references: &[EvalResult], out: &Path, tab
             continue;
         }
         rows.extend(reference.iter().map(|(label, rs)| (label.clone(), rs.iter().collect())));
-        let cells = normalised_cells(&rows);
-        let adrl = cells.iter().find(|(l, _)| l == Algo::Adrl.label()).map(|(_, c)| c.clone());
-        writeln!(md, "### {}\n", task.name())?;
+        table1_task(&mut md, task, &normalised_cells(&rows))?;
+    }
+    Ok(md)
+}
+
+/// One task's Table 1, normalised and in seconds and metres.
+fn table1_task(md: &mut String, task: Task, cells: &[(String, Cell)]) -> Result<()> {
+    let adrl = cells.iter().find(|(l, _)| l == Algo::Adrl.label()).map(|(_, c)| c.clone());
+    writeln!(md, "### {}\n", task.name())?;
+    writeln!(
+        md,
+        "| Method | return | time | distance | ADRL - method, return | ADRL - method, time | ADRL - method, distance | seeds | episodes |\n|---|---|---|---|---|---|---|---|---|"
+    )?;
+    let mut raw = String::from("| Method | time (s) | distance (m) |\n|---|---|---|\n");
+    for (label, c) in cells {
+        let (dr, dt, dd) = match &adrl {
+            Some(a) if label != Algo::Adrl.label() => differences(a, c),
+            _ => ("-".to_string(), "-".to_string(), "-".to_string()),
+        };
+        let seeds = if is_reference_label(label) { "-".to_string() } else { c.seeds.to_string() };
         writeln!(
             md,
-            "| Method | return | time | distance | ADRL - method, return | ADRL - method, time | ADRL - method, distance | seeds | episodes |\n|---|---|---|---|---|---|---|---|---|"
+            "| **{label}** | {} | {} | {} | {dr} | {dt} | {dd} | {seeds} | {} |",
+            c.return_text(),
+            c.time_text(),
+            c.distance_text(),
+            c.episodes
         )?;
-        let mut raw = String::from("| Method | time (s) | distance (m) |\n|---|---|---|\n");
-        for (label, c) in &cells {
-            let (dr, dt, dd) = match &adrl {
-                Some(a) if label != Algo::Adrl.label() => (
-                    fmt_difference_to(&a.ret_by_seed, &c.ret_by_seed, 1),
-                    fmt_difference(&a.time_by_seed, &c.time_by_seed),
-                    fmt_difference(&a.distance_by_seed, &c.distance_by_seed),
-                ),
-                _ => ("-".to_string(), "-".to_string(), "-".to_string()),
-            };
-            let seeds = if is_reference_label(label) { "-".to_string() } else { c.seeds.to_string() };
-            writeln!(
-                md,
-                "| **{label}** | {} | {} | {} | {dr} | {dt} | {dd} | {seeds} | {} |",
-                c.return_text(),
-                c.time_text(),
-                c.distance_text(),
-                c.episodes
-            )?;
-            writeln!(raw, "| **{label}** | {} | {} |", pair(c.raw_time), pair(c.raw_distance))?;
-        }
-        writeln!(md, "\nThe same in seconds and metres (mean / std):\n\n{raw}")?;
+        writeln!(raw, "| **{label}** | {} | {} |", pair(c.raw_time), pair(c.raw_distance))?;
     }
-    writeln!(md, "{}", budget_table(runs))?;
-    let curves = in_training_table(runs, references, table1_scenario);
-    if !curves.is_empty() {
-        writeln!(md, "{curves}")?;
-    }
+    writeln!(md, "\nThe same in seconds and metres (mean / std):\n\n{raw}")?;
+    Ok(())
+}
 
-    // Table 2 (and the sections after it) only where the runs have something to show.
+/// ADRL's cell minus another's: return, time, distance (with intervals and significance).
+fn differences(adrl: &Cell, c: &Cell) -> (String, String, String) {
+    (
+        fmt_difference_to(&adrl.ret_by_seed, &c.ret_by_seed, 1),
+        fmt_difference(&adrl.time_by_seed, &c.time_by_seed),
+        fmt_difference(&adrl.distance_by_seed, &c.distance_by_seed),
+    )
+}
+
+/// Table 2: ADRL, ACT-AVG and DDPG under each noise scenario (empty without such runs).
+fn table2_section(runs: &[RunInfo], references: &[EvalResult], tasks: &[Task]) -> Result<String> {
     let mut t2 = String::new();
-    let table2_runs = |task: Task| {
-        runs.iter().filter(move |r| r.task == task && matches!(r.algo, Algo::Adrl | Algo::ActAvg | Algo::Ddpg))
-    };
-    for &task in &tasks {
-        // The reference policies under each scenario of the table, as rows with N_w = 0 (they
-        // look at no camera), so that they lead it.
-        let mut scenarios: Vec<(f64, f64)> = table2_runs(task)
-            .flat_map(|r| r.evals.iter().filter(|e| e.scenario.irrelevant_views == 0))
-            .map(|e| (e.scenario.env_noise_var, e.scenario.perturbed_view_var))
-            .collect();
-        scenarios.sort_by(|a, b| a.partial_cmp(b).expect("finite"));
-        scenarios.dedup();
-        let reference_splits: Vec<(Table2Key, String, Vec<EvalResult>)> = scenarios
-            .iter()
-            .flat_map(|&(e, pv)| {
-                let fits = move |s: &crate::eval::Scenario| {
-                    s.env_noise_var == e && s.perturbed_view_var == pv && s.irrelevant_views == 0
-                };
-                reference_rows(references, task, fits)
-                    .into_iter()
-                    .enumerate()
-                    .map(move |(i, (label, split))| ((e, pv, 0, 100 + i), label, split))
-            })
-            .collect();
-        let mut rows: Vec<Table2Row> = Vec::new();
-        for r in table2_runs(task) {
-            for e in r.evals.iter().filter(|e| e.scenario.irrelevant_views == 0) {
-                let s = &e.scenario;
-                let key = (s.env_noise_var, s.perturbed_view_var, r.actors, method_key(r.algo, r.actors).0);
-                let trained = r.trained_under_name();
-                // N_w has its own column.
-                let label = with_variant(r.algo.label().to_string(), &r.variant);
-                match rows.iter_mut().find(|row| row.0 == key && row.1 == label && row.3 == trained) {
-                    Some(row) => row.2.push(e),
-                    None => rows.push(Table2Row(key, label, vec![e], trained)),
-                }
+    for &task in tasks {
+        let reference_splits = table2_references(runs, references, task);
+        let rows = table2_rows(runs, task, &reference_splits);
+        if !rows.is_empty() {
+            table2_task(&mut t2, task, &rows)?;
+        }
+    }
+    if t2.is_empty() {
+        return Ok(t2);
+    }
+    Ok(format!(
+        "## Table 2: noise scenarios, ADRL vs ACT-AVG and DDPG\n\nMean / std [95% CI] as in Table 1; \
+         DDPG is the paper's ADRL with N_w = 1. \
+         `trained under` is the scenario a run was trained in (`none`: clean observations, the \
+         paper's Table 1 runs evaluated under noise); the reference policies (zero action, uniform \
+         random) lead each scenario, the same in all of them since they look at no camera. The \
+         differences are ADRL's (with the most views) \
+         minus the row's, under the same scenario, trained the same way (`*`: significant at 5%; \
+         `(1 seed)`: not tested).\n\n{t2}\n"
+    ))
+}
+
+fn table2_runs(runs: &[RunInfo], task: Task) -> impl Iterator<Item = &RunInfo> {
+    runs.iter().filter(move |r| r.task == task && matches!(r.algo, Algo::Adrl | Algo::ActAvg | Algo::Ddpg))
+}
+
+/// The reference policies under each scenario of `task`'s Table 2, as rows with N_w = 0
+/// (they look at no camera), so that they lead it.
+fn table2_references(
+    runs: &[RunInfo],
+    references: &[EvalResult],
+    task: Task,
+) -> Vec<(Table2Key, String, Vec<EvalResult>)> {
+    let mut scenarios: Vec<(f64, f64)> = table2_runs(runs, task)
+        .flat_map(|r| r.evals.iter().filter(|e| e.scenario.irrelevant_views == 0))
+        .map(|e| (e.scenario.env_noise_var, e.scenario.perturbed_view_var))
+        .collect();
+    scenarios.sort_by(|a, b| a.partial_cmp(b).expect("finite"));
+    scenarios.dedup();
+    scenarios
+        .iter()
+        .flat_map(|&(e, pv)| {
+            let fits = move |s: &crate::eval::Scenario| {
+                s.env_noise_var == e && s.perturbed_view_var == pv && s.irrelevant_views == 0
+            };
+            reference_rows(references, task, fits)
+                .into_iter()
+                .enumerate()
+                .map(move |(i, (label, split))| ((e, pv, 0, 100 + i), label, split))
+        })
+        .collect()
+}
+
+/// `task`'s Table 2 rows in the paper's order (N_w, then sigma_P^2, then sigma_E^2), runs
+/// trained clean first; empty without a run for it.
+fn table2_rows<'a>(
+    runs: &'a [RunInfo],
+    task: Task,
+    reference_splits: &'a [(Table2Key, String, Vec<EvalResult>)],
+) -> Vec<Table2Row<'a>> {
+    let mut rows: Vec<Table2Row> = Vec::new();
+    for r in table2_runs(runs, task) {
+        for e in r.evals.iter().filter(|e| e.scenario.irrelevant_views == 0) {
+            let s = &e.scenario;
+            let key = (s.env_noise_var, s.perturbed_view_var, r.actors, method_key(r.algo, r.actors).0);
+            let trained = r.trained_under_name();
+            // N_w has its own column.
+            let label = with_variant(r.algo.label().to_string(), &r.variant);
+            match rows.iter_mut().find(|row| row.0 == key && row.1 == label && row.3 == trained) {
+                Some(row) => row.2.push(e),
+                None => rows.push(Table2Row(key, label, vec![e], trained)),
             }
         }
-        if rows.is_empty() {
-            continue;
-        }
-        for (key, label, split) in &reference_splits {
-            rows.push(Table2Row(*key, label.clone(), split.iter().collect(), "-".into()));
-        }
-        // The paper's order (N_w, then sigma_P^2, then sigma_E^2), runs trained clean first.
-        rows.sort_by(|a, b| {
-            let key = |r: &Table2Row| (r.0.2, r.0.1, r.0.0, r.3 != "none", r.3.clone(), r.0.3, r.1.clone());
-            key(a).partial_cmp(&key(b)).expect("finite")
-        });
-        let named: Vec<(String, Vec<&EvalResult>)> =
-            rows.iter().enumerate().map(|(i, row)| (i.to_string(), row.2.clone())).collect();
-        let cells = normalised_cells(&named);
-        writeln!(t2, "### {} (normalised over the rows of this table)\n", task.name())?;
+    }
+    if rows.is_empty() {
+        return rows;
+    }
+    for (key, label, split) in reference_splits {
+        rows.push(Table2Row(*key, label.clone(), split.iter().collect(), "-".into()));
+    }
+    rows.sort_by(|a, b| {
+        let key = |r: &Table2Row| (r.0.2, r.0.1, r.0.0, r.3 != "none", r.3.clone(), r.0.3, r.1.clone());
+        key(a).partial_cmp(&key(b)).expect("finite")
+    });
+    rows
+}
+
+/// One task's Table 2, normalised over its rows.
+fn table2_task(t2: &mut String, task: Task, rows: &[Table2Row]) -> Result<()> {
+    let named: Vec<(String, Vec<&EvalResult>)> =
+        rows.iter().enumerate().map(|(i, row)| (i.to_string(), row.2.clone())).collect();
+    let cells = normalised_cells(&named);
+    writeln!(t2, "### {} (normalised over the rows of this table)\n", task.name())?;
+    writeln!(
+        t2,
+        "| Method | trained under | sigma_E^2 | sigma_P^2 | N_w | return | time | distance | time (s) | distance (m) | ADRL - method, return | ADRL - method, time | ADRL - method, distance | seeds |"
+    )?;
+    writeln!(t2, "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")?;
+    for (i, (Table2Row(key, label, _, trained), (_, c))) in rows.iter().zip(&cells).enumerate() {
+        let sp = if key.1 > 0.0 { format!("{}", key.1) } else { "---".into() };
+        // Every other row of a scenario is compared with ADRL's (the most views) at the
+        // same noise, trained the same way: ACT-AVG, DDPG (ADRL with N_w = 1), variants.
+        let reference = rows
+            .iter()
+            .zip(&cells)
+            .enumerate()
+            .filter(|(_, (r, _))| (r.0.0, r.0.1) == (key.0, key.1) && &r.3 == trained && r.1 == Algo::Adrl.label())
+            .max_by_key(|(_, (r, _))| r.0.2);
+        let (dr, dt, dd) = match reference {
+            Some((j, (_, (_, adrl)))) if j != i => differences(adrl, c),
+            _ => ("-".into(), "-".into(), "-".into()),
+        };
+        let (n_w, seeds) = match is_reference_label(label) {
+            true => ("-".to_string(), "-".to_string()),
+            false => (key.2.to_string(), c.seeds.to_string()),
+        };
         writeln!(
             t2,
-            "| Method | trained under | sigma_E^2 | sigma_P^2 | N_w | return | time | distance | time (s) | distance (m) | ADRL - method, return | ADRL - method, time | ADRL - method, distance | seeds |"
-        )?;
-        writeln!(t2, "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")?;
-        for (i, (Table2Row(key, label, _, trained), (_, c))) in rows.iter().zip(&cells).enumerate() {
-            let sp = if key.1 > 0.0 { format!("{}", key.1) } else { "---".into() };
-            // Every other row of a scenario is compared with ADRL's (the most views) at the
-            // same noise, trained the same way: ACT-AVG, DDPG (ADRL with N_w = 1), variants.
-            let reference = rows
-                .iter()
-                .zip(&cells)
-                .enumerate()
-                .filter(|(_, (r, _))| (r.0.0, r.0.1) == (key.0, key.1) && &r.3 == trained && r.1 == Algo::Adrl.label())
-                .max_by_key(|(_, (r, _))| r.0.2);
-            let (dr, dt, dd) = match reference {
-                Some((j, (_, (_, adrl)))) if j != i => (
-                    fmt_difference_to(&adrl.ret_by_seed, &c.ret_by_seed, 1),
-                    fmt_difference(&adrl.time_by_seed, &c.time_by_seed),
-                    fmt_difference(&adrl.distance_by_seed, &c.distance_by_seed),
-                ),
-                _ => ("-".into(), "-".into(), "-".into()),
-            };
-            let (n_w, seeds) = match is_reference_label(label) {
-                true => ("-".to_string(), "-".to_string()),
-                false => (key.2.to_string(), c.seeds.to_string()),
-            };
-            writeln!(
-                t2,
-                "| **{label}** | {trained} | {} | {sp} | {n_w} | {} | {} | {} | {} | {} | {dr} | {dt} | {dd} | {seeds} |",
-                key.0,
-                c.return_text(),
-                c.time_text(),
-                c.distance_text(),
-                pair(c.raw_time),
-                pair(c.raw_distance),
-            )?;
-        }
-        writeln!(t2)?;
-    }
-
-    if !t2.is_empty() {
-        writeln!(
-            md,
-            "## Table 2: noise scenarios, ADRL vs ACT-AVG and DDPG\n\nMean / std [95% CI] as in Table 1; \
-             DDPG is the paper's ADRL with N_w = 1. \
-             `trained under` is the scenario a run was trained in (`none`: clean observations, the \
-             paper's Table 1 runs evaluated under noise); the reference policies (zero action, uniform \
-             random) lead each scenario, the same in all of them since they look at no camera. The \
-             differences are ADRL's (with the most views) \
-             minus the row's, under the same scenario, trained the same way (`*`: significant at 5%; \
-             `(1 seed)`: not tested).\n\n{t2}"
+            "| **{label}** | {trained} | {} | {sp} | {n_w} | {} | {} | {} | {} | {} | {dr} | {dt} | {dd} | {seeds} |",
+            key.0,
+            c.return_text(),
+            c.time_text(),
+            c.distance_text(),
+            pair(c.raw_time),
+            pair(c.raw_distance),
         )?;
     }
+    writeln!(t2)?;
+    Ok(())
+}
 
-    // Irrelevant views.
+/// One series of the irrelevant-views figure: its name, (k, mean return) points and their
+/// 95% intervals.
+type IrrelevantSeries = (String, Vec<(f64, f64)>, Vec<(f64, f64)>);
+
+/// ADRL evaluated with cameras turned away (empty without such evaluations), and its figure.
+fn irrelevant_section(
+    trained_clean: &[&RunInfo],
+    references: &[EvalResult],
+    tasks: &[Task],
+    table1_scenario: &str,
+    out: &Path,
+) -> Result<String> {
     let mut iv = String::new();
     // Table 1's scenario with some cameras turned away (rather than parsing its name).
     let table1_with_irrelevant = |s: &crate::eval::Scenario| {
         crate::eval::Scenario { irrelevant_views: 0, ..s.clone() }.name() == table1_scenario
     };
-    let mut irrelevant_series = Vec::new();
-    let mut irrelevant_intervals = Vec::new();
-    for &task in &tasks {
+    let mut series: Vec<IrrelevantSeries> = Vec::new();
+    for &task in tasks {
         // One series per view count: N_w = 1 and N_w = 4 runs do not average together.
         // k irrelevant views -> one group of episodes per seed.
         let mut by_n: BTreeMap<usize, BTreeMap<usize, Vec<&Vec<EpisodeResult>>>> = BTreeMap::new();
@@ -687,81 +760,96 @@ pub fn write_report(runs: &[RunInfo], references: &[EvalResult], out: &Path, tab
                 by_n.entry(r.actors).or_default().entry(e.scenario.irrelevant_views).or_default().push(&e.episodes);
             }
         }
+        let refs = reference_rows(references, task, |s| s.name() == table1_scenario);
         for (n, by_k) in by_n.iter().filter(|(_, by_k)| by_k.len() >= 2) {
-            writeln!(iv, "### {}, {}\n", task.name(), method_label(Algo::Adrl, *n))?;
-            writeln!(
-                iv,
-                "| irrelevant views | return [95% CI] | change vs 0 | time (s) | distance (m) | reward per step | seeds |"
-            )?;
-            writeln!(iv, "|---|---|---|---|---|---|---|")?;
-            let seeds_of = |k: &usize, f: fn(&EpisodeResult) -> f64| -> Seeds {
-                by_k[k].iter().map(|eps| eps.iter().map(f).collect()).collect()
-            };
-            let all = |s: &Seeds| s.iter().flatten().copied().collect::<Vec<f64>>();
-            let base = by_k.contains_key(&0).then(|| mean_std(&all(&seeds_of(&0, |e| e.ret))).0);
-            for k in by_k.keys() {
-                let ret = seeds_of(k, |e| e.ret);
-                let (m, sd) = mean_std(&all(&ret));
-                let (lo, hi) = crate::stats::mean_ci(&ret);
-                let change =
-                    base.map(|b| format!("{:+.0}%", 100.0 * (m - b) / b.abs().max(1e-9))).unwrap_or("-".into());
-                let per_step = mean_std(&all(&seeds_of(k, |e| e.ret / e.length.max(1) as f64)));
-                writeln!(
-                    iv,
-                    "| {k} | {m:.1} / {sd:.1} [{lo:.1}, {hi:.1}] | {change} | {} | {} | {:.3} / {:.3} | {} |",
-                    pair(mean_std(&all(&seeds_of(k, |e| e.time)))),
-                    pair(mean_std(&all(&seeds_of(k, |e| e.distance)))),
-                    per_step.0,
-                    per_step.1,
-                    ret.len()
-                )?;
-            }
-            let refs = reference_rows(references, task, |s| s.name() == table1_scenario);
-            if !refs.is_empty() {
-                let text: Vec<String> = refs
-                    .iter()
-                    .map(|(label, split)| {
-                        let seeds: Seeds = split.iter().map(|r| r.episodes.iter().map(|e| e.ret).collect()).collect();
-                        let (lo, hi) = crate::stats::mean_ci(&seeds);
-                        let m = mean_std(&seeds.iter().flatten().copied().collect::<Vec<_>>()).0;
-                        format!("{label} {m:.1} [{lo:.1}, {hi:.1}]")
-                    })
-                    .collect();
-                writeln!(iv, "\nAgainst: {} (they look at no camera: the same for every k).", text.join("; "))?;
-            }
-            writeln!(iv)?;
-            irrelevant_series.push((
-                format!("{} {}, mean and 95% interval", task.name(), method_label(Algo::Adrl, *n)),
-                by_k.keys().map(|k| (*k as f64, mean_std(&all(&seeds_of(k, |e| e.ret))).0)).collect::<Vec<_>>(),
-            ));
-            irrelevant_intervals.push(by_k.keys().map(|k| crate::stats::mean_ci(&seeds_of(k, |e| e.ret))).collect());
+            series.push(irrelevant_table(&mut iv, task, *n, by_k, &refs)?);
         }
     }
-    if !irrelevant_series.is_empty() {
+    if !series.is_empty() {
         let path = out.join("irrelevant-views.png");
+        let (lines, intervals): (Vec<_>, Vec<_>) = series.into_iter().map(|(n, s, i)| ((n, s), i)).unzip();
         crate::plot::line_chart_xy(
             &path,
             "ADRL: evaluation return with irrelevant views",
             "irrelevant views",
             "mean return",
-            &irrelevant_series,
-            &irrelevant_intervals,
+            &lines,
+            &intervals,
         )?;
         writeln!(iv, "![irrelevant views](irrelevant-views.png)\n")?;
     }
-    if !iv.is_empty() {
+    if iv.is_empty() {
+        return Ok(iv);
+    }
+    Ok(format!(
+        "## Irrelevant views: ADRL evaluated with cameras turned away\n\nADRL trained with all its cameras, \
+         evaluated with the last k of them turned away from the robot: the return (mean / std over episodes, \
+         95% CI over seeds x episodes), its change against k = 0, time and distance before termination, and \
+         the paper's average reward per step.\n\n{iv}\n"
+    ))
+}
+
+/// The irrelevant-views table of ADRL with `n` views on `task` (k -> each seed's episodes),
+/// against the reference policies; its figure series.
+fn irrelevant_table(
+    iv: &mut String,
+    task: Task,
+    n: usize,
+    by_k: &BTreeMap<usize, Vec<&Vec<EpisodeResult>>>,
+    refs: &[(String, Vec<EvalResult>)],
+) -> Result<IrrelevantSeries> {
+    writeln!(iv, "### {}, {}\n", task.name(), method_label(Algo::Adrl, n))?;
+    writeln!(
+        iv,
+        "| irrelevant views | return [95% CI] | change vs 0 | time (s) | distance (m) | reward per step | seeds |"
+    )?;
+    writeln!(iv, "|---|---|---|---|---|---|---|")?;
+    let seeds_of = |k: &usize, f: fn(&EpisodeResult) -> f64| -> Seeds {
+        by_k[k].iter().map(|eps| eps.iter().map(f).collect()).collect()
+    };
+    let all = |s: &Seeds| s.iter().flatten().copied().collect::<Vec<f64>>();
+    let base = by_k.contains_key(&0).then(|| mean_std(&all(&seeds_of(&0, |e| e.ret))).0);
+    for k in by_k.keys() {
+        let ret = seeds_of(k, |e| e.ret);
+        let (m, sd) = mean_std(&all(&ret));
+        let (lo, hi) = crate::stats::mean_ci(&ret);
+        let change = base.map(|b| format!("{:+.0}%", 100.0 * (m - b) / b.abs().max(1e-9))).unwrap_or("-".into());
+        let per_step = mean_std(&all(&seeds_of(k, |e| e.ret / e.length.max(1) as f64)));
         writeln!(
-            md,
-            "## Irrelevant views: ADRL evaluated with cameras turned away\n\nADRL trained with all its cameras, \
-             evaluated with the last k of them turned away from the robot: the return (mean / std over episodes, \
-             95% CI over seeds x episodes), its change against k = 0, time and distance before termination, and \
-             the paper's average reward per step.\n\n{iv}"
+            iv,
+            "| {k} | {m:.1} / {sd:.1} [{lo:.1}, {hi:.1}] | {change} | {} | {} | {:.3} / {:.3} | {} |",
+            pair(mean_std(&all(&seeds_of(k, |e| e.time)))),
+            pair(mean_std(&all(&seeds_of(k, |e| e.distance)))),
+            per_step.0,
+            per_step.1,
+            ret.len()
         )?;
     }
+    if !refs.is_empty() {
+        let text: Vec<String> = refs
+            .iter()
+            .map(|(label, split)| {
+                let seeds: Seeds = split.iter().map(|r| r.episodes.iter().map(|e| e.ret).collect()).collect();
+                let (lo, hi) = crate::stats::mean_ci(&seeds);
+                let m = mean_std(&seeds.iter().flatten().copied().collect::<Vec<_>>()).0;
+                format!("{label} {m:.1} [{lo:.1}, {hi:.1}]")
+            })
+            .collect();
+        writeln!(iv, "\nAgainst: {} (they look at no camera: the same for every k).", text.join("; "))?;
+    }
+    writeln!(iv)?;
+    Ok((
+        format!("{} {}, mean and 95% interval", task.name(), method_label(Algo::Adrl, n)),
+        by_k.keys().map(|k| (*k as f64, mean_std(&all(&seeds_of(k, |e| e.ret))).0)).collect(),
+        by_k.keys().map(|k| crate::stats::mean_ci(&seeds_of(k, |e| e.ret))).collect(),
+    ))
+}
 
-    // Attention weights per scenario (ADRL with 4 views): does a degraded view lose weight?
+/// ADRL's (4 views) attention weights per evaluation scenario: does a degraded view lose
+/// weight? Empty without such runs.
+fn attention_section(runs: &[RunInfo], tasks: &[Task]) -> Result<String> {
     let mut att = String::new();
-    for &task in &tasks {
+    for &task in tasks {
         let mut by_scenario: BTreeMap<String, Vec<&Vec<f64>>> = BTreeMap::new();
         for r in runs.iter().filter(|r| r.task == task && r.algo == Algo::Adrl && r.actors == 4) {
             for e in r.evals.iter().filter(|e| e.attention.len() == 4) {
@@ -787,29 +875,18 @@ pub fn write_report(runs: &[RunInfo], references: &[EvalResult], out: &Path, tab
         }
         writeln!(att)?;
     }
-    if !att.is_empty() {
-        writeln!(md, "## ADRL's attention weights during evaluation\n\n{att}")?;
+    if att.is_empty() {
+        return Ok(att);
     }
+    Ok(format!("## ADRL's attention weights during evaluation\n\n{att}\n"))
+}
 
-    let critics = critics_table(runs, &tasks);
-    if !critics.is_empty() {
-        writeln!(
-            md,
-            "## Critics at the end of training: Q against the return that followed\n\n\
-             Each network's mean Q(s, a) over stored transitions of finished episodes, divided by the mean \
-             discounted return that followed them (of r^c for ADRL; the run's last progress line): 1 is \
-             calibrated, above 1 overestimates (a little is expected: the return is the exploring policy's). \
-             Mean over seeds, the seeds' range in brackets. ADRL's eq:pool weights view w by exp(g_w f_w), \
-             f_w its worker's Q (eq:critic), so a worker whose critic overestimates more draws weight to its \
-             view; compare with the attention table above.\n\n{critics}"
-        )?;
-    }
-
-    // Training curves.
-    writeln!(md, "## Training curves: average episode return, mean over seeds\n")?;
+/// The training curves' figures: average episode return, mean over seeds.
+fn curves_section(runs: &[RunInfo], tasks: &[Task], out: &Path) -> Result<String> {
+    let mut md = String::from("## Training curves: average episode return, mean over seeds\n\n");
     // Runs trained clean (Table 1's) and runs trained under a scenario (Table 2's) in two
     // charts: together they are too many curves to read.
-    for &task in &tasks {
+    for &task in tasks {
         for clean in [true, false] {
             let mut series = Vec::new();
             for group in training_groups(runs).into_iter().filter(|g| g[0].trained_under.is_none() == clean) {
@@ -838,9 +915,7 @@ pub fn write_report(runs: &[RunInfo], references: &[EvalResult], out: &Path, tab
             writeln!(md, "![{title}]({file})\n")?;
         }
     }
-    let path = out.join("report.md");
-    std::fs::write(&path, md)?;
-    Ok(path)
+    Ok(md)
 }
 
 /// Q over the return that followed, per network (ADRL's global one or a single-network
