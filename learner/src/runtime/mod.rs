@@ -7,12 +7,14 @@
 //! - `cpu`: where the CPU went between progress lines (machine, learner, tick loop);
 //! - `liveness`: slots, hellos, deadlines, checks on received samples;
 //! - `lockstep`: the shared world's episodes (reset seeds, divergence checks);
+//! - `ports`: the ends of the protocol (steps in; controls and parameters out);
 //! - `report`: counters, summary, progress lines and metrics files;
 //! - `training_thread`: the updates, beside the tick loop.
 
 mod cpu;
 mod liveness;
 mod lockstep;
+mod ports;
 mod report;
 mod training_thread;
 
@@ -23,9 +25,7 @@ use std::time::{Duration, Instant};
 
 use adrl_common::config::Config;
 use adrl_common::envs::MultiViewEnv;
-use adrl_common::protocol::{
-    self, Control, ControlKind, MAX_ACTION, PROTOCOL_VERSION, ParamPublisher, RunChannels, Stage, flags,
-};
+use adrl_common::protocol::{Control, ControlKind, MAX_ACTION, PROTOCOL_VERSION, Stage, flags};
 use anyhow::{Context, Result};
 use rand::{SeedableRng, rngs::StdRng};
 use tch::Device;
@@ -36,6 +36,7 @@ use crate::evaluation::{EpisodeResult, EvaluationLine, mean_std, play_episodes};
 pub use cpu::CpuShares;
 use liveness::{Io, Slot};
 use lockstep::LockEpisode;
+use ports::Ports;
 pub use report::{ActorStats, LatencySummary, LearnerState, RejectCounts, RunCounters, Summary};
 use report::{LatencyStats, ProgressWindow};
 use std::io::Write;
@@ -106,13 +107,6 @@ fn open_append(path: &Path) -> Result<std::fs::File> {
 /// eps of every actor, as the method sets it now.
 fn exploration_levels(method: &dyn algorithms::Method, views: usize) -> Vec<f64> {
     (0..views).map(|w| method.exploration(w)).collect()
-}
-
-/// Where parameter blobs go: (actor, worker, iceoryx2 publisher) for every actor that runs
-/// a network, and the zenoh endpoint for those on other hosts.
-struct Outbox {
-    local: Vec<(usize, usize, ParamPublisher)>,
-    remote: Option<protocol::remote::LearnerEndpoint>,
 }
 
 impl Learner {
@@ -208,49 +202,10 @@ impl Learner {
 
     /// Run until `run.total_steps`, the method's schedule ends, or `stop` is set (Ctrl-C).
     pub fn run(&mut self, stop: Arc<AtomicBool>) -> Result<Summary> {
-        let chans = RunChannels::new(&self.run_id)?;
-        let node = chans.node("learner")?;
-        let steps = chans.steps_subscriber(&node)?;
-        let steps_event = chans.event(&node, "steps")?;
-        let listener =
-            steps_event.listener_builder().create().map_err(|e| anyhow::anyhow!("iceoryx2: listener: {e:?}"))?;
-        let control = chans.control_publisher(&node)?;
-        let control_event = chans.event(&node, "control")?;
-        let notifier =
-            control_event.notifier_builder().create().map_err(|e| anyhow::anyhow!("iceoryx2: notifier: {e:?}"))?;
-        // One publisher per actor that runs a worker network (none under central inference).
         let nparams = lock(&self.trainee)?.method.params_per_worker();
-        let local: Vec<(usize, usize, ParamPublisher)> = (0..self.views)
-            .filter_map(|a| algorithms::actor_plan(&self.cfg, a).network.map(|w| (a, w)))
-            .map(|(a, w)| Ok((a, w, chans.param_publisher(&node, a, nparams)?)))
-            .collect::<Result<_>>()?;
-        // Actors on other hosts (runtime.listen): the same messages over zenoh.
-        let remote = match &self.cfg.runtime.listen {
-            Some(endpoint) => {
-                let rt = &self.cfg.runtime;
-                // The remote ones among the actors that run a network.
-                let with_network: Vec<usize> =
-                    local.iter().map(|(a, _, _)| *a).filter(|a| rt.remote_views.contains(a)).collect();
-                let admission = protocol::remote::Admission::of(rt)?;
-                let e = protocol::remote::LearnerEndpoint::open(
-                    endpoint,
-                    &admission,
-                    &self.run_id,
-                    self.views,
-                    self.cfg.to_toml(),
-                    &with_network,
-                )?;
-                eprintln!(
-                    "learner: listening on {endpoint} for actors on other hosts (views {:?}): adrl actor --connect {endpoint} --run-id {} --view W",
-                    rt.remote_views, self.run_id
-                );
-                Some(e)
-            }
-            None => None,
-        };
-        let params = Outbox { local, remote };
+        let ports = Ports::open(&self.cfg, &self.run_id, nparams)?;
         let blobs = lock(&self.trainee)?.method.worker_params();
-        self.publish_params(&params, &blobs)?;
+        ports.publish_params(self.counters.param_version, &blobs)?;
         self.trainer = Some(TrainingThread::spawn(self.trainee.clone(), self.device, self.cfg.net.intra_op_threads())?);
         eprintln!(
             "learner: run {} | {} | {} actors on {} | {} params per worker | {}",
@@ -261,81 +216,7 @@ impl Learner {
             nparams,
             lock(&self.trainee)?.method.memory_note(),
         );
-        let deadline = Duration::from_millis(self.cfg.runtime.actor_deadline_ms);
-        let mut last_wait_note = Instant::now();
-        let run_start = Instant::now();
-        let mut ctx = Io { steps: &steps, listener: &listener, remote: params.remote.as_ref(), held: None };
-
-        let send = |c: &Control| {
-            let c = Control { sent_at_ns: protocol::now_ns(), ..*c };
-            if let Err(e) = control.send_copy(c) {
-                eprintln!("learner: control message for tick {} not delivered to every actor: {e:?}", c.tick);
-            }
-            let _ = notifier.notify();
-            if let Some(r) = &params.remote
-                && let Err(e) = r.send_control(&c)
-            {
-                eprintln!("learner: control message for tick {} not sent to the remote actors: {e:#}", c.tick);
-            }
-        };
-        // The next tick's control goes out before training, and the training thread runs the
-        // updates while the actors step and render (the networks they act with are a tick or
-        // a few behind; DDPG is off-policy).
-        let mut inflight: Option<Control> = None;
-        while !self.should_stop(&stop) {
-            let ctrl = match inflight.take() {
-                Some(c) => c,
-                None => {
-                    self.poll(&mut ctx, Duration::ZERO, None)?;
-                    if self.waiting_to_start(run_start, &mut last_wait_note) {
-                        self.poll(&mut ctx, Duration::from_millis(20), None)?;
-                        continue;
-                    }
-                    let Some(c) = self.next_control()? else {
-                        if last_wait_note.elapsed() > Duration::from_secs(2) {
-                            eprintln!("learner: waiting for actors to say hello (none live)");
-                            last_wait_note = Instant::now();
-                        }
-                        self.poll(&mut ctx, Duration::from_millis(100), None)?;
-                        continue;
-                    };
-                    send(&c);
-                    c
-                }
-            };
-            let t0 = Instant::now();
-            let replies = self.collect(&mut ctx, &ctrl, deadline)?;
-            self.window.waiting_for_actors += t0.elapsed();
-            match ctrl.stage {
-                Stage::Independent | Stage::Directed => self.store_own_episodes(ctrl.stage, replies)?,
-                Stage::Lockstep => {
-                    let progress = self.store_lockstep(&ctrl, &replies)?;
-                    self.stored(&progress)?;
-                }
-            }
-            self.counters.tick += 1;
-            if !self.should_stop(&stop) {
-                self.poll(&mut ctx, Duration::ZERO, None)?;
-                inflight = self.next_control()?;
-                if let Some(c) = &inflight {
-                    send(c);
-                }
-            }
-            self.train()?;
-            if let Some(blobs) = self.blobs_due.take() {
-                self.publish_params(&params, &blobs)?;
-            }
-            if self.counters.tick.is_multiple_of(self.cfg.run.log_every) {
-                self.log_progress()?;
-            }
-            if self.counters.env_steps >= self.next_eval {
-                self.evaluate_policy()?;
-            }
-            let every = self.cfg.runtime.checkpoint_every_ticks;
-            if every > 0 && self.counters.tick.is_multiple_of(every) {
-                self.checkpoint(false)?;
-            }
-        }
+        self.tick_loop(&ports, &stop)?;
         // The updates due on the last ticks (at most one update's worth) still run.
         self.settle()?;
         if self.untrained_ticks > 0 {
@@ -347,22 +228,7 @@ impl Learner {
         if !self.counters.tick.is_multiple_of(self.cfg.run.log_every) {
             self.log_progress()?;
         }
-        // Tell everyone to stop, a few times: a restarted actor may be connecting right now.
-        let bye = Control {
-            version: PROTOCOL_VERSION,
-            kind: ControlKind::Shutdown,
-            expect_mask: u32::MAX,
-            tick: self.counters.tick,
-            ..Default::default()
-        };
-        for _ in 0..3 {
-            let _ = control.send_copy(bye);
-            let _ = notifier.notify();
-            if let Some(r) = &params.remote {
-                let _ = r.send_control(&bye);
-            }
-            std::thread::sleep(Duration::from_millis(30));
-        }
+        ports.say_goodbye(self.counters.tick);
         self.checkpoint(finished)?;
         self.trainer = None;
         let summary = self.summary(finished);
@@ -375,6 +241,91 @@ impl Learner {
             self.run_dir.join("summary.json").display()
         );
         Ok(summary)
+    }
+
+    /// Tick until the run should stop. The next tick's control goes out before training,
+    /// and the training thread runs the updates while the actors step and render (the
+    /// networks they act with are a tick or a few behind; DDPG is off-policy).
+    fn tick_loop(&mut self, ports: &Ports, stop: &AtomicBool) -> Result<()> {
+        let deadline = Duration::from_millis(self.cfg.runtime.actor_deadline_ms);
+        let mut last_wait_note = Instant::now();
+        let run_start = Instant::now();
+        let mut io = ports.io();
+        let mut inflight: Option<Control> = None;
+        while !self.should_stop(stop) {
+            let ctrl = match inflight.take() {
+                Some(c) => c,
+                None => match self.first_control(&mut io, ports, run_start, &mut last_wait_note)? {
+                    Some(c) => c,
+                    None => continue,
+                },
+            };
+            let t0 = Instant::now();
+            let replies = self.collect(&mut io, &ctrl, deadline)?;
+            self.window.waiting_for_actors += t0.elapsed();
+            match ctrl.stage {
+                Stage::Independent | Stage::Directed => self.store_own_episodes(ctrl.stage, replies)?,
+                Stage::Lockstep => {
+                    let progress = self.store_lockstep(&ctrl, &replies)?;
+                    self.stored(&progress)?;
+                }
+            }
+            self.counters.tick += 1;
+            if !self.should_stop(stop) {
+                self.poll(&mut io, Duration::ZERO, None)?;
+                inflight = self.next_control()?;
+                if let Some(c) = &inflight {
+                    ports.send(c);
+                }
+            }
+            self.after_tick(ports)?;
+        }
+        Ok(())
+    }
+
+    /// A tick's control when none is in flight (the first, or after a tick with no live
+    /// actor), sent; None while the actors are still to say hello.
+    fn first_control(
+        &mut self,
+        io: &mut Io,
+        ports: &Ports,
+        run_start: Instant,
+        last_wait_note: &mut Instant,
+    ) -> Result<Option<Control>> {
+        self.poll(io, Duration::ZERO, None)?;
+        if self.waiting_to_start(run_start, last_wait_note) {
+            self.poll(io, Duration::from_millis(20), None)?;
+            return Ok(None);
+        }
+        let Some(c) = self.next_control()? else {
+            if last_wait_note.elapsed() > Duration::from_secs(2) {
+                eprintln!("learner: waiting for actors to say hello (none live)");
+                *last_wait_note = Instant::now();
+            }
+            self.poll(io, Duration::from_millis(100), None)?;
+            return Ok(None);
+        };
+        ports.send(&c);
+        Ok(Some(c))
+    }
+
+    /// After a tick is stored: training, parameters, progress, evaluation, checkpoint.
+    fn after_tick(&mut self, ports: &Ports) -> Result<()> {
+        self.train()?;
+        if let Some(blobs) = self.blobs_due.take() {
+            ports.publish_params(self.counters.param_version, &blobs)?;
+        }
+        if self.counters.tick.is_multiple_of(self.cfg.run.log_every) {
+            self.log_progress()?;
+        }
+        if self.counters.env_steps >= self.next_eval {
+            self.evaluate_policy()?;
+        }
+        let every = self.cfg.runtime.checkpoint_every_ticks;
+        if every > 0 && self.counters.tick.is_multiple_of(every) {
+            self.checkpoint(false)?;
+        }
+        Ok(())
     }
 
     /// Before the first tick: every view's actor has not said hello yet, and
@@ -658,20 +609,6 @@ impl Learner {
         let ticks = if self.updates_wait_for_the_policy()? { 0 } else { ticks };
         let every = self.cfg.runtime.param_every_updates;
         self.trainer.as_mut().context("the training thread is not running")?.start(ticks, before, every)
-    }
-
-    fn publish_params(&self, out: &Outbox, blobs: &[(usize, Vec<f32>)]) -> Result<()> {
-        // One blob per worker network: DDPG/D3PG send the same one to every actor.
-        let blob_of =
-            |w: usize| blobs.iter().find(|(i, _)| *i == w).map(|(_, b)| b).context("no parameters for a worker");
-        for (a, w, p) in &out.local {
-            let blob = blob_of(*w)?;
-            protocol::send_params(p, *w, self.counters.param_version, blob)?;
-            if let Some(r) = &out.remote {
-                r.send_params(*a, *w, self.counters.param_version, blob)?;
-            }
-        }
-        Ok(())
     }
 
     /// `eval.during_training_episodes` episodes of the deterministic policy, in this process,
