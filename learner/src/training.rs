@@ -314,12 +314,33 @@ fn encode(net: &WorkerLayers, target: &WorkerLayers, b: &GroupBatch) -> Encoded 
 
 /// `Workers::critic_losses` on any layers.
 fn critic_losses(net: &WorkerLayers, target: &WorkerLayers, b: &GroupBatch, e: &Encoded, gamma: f64) -> Tensor {
+    let qn = tch::no_grad(|| target.q(&e.z_next, &target.act(&e.z_next)));
+    critic_losses_to(net, b, e, &qn, gamma)
+}
+
+/// The workers' critic losses against the targets' Q'(s', mu'(s')) = `qn` [N, B, 1].
+fn critic_losses_to(net: &WorkerLayers, b: &GroupBatch, e: &Encoded, qn: &Tensor, gamma: f64) -> Tensor {
     let q = net.q(&e.z, &b.action);
-    let y: Tensor = tch::no_grad(|| {
-        let qn = target.q(&e.z_next, &target.act(&e.z_next));
-        &b.reward + (1.0 - &b.terminated) * qn * gamma
-    });
+    let y: Tensor = tch::no_grad(|| &b.reward + (1.0 - &b.terminated) * qn * gamma);
     masked_means(&(q - y).square(), &b.both_live)
+}
+
+/// What the target workers make of s' (no gradient): their actors' hidden layers h'^(w) on
+/// z', and Q'^(w)(z', mu'^(w)(z')) [N, B, 1]. The workers' TD targets and eq:pool at s'
+/// (the global critic's target) both need them: computed once per joint update.
+struct NextView {
+    hidden: Tensor,
+    q: Tensor,
+}
+
+impl NextView {
+    fn of(target: &WorkerLayers, z_next: &Tensor) -> NextView {
+        tch::no_grad(|| {
+            let hidden = target.actor.hidden(z_next);
+            let q = target.q(z_next, &target.actor.head(&hidden).tanh());
+            NextView { hidden, q }
+        })
+    }
 }
 
 /// `Workers::actor_losses` on any layers.
@@ -673,6 +694,11 @@ impl GlobalLearner {
             (x, f)
         };
         let (x, f) = if grad { run() } else { tch::no_grad(run) };
+        Self::pool_of(&x, &f, live, g)
+    }
+
+    /// eq:pool on the workers' x^(w) [N, B, D] and f_w [N, B, 1]: (x_k [B, D], p [B, N]).
+    fn pool_of(x: &Tensor, f: &Tensor, live: &Tensor, g: &Tensor) -> (Tensor, Tensor) {
         let p = attention_weights(g, &f.squeeze_dim(2).transpose(0, 1), live);
         (pooled_state(&p, &x.transpose(0, 1)), p)
     }
@@ -710,15 +736,16 @@ impl GlobalLearner {
         self.critic_opt.zero_grad();
         self.actor_opt.zero_grad();
         let e = workers.encode(&gb);
+        let next = NextView::of(&workers.target.layers, &e.z_next);
 
         // Phase 1: critics.
-        let lc = workers.critic_losses(&gb, &e, gamma);
+        let lc = critic_losses_to(&workers.net.layers, &gb, &e, &next.q, gamma);
         let g = self.attention_g();
         let (x, p) = Self::pool(&workers.net, &e.detached, &b.live, &g, stage, true);
         let qc = value(&self.net.critic, &x, &b.action);
         let y: Tensor = tch::no_grad(|| {
-            let (xn, _) =
-                Self::pool(&workers.target, &e.z_next, &b.next_live, &self.as_pooled(&self.target.g), stage, false);
+            let xn_w = if stage.pools_actor_hidden() { &next.hidden } else { &e.z_next };
+            let (xn, _) = Self::pool_of(xn_w, &next.q, &b.next_live, &self.as_pooled(&self.target.g));
             let an = policy(&self.target.actor, &xn);
             &b.reward_c + (1.0 - &b.terminated) * value(&self.target.critic, &xn, &an) * gamma
         });
