@@ -7,6 +7,7 @@
 mod bench;
 mod bench_experiment;
 mod doctor;
+mod drive;
 mod eval;
 mod experiment;
 mod plot;
@@ -87,6 +88,8 @@ enum Command {
     },
     /// Render every camera of a task to PNG files.
     Render(render::RenderArgs),
+    /// Drive Car-Track's tracks with the scripted driver: laps, lap times, speeds.
+    Drive(drive::DriveArgs),
     /// Evaluate a trained run: deterministic policy, N(0, 0.01) on every view, time and
     /// distance before termination (the paper's protocol).
     Eval(eval::EvalArgs),
@@ -243,6 +246,7 @@ fn run(cli: Cli) -> Result<i32> {
             })
         }
         Command::Render(a) => render::run(a).map(|_| 0),
+        Command::Drive(a) => drive::run(a),
         Command::Doctor => doctor::run().map(|_| 0),
         Command::Bench(a) => bench::run(a).map(|_| 0),
         Command::Plot(a) => plot::run(a).map(|_| 0),

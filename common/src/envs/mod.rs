@@ -6,6 +6,7 @@
 //! bit-identical states and frames in every process: the lockstep stage relies on it.
 
 pub mod car;
+pub mod driver;
 pub mod frames;
 pub mod keypoints;
 pub mod scene;
@@ -303,6 +304,23 @@ impl MultiViewEnv {
     /// per point with `env.keypoint_velocity`.
     fn keypoint_dim(&self) -> usize {
         (if self.cfg.keypoint_velocity { 5 } else { 3 }) * self.keypoints.len()
+    }
+
+    /// Car-Track: where the car is and how fast it goes (None for the other tasks, and
+    /// before the first reset).
+    pub fn car_pose(&self) -> Option<driver::CarPose> {
+        let c = self.car.as_ref()?;
+        let (p, h) = (self.torso_pos(), self.heading());
+        // A free joint's first three velocities are the body's linear velocity, in world axes.
+        let v = self.data.qvel();
+        Some(driver::CarPose {
+            track: c.track,
+            index: c.pos.index,
+            lateral: c.pos.lateral,
+            xy: [p[0], p[1]],
+            heading: h,
+            speed: v[0] * h[0] + v[1] * h[1],
+        })
     }
 
     /// The car's heading in the ground plane (the chassis's forward axis), unit length.

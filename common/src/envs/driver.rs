@@ -1,0 +1,183 @@
+//! A scripted driver for Car-Track: pure pursuit on the centre line, and a speed
+//! controller that slows down in time for the curvature ahead. It shows that the physics
+//! and every track can be driven, and gives each track a reference lap time (`adrl drive`).
+
+use anyhow::Result;
+
+use super::MultiViewEnv;
+use super::car::{self, MAX_STEER, Track};
+
+/// Distance between the front and the rear axle (`car::mjcf`: wheels at x = +-0.75 m).
+const WHEELBASE: f64 = 1.5;
+
+/// Where the car is and how it moves, as the driver reads it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct CarPose {
+    pub track: usize,
+    /// The nearest centre-line sample.
+    pub index: usize,
+    /// Signed distance from the centre line, positive to the left (m).
+    pub lateral: f64,
+    /// World position in the ground plane (m).
+    pub xy: [f64; 2],
+    /// Unit forward axis of the chassis in the ground plane.
+    pub heading: [f64; 2],
+    /// Speed along the heading (m/s).
+    pub speed: f64,
+}
+
+/// The driver's settings.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Driver {
+    /// Speed on a straight (m/s).
+    pub cruise: f64,
+    /// Lateral acceleration it allows itself in a bend (m/s^2): a bend of curvature k is
+    /// taken at sqrt(lateral_accel / k).
+    pub lateral_accel: f64,
+    /// Deceleration it plans with when a bend is coming (m/s^2).
+    pub braking: f64,
+}
+
+impl Default for Driver {
+    /// A moderate driver: 10 m/s on straights, 3 m/s^2 in bends (the tyres hold ~10).
+    fn default() -> Driver {
+        Driver { cruise: 10.0, lateral_accel: 3.0, braking: 3.0 }
+    }
+}
+
+impl Driver {
+    /// The action (acceleration, braking, steering, each in [-1, 1]) for `pose`.
+    pub fn action(&self, pose: &CarPose) -> [f32; 3] {
+        let track = &car::all_tracks()[pose.track];
+        let steer = self.steering(pose, track);
+        let target = self.target_speed(pose, track);
+        let err = target - pose.speed;
+        // (a + 1) / 2 is the pedal: a = -1 releases it.
+        let pedal = |x: f64| (2.0 * x.clamp(0.0, 1.0) - 1.0) as f32;
+        let (accel, brake) = if err >= 0.0 { (pedal(0.5 * err + 0.1), -1.0) } else { (-1.0, pedal(-0.4 * err)) };
+        [accel, brake, steer]
+    }
+
+    /// Pure pursuit: the front wheels' angle that puts the rear axle on an arc through the
+    /// centre-line point one look-ahead distance ahead.
+    fn steering(&self, pose: &CarPose, track: &Track) -> f32 {
+        let lookahead = (3.0 + 0.6 * pose.speed.max(0.0)).clamp(4.0, 15.0);
+        let p = track.point_ahead(pose.index, lookahead, 0.0);
+        let (dx, dy) = (p[0] - pose.xy[0], p[1] - pose.xy[1]);
+        let h = pose.heading;
+        // The target in the car's frame (x forward, y left).
+        let (fx, fy) = (h[0] * dx + h[1] * dy, -h[1] * dx + h[0] * dy);
+        let alpha = fy.atan2(fx);
+        let d = (fx * fx + fy * fy).sqrt().max(1e-6);
+        let delta = (2.0 * WHEELBASE * alpha.sin() / d).atan();
+        (delta / MAX_STEER).clamp(-1.0, 1.0) as f32
+    }
+
+    /// The highest speed from which every bend within the braking distance can still be
+    /// taken at `lateral_accel`.
+    fn target_speed(&self, pose: &CarPose, track: &Track) -> f64 {
+        let n = track.center.len();
+        let ds = track.length / n as f64;
+        let horizon = self.cruise * self.cruise / (2.0 * self.braking) + 10.0;
+        let samples = (horizon / ds).ceil() as usize;
+        let mut target = self.cruise;
+        for k in 0..samples {
+            let kappa = curvature(track, (pose.index + k) % n);
+            let v_bend = (self.lateral_accel / kappa.max(1e-6)).sqrt();
+            // From distance s, braking at `braking` reaches v_bend in time.
+            let v = (v_bend * v_bend + 2.0 * self.braking * k as f64 * ds).sqrt();
+            target = target.min(v);
+        }
+        target
+    }
+}
+
+/// The centre line's curvature (1/m) at sample `i`, from the tangent's turn over +-2 m.
+pub fn curvature(track: &Track, i: usize) -> f64 {
+    let n = track.center.len();
+    let ds = track.length / n as f64;
+    let k = ((2.0 / ds).round() as usize).max(1);
+    let (a, b) = (track.tangent[(i + n - k) % n], track.tangent[(i + k) % n]);
+    let turn = (a[0] * b[1] - a[1] * b[0]).atan2(a[0] * b[0] + a[1] * b[1]);
+    turn.abs() / (2.0 * k as f64 * ds)
+}
+
+/// How a drive ended.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Drive {
+    /// Laps completed (distance along the track over its length).
+    pub laps: f64,
+    /// Simulated time until the end (s).
+    pub time: f64,
+    /// Distance along the track (m).
+    pub distance: f64,
+    /// The episode's return.
+    pub ret: f64,
+    /// The time of the first full lap (s), if one was completed.
+    pub lap_time: Option<f64>,
+    /// The episode ended by the task's rules (off the road, facing backwards) before the
+    /// laps asked for.
+    pub terminated: bool,
+    pub max_speed: f64,
+}
+
+/// Drive the car of `env` (a Car-Track world) with `driver` from a reset with `seed` until
+/// it has completed `laps` laps, the episode ends, or the episode's step limit.
+pub fn drive(env: &mut MultiViewEnv, driver: &Driver, seed: u64, laps: f64) -> Result<Drive> {
+    env.reset(seed)?;
+    let pose = env.car_pose().ok_or_else(|| anyhow::anyhow!("only Car-Track has a car to drive"))?;
+    let length = car::all_tracks()[pose.track].length;
+    let mut out =
+        Drive { laps: 0.0, time: 0.0, distance: 0.0, ret: 0.0, lap_time: None, terminated: false, max_speed: 0.0 };
+    let start = env.data.time();
+    loop {
+        let pose = env.car_pose().expect("a car");
+        let step = env.step(&driver.action(&pose))?;
+        out.ret += step.reward;
+        out.time = step.time - start;
+        out.distance = step.distance;
+        out.laps = step.distance / length;
+        out.max_speed = out.max_speed.max(pose.speed);
+        if out.lap_time.is_none() && out.laps >= 1.0 {
+            out.lap_time = Some(out.time);
+        }
+        if step.terminated || step.truncated || out.laps >= laps {
+            out.terminated = step.terminated;
+            return Ok(out);
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::{Config, Observation, Task};
+
+    /// A Car-Track world on `track` that renders nothing, with room for two laps.
+    pub fn car_world(track: usize) -> MultiViewEnv {
+        let mut c = Config::default();
+        c.env.task = Task::CarTrack;
+        c.env.observation = Observation::State;
+        c.env.action_repeat = 1;
+        c.env.max_episode_steps = 100_000;
+        c.env.track = Some(track);
+        MultiViewEnv::new(&c, &[]).unwrap()
+    }
+
+    #[test]
+    fn the_scripted_driver_laps_every_track() {
+        for track in 0..car::TRACKS {
+            let mut env = car_world(track);
+            let d = drive(&mut env, &Driver::default(), 1, 1.0).unwrap();
+            let length = car::all_tracks()[track].length;
+            println!(
+                "track {track}: {length:.0} m, lap {:.1} s ({:.1} m/s average, {:.1} max), return {:.0}",
+                d.time,
+                d.distance / d.time,
+                d.max_speed,
+                d.ret
+            );
+            assert!(d.laps >= 1.0 && !d.terminated, "track {track}: {d:?}");
+        }
+    }
+}
