@@ -87,8 +87,10 @@ mod tests {
         let (mut busy, mut asleep) = (PhaseCost::default(), PhaseCost::default());
         // Busy until the thread itself has used 20 ms of CPU (however loaded the machine is,
         // and it may be: wall time would only bound what the thread got).
-        let start = thread_cpu_time().expect("thread CPU time on Linux");
         busy.time(|| {
+            // Read inside the timed closure, after its stopwatch started: what the
+            // stopwatch measures then includes all 20 ms.
+            let start = thread_cpu_time().expect("thread CPU time on Linux");
             let mut x = 0u64;
             while thread_cpu_time().unwrap() - start < Duration::from_millis(20) {
                 for _ in 0..1000 {
