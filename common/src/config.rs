@@ -254,6 +254,9 @@ pub struct EnvConfig {
     /// Car-Track: the track of every episode (0-4 train, 5 is the held-out test track);
     /// absent: each episode drives one of the five training tracks, chosen by its seed.
     pub track: Option<usize>,
+    /// Car-Track: `env.track = 5` (the held-out test track) trains on the track the
+    /// evaluations drive; refused unless this says it is meant.
+    pub train_on_test_track: bool,
     /// Keypoint views: each step also carries every point's image velocity (du/dt, dv/dt
     /// in frame heights per second, from this step's and the previous step's noisy
     /// projections; 0 where the point was not visible in both). Motion read from a stack
@@ -606,6 +609,7 @@ impl Default for EnvConfig {
             perturbed_view: None,
             irrelevant_views: 0,
             track: None,
+            train_on_test_track: false,
             keypoint_velocity: false,
         }
     }
@@ -851,7 +855,7 @@ impl Config {
         if let Some(msg) = v.first {
             return Err(msg);
         }
-        let checks: [(bool, String); 14] = [
+        let checks: [(bool, String); 15] = [
             (
                 !e.keypoint_velocity || e.observation == Observation::Keypoints,
                 "env.keypoint_velocity is for keypoint views: set env.observation = \"keypoints\" or leave it false"
@@ -880,6 +884,14 @@ impl Config {
             (
                 e.track.is_none_or(|t| t < crate::envs::car::TRACKS),
                 format!("env.track must be a track index 0..{} (5 is the test track)", crate::envs::car::TRACKS),
+            ),
+            (
+                e.task != Task::CarTrack || e.track != Some(crate::envs::car::TEST_TRACK) || e.train_on_test_track,
+                format!(
+                    "env.track = {} is the held-out test track the evaluations drive: train on 0-{} (or leave env.track out), or set env.train_on_test_track = true if that is meant",
+                    crate::envs::car::TEST_TRACK,
+                    crate::envs::car::TRAINING_TRACKS - 1
+                ),
             ),
             (
                 ev.track.is_none_or(|t| t < crate::envs::car::TRACKS),
@@ -1202,6 +1214,16 @@ mod tests {
     fn encoder_that_shrinks_the_frame_to_nothing_is_rejected() {
         let err = Config::from_toml("[env]\nframe_size = 8\n[net]\nconv_strides = [2, 2, 2]\n", "x").unwrap_err();
         assert!(err.to_string().contains("shrink"), "{err}");
+    }
+
+    #[test]
+    fn training_on_the_test_track_is_refused_unless_meant() {
+        let on_test = ["env.task=car-track".to_string(), "env.track=5".into()];
+        let err = Config::load(None, &on_test).unwrap_err().to_string();
+        assert!(err.contains("env.train_on_test_track") && err.lines().count() == 1, "{err}");
+        let meant = [on_test[0].clone(), on_test[1].clone(), "env.train_on_test_track=true".into()];
+        assert_eq!(Config::load(None, &meant).unwrap().env.track, Some(crate::envs::car::TEST_TRACK));
+        assert!(Config::load(None, &[on_test[0].clone(), "env.track=4".into()]).is_ok());
     }
 
     #[test]

@@ -72,33 +72,111 @@ pub struct TrackPosition {
     pub arc: f64,
 }
 
+/// Draws of the generator per track before it gives up (a bug in its ranges).
+const MAX_CANDIDATES: usize = 10_000;
+/// A bend tighter than this radius (m) is "tight", a part straighter than the other one is
+/// "straight".
+const TIGHT_RADIUS: f64 = 25.0;
+const STRAIGHT_RADIUS: f64 = 150.0;
+
+/// What makes a track hard to drive, measured on its centre line.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TrackStats {
+    pub length: f64,
+    /// Mean |curvature| (1/m): how much the road turns per metre.
+    pub mean_abs_curvature: f64,
+    /// The tightest bend's curvature (1/m; its radius is the inverse).
+    pub max_abs_curvature: f64,
+    /// Share of the length in bends tighter than `TIGHT_RADIUS`.
+    pub tight_share: f64,
+    /// Share of the length straighter than `STRAIGHT_RADIUS`.
+    pub straight_share: f64,
+    /// Share of the turning (sum of |curvature|) that turns left.
+    pub left_turning: f64,
+    /// Bends against the loop's direction (the second half of a chicane or an S-bend).
+    pub counter_bends: usize,
+    /// Least distance between parts of the road more than three widths apart along it (m).
+    pub min_gap: f64,
+}
+
+impl TrackStats {
+    /// The road never folds over itself: its tightest bend's inner edge keeps a radius of
+    /// 3 m, and distinct parts of it stay a width plus 4 m apart (centre to centre).
+    pub fn drivable(&self, width: f64) -> bool {
+        1.0 / self.max_abs_curvature.max(1e-9) >= width / 2.0 + 3.0 && self.min_gap >= width + 4.0
+    }
+
+    /// Component-wise the hardest of `tracks`: the most turning, the most tight bends, the
+    /// fewest straights.
+    pub fn hardest(tracks: &[TrackStats]) -> TrackStats {
+        let mut h = tracks[0];
+        for t in &tracks[1..] {
+            h.mean_abs_curvature = h.mean_abs_curvature.max(t.mean_abs_curvature);
+            h.tight_share = h.tight_share.max(t.tight_share);
+            h.straight_share = h.straight_share.min(t.straight_share);
+        }
+        h
+    }
+
+    /// At least as much turning and as many tight bends as `other`, no more straights.
+    pub fn at_least_as_hard(&self, other: &TrackStats) -> bool {
+        self.mean_abs_curvature >= other.mean_abs_curvature
+            && self.tight_share >= other.tight_share
+            && self.straight_share <= other.straight_share
+    }
+}
+
 impl Track {
     /// Track `index` (0..TRACKS), generated from a fixed seed: a closed polar curve
-    /// r(theta) = R0 (1 + sum_k a_k cos(k theta + phi_k)), k = 2..5, which never crosses itself
-    /// (r stays positive), resampled to even spacing.
+    /// r(theta) = R0 (1 + sum_k a_k cos(k theta + phi_k)), k = 2..6, which never crosses itself
+    /// (r stays positive), resampled to even spacing; odd tracks run clockwise (mirrored),
+    /// so both turn directions are trained. Candidates are drawn from the track's seed until
+    /// one is drivable (`TrackStats::drivable`); the test track, until it is also at least
+    /// as curved as the hardest training track (`TrackStats::at_least_as_hard`).
     pub fn new(index: usize) -> Track {
         let mut rng = StdRng::seed_from_u64(0x7ac0_0000 + index as u64 * 7919);
-        let r0: f64 = rng.random_range(32.0..60.0);
+        let hardest = (index == TEST_TRACK).then(|| {
+            let training: Vec<TrackStats> = (0..TRAINING_TRACKS).map(|i| Track::new(i).stats()).collect();
+            TrackStats::hardest(&training)
+        });
+        for _ in 0..MAX_CANDIDATES {
+            let t = Track::candidate(index, &mut rng, index == TEST_TRACK);
+            let stats = t.stats();
+            if stats.drivable(t.width) && hardest.as_ref().is_none_or(|h| stats.at_least_as_hard(h)) {
+                return t;
+            }
+        }
+        panic!("no drivable candidate for track {index} in {MAX_CANDIDATES} draws: the generator's ranges are off");
+    }
+
+    /// One draw of the generator (`hard`: its amplitudes from the upper half of the range).
+    fn candidate(index: usize, rng: &mut StdRng, hard: bool) -> Track {
+        let r0: f64 = rng.random_range(35.0..60.0);
         let width: f64 = rng.random_range(8.0..12.0);
-        // Harmonics 2-5: ovals, straights, hairpins and S-bends; r stays above R0 / 2.
-        let terms: Vec<(f64, f64, f64)> = (2..=5)
+        // Harmonics 2-6: ovals, straights, hairpins, S-bends and chicanes (a bend against
+        // the loop's direction where r curves inwards).
+        let low = if hard { 0.5 } else { 0.0 };
+        let terms: Vec<(f64, f64, f64)> = (2..=6)
             .map(|k| {
-                (
-                    k as f64,
-                    rng.random_range(0.03..0.25) / (k as f64 - 1.0),
-                    rng.random_range(0.0..std::f64::consts::TAU),
-                )
+                let top = 0.36 / (k as f64 - 1.0).powf(0.8);
+                (k as f64, rng.random_range(low * top..top), rng.random_range(0.0..std::f64::consts::TAU))
             })
             .collect();
         let origin = [index as f64 * TRACK_SPACING, 0.0];
+        let mirror = if index % 2 == 1 { -1.0 } else { 1.0 };
         // Dense polar samples, then even arc-length resampling.
         let dense: Vec<[f64; 2]> = (0..8000)
             .map(|i| {
                 let th = i as f64 / 8000.0 * std::f64::consts::TAU;
                 let r = r0 * (1.0 + terms.iter().map(|&(k, a, ph)| a * (k * th + ph).cos()).sum::<f64>());
-                [origin[0] + r * th.cos(), origin[1] + r * th.sin()]
+                [origin[0] + r * th.cos(), origin[1] + mirror * r * th.sin()]
             })
             .collect();
+        Track::through(index, &dense, width, origin)
+    }
+
+    /// The track along the closed polyline `dense`, resampled every ~0.5 m.
+    fn through(index: usize, dense: &[[f64; 2]], width: f64, origin: [f64; 2]) -> Track {
         let mut cum = vec![0.0];
         for i in 1..=dense.len() {
             let (a, b) = (dense[i - 1], dense[i % dense.len()]);
@@ -127,6 +205,61 @@ impl Track {
             .collect();
         let arc = (0..n).map(|i| i as f64 * length / n as f64).collect();
         Track { index, center, tangent, arc, length, width, origin }
+    }
+
+    /// Signed curvature (1/m, positive turning left) at sample `i`, from the tangent's turn
+    /// over +-2 m.
+    pub fn curvature(&self, i: usize) -> f64 {
+        let n = self.center.len();
+        let ds = self.length / n as f64;
+        let k = ((2.0 / ds).round() as usize).max(1);
+        let (a, b) = (self.tangent[(i + n - k) % n], self.tangent[(i + k) % n]);
+        (a[0] * b[1] - a[1] * b[0]).atan2(a[0] * b[0] + a[1] * b[1]) / (2.0 * k as f64 * ds)
+    }
+
+    /// The curvature statistics (see `TrackStats`).
+    pub fn stats(&self) -> TrackStats {
+        let n = self.center.len();
+        let kappa: Vec<f64> = (0..n).map(|i| self.curvature(i)).collect();
+        let share = |f: &dyn Fn(f64) -> bool| kappa.iter().filter(|&&k| f(k)).count() as f64 / n as f64;
+        let left = kappa.iter().filter(|&&k| k > 0.0).map(|k| k.abs()).sum::<f64>();
+        let total = kappa.iter().map(|k| k.abs()).sum::<f64>().max(1e-12);
+        // Bends against the loop's overall direction, counted where they start (a run of
+        // at least 5 m past 1/60 m^-1).
+        let loop_sign = kappa.iter().sum::<f64>().signum();
+        let against: Vec<bool> = kappa.iter().map(|&k| k * loop_sign < -1.0 / 60.0).collect();
+        let run = (5.0 / (self.length / n as f64)).round() as usize;
+        let counter_bends =
+            (0..n).filter(|&i| !against[(i + n - 1) % n] && (0..run).all(|k| against[(i + k) % n])).count();
+        TrackStats {
+            length: self.length,
+            mean_abs_curvature: total / n as f64,
+            max_abs_curvature: kappa.iter().fold(0.0, |m, k| m.max(k.abs())),
+            tight_share: share(&|k| k.abs() > 1.0 / TIGHT_RADIUS),
+            straight_share: share(&|k| k.abs() < 1.0 / STRAIGHT_RADIUS),
+            left_turning: left / total,
+            counter_bends,
+            min_gap: self.min_gap(),
+        }
+    }
+
+    /// The least distance between two parts of the centre line more than three road
+    /// widths apart along it: the road overlaps itself where this is under its width.
+    fn min_gap(&self) -> f64 {
+        let n = self.center.len();
+        let ds = self.length / n as f64;
+        let apart = (3.0 * self.width / ds).ceil() as usize;
+        let mut gap = f64::INFINITY;
+        for i in (0..n).step_by(2) {
+            for j in (i + apart..n).step_by(2) {
+                if n - j + i < apart {
+                    break;
+                }
+                let (a, b) = (self.center[i], self.center[j]);
+                gap = gap.min(((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2)).sqrt());
+            }
+        }
+        gap
     }
 
     /// The nearest centre-line sample to `p`, searched around `hint` (the previous step's)
@@ -404,6 +537,21 @@ mod tests {
                 );
             }
         }
+    }
+
+    #[test]
+    fn the_tracks_turn_both_ways_and_the_test_track_is_the_hardest() {
+        let stats: Vec<TrackStats> = all_tracks().iter().map(|t| t.stats()).collect();
+        for (t, s) in all_tracks().iter().zip(&stats) {
+            println!("track {}: width {:.1} m, {s:?}", t.index, t.width);
+            assert!(s.drivable(t.width), "track {}: {s:?}", t.index);
+        }
+        let training = &stats[..TRAINING_TRACKS];
+        // Both turn directions: loops each way, and bends against each loop's direction.
+        assert!(training.iter().any(|s| s.left_turning > 0.6) && training.iter().any(|s| s.left_turning < 0.4));
+        assert!(training.iter().all(|s| s.counter_bends >= 1), "a training track without an S-bend");
+        assert!(training.iter().any(|s| s.tight_share > 0.05), "no training track with tight bends");
+        assert!(stats[TEST_TRACK].at_least_as_hard(&TrackStats::hardest(training)), "{:?}", stats[TEST_TRACK]);
     }
 
     #[test]

@@ -82,7 +82,7 @@ impl Driver {
         let samples = (horizon / ds).ceil() as usize;
         let mut target = self.cruise;
         for k in 0..samples {
-            let kappa = curvature(track, (pose.index + k) % n);
+            let kappa = track.curvature((pose.index + k) % n).abs();
             let v_bend = (self.lateral_accel / kappa.max(1e-6)).sqrt();
             // From distance s, braking at `braking` reaches v_bend in time.
             let v = (v_bend * v_bend + 2.0 * self.braking * k as f64 * ds).sqrt();
@@ -90,16 +90,6 @@ impl Driver {
         }
         target
     }
-}
-
-/// The centre line's curvature (1/m) at sample `i`, from the tangent's turn over +-2 m.
-pub fn curvature(track: &Track, i: usize) -> f64 {
-    let n = track.center.len();
-    let ds = track.length / n as f64;
-    let k = ((2.0 / ds).round() as usize).max(1);
-    let (a, b) = (track.tangent[(i + n - k) % n], track.tangent[(i + k) % n]);
-    let turn = (a[0] * b[1] - a[1] * b[0]).atan2(a[0] * b[0] + a[1] * b[1]);
-    turn.abs() / (2.0 * k as f64 * ds)
 }
 
 /// How a drive ended.
@@ -165,7 +155,8 @@ mod tests {
     }
 
     #[test]
-    fn the_scripted_driver_laps_every_track() {
+    fn the_scripted_driver_laps_every_track_and_is_slowest_per_metre_on_the_test_track() {
+        let mut per_metre = Vec::new();
         for track in 0..car::TRACKS {
             let mut env = car_world(track);
             let d = drive(&mut env, &Driver::default(), 1, 1.0).unwrap();
@@ -178,6 +169,9 @@ mod tests {
                 d.ret
             );
             assert!(d.laps >= 1.0 && !d.terminated, "track {track}: {d:?}");
+            per_metre.push(d.lap_time.expect("a lap") / length);
         }
+        let hardest_training = per_metre[..car::TRAINING_TRACKS].iter().fold(0.0f64, |m, &t| m.max(t));
+        assert!(per_metre[car::TEST_TRACK] >= hardest_training, "lap time per metre: {per_metre:?}");
     }
 }
