@@ -257,6 +257,15 @@ pub struct EnvConfig {
     /// Car-Track: `env.track = 5` (the held-out test track) trains on the track the
     /// evaluations drive; refused unless this says it is meant.
     pub train_on_test_track: bool,
+    /// Car-Track, gym_torcs's rules (Lillicrap et al.'s TORCS runs): the reward of the block
+    /// in which the car leaves the road (its centre past the edge), which ends the episode
+    /// (gym_torcs: -1);
+    pub car_off_track_reward: f64,
+    /// and after this many seconds of an episode (gym_torcs: 500 steps of 20 ms), a block
+    /// whose speed along the track is under `car_min_progress_kmh` (gym_torcs: 5 km/h) ends
+    /// it: a stopped car does not live out the time limit.
+    pub car_stall_after_s: f64,
+    pub car_min_progress_kmh: f64,
     /// Keypoint views: each step also carries every point's image velocity (du/dt, dv/dt
     /// in frame heights per second, from this step's and the previous step's noisy
     /// projections; 0 where the point was not visible in both). Motion read from a stack
@@ -610,6 +619,9 @@ impl Default for EnvConfig {
             irrelevant_views: 0,
             track: None,
             train_on_test_track: false,
+            car_off_track_reward: -1.0,
+            car_stall_after_s: 10.0,
+            car_min_progress_kmh: 5.0,
             keypoint_velocity: false,
         }
     }
@@ -855,7 +867,7 @@ impl Config {
         if let Some(msg) = v.first {
             return Err(msg);
         }
-        let checks: [(bool, String); 15] = [
+        let checks: [(bool, String); 16] = [
             (
                 !e.keypoint_velocity || e.observation == Observation::Keypoints,
                 "env.keypoint_velocity is for keypoint views: set env.observation = \"keypoints\" or leave it false"
@@ -892,6 +904,14 @@ impl Config {
                     crate::envs::car::TEST_TRACK,
                     crate::envs::car::TRAINING_TRACKS - 1
                 ),
+            ),
+            (
+                e.car_off_track_reward.is_finite()
+                    && e.car_stall_after_s.is_finite()
+                    && e.car_stall_after_s >= 0.0
+                    && e.car_min_progress_kmh.is_finite()
+                    && e.car_min_progress_kmh >= 0.0,
+                "env.car_off_track_reward must be finite, env.car_stall_after_s and env.car_min_progress_kmh finite and >= 0".into(),
             ),
             (
                 ev.track.is_none_or(|t| t < crate::envs::car::TRACKS),
@@ -1195,6 +1215,7 @@ mod tests {
             ("net.learner_threads=-1", "net.learner_threads"),
             ("net.vector_encoder=[0]", "net.vector_encoder"),
             ("env.track=6", "env.track"),
+            ("env.car_stall_after_s=-1.0", "env.car_stall_after_s"),
             ("eval.track=9", "eval.track"),
         ] {
             let err = Config::load(None, &[set.to_string()]).unwrap_err().to_string();

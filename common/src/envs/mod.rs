@@ -495,13 +495,17 @@ impl MultiViewEnv {
                 delta -= t.length;
             }
             let v = [(p[0] - before[0]) / dt, (p[1] - before[1]) / dt];
-            let r = car::reward(v, &pos, t);
             let (h, tg) = (self.heading(), t.tangent[pos.index]);
             let on_road = pos.lateral.abs() <= t.width / 2.0;
             let forwards = h[0] * tg[0] + h[1] * tg[1] >= 0.0;
+            // gym_torcs: leaving the road costs the block's reward, and past the first
+            // seconds a car slower than a walk along the track is stalled.
+            let r = if on_road { car::reward(v, &pos, t) } else { self.cfg.car_off_track_reward };
+            let along_kmh = 3.6 * (v[0] * tg[0] + v[1] * tg[1]);
+            let stalled = self.data.time() > self.cfg.car_stall_after_s && along_kmh < self.cfg.car_min_progress_kmh;
             self.car = Some(CarState { track: c.track, pos, progress: c.progress + delta });
             let _ = ctrl_cost;
-            return (r, on_road && forwards, false);
+            return (r, on_road && forwards && !stalled, false);
         }
         let p = self.torso_pos();
         let vx = (p[0] - before[0]) / dt;
@@ -822,11 +826,32 @@ mod tests {
         env.data.qpos_mut()[3..7].copy_from_slice(&[(yaw / 2.0).cos(), 0.0, 0.0, (yaw / 2.0).sin()]);
         env.data.forward();
         assert!(env.step(&[-1.0, -1.0, 0.0]).unwrap().terminated);
-        // Far off the road ends it too.
+        // Far off the road ends it too, and that block earns gym_torcs's penalty.
         env.reset(3).unwrap();
         env.data.qpos_mut()[0] += 30.0;
         env.data.forward();
-        assert!(env.step(&[-1.0, -1.0, 0.0]).unwrap().terminated);
+        let off = env.step(&[-1.0, -1.0, 0.0]).unwrap();
+        assert!(off.terminated && off.reward == c.env.car_off_track_reward, "{off:?}");
+    }
+
+    #[test]
+    fn a_stopped_car_is_stalled_once_the_first_seconds_are_over() {
+        let mut c = cfg(Task::CarTrack);
+        c.env.max_episode_steps = 1000;
+        c.env.track = Some(2);
+        let mut env = MultiViewEnv::new(&c, &[]).unwrap();
+        env.reset(1).unwrap();
+        // Full brake: it stands on the road, alive until env.car_stall_after_s has passed.
+        let (_, out) = drive(&mut env, [-1.0, 1.0, 0.0], 1000);
+        assert!(out.terminated, "{out:?}");
+        let block = c.env.action_repeat as f64 * 5.0 * 0.004;
+        assert!((out.time - c.env.car_stall_after_s).abs() <= block + 1e-9, "stalled at {} s", out.time);
+        // Without a grace period a standing car is stalled at its first block.
+        c.env.car_stall_after_s = 0.0;
+        let mut env = MultiViewEnv::new(&c, &[]).unwrap();
+        env.reset(1).unwrap();
+        let first = env.step(&[-1.0, 1.0, 0.0]).unwrap();
+        assert!(first.terminated, "standing still past a stall time of 0 s: {first:?}");
     }
 
     #[test]
