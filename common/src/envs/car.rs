@@ -18,10 +18,11 @@
 //!   road's width. The episode ends when the car leaves the road (|d| > w / 2) or faces
 //!   backwards (its heading more than 90 degrees from the track's direction); "time" and
 //!   "distance" are how long and how far along the track it drove until then;
-//! - four cameras like TORCS's predefined views, on the car: `driver` (from the driver's
-//!   seat, forward: it does not show the car, like TORCS's inside-car view), `chase` (behind
-//!   and above), `chase-high` (further behind, higher up) and `top` (above the car, looking
-//!   down ahead of it).
+//! - four cameras like the paper's TORCS views (TORCS 1.3.4's predefined ones), on the car:
+//!   `inside` (from the car's nose, forward: it does not show the car, like TORCS's
+//!   inside-car view), `behind-far`, `behind-near`, and `behind-30` (30 m behind and above);
+//!   an irrelevant view is, as in the paper, a fixed camera beside the road that sees the
+//!   car only while it passes (`roadside_camera`);
 //!
 //! Plugging in a real SCR-enabled TORCS would take another `MultiViewEnv` backend that
 //! speaks the scr_server UDP protocol for the state and actions and grabs each camera's
@@ -43,8 +44,8 @@ const METRES_PER_PIXEL: f64 = 0.2;
 /// Steering range of the front wheels (rad) for an action of +-1.
 pub const MAX_STEER: f64 = 0.5;
 
-/// The camera names of the car, in view order.
-pub const CAR_CAMERAS: [&str; 4] = ["driver", "chase", "chase-high", "top"];
+/// The camera names of the car, in view order: the paper's TORCS views (its Figure 2).
+pub const CAR_CAMERAS: [&str; 4] = ["inside", "behind-far", "behind-near", "behind-30"];
 
 /// One closed track: its centre line sampled every ~0.5 m, in world coordinates.
 #[derive(Debug, Clone)]
@@ -416,7 +417,14 @@ pub fn mjcf(irrelevant: &[bool; 4], offscreen_size: usize) -> String {
         )
         .unwrap();
     }
-    let cameras: String = (0..4).map(|v| camera_xml(v, irrelevant[v])).collect();
+    // An irrelevant view's camera stands beside the road of every track; the world picks
+    // the one of its episode's track (`roadside_camera`).
+    for t in tracks {
+        for v in (0..4).filter(|&v| irrelevant[v]) {
+            x.push_str(&roadside_xml(t, v));
+        }
+    }
+    let cameras: String = (0..4).map(camera_xml).collect();
     let wheel = |name: &str, pos: &str, steer: bool| {
         let tyre = format!(
             r#"<body name="tyre_{name}">
@@ -468,18 +476,38 @@ pub fn mjcf(irrelevant: &[bool; 4], offscreen_size: usize) -> String {
 }
 
 /// A camera fixed to the car (it turns with it): position and the point it looks at, in
-/// the car's frame (x forward, y left, z up). An irrelevant camera looks up at the sky.
-fn camera_xml(view: usize, irrelevant: bool) -> String {
+/// the car's frame (x forward, y left, z up).
+fn camera_xml(view: usize) -> String {
     let (pos, at): ([f64; 3], [f64; 3]) = match view {
         0 => ([1.05, 0.0, 0.42], [10.0, 0.0, 0.0]),
-        1 => ([-6.0, 0.0, 2.4], [4.0, 0.0, 0.0]),
-        2 => ([-11.0, 0.0, 5.0], [6.0, 0.0, 0.0]),
-        _ => ([-2.0, 0.0, 14.0], [6.0, 0.0, 0.0]),
+        1 => ([-11.0, 0.0, 5.0], [6.0, 0.0, 0.0]),
+        2 => ([-6.0, 0.0, 2.4], [4.0, 0.0, 0.0]),
+        _ => ([-30.0, 0.0, 9.0], [2.0, 0.0, 0.0]),
     };
-    let mut fwd = [at[0] - pos[0], at[1] - pos[1], at[2] - pos[2]];
-    if irrelevant {
-        fwd = [-0.3, 0.2, 1.0];
-    }
+    let fovy = if view == 3 { 40.0 } else { 60.0 };
+    fixed_camera(CAR_CAMERAS[view], pos, at, fovy)
+}
+
+/// The name of the roadside camera that stands in for view `view` on track `track`.
+pub fn roadside_camera(track: usize, view: usize) -> String {
+    format!("roadside{track}-{view}")
+}
+
+/// View `view`'s roadside camera on `track`: 8 m up, 4 m beyond the left edge at
+/// (0.3 + 0.18 view) of the lap (never near the start), looking down across the road: it
+/// sees ~10 m of it and nothing beyond ~25 m, so the car only while it passes.
+fn roadside_xml(track: &Track, view: usize) -> String {
+    let n = track.center.len();
+    let k = ((0.3 + 0.18 * view as f64) * n as f64) as usize % n;
+    let (c, t) = (track.center[k], track.tangent[k]);
+    let off = track.width / 2.0 + 4.0;
+    let pos = [c[0] - t[1] * off, c[1] + t[0] * off, 8.0];
+    format!("    {}", fixed_camera(&roadside_camera(track.index, view), pos, [c[0], c[1], 0.0], 45.0).trim_start())
+}
+
+/// A fixed camera at `pos` looking at `at` (in its parent's frame), upright.
+fn fixed_camera(name: &str, pos: [f64; 3], at: [f64; 3], fovy: f64) -> String {
+    let fwd = [at[0] - pos[0], at[1] - pos[1], at[2] - pos[2]];
     let n = (fwd[0] * fwd[0] + fwd[1] * fwd[1] + fwd[2] * fwd[2]).sqrt();
     let f = [fwd[0] / n, fwd[1] / n, fwd[2] / n];
     // right = f x z, up = right x f.
@@ -488,8 +516,8 @@ fn camera_xml(view: usize, irrelevant: bool) -> String {
     let r = [r[0] / rn, r[1] / rn, 0.0];
     let u = [r[1] * f[2] - r[2] * f[1], r[2] * f[0] - r[0] * f[2], r[0] * f[1] - r[1] * f[0]];
     format!(
-        "      <camera name=\"{}\" mode=\"fixed\" fovy=\"60\" pos=\"{:.3} {:.3} {:.3}\" xyaxes=\"{:.5} {:.5} {:.5} {:.5} {:.5} {:.5}\"/>\n",
-        CAR_CAMERAS[view], pos[0], pos[1], pos[2], r[0], r[1], r[2], u[0], u[1], u[2]
+        "      <camera name=\"{name}\" mode=\"fixed\" fovy=\"{fovy}\" pos=\"{:.3} {:.3} {:.3}\" xyaxes=\"{:.5} {:.5} {:.5} {:.5} {:.5} {:.5}\"/>\n",
+        pos[0], pos[1], pos[2], r[0], r[1], r[2], u[0], u[1], u[2]
     )
 }
 

@@ -155,6 +155,36 @@ mod tests {
     }
 
     #[test]
+    fn a_roadside_camera_sees_the_car_only_while_it_passes() {
+        let mut c = Config::default();
+        c.env.task = Task::CarTrack;
+        c.env.observation = Observation::Keypoints;
+        c.env.action_repeat = 1;
+        c.env.max_episode_steps = 100_000;
+        c.env.track = Some(2);
+        c.run.actors = 4;
+        c.env.irrelevant_views = 1;
+        // View 3 alone: irrelevant, so the roadside camera of track 2.
+        let mut env = MultiViewEnv::new(&c, &[3]).unwrap();
+        env.reset(1).unwrap();
+        let (robot, length) = (env.robot_keypoints(), car::all_tracks()[2].length);
+        let driver = Driver::default();
+        let (mut seen, mut steps) = (0, 0);
+        loop {
+            let out = env.step(&driver.action(&env.car_pose().unwrap())).unwrap();
+            steps += 1;
+            let v = env.keypoint_view(0);
+            seen += usize::from((0..robot).any(|k| v[3 * k + 2] == 1.0));
+            if out.distance >= length || out.done() {
+                assert!(!out.terminated, "{out:?}");
+                break;
+            }
+        }
+        println!("the roadside camera saw the car in {seen} of {steps} steps");
+        assert!(seen > 0 && seen * 20 < steps, "seen in {seen} of {steps} steps of a lap");
+    }
+
+    #[test]
     fn the_scripted_driver_laps_every_track_and_is_slowest_per_metre_on_the_test_track() {
         let mut per_metre = Vec::new();
         for track in 0..car::TRACKS {

@@ -123,6 +123,8 @@ struct RenderedView {
     /// Which of the task's cameras (0 front, 1 left, 2 right, 3 top).
     view: usize,
     camera_id: usize,
+    /// Car-Track, irrelevant: a fixed camera beside the episode's track, not on the car.
+    roadside: bool,
     noise_var: f64,
     /// This camera's own noise stream, reseeded from the episode seed and the camera at
     /// every reset (`view_noise_seed`): the views of one lockstep world see the same scene
@@ -193,12 +195,15 @@ impl MultiViewEnv {
         // The car's three actions drive eight actuators (steering, drive, brakes).
         let action_dim = if ecfg.task == Task::CarTrack { 3 } else { model.nu() as usize };
         let mut camera_ids = Vec::new();
+        // Car-Track's irrelevant views look through a roadside camera of the episode's track
+        // (track 0's until the first reset).
+        let roadside = |v: usize| ecfg.task == Task::CarTrack && irrelevant[v];
         for &v in views {
             if v >= MAX_VIEWS {
                 bail!("view {v} does not exist: a task has cameras 0..{MAX_VIEWS} (front, left, right, top)");
             }
-            camera_ids
-                .push(model.name_to_id(MjtObjBase::mjOBJ_CAMERA, scene.camera_names()[v]).context("camera missing")?);
+            let name = if roadside(v) { car::roadside_camera(0, v) } else { scene.camera_names()[v].to_string() };
+            camera_ids.push(model.name_to_id(MjtObjBase::mjOBJ_CAMERA, &name).context("camera missing")?);
         }
         let renderer = if views.is_empty() || ecfg.observation != Observation::Pixels {
             None
@@ -222,6 +227,7 @@ impl MultiViewEnv {
             .map(|(&view, camera_id)| RenderedView {
                 view,
                 camera_id,
+                roadside: roadside(view),
                 noise_var: noise[view],
                 noise_rng: StdRng::seed_from_u64(view_noise_seed(0, view)),
                 stack: FrameStack::new(ecfg.frame_stack),
@@ -424,6 +430,12 @@ impl MultiViewEnv {
         }
         let pos = t.locate([x, y], None);
         self.car = Some(CarState { track, pos, progress: 0.0 });
+        let model = self.data.model();
+        for v in self.views.iter_mut().filter(|v| v.roadside) {
+            v.camera_id = model
+                .name_to_id(MjtObjBase::mjOBJ_CAMERA, &car::roadside_camera(track, v.view))
+                .expect("a roadside camera per track and irrelevant view");
+        }
     }
 
     /// The wheels' spin rates (fl, fr, rl, rr).
@@ -916,8 +928,8 @@ mod render_tests {
             let (front_hidden, left_hidden, away_hidden) = render(true);
             let front_sees = mean_abs_diff(&front, &front_hidden) > 0.5;
             if task == Task::CarTrack {
-                // Like TORCS's inside-car view, the driver's camera does not show the car.
-                assert!(!front_sees, "the driver's camera shows the car");
+                // Like TORCS's inside-car view, the inside camera does not show the car.
+                assert!(!front_sees, "the inside camera shows the car");
             } else {
                 assert!(front_sees, "{task:?}: front camera does not see the robot");
             }
@@ -988,12 +1000,18 @@ mod render_tests {
             assert!(n >= 8, "{task:?}: {n} robot points");
             for (i, v) in views.iter().enumerate().take(3) {
                 let robot_visible = (0..n).filter(|k| v[3 * k + 2] == 1.0).count();
-                // The driver's camera sits on the car's nose: the car is behind it.
+                // The inside camera sits on the car's nose: the car is behind it.
                 let want = if task == Task::CarTrack && i == 0 { 0 } else { n };
                 assert_eq!(robot_visible, want, "{task:?}: camera {i} sees {robot_visible} of {n} robot points");
                 assert!(v.chunks(3).all(|p| p[2] == 1.0 || (p[0], p[1]) == (0.0, 0.0)), "invisible points are zeros");
             }
-            assert!(views[3].iter().all(|&x| x == 0.0), "{task:?}: the irrelevant camera sees a point");
+            let seen: Vec<usize> =
+                views[3].chunks(3).enumerate().filter(|(_, p)| p[2] == 1.0).map(|(k, _)| k).collect();
+            assert!(
+                views[3].iter().all(|&x| x == 0.0),
+                "{task:?}: the irrelevant camera sees points {seen:?} of {}",
+                views[3].len() / 3
+            );
             for i in 0..3 {
                 for j in i + 1..3 {
                     let d: f32 = views[i].iter().zip(&views[j]).map(|(a, b)| (a - b).abs()).sum();
