@@ -1164,6 +1164,7 @@ mod tests {
             mean_distance: 0.0,
             saturated_actions: 0.25,
             attention: vec![],
+            wall_seconds: 1.0,
         };
         let mut a = run_info("adrl-n4-hopper-stairs-s1", None, result(&[4.0], &[2.0]));
         a.evaluations = (1..=10).map(|k| line(10 * k, k as f64 * 100.0)).collect();

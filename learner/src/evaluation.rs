@@ -46,6 +46,9 @@ pub struct EvaluationLine {
     /// Mean attention weight of each view (ADRL; empty otherwise).
     #[serde(default)]
     pub attention: Vec<f64>,
+    /// Wall time of the episodes (s): what the evaluation added to the run's.
+    #[serde(default)]
+    pub wall_seconds: f64,
 }
 
 /// What a batch of episodes showed besides the episodes themselves.

@@ -635,11 +635,13 @@ impl Learner {
             (a.into_iter().map(|x| x.clamp(-1.0, 1.0)).collect(), p)
         };
         let n = self.cfg.eval.during_training_episodes;
+        let t0 = Instant::now();
         let (episodes, stats) = play_episodes(env, n, self.cfg.eval.seed, cameras.len(), &policy, |_| {})?;
+        let wall_seconds = t0.elapsed().as_secs_f64();
         let col = |f: fn(&EpisodeResult) -> f64| mean_std(&episodes.iter().map(f).collect::<Vec<_>>());
         let (ret, ret_sd) = col(|e| e.ret);
         eprintln!(
-            "learner: evaluation at step {}: return {ret:.1} +- {ret_sd:.1} over {n} episodes (length {:.0}, {:.0}% of actions at the bounds)",
+            "learner: evaluation at step {}: return {ret:.1} +- {ret_sd:.1} over {n} episodes (length {:.0}, {:.0}% of actions at the bounds; {wall_seconds:.1} s)",
             self.counters.env_steps,
             col(|e| e.length as f64).0,
             100.0 * stats.saturated_actions
@@ -658,6 +660,7 @@ impl Learner {
             mean_distance: col(|e| e.distance).0,
             saturated_actions: stats.saturated_actions,
             attention: stats.attention,
+            wall_seconds,
         };
         let mut log = open_append(&self.run_dir.join("metrics/eval.jsonl"))?;
         writeln!(log, "{}", serde_json::to_string(&line)?)?;
