@@ -219,7 +219,9 @@ fn remove_and_check_nothing_left(hosts: Hosts, run_id: &str) {
     drop(hosts);
     let list = ip(&["netns", "list"]).map(|o| String::from_utf8_lossy(&o.stdout).to_string()).unwrap_or_default();
     assert!(!list.lines().any(|l| names.iter().any(|n| l.starts_with(n.as_str()))), "a namespace is left: {list}");
-    let left = Command::new("pgrep").args(["-f", &format!("run-id {run_id}")]).output().unwrap();
+    // The whole id: "run-id multihost" alone would match the other tests' "multihost-faults"
+    // processes, which run beside this one.
+    let left = Command::new("pgrep").args(["-f", &format!("run-id {run_id}( |$)")]).output().unwrap();
     assert!(left.stdout.is_empty(), "processes left: {}", String::from_utf8_lossy(&left.stdout));
     assert!(shm_left(run_id).is_empty(), "shared memory left: {:?}", shm_left(run_id));
 }
