@@ -344,6 +344,64 @@ impl Track {
     }
 }
 
+/// The directions of the range finders (degrees from the car's heading, positive to the
+/// left): gym_torcs's 19 track sensors, dense ahead, sparse to the sides.
+pub const RANGE_FINDER_DEGREES: [f64; 19] =
+    [-45.0, -19.0, -12.0, -7.0, -4.0, -2.5, -1.7, -1.0, -0.5, 0.0, 0.5, 1.0, 1.7, 2.5, 4.0, 7.0, 12.0, 19.0, 45.0];
+/// The range finders' reach (m): TORCS's 200 m scaled to these tracks, a fifth of the size.
+pub const RANGE_FINDER_REACH: f64 = 60.0;
+
+impl Track {
+    /// TORCS's track sensors: for each of `RANGE_FINDER_DEGREES`, the distance (m, at most
+    /// `RANGE_FINDER_REACH`) from `p` along that direction from `heading` to the first point
+    /// off the road; `hint` is the car's nearest centre-line sample. All 0 off the road
+    /// (TORCS: -1, and the episode ends there anyway).
+    pub fn range_finders(&self, p: [f64; 2], heading: [f64; 2], hint: usize) -> [f64; 19] {
+        let on_road = |q: [f64; 2], hint: usize| {
+            let pos = self.locate(q, Some(hint));
+            (pos.lateral.abs() <= self.width / 2.0, pos.index)
+        };
+        let mut out = [0.0; 19];
+        if !on_road(p, hint).0 {
+            return out;
+        }
+        for (r, deg) in out.iter_mut().zip(RANGE_FINDER_DEGREES) {
+            let (sn, cs) = deg.to_radians().sin_cos();
+            let d = [heading[0] * cs - heading[1] * sn, heading[0] * sn + heading[1] * cs];
+            let at = |t: f64| [p[0] + d[0] * t, p[1] + d[1] * t];
+            // March 1 m at a time (the nearest sample moves ~2 per metre: the local search
+            // keeps up), then halve the last metre four times.
+            let (mut inside, mut index) = (0.0, hint);
+            let mut outside = None;
+            let mut t = 1.0;
+            while t <= RANGE_FINDER_REACH {
+                match on_road(at(t), index) {
+                    (true, i) => (inside, index) = (t, i),
+                    (false, _) => {
+                        outside = Some(t);
+                        break;
+                    }
+                }
+                t += 1.0;
+            }
+            *r = match outside {
+                None => RANGE_FINDER_REACH,
+                Some(mut out_t) => {
+                    for _ in 0..4 {
+                        let mid = (inside + out_t) / 2.0;
+                        match on_road(at(mid), index) {
+                            (true, _) => inside = mid,
+                            (false, _) => out_t = mid,
+                        }
+                    }
+                    (inside + out_t) / 2.0
+                }
+            };
+        }
+        out
+    }
+}
+
 /// The six tracks, generated once per process.
 pub fn all_tracks() -> &'static [Track] {
     static TRACKS_ONCE: std::sync::OnceLock<Vec<Track>> = std::sync::OnceLock::new();
@@ -597,6 +655,25 @@ mod tests {
         let across = reward([-tg[1] * 10.0, tg[0] * 10.0], &t.locate(c, None), &t);
         let off = reward([tg[0] * 10.0, tg[1] * 10.0], &pos, &t);
         assert!(along > 0.9 && across < -0.9 && off < along, "{along} {across} {off}");
+    }
+
+    #[test]
+    fn range_finders_measure_the_road_across_and_ahead() {
+        let t = Track::new(2);
+        let k = t.center.len() / 5;
+        let (c, tg) = (t.center[k], t.tangent[k]);
+        // On the centre line, facing along the track: the +-45 degree sensors reach the edges
+        // at (w / 2) / sin 45 if the road is straight enough there, the one ahead further.
+        let r = t.range_finders(c, tg, k);
+        let side = t.width / 2.0 / 45f64.to_radians().sin();
+        assert!((r[0] - side).abs() < 0.3 * side && (r[18] - side).abs() < 0.3 * side, "{r:?}");
+        assert!(r[9] > 2.0 * side, "{r:?}");
+        // Turned across the road to the left: the sensors ahead reach the left edge at ~w / 2.
+        let left = [-tg[1], tg[0]];
+        let r = t.range_finders(c, left, k);
+        assert!((r[9] - t.width / 2.0).abs() < 0.2, "{r:?}");
+        // Off the road: nothing.
+        assert_eq!(t.range_finders([c[0] - tg[1] * t.width, c[1] + tg[0] * t.width], tg, k), [0.0; 19]);
     }
 
     #[test]

@@ -300,8 +300,12 @@ impl MultiViewEnv {
                 (tg[0] * h[0] + tg[1] * h[1]) as f32,
                 (tg[0] * ahead[1] - tg[1] * ahead[0]) as f32,
             ]);
+            // TORCS's track sensors (gym_torcs feeds them to its state policies), in reaches.
+            let p = self.torso_pos();
+            let ranges = t.range_finders([p[0], p[1]], h, c.pos.index);
+            v.extend(ranges.iter().map(|r| (r / car::RANGE_FINDER_REACH) as f32));
         } else if self.cfg.task == Task::CarTrack {
-            v.extend([0.0; 4]);
+            v.extend([0.0; 4 + car::RANGE_FINDER_DEGREES.len()]);
         }
         v
     }
