@@ -747,6 +747,11 @@ impl Default for RuntimeConfig {
     }
 }
 
+/// The message of the first failed check.
+fn first_failed<const N: usize>(checks: [(bool, String); N]) -> Option<String> {
+    checks.into_iter().find(|(ok, _)| !ok).map(|(_, msg)| msg)
+}
+
 /// A config error: one line naming the problem and the fix.
 #[derive(Debug, thiserror::Error)]
 #[error("{0}")]
@@ -805,6 +810,23 @@ impl Config {
 
     /// Range checks serde cannot express. Each message says which key and what is allowed.
     pub fn validate(&self) -> Result<(), String> {
+        if let Some(msg) = self.range_error().or_else(|| self.env_error()).or_else(|| self.method_error()) {
+            return Err(msg);
+        }
+        self.runtime_error()?;
+        let (e, n) = (&self.env, &self.net);
+        // The encoder must leave at least one pixel.
+        if e.observation == Observation::Pixels && self.conv_output_side() < 1 {
+            return Err(format!(
+                "net.conv_strides {:?} with kernel {} shrink a {}x{} frame to nothing; use a larger env.frame_size or smaller strides",
+                n.conv_strides, n.conv_kernel, e.frame_size, e.frame_size
+            ));
+        }
+        Ok(())
+    }
+
+    /// The first count, size, interval, deadline or rate out of its range.
+    fn range_error(&self) -> Option<String> {
         let (r, e, n, d, a) = (&self.run, &self.env, &self.net, &self.ddpg, &self.adrl);
         let (p, a3, ev, rt) = (&self.ppo, &self.a3c, &self.eval, &self.runtime);
         // Every count, size, interval, deadline and rate: (key, value, what it must be).
@@ -864,26 +886,17 @@ impl Config {
         v.at_least("runtime.actor_deadline_ms", rt.actor_deadline_ms, 1);
         v.at_least("runtime.learner_deadline_ms", rt.learner_deadline_ms, 1);
         v.at_least("runtime.remote_learner_deadline_ms", rt.remote_learner_deadline_ms, 1);
-        if let Some(msg) = v.first {
-            return Err(msg);
-        }
-        let checks: [(bool, String); 16] = [
+        v.first
+    }
+
+    /// The first rule of the views and the tasks a config breaks.
+    fn env_error(&self) -> Option<String> {
+        let (e, ev) = (&self.env, &self.eval);
+        let checks: [(bool, String); 7] = [
             (
                 !e.keypoint_velocity || e.observation == Observation::Keypoints,
                 "env.keypoint_velocity is for keypoint views: set env.observation = \"keypoints\" or leave it false"
                     .into(),
-            ),
-            (
-                !n.input_norm || e.observation != Observation::Pixels,
-                "net.input_norm is for vector views (keypoints, state); pixels are already in [0, 1]".into(),
-            ),
-            (
-                r.variant.chars().all(|c| c.is_ascii_lowercase() || c.is_ascii_digit() || c == '.' || c == '-'),
-                format!("run.variant = '{}': use lowercase letters, digits, '.' and '-' (it names folders)", r.variant),
-            ),
-            (
-                r.actors <= MAX_VIEWS,
-                format!("run.actors = {} but a task has only {MAX_VIEWS} cameras; use 1 to {MAX_VIEWS}", r.actors),
             ),
             (
                 e.perturbed_view.is_none_or(|v| v < MAX_VIEWS),
@@ -917,6 +930,26 @@ impl Config {
                 ev.track.is_none_or(|t| t < crate::envs::car::TRACKS),
                 format!("eval.track must be a track index 0..{} (5 is the test track)", crate::envs::car::TRACKS),
             ),
+        ];
+        first_failed(checks)
+    }
+
+    /// The first rule of the networks and the methods a config breaks.
+    fn method_error(&self) -> Option<String> {
+        let (r, e, n, d, a, p) = (&self.run, &self.env, &self.net, &self.ddpg, &self.adrl, &self.ppo);
+        let checks: [(bool, String); 9] = [
+            (
+                !n.input_norm || e.observation != Observation::Pixels,
+                "net.input_norm is for vector views (keypoints, state); pixels are already in [0, 1]".into(),
+            ),
+            (
+                r.variant.chars().all(|c| c.is_ascii_lowercase() || c.is_ascii_digit() || c == '.' || c == '-'),
+                format!("run.variant = '{}': use lowercase letters, digits, '.' and '-' (it names folders)", r.variant),
+            ),
+            (
+                r.actors <= MAX_VIEWS,
+                format!("run.actors = {} but a task has only {MAX_VIEWS} cameras; use 1 to {MAX_VIEWS}", r.actors),
+            ),
             (
                 !n.conv_strides.is_empty() && n.conv_strides.iter().all(|&s| s >= 1),
                 "net.conv_strides needs >= 1 layer, each stride >= 1".into(),
@@ -945,11 +978,12 @@ impl Config {
             ),
             (p.gae_lambda <= 1.0, format!("ppo.gae_lambda = {} must be in [0, 1]", p.gae_lambda)),
         ];
-        for (ok, msg) in checks {
-            if !ok {
-                return Err(msg);
-            }
-        }
+        first_failed(checks)
+    }
+
+    /// The remote actors' endpoint, TLS and views.
+    fn runtime_error(&self) -> Result<(), String> {
+        let (r, rt) = (&self.run, &self.runtime);
         if let Some(l) = &rt.listen {
             crate::protocol::remote::check_endpoint(l).map_err(|e| format!("runtime.listen: {e}"))?;
         }
@@ -976,13 +1010,6 @@ impl Config {
                 "runtime.remote_views needs runtime.listen (the endpoint remote actors connect to), e.g. \"tcp/0.0.0.0:7447\""
                     .into(),
             );
-        }
-        // The encoder must leave at least one pixel.
-        if e.observation == Observation::Pixels && self.conv_output_side() < 1 {
-            return Err(format!(
-                "net.conv_strides {:?} with kernel {} shrink a {}x{} frame to nothing; use a larger env.frame_size or smaller strides",
-                n.conv_strides, n.conv_kernel, e.frame_size, e.frame_size
-            ));
         }
         Ok(())
     }
