@@ -303,7 +303,13 @@ pub fn run(
     let mut learner_silence = LearnerSilence::new(cfg, matches!(actor.out.link, Link::Remote(_)));
     let (mut last_control, mut last_hello) = (Instant::now(), Instant::now());
     actor.marker(flags::HELLO)?;
-    let camera_name = adrl_common::envs::camera_names(cfg.env.task)[plan.camera];
+    // An irrelevant view renders a camera turned away (Car-Track: a roadside one).
+    let irrelevant = adrl_common::envs::irrelevant_mask(cfg)[plan.camera];
+    let camera_name = format!(
+        "{}{}",
+        adrl_common::envs::camera_names(cfg.env.task)[plan.camera],
+        if irrelevant { " (irrelevant)" } else { "" }
+    );
     eprintln!(
         "actor {id}: up (pid {}, camera {camera_name}, {})",
         actor.out.base.incarnation,
@@ -347,7 +353,7 @@ pub fn run(
     let mut whole_cost = PhaseCost::default();
     whole_cost.add_since(&whole);
     let incarnation = actor.out.base.incarnation;
-    let profile = actor.costs.profile(id, camera_name, incarnation, whole_cost, actor.env.render_cost(), preemptions);
+    let profile = actor.costs.profile(id, &camera_name, incarnation, whole_cost, actor.env.render_cost(), preemptions);
     eprintln!("{}", profile.line());
     Ok(ActorEnd { exit, profile })
 }

@@ -4,7 +4,7 @@
 use adrl_common::config::{Config, Observation, Task};
 use adrl_common::envs::MultiViewEnv;
 use adrl_common::envs::car::{self, TEST_TRACK};
-use adrl_common::envs::driver::{Driver, drive};
+use adrl_common::envs::driver::{Driver, Ending, drive};
 use anyhow::{Result, bail};
 
 #[derive(clap::Args, Debug)]
@@ -40,8 +40,11 @@ pub fn run(args: DriveArgs) -> Result<i32> {
             car::TRACKS - 1
         );
     }
-    if !(args.laps > 0.0 && args.speed > 0.0 && args.lateral_accel > 0.0) {
-        bail!("--laps, --speed and --lateral-accel must be positive");
+    let crawl = Config::default().env.car_min_progress_kmh / 3.6;
+    if !(args.laps > 0.0 && args.speed > crawl && args.lateral_accel > 0.0) {
+        bail!(
+            "--laps and --lateral-accel must be positive and --speed above {crawl:.1} m/s (env.car_min_progress_kmh: slower, the car is stalled)"
+        );
     }
     let driver = Driver { cruise: args.speed, lateral_accel: args.lateral_accel, ..Driver::default() };
     let tracks: Vec<usize> = args.track.map_or_else(|| (0..car::TRACKS).collect(), |t| vec![t]);
@@ -54,22 +57,17 @@ pub fn run(args: DriveArgs) -> Result<i32> {
         let mut cfg = Config::default();
         cfg.env.task = Task::CarTrack;
         cfg.env.observation = Observation::State;
-        // The driver decides every physics block (0.02 s); room for the laps at a crawl.
+        // The driver decides every physics block (0.02 s); room for the laps at ~1.5 m/s.
         cfg.env.action_repeat = 1;
         cfg.env.max_episode_steps = (args.laps * 50_000.0).ceil() as usize;
         cfg.env.track = Some(track);
         let mut env = MultiViewEnv::new(&cfg, &[])?;
         let d = drive(&mut env, &driver, args.seed, args.laps)?;
         let length = car::all_tracks()[track].length;
-        let ended = if d.laps >= args.laps {
-            "laps done"
-        } else if d.terminated {
+        if d.ending != Ending::LapsDone {
             failed += 1;
-            "off the road or backwards"
-        } else {
-            failed += 1;
-            "step limit"
-        };
+        }
+        let ended = d.ending.describe();
         let lap = d.lap_time.map_or("-".to_string(), |t| format!("{t:.1}"));
         let per_100 = d.lap_time.map_or("-".to_string(), |t| format!("{:.2}", 100.0 * t / length));
         println!(

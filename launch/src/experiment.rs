@@ -365,21 +365,9 @@ pub fn run(args: ExperimentArgs) -> Result<()> {
     let evals: usize = plan.iter().map(|p| p.scenarios.len()).sum();
     println!("[experiment] {}: {} runs, {evals} evaluations; runs in {}", exp.name, plan.len(), exp.out_dir.display());
     if args.dry_run {
-        for p in &plan {
-            let names: Vec<String> = p.scenarios.iter().map(|s| s.name()).collect();
-            let done = if finished(&p.dir) && missing_evaluations(&p.dir, p).is_empty() {
-                " (done)"
-            } else if !p.dir.exists() && exp.archive.as_ref().is_some_and(|a| archive::holds_all(&a.join(&p.run_id), p))
-            {
-                " (done, in the archive)"
-            } else {
-                ""
-            };
-            println!("  {} -> eval {}{done}", p.run_id, names.join(", "));
-        }
+        print_plan(&exp, &plan);
         return Ok(());
     }
-    let exe = std::env::current_exe().context("cannot find the adrl binary")?;
     // Ctrl-C reaches the training child too (same process group); it writes its final
     // checkpoint. Wait for it, then stop: the next start resumes that run.
     let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
@@ -394,85 +382,8 @@ pub fn run(args: ExperimentArgs) -> Result<()> {
         if stopped() {
             bail!("experiment {} stopped by Ctrl-C after {i} runs; start it again to go on", exp.name);
         }
-        let archived = exp.archive.as_ref().map(|a| a.join(&p.run_id));
-        if let Some(a) = &archived {
-            same_run(a, p, &exp.name)?;
-        }
-        if !p.dir.exists()
-            && let Some(a) = archived.as_ref().filter(|a| archive::holds_all(a, p))
-        {
-            println!("[experiment] {}/{} {}: archived in {}", i + 1, plan.len(), p.run_id, a.display());
-            results.push(a.clone());
-            continue;
-        }
-        same_run(&p.dir, p, &exp.name)?;
-        if !p.dir.exists()
-            && let Some(a) = archived.as_ref().filter(|a| finished(a))
-        {
-            // Its networks are not archived: a new evaluation needs them trained again.
-            println!(
-                "[experiment] {} is archived in {} without every evaluation asked of it: training it again",
-                p.run_id,
-                a.display()
-            );
-        }
-        if !finished(&p.dir) {
-            let mut cmd = std::process::Command::new(&exe);
-            cmd.arg("train");
-            adrl_learner::checkpoint::recover_interrupted_swap(&p.dir);
-            if p.dir.join("checkpoint/COMPLETE").exists() {
-                println!(
-                    "[experiment] {}/{} resume {} ({:.0} s so far)",
-                    i + 1,
-                    plan.len(),
-                    p.run_id,
-                    t0.elapsed().as_secs_f64()
-                );
-                cmd.arg("--resume").arg(&p.dir);
-            } else {
-                println!(
-                    "[experiment] {}/{} train {} ({:.0} s so far)",
-                    i + 1,
-                    plan.len(),
-                    p.run_id,
-                    t0.elapsed().as_secs_f64()
-                );
-                if p.dir.exists() {
-                    // Started but never checkpointed: nothing to keep.
-                    std::fs::remove_dir_all(&p.dir)?;
-                }
-                if let Some(c) = &exp.config {
-                    cmd.arg("--config").arg(c);
-                }
-                cmd.args(["--run-id", &p.run_id]);
-                for o in &p.overrides {
-                    cmd.args(["--set", o]);
-                }
-            }
-            let status = cmd.status().context("cannot start adrl train")?;
-            if stopped() {
-                bail!("experiment {} stopped by Ctrl-C during {}; start it again to resume", exp.name, p.run_id);
-            }
-            if !status.success() || !finished(&p.dir) {
-                bail!(
-                    "training {} did not finish ({status}); see {}/logs, then rerun the experiment to resume it",
-                    p.run_id,
-                    p.dir.display()
-                );
-            }
-        }
-        // The trained networks are loaded once for all of the run's missing evaluations.
-        let missing = missing_evaluations(&p.dir, p);
-        if !missing.is_empty() {
-            let policy = adrl_learner::policy::TrainedPolicy::load(&p.dir)?;
-            for s in missing {
-                eval::evaluate(&policy, &p.dir, s, exp.eval_episodes)?;
-            }
-        }
-        if let Some(a) = &archived {
-            archive::store(&p.dir, a)?;
-        }
-        results.push(p.dir.clone());
+        let at = Progress { index: i, of: plan.len(), since: t0 };
+        results.push(run_one(&exp, p, &at, &stopped)?);
     }
     let runs: Vec<crate::report::RunInfo> =
         results.iter().map(|d| crate::report::load_run(d)).collect::<Result<_>>()?;
@@ -481,6 +392,113 @@ pub fn run(args: ExperimentArgs) -> Result<()> {
     let table1 = exp.table1_scenario.as_deref().unwrap_or("noise0.01");
     let md = crate::report::write_report(&runs, &references, &out, table1)?;
     println!("[experiment] {} done in {:.0} s; report: {}", exp.name, t0.elapsed().as_secs_f64(), md.display());
+    Ok(())
+}
+
+/// `--dry-run`: each planned run, its evaluations, and whether it is done.
+fn print_plan(exp: &Experiment, plan: &[PlannedRun]) {
+    for p in plan {
+        let names: Vec<String> = p.scenarios.iter().map(|s| s.name()).collect();
+        let done = if finished(&p.dir) && missing_evaluations(&p.dir, p).is_empty() {
+            " (done)"
+        } else if !p.dir.exists() && exp.archive.as_ref().is_some_and(|a| archive::holds_all(&a.join(&p.run_id), p)) {
+            " (done, in the archive)"
+        } else {
+            ""
+        };
+        println!("  {} -> eval {}{done}", p.run_id, names.join(", "));
+    }
+}
+
+/// Where a run is in the experiment, for its progress lines.
+struct Progress {
+    index: usize,
+    of: usize,
+    since: std::time::Instant,
+}
+
+/// One planned run, trained (or resumed) and evaluated unless its folder or the archive
+/// already holds it: the folder its results are read from.
+fn run_one(exp: &Experiment, p: &PlannedRun, at: &Progress, stopped: &dyn Fn() -> bool) -> Result<PathBuf> {
+    let archived = exp.archive.as_ref().map(|a| a.join(&p.run_id));
+    if let Some(a) = &archived {
+        same_run(a, p, &exp.name)?;
+    }
+    if !p.dir.exists()
+        && let Some(a) = archived.as_ref().filter(|a| archive::holds_all(a, p))
+    {
+        println!("[experiment] {}/{} {}: archived in {}", at.index + 1, at.of, p.run_id, a.display());
+        return Ok(a.clone());
+    }
+    same_run(&p.dir, p, &exp.name)?;
+    if !p.dir.exists()
+        && let Some(a) = archived.as_ref().filter(|a| finished(a))
+    {
+        // Its networks are not archived: a new evaluation needs them trained again.
+        println!(
+            "[experiment] {} is archived in {} without every evaluation asked of it: training it again",
+            p.run_id,
+            a.display()
+        );
+    }
+    if !finished(&p.dir) {
+        train(exp, p, at, stopped)?;
+    }
+    // The trained networks are loaded once for all of the run's missing evaluations.
+    let missing = missing_evaluations(&p.dir, p);
+    if !missing.is_empty() {
+        let policy = adrl_learner::policy::TrainedPolicy::load(&p.dir)?;
+        for s in missing {
+            eval::evaluate(&policy, &p.dir, s, exp.eval_episodes)?;
+        }
+    }
+    if let Some(a) = &archived {
+        archive::store(&p.dir, a)?;
+    }
+    Ok(p.dir.clone())
+}
+
+/// Train run `p` to its end, or resume it from its checkpoint (`adrl train` as a child).
+fn train(exp: &Experiment, p: &PlannedRun, at: &Progress, stopped: &dyn Fn() -> bool) -> Result<()> {
+    let exe = std::env::current_exe().context("cannot find the adrl binary")?;
+    let mut cmd = std::process::Command::new(&exe);
+    cmd.arg("train");
+    adrl_learner::checkpoint::recover_interrupted_swap(&p.dir);
+    let resume = p.dir.join("checkpoint/COMPLETE").exists();
+    println!(
+        "[experiment] {}/{} {} {} ({:.0} s so far)",
+        at.index + 1,
+        at.of,
+        if resume { "resume" } else { "train" },
+        p.run_id,
+        at.since.elapsed().as_secs_f64()
+    );
+    if resume {
+        cmd.arg("--resume").arg(&p.dir);
+    } else {
+        if p.dir.exists() {
+            // Started but never checkpointed: nothing to keep.
+            std::fs::remove_dir_all(&p.dir)?;
+        }
+        if let Some(c) = &exp.config {
+            cmd.arg("--config").arg(c);
+        }
+        cmd.args(["--run-id", &p.run_id]);
+        for o in &p.overrides {
+            cmd.args(["--set", o]);
+        }
+    }
+    let status = cmd.status().context("cannot start adrl train")?;
+    if stopped() {
+        bail!("experiment {} stopped by Ctrl-C during {}; start it again to resume", exp.name, p.run_id);
+    }
+    if !status.success() || !finished(&p.dir) {
+        bail!(
+            "training {} did not finish ({status}); see {}/logs, then rerun the experiment to resume it",
+            p.run_id,
+            p.dir.display()
+        );
+    }
     Ok(())
 }
 

@@ -783,7 +783,7 @@ fn irrelevant_section(
     }
     Ok(format!(
         "## Irrelevant views: ADRL evaluated with cameras turned away\n\nADRL trained with all its cameras, \
-         evaluated with the last k of them turned away from the robot: the return (mean / std over episodes, \
+         evaluated with the last k of them turned away from the robot (on Car-Track, fixed roadside cameras that see the car only as it passes): the return (mean / std over episodes, \
          95% CI over seeds x episodes), its change against k = 0, time and distance before termination, and \
          the paper's average reward per step.\n\n{iv}\n"
     ))

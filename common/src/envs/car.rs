@@ -15,9 +15,12 @@
 //! - the reward of Lillicrap et al.'s TORCS runs, per frame-skip block:
 //!   r = 0.1 (v_l - |v_t| - |v_l| |d| / (w / 2)), with v_l and v_t the car's speed along and
 //!   across the track's axis (m/s), d its distance from the road's centre line and w the
-//!   road's width. The episode ends when the car leaves the road (|d| > w / 2) or faces
-//!   backwards (its heading more than 90 degrees from the track's direction); "time" and
-//!   "distance" are how long and how far along the track it drove until then;
+//!   road's width. As in gym_torcs (the TORCS wrapper of those runs), the episode ends when
+//!   the car leaves the road (|d| > w / 2; that block earns `env.car_off_track_reward`),
+//!   faces backwards (its heading more than 90 degrees from the track's direction), or,
+//!   after `env.car_stall_after_s`, moves along the track slower than
+//!   `env.car_min_progress_kmh`; "time" and "distance" are how long and how far along the
+//!   track it drove until then;
 //! - four cameras like the paper's TORCS views (TORCS 1.3.4's predefined ones), on the car:
 //!   `inside` (from the car's nose, forward: it does not show the car, like TORCS's
 //!   inside-car view), `behind-far`, `behind-near`, and `behind-30` (30 m behind and above);
@@ -107,8 +110,9 @@ impl TrackStats {
         1.0 / self.max_abs_curvature.max(1e-9) >= width / 2.0 + 3.0 && self.min_gap >= width + 4.0
     }
 
-    /// Component-wise the hardest of `tracks`: the most turning, the most tight bends, the
-    /// fewest straights.
+    /// The hardest of `tracks` in each of the three measures `at_least_as_hard` compares:
+    /// the most turning, the most tight bends, the fewest straights (its other fields are
+    /// the first track's).
     pub fn hardest(tracks: &[TrackStats]) -> TrackStats {
         let mut h = tracks[0];
         for t in &tracks[1..] {
@@ -345,7 +349,8 @@ impl Track {
 }
 
 /// The directions of the range finders (degrees from the car's heading, positive to the
-/// left): gym_torcs's 19 track sensors, dense ahead, sparse to the sides.
+/// right, in TORCS's order: sensor 0 looks 45 degrees to the left): gym_torcs's 19 track
+/// sensors, dense ahead, sparse to the sides.
 pub const RANGE_FINDER_DEGREES: [f64; 19] =
     [-45.0, -19.0, -12.0, -7.0, -4.0, -2.5, -1.7, -1.0, -0.5, 0.0, 0.5, 1.0, 1.7, 2.5, 4.0, 7.0, 12.0, 19.0, 45.0];
 /// The range finders' reach (m): TORCS's 200 m scaled to these tracks, a fifth of the size.
@@ -366,7 +371,8 @@ impl Track {
             return out;
         }
         for (r, deg) in out.iter_mut().zip(RANGE_FINDER_DEGREES) {
-            let (sn, cs) = deg.to_radians().sin_cos();
+            // TORCS's angles turn clockwise (to the right) from the heading.
+            let (sn, cs) = (-deg).to_radians().sin_cos();
             let d = [heading[0] * cs - heading[1] * sn, heading[0] * sn + heading[1] * cs];
             let at = |t: f64| [p[0] + d[0] * t, p[1] + d[1] * t];
             // March 1 m at a time (the nearest sample moves ~2 per metre: the local search
@@ -422,7 +428,8 @@ pub fn track_of_episode(configured: Option<usize>, reset_seed: u64) -> usize {
 }
 
 /// The MJCF of the car on the six tracks (textures named `track<i>.png`, to be supplied
-/// through MuJoCo's virtual file system), with the cameras turned away where `irrelevant`.
+/// through MuJoCo's virtual file system), with a roadside camera on every track for each
+/// view that is `irrelevant`.
 pub fn mjcf(irrelevant: &[bool; 4], offscreen_size: usize) -> String {
     let tracks = all_tracks();
     let mut x = String::new();

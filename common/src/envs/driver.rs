@@ -58,7 +58,8 @@ impl Driver {
         [accel, brake, steer]
     }
 
-    /// Pure pursuit: the front wheels' angle that puts the rear axle on an arc through the
+    /// Pure pursuit: the front wheels' angle that puts the car (its centre, 0.75 m ahead of
+    /// the rear axle: close enough at these look-ahead distances) on an arc through the
     /// centre-line point one look-ahead distance ahead.
     fn steering(&self, pose: &CarPose, track: &Track) -> f32 {
         let lookahead = (3.0 + 0.6 * pose.speed.max(0.0)).clamp(4.0, 15.0);
@@ -105,10 +106,35 @@ pub struct Drive {
     pub ret: f64,
     /// The time of the first full lap (s), if one was completed.
     pub lap_time: Option<f64>,
-    /// The episode ended by the task's rules (off the road, facing backwards) before the
-    /// laps asked for.
-    pub terminated: bool,
+    pub ending: Ending,
     pub max_speed: f64,
+}
+
+/// Why a drive ended.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Ending {
+    /// The laps asked for.
+    LapsDone,
+    /// The task's rules ended the episode: the car left the road,
+    OffRoad,
+    /// faced backwards,
+    Backwards,
+    /// or was slower than `env.car_min_progress_kmh` after `env.car_stall_after_s`.
+    Stalled,
+    /// `env.max_episode_steps`.
+    StepLimit,
+}
+
+impl Ending {
+    pub fn describe(self) -> &'static str {
+        match self {
+            Ending::LapsDone => "laps done",
+            Ending::OffRoad => "off the road",
+            Ending::Backwards => "facing backwards",
+            Ending::Stalled => "stalled (too slow)",
+            Ending::StepLimit => "step limit",
+        }
+    }
 }
 
 /// Drive the car of `env` (a Car-Track world) with `driver` from a reset with `seed` until
@@ -117,8 +143,15 @@ pub fn drive(env: &mut MultiViewEnv, driver: &Driver, seed: u64, laps: f64) -> R
     env.reset(seed)?;
     let pose = env.car_pose().ok_or_else(|| anyhow::anyhow!("only Car-Track has a car to drive"))?;
     let length = car::all_tracks()[pose.track].length;
-    let mut out =
-        Drive { laps: 0.0, time: 0.0, distance: 0.0, ret: 0.0, lap_time: None, terminated: false, max_speed: 0.0 };
+    let mut out = Drive {
+        laps: 0.0,
+        time: 0.0,
+        distance: 0.0,
+        ret: 0.0,
+        lap_time: None,
+        ending: Ending::LapsDone,
+        max_speed: 0.0,
+    };
     let start = env.data.time();
     loop {
         let pose = env.car_pose().expect("a car");
@@ -131,8 +164,23 @@ pub fn drive(env: &mut MultiViewEnv, driver: &Driver, seed: u64, laps: f64) -> R
         if out.lap_time.is_none() && out.laps >= 1.0 {
             out.lap_time = Some(out.time);
         }
-        if step.terminated || step.truncated || out.laps >= laps {
-            out.terminated = step.terminated;
+        if out.laps >= laps {
+            return Ok(out);
+        }
+        if step.terminated {
+            let (p, t) = (env.car_pose().expect("a car"), &car::all_tracks()[pose.track]);
+            let tg = t.tangent[p.index];
+            out.ending = if p.lateral.abs() > t.width / 2.0 {
+                Ending::OffRoad
+            } else if p.heading[0] * tg[0] + p.heading[1] * tg[1] < 0.0 {
+                Ending::Backwards
+            } else {
+                Ending::Stalled
+            };
+            return Ok(out);
+        }
+        if step.truncated {
+            out.ending = Ending::StepLimit;
             return Ok(out);
         }
     }
@@ -198,7 +246,7 @@ mod tests {
                 d.max_speed,
                 d.ret
             );
-            assert!(d.laps >= 1.0 && !d.terminated, "track {track}: {d:?}");
+            assert!(d.laps >= 1.0 && d.ending == Ending::LapsDone, "track {track}: {d:?}");
             per_metre.push(d.lap_time.expect("a lap") / length);
         }
         let hardest_training = per_metre[..car::TRAINING_TRACKS].iter().fold(0.0f64, |m, &t| m.max(t));

@@ -499,8 +499,8 @@ impl MultiViewEnv {
     /// Reward of one frame-skip block, whether the robot is healthy, whether it reached the goal.
     fn block_reward(&mut self, before: [f64; 3], dist_before: f64, dt: f64, ctrl_cost: f64) -> (f64, bool, bool) {
         if let Some(c) = self.car {
-            // Car-Track: Lillicrap et al.'s reward (car::reward); off the road or facing
-            // backwards ends the episode.
+            // Car-Track: Lillicrap et al.'s reward (car::reward); off the road, facing
+            // backwards or stalled ends the episode (gym_torcs's rules).
             let t = &car::all_tracks()[c.track];
             let p = self.torso_pos();
             let pos = t.locate([p[0], p[1]], Some(c.pos.index));
