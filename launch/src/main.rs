@@ -46,33 +46,7 @@ enum Command {
     },
     /// An actor process: started by `train` on the learner's host (--run-dir), or by hand
     /// on another host (--connect to a learner with runtime.listen; see the README).
-    Actor {
-        /// The run's folder (local actors, started by `train`).
-        #[arg(long, required_unless_present = "connect", conflicts_with_all = ["connect", "run_id", "zenoh_config", "tls_root_ca"])]
-        run_dir: Option<PathBuf>,
-        /// The learner's endpoint, tcp/HOST:PORT (its runtime.listen).
-        #[arg(long, requires = "run_id", value_name = "tcp/HOST:PORT")]
-        connect: Option<String>,
-        /// The run to join (the learner prints it, and its folder is named after it).
-        #[arg(long)]
-        run_id: Option<String>,
-        /// The view (camera) this actor serves.
-        #[arg(long, visible_alias = "view")]
-        id: usize,
-        /// A zenoh config file (JSON5) for this actor's session: TLS, user/password.
-        #[arg(long, requires = "connect")]
-        zenoh_config: Option<PathBuf>,
-        /// How long to keep trying to reach the learner, in seconds.
-        #[arg(long, default_value_t = 60.0, requires = "connect")]
-        connect_timeout: f64,
-        /// This actor's credentials, `user:password` on the first line (default:
-        /// $ADRL_ZENOH_CREDENTIALS); the learner admits those its own file lists.
-        #[arg(long, requires = "connect")]
-        credentials: Option<PathBuf>,
-        /// The CA (PEM) that signed the learner's certificate, for a tls/HOST:PORT learner.
-        #[arg(long, requires = "connect")]
-        tls_root_ca: Option<PathBuf>,
-    },
+    Actor(ActorArgs),
     /// A network peer that claims a view: it sends hellos for it for a while (the tests of
     /// the learner's refusals; a real actor refuses a view it is not granted by itself).
     #[command(hide = true)]
@@ -164,6 +138,36 @@ fn append_json_line(path: &std::path::Path, value: &impl serde::Serialize) -> Re
         .with_context(|| format!("writing {}", path.display()))
 }
 
+/// `adrl actor`'s arguments.
+#[derive(clap::Args, Debug)]
+struct ActorArgs {
+    /// The run's folder (local actors, started by `train`).
+    #[arg(long, required_unless_present = "connect", conflicts_with_all = ["connect", "run_id", "zenoh_config", "tls_root_ca"])]
+    pub run_dir: Option<PathBuf>,
+    /// The learner's endpoint, tcp/HOST:PORT (its runtime.listen).
+    #[arg(long, requires = "run_id", value_name = "tcp/HOST:PORT")]
+    pub connect: Option<String>,
+    /// The run to join (the learner prints it, and its folder is named after it).
+    #[arg(long)]
+    pub run_id: Option<String>,
+    /// The view (camera) this actor serves.
+    #[arg(long, visible_alias = "view")]
+    pub id: usize,
+    /// A zenoh config file (JSON5) for this actor's session: TLS, user/password.
+    #[arg(long, requires = "connect")]
+    pub zenoh_config: Option<PathBuf>,
+    /// How long to keep trying to reach the learner, in seconds.
+    #[arg(long, default_value_t = 60.0, requires = "connect")]
+    pub connect_timeout: f64,
+    /// This actor's credentials, `user:password` on the first line (default:
+    /// $ADRL_ZENOH_CREDENTIALS); the learner admits those its own file lists.
+    #[arg(long, requires = "connect")]
+    pub credentials: Option<PathBuf>,
+    /// The CA (PEM) that signed the learner's certificate, for a tls/HOST:PORT learner.
+    #[arg(long, requires = "connect")]
+    pub tls_root_ca: Option<PathBuf>,
+}
+
 fn run(cli: Cli) -> Result<i32> {
     match cli.command {
         Command::Train(a) => supervisor::train(a),
@@ -188,63 +192,7 @@ fn run(cli: Cli) -> Result<i32> {
             }
             Ok(0)
         }
-        Command::Actor { run_dir, connect, run_id, id, zenoh_config, connect_timeout, credentials, tls_root_ca } => {
-            let (cfg, run_id, transport) = match (run_dir.as_ref(), connect) {
-                (Some(dir), _) => {
-                    let (cfg, run_id) = run_folder(dir)?;
-                    (cfg, run_id, adrl_actor::Transport::Local)
-                }
-                (None, Some(endpoint)) => {
-                    let run_id = run_id.expect("clap requires --run-id with --connect");
-                    anyhow::ensure!(
-                        connect_timeout.is_finite() && connect_timeout > 0.0,
-                        "--connect-timeout must be a positive number of seconds"
-                    );
-                    let auth = adrl_common::protocol::remote::Auth::actor(credentials.as_deref())?;
-                    let tls = adrl_common::protocol::remote::Tls::actor(
-                        &endpoint,
-                        tls_root_ca.as_deref(),
-                        zenoh_config.as_deref(),
-                    )?;
-                    let (e, text) = adrl_common::protocol::remote::ActorEndpoint::connect(
-                        &endpoint,
-                        zenoh_config.as_deref(),
-                        &auth,
-                        &tls,
-                        &run_id,
-                        id,
-                        std::time::Duration::from_secs_f64(connect_timeout),
-                    )?;
-                    let cfg = Config::from_toml(&text, &format!("the learner's config at {endpoint}"))?;
-                    anyhow::ensure!(
-                        cfg.runtime.remote_views.contains(&id),
-                        "view {id} is not one of run {run_id}'s remote views {:?} (runtime.remote_views): its actor runs on the learner's host",
-                        cfg.runtime.remote_views
-                    );
-                    (cfg, run_id, adrl_actor::Transport::Remote(Box::new(e)))
-                }
-                (None, None) => unreachable!("clap requires --run-dir or --connect"),
-            };
-            anyhow::ensure!(
-                id < cfg.run.actors,
-                "actor id {id} is out of range: the run has {} actors",
-                cfg.run.actors
-            );
-            let stop = stop_flag()?;
-            // The method says which camera this actor renders and whose network it runs.
-            let plan = adrl_learner::algorithms::actor_plan(&cfg, id);
-            let end = adrl_actor::run(&cfg, &run_id, id, plan, transport, stop)?;
-            // A local actor's profile goes beside the learner's metrics (`adrl bench` reads it).
-            if let Some(dir) = &run_dir
-                && let Err(e) = append_json_line(&dir.join("metrics/actors.jsonl"), &end.profile)
-            {
-                eprintln!("actor {id}: its step profile was not saved ({e:#})");
-            }
-            Ok(match end.exit {
-                adrl_actor::ActorExit::Shutdown => 0,
-                adrl_actor::ActorExit::LearnerSilent => supervisor::EXIT_LEARNER_SILENT,
-            })
-        }
+        Command::Actor(a) => run_actor(a),
         Command::Render(a) => render::run(a).map(|_| 0),
         Command::Drive(a) => drive::run(a),
         Command::Doctor => doctor::run().map(|_| 0),
@@ -259,30 +207,89 @@ fn run(cli: Cli) -> Result<i32> {
             Ok(0)
         }
         Command::BenchEcho(a) => transport_bench::echo(a).map(|_| 0),
-        Command::Probe { task, seed, steps, view } => {
-            let mut cfg = Config::default();
-            cfg.env.task = adrl_common::config::Task::parse(&task).map_err(anyhow::Error::msg)?;
-            cfg.env.frame_size = 32;
-            cfg.env.env_noise_var = 0.01;
-            let mut env = adrl_common::envs::MultiViewEnv::new(&cfg, &[view])?;
-            env.reset(seed)?;
-            let mut frames = std::collections::hash_map::DefaultHasher::new();
-            for k in 0..steps {
-                let a: Vec<f32> = (0..env.action_dim()).map(|i| ((k * 3 + i) as f32 * 0.7).sin()).collect();
-                let out = env.step(&a)?;
-                std::hash::Hash::hash(env.frame(0), &mut frames);
-                if out.done() {
-                    env.reset(seed + k as u64)?;
-                }
-            }
-            println!("state {:016x} frames {:016x}", env.state_hash(), std::hash::Hasher::finish(&frames));
-            Ok(0)
-        }
+        Command::Probe { task, seed, steps, view } => probe(&task, seed, steps, view),
         Command::Config { config, overrides } => {
             print!("{}", Config::load(config.as_deref(), &overrides)?.to_toml());
             Ok(0)
         }
     }
+}
+
+/// `adrl probe`: a scripted action sequence's final state hash and frame hash.
+fn probe(task: &str, seed: u64, steps: usize, view: usize) -> Result<i32> {
+    let mut cfg = Config::default();
+    cfg.env.task = adrl_common::config::Task::parse(task).map_err(anyhow::Error::msg)?;
+    cfg.env.frame_size = 32;
+    cfg.env.env_noise_var = 0.01;
+    let mut env = adrl_common::envs::MultiViewEnv::new(&cfg, &[view])?;
+    env.reset(seed)?;
+    let mut frames = std::collections::hash_map::DefaultHasher::new();
+    for k in 0..steps {
+        let a: Vec<f32> = (0..env.action_dim()).map(|i| ((k * 3 + i) as f32 * 0.7).sin()).collect();
+        let out = env.step(&a)?;
+        std::hash::Hash::hash(env.frame(0), &mut frames);
+        if out.done() {
+            env.reset(seed + k as u64)?;
+        }
+    }
+    println!("state {:016x} frames {:016x}", env.state_hash(), std::hash::Hasher::finish(&frames));
+    Ok(0)
+}
+
+/// An actor process: local (a run folder) or remote (a learner's endpoint); its exit code.
+fn run_actor(a: ActorArgs) -> Result<i32> {
+    let id = a.id;
+    let (cfg, run_id, transport) = match (a.run_dir.as_ref(), a.connect.as_deref()) {
+        (Some(dir), _) => {
+            let (cfg, run_id) = run_folder(dir)?;
+            (cfg, run_id, adrl_actor::Transport::Local)
+        }
+        (None, Some(endpoint)) => connect_remote(&a, endpoint)?,
+        (None, None) => unreachable!("clap requires --run-dir or --connect"),
+    };
+    anyhow::ensure!(id < cfg.run.actors, "actor id {id} is out of range: the run has {} actors", cfg.run.actors);
+    let stop = stop_flag()?;
+    // The method says which camera this actor renders and whose network it runs.
+    let plan = adrl_learner::algorithms::actor_plan(&cfg, id);
+    let end = adrl_actor::run(&cfg, &run_id, id, plan, transport, stop)?;
+    // A local actor's profile goes beside the learner's metrics (`adrl bench` reads it).
+    if let Some(dir) = &a.run_dir
+        && let Err(e) = append_json_line(&dir.join("metrics/actors.jsonl"), &end.profile)
+    {
+        eprintln!("actor {id}: its step profile was not saved ({e:#})");
+    }
+    Ok(match end.exit {
+        adrl_actor::ActorExit::Shutdown => 0,
+        adrl_actor::ActorExit::LearnerSilent => supervisor::EXIT_LEARNER_SILENT,
+    })
+}
+
+/// A remote actor's connection to the learner at `endpoint`, and the run's config it sends
+/// (a view it does not grant is refused here).
+fn connect_remote(a: &ActorArgs, endpoint: &str) -> Result<(Config, String, adrl_actor::Transport)> {
+    let (id, run_id) = (a.id, a.run_id.clone().expect("clap requires --run-id with --connect"));
+    anyhow::ensure!(
+        a.connect_timeout.is_finite() && a.connect_timeout > 0.0,
+        "--connect-timeout must be a positive number of seconds"
+    );
+    let auth = adrl_common::protocol::remote::Auth::actor(a.credentials.as_deref())?;
+    let tls = adrl_common::protocol::remote::Tls::actor(endpoint, a.tls_root_ca.as_deref(), a.zenoh_config.as_deref())?;
+    let (e, text) = adrl_common::protocol::remote::ActorEndpoint::connect(
+        endpoint,
+        a.zenoh_config.as_deref(),
+        &auth,
+        &tls,
+        &run_id,
+        id,
+        std::time::Duration::from_secs_f64(a.connect_timeout),
+    )?;
+    let cfg = Config::from_toml(&text, &format!("the learner's config at {endpoint}"))?;
+    anyhow::ensure!(
+        cfg.runtime.remote_views.contains(&id),
+        "view {id} is not one of run {run_id}'s remote views {:?} (runtime.remote_views): its actor runs on the learner's host",
+        cfg.runtime.remote_views
+    );
+    Ok((cfg, run_id, adrl_actor::Transport::Remote(Box::new(e))))
 }
 
 /// Mesa's llvmpipe starts one rasteriser thread per core for every GL context and hands each
