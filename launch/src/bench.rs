@@ -334,16 +334,62 @@ pub fn run(args: BenchArgs) -> Result<()> {
         return write_results(&args, &out, &ratios.into_iter().collect());
     }
     tch::set_num_threads(1);
-    let reps = args.reps;
-    let scale = if args.quick { 1 } else { 4 };
+    let size = Size { reps: args.reps, scale: if args.quick { 1 } else { 4 } };
     // The embedded CPU-sized config: its frame size, network and training rate.
     let default = Config::load(None, &[])?;
     let mut out = Vec::new();
     println!(
-        "{:<10} {:<44} {:>12} {:<14} [min .. max] over {reps} runs, one thread",
-        "section", "what", "median", "unit"
+        "{:<10} {:<44} {:>12} {:<14} [min .. max] over {} runs, one thread",
+        "section", "what", "median", "unit", size.reps
     );
+    let physics_rate = physics_rows(&mut out, size)?;
+    render_rows(&mut out, size)?;
+    keypoint_rows(&mut out, size)?;
+    let render_rate = default_render_rows(&mut out, &default, &physics_rate, size)?;
+    let (fwd_ms, update, actor_steps_ms) = network_rows(&mut out, &args, &default, size)?;
+    keypoint_network_rows(&mut out, size)?;
+    // Transport alone: echo actors, 84x84 frames, iceoryx2 and Unix sockets side by side.
+    let blob = net_cost_floats(&default);
+    // 1, 2, 4 and 8 echo actors: how the exchange grows with the number of views (the real
+    // tasks stop at 4 cameras; the transport does not care).
+    for n in [1, 2, 4, 8] {
+        out.extend(crate::transport_bench::run(n, 84 * 84 * 3, 200 * size.scale, blob)?);
+    }
 
+    let parts = Parts { physics_rate, render_rate, fwd_ms, update, actor_steps_ms };
+    limit_rows(&mut out, &default, &parts);
+    if !args.no_system {
+        let limits: std::collections::BTreeMap<String, f64> = out
+            .iter()
+            .filter(|m| m.section == "limit" && m.name.starts_with("hopper-stairs"))
+            .map(|m| (m.name.clone(), m.median))
+            .collect();
+        let sys = system(&args, &limits)?;
+        // --quick runs the peer too, in its short form.
+        if args.peer || args.quick {
+            out.extend(peer(&args, &sys)?);
+        }
+        out.extend(sys);
+    }
+    let mut ratios = ratios(&out);
+    if args.quick {
+        let (rows, experiment_ratios) = crate::bench_experiment::run(&args)?;
+        out.extend(rows);
+        ratios.extend(experiment_ratios);
+    }
+    write_results(&args, &out, &ratios)
+}
+
+/// How long each measurement runs: repetitions, and a multiplier of the counts.
+#[derive(Debug, Clone, Copy)]
+struct Size {
+    reps: usize,
+    scale: usize,
+}
+
+/// Agent steps per second of each task's physics alone (and mj_step per second).
+fn physics_rows(out: &mut Vec<Measurement>, size: Size) -> Result<std::collections::BTreeMap<Task, f64>> {
+    let (reps, scale) = (size.reps, size.scale);
     let mut physics_rate = std::collections::BTreeMap::new();
     for task in Task::PAPER {
         let cfg = cfg_for(task, 84);
@@ -364,7 +410,12 @@ pub fn run(args: BenchArgs) -> Result<()> {
         });
         out.push(m);
     }
-    let mut render_rate = std::collections::BTreeMap::new();
+    Ok(physics_rate)
+}
+
+/// Each task's steps with 1, 2 and 4 views rendered at 84x84.
+fn render_rows(out: &mut Vec<Measurement>, size: Size) -> Result<()> {
+    let (reps, scale) = (size.reps, size.scale);
     for task in Task::PAPER {
         for views in [1usize, 2, 4] {
             let cfg = cfg_for(task, 84);
@@ -389,7 +440,12 @@ pub fn run(args: BenchArgs) -> Result<()> {
         }
     }
 
-    // Keypoint views (configs/keypoints.toml): the projections instead of renders.
+    Ok(())
+}
+
+/// Keypoint views (configs/keypoints.toml): the projections instead of renders.
+fn keypoint_rows(out: &mut Vec<Measurement>, size: Size) -> Result<()> {
+    let (reps, scale) = (size.reps, size.scale);
     for task in Task::PAPER {
         let mut cfg = cfg_for(task, 84);
         cfg.env.observation = adrl_common::config::Observation::Keypoints;
@@ -404,7 +460,18 @@ pub fn run(args: BenchArgs) -> Result<()> {
         )?);
     }
 
-    // Renders/s at the default config's frame size, for the limit below (physics removed).
+    Ok(())
+}
+
+/// Renders/s at the default config's frame size, for the limit (physics removed).
+fn default_render_rows(
+    out: &mut Vec<Measurement>,
+    default: &Config,
+    physics_rate: &std::collections::BTreeMap<Task, f64>,
+    size: Size,
+) -> Result<std::collections::BTreeMap<Task, f64>> {
+    let (reps, scale) = (size.reps, size.scale);
+    let mut render_rate = std::collections::BTreeMap::new();
     let default_frame = default.env.frame_size;
     for task in Task::PAPER {
         let cfg = cfg_for(task, default_frame);
@@ -421,6 +488,18 @@ pub fn run(args: BenchArgs) -> Result<()> {
         out.push(m);
     }
 
+    Ok(render_rate)
+}
+
+/// The default network's (and with --paper-net the paper's) forward, updates and the four
+/// cameras' actor steps alone: (the default's forward ms, its update cost, the actor steps' ms).
+fn network_rows(
+    out: &mut Vec<Measurement>,
+    args: &BenchArgs,
+    default: &Config,
+    size: Size,
+) -> Result<(f64, UpdateCost, Option<f64>)> {
+    let (reps, scale) = (size.reps, size.scale);
     let mut nets = vec![("default (48x48, bottleneck 50)", default.clone())];
     if args.paper_net {
         nets.push(("paper (84x84, 53M)", Config::default()));
@@ -483,7 +562,13 @@ pub fn run(args: BenchArgs) -> Result<()> {
         net_cost.push((label, fwd.median, train));
         out.push(fwd);
     }
-    // The keypoint experiments' networks (configs/keypoints.toml) on Hopper-Stairs.
+    let (_, fwd_ms, update) = net_cost[0];
+    Ok((fwd_ms, update, actor_steps_ms))
+}
+
+/// The keypoint experiments' networks (configs/keypoints.toml) on Hopper-Stairs.
+fn keypoint_network_rows(out: &mut Vec<Measurement>, size: Size) -> Result<()> {
+    let (reps, scale) = (size.reps, size.scale);
     let keypoints = Config::from_toml(include_str!("../../configs/keypoints.toml"), "configs/keypoints.toml")?;
     let kshape = MultiViewEnv::new(&keypoints, &[])?.shape();
     let n = &keypoints.net;
@@ -502,21 +587,30 @@ pub fn run(args: BenchArgs) -> Result<()> {
         learner_rows(&klabel, &keypoints, &NetSpec::new(&keypoints, &kshape), kshape.obs, reps, scale, false)?.1,
     );
 
-    // Transport alone: echo actors, 84x84 frames, iceoryx2 and Unix sockets side by side.
-    let blob = net_cost_floats(&default);
-    // 1, 2, 4 and 8 echo actors: how the exchange grows with the number of views (the real
-    // tasks stop at 4 cameras; the transport does not care).
-    for n in [1, 2, 4, 8] {
-        out.extend(crate::transport_bench::run(n, 84 * 84 * 3, 200 * scale, blob)?);
-    }
+    Ok(())
+}
 
+/// The measured parts the limit is made of.
+struct Parts {
+    physics_rate: std::collections::BTreeMap<Task, f64>,
+    render_rate: std::collections::BTreeMap<Task, f64>,
+    /// The default network's act+value forward at batch 1 (ms).
+    fwd_ms: f64,
+    update: UpdateCost,
+    /// The four cameras' Hopper-Stairs actor steps alone (ms), when measured.
+    actor_steps_ms: Option<f64>,
+}
+
+/// The default config's tick-rate limits on two cores, from the parts measured alone.
+fn limit_rows(out: &mut Vec<Measurement>, default: &Config, parts: &Parts) {
+    let Parts { physics_rate, render_rate, fwd_ms, update, actor_steps_ms } = parts;
+    let (fwd_ms, update, actor_steps_ms) = (*fwd_ms, *update, *actor_steps_ms);
     // The limit of the default config on this machine's two cores, from the parts: a
     // 4-view tick costs 4 x (physics + render + actor forward) of actor time, which the
     // actors spread over both cores, and updates_per_tick batched 4-worker updates of
     // learner time (its one-thread CPU time), overlapped with the actors' next tick. So a
     // tick takes at least the learner's share on the learner's threads, at least the
     // actors' on two cores, and at least all of the CPU time on two cores.
-    let (_, fwd_ms, update) = net_cost[0];
     for task in Task::PAPER {
         let acting_ms = 4.0 * (1e3 / physics_rate[&task] + 1e3 / render_rate[&task] + fwd_ms);
         let learner_cpu_ms = default.ddpg.updates_per_tick * update.one_thread_ms;
@@ -550,27 +644,6 @@ pub fn run(args: BenchArgs) -> Result<()> {
             out.push(m);
         }
     }
-
-    if !args.no_system {
-        let limits: std::collections::BTreeMap<String, f64> = out
-            .iter()
-            .filter(|m| m.section == "limit" && m.name.starts_with("hopper-stairs"))
-            .map(|m| (m.name.clone(), m.median))
-            .collect();
-        let sys = system(&args, &limits)?;
-        // --quick runs the peer too, in its short form.
-        if args.peer || args.quick {
-            out.extend(peer(&args, &sys)?);
-        }
-        out.extend(sys);
-    }
-    let mut ratios = ratios(&out);
-    if args.quick {
-        let (rows, experiment_ratios) = crate::bench_experiment::run(&args)?;
-        out.extend(rows);
-        ratios.extend(experiment_ratios);
-    }
-    write_results(&args, &out, &ratios)
 }
 
 /// Print the ratios and write `bench.json` and `bench.md`.
