@@ -489,7 +489,14 @@ pub fn mjcf(irrelevant: &[bool; 4], offscreen_size: usize) -> String {
             x.push_str(&roadside_xml(t, v));
         }
     }
+    x.push_str(&car_xml());
+    x
+}
+
+/// The car (chassis, cabin, its cameras, four wheels) and its actuators, closing the model.
+fn car_xml() -> String {
     let cameras: String = (0..4).map(camera_xml).collect();
+    let mut x = String::new();
     let wheel = |name: &str, pos: &str, steer: bool| {
         let tyre = format!(
             r#"<body name="tyre_{name}">
