@@ -701,21 +701,8 @@ fn ratios(out: &[Measurement]) -> std::collections::BTreeMap<String, Option<f64>
 /// actors. Each progress line of `train.jsonl` (50 ticks) inside one stage is one sample
 /// (`whole_stage_lines`), so the spread is over those lines.
 fn system(args: &BenchArgs, limits: &std::collections::BTreeMap<String, f64>) -> Result<Vec<Measurement>> {
-    // The 4-actor trainings, which the ratios read, run longer: their first few hundred ticks
-    // fill the replays to the warm-up and build libtorch's kernels, and a short run has few
-    // progress lines inside one stage.
-    let ticks_of = |actors: usize, training: bool| -> u64 {
-        match (args.quick, actors == 4 && training) {
-            (true, false) => 300,
-            (true, true) => 600,
-            (false, false) => 800,
-            (false, true) => 2000,
-        }
-    };
-    const LOG_EVERY: u64 = 50;
     let runs = args.out.join("system-runs");
     let _ = std::fs::remove_dir_all(&runs);
-    let exe = std::env::current_exe()?;
     let mut out = Vec::new();
     // (actors, training, variant): the variants are same-run baselines of the default's
     // learner: one libtorch thread instead of one per core, and every tick waiting for its
@@ -729,123 +716,164 @@ fn system(args: &BenchArgs, limits: &std::collections::BTreeMap<String, f64>) ->
     }
     cases.push((4, true, Some(Variant::NoOverlap)));
     for (actors, training, variant) in cases {
-        {
-            let (suffix, tag, set) = match variant {
-                None => ("", "", None),
-                Some(Variant::OneThread) => (", 1 learner thread(s)", "-t1", Some("net.learner_threads=1")),
-                Some(Variant::OtherParallelism) => match default.net.learner_parallelism {
-                    LearnerParallelism::Members => {
-                        (", intra-op threads", "-intra-op", Some("net.learner_parallelism=\"intra-op\""))
-                    }
-                    LearnerParallelism::IntraOp => {
-                        (", members on threads", "-members", Some("net.learner_parallelism=\"members\""))
-                    }
-                },
-                Some(Variant::NoOverlap) => {
-                    (", ticks wait for updates", "-serial", Some("runtime.overlap_updates=false"))
+        let case = SystemCase { actors, training, variant };
+        let (id, lines) = train_system_case(args, &default, &runs, &case)?;
+        out.extend(system_case_rows(&runs.join(&id), &lines, &case, &default, limits));
+    }
+    Ok(out)
+}
+
+/// Progress lines of the system trainings, every this many ticks.
+const SYSTEM_LOG_EVERY: u64 = 50;
+
+/// One training of the system section.
+struct SystemCase {
+    actors: usize,
+    training: bool,
+    variant: Option<Variant>,
+}
+
+impl SystemCase {
+    /// (label suffix, run-id tag, the variant's override).
+    fn variant_args(&self, default: &Config) -> (&'static str, &'static str, Option<&'static str>) {
+        match self.variant {
+            None => ("", "", None),
+            Some(Variant::OneThread) => (", 1 learner thread(s)", "-t1", Some("net.learner_threads=1")),
+            Some(Variant::OtherParallelism) => match default.net.learner_parallelism {
+                LearnerParallelism::Members => {
+                    (", intra-op threads", "-intra-op", Some("net.learner_parallelism=\"intra-op\""))
                 }
-            };
-            let id = format!("bench-{actors}-{}{tag}", if training { "train" } else { "act" });
-            // The stages alternate every 200 ticks or so (300 in the short form): with
-            // M_w / M_c = 1 an iteration of B environment steps has B / (N + 1) ticks in
-            // each stage.
-            let ticks = ticks_of(actors, training);
-            let steps = ticks * (actors as u64 + 1) / 2;
-            let mut sets = [
-                format!("run.out_dir=\"{}\"", runs.display()),
-                format!("run.total_steps={steps}"),
-                format!("run.log_every={LOG_EVERY}"),
-                "runtime.checkpoint_every_ticks=0".into(),
-                format!("adrl.iterations={}", (ticks / 400).max(1)),
-                "adrl.stage_ratio_first=1.0".into(),
-                "adrl.stage_ratio_last=1.0".into(),
-                format!("ddpg.updates_per_tick={}", if training { default.ddpg.updates_per_tick } else { 0.0 }),
-            ]
-            .to_vec();
-            if args.quick {
-                // 300 ticks do not fill a replay to the default warm-up: start updating as
-                // soon as one batch is there, so the short form measures training too.
-                sets.push(format!("ddpg.warmup={}", default.ddpg.batch_size));
-            }
-            let mut c = std::process::Command::new(&exe);
-            c.args(["train", "--actors", &actors.to_string(), "--run-id", &id]);
-            for s in &sets {
-                c.args(["--set", s]);
-            }
-            if let Some(set) = set {
-                c.args(["--set", set]);
-            }
-            let status = c.stdout(std::process::Stdio::null()).stderr(std::process::Stdio::null()).status()?;
-            anyhow::ensure!(
-                status.success(),
-                "benchmark training {id} failed ({status}); see {}",
-                runs.join(&id).display()
-            );
-            let text = std::fs::read_to_string(runs.join(&id).join("metrics/train.jsonl"))?;
-            let lines: Vec<serde_json::Value> = text.lines().filter_map(|l| serde_json::from_str(l).ok()).collect();
-            let lines = whole_stage_lines(&lines, LOG_EVERY);
-            let what = if training { "acting + training" } else { "acting only" };
-            for (stage, lockstep) in [("independent", false), ("lockstep", true)] {
-                let stage_lines: Vec<&serde_json::Value> = lines
-                    .iter()
-                    .copied()
-                    .filter(|l| l["lockstep"] == lockstep)
-                    // With training, only lines where it ran (not the replay warm-up).
-                    .filter(|l| !training || l["updates_per_s"].as_f64().is_some_and(|u| u > 0.0))
-                    .collect();
-                let v: Vec<f64> = stage_lines.iter().filter_map(|l| l["ticks_per_s"].as_f64()).collect();
-                if v.is_empty() {
-                    continue;
+                LearnerParallelism::IntraOp => {
+                    (", members on threads", "-members", Some("net.learner_parallelism=\"members\""))
                 }
-                let m = summarise("system", &format!("{actors} actor(s), {stage}, {what}{suffix}"), "ticks/s", v);
-                if actors == 4 && variant.is_none() {
-                    let key = format!("hopper-stairs 4-view ticks, two cores, {what}");
-                    if let Some(limit) = limits.get(&key) {
-                        println!(
-                            "{:<10} {:<44} {:>12.2} {:<14} (1.0 = the limit of its parts)",
-                            "system",
-                            "  ratio to the two-core limit",
-                            m.median / limit,
-                            "x"
-                        );
-                    }
-                }
-                out.push(m);
-                if actors == 4 && variant.is_none() && !lockstep {
-                    for (part, unit, v) in cpu_per_tick(&stage_lines) {
-                        if !v.is_empty() {
-                            out.push(summarise(
-                                "system",
-                                &format!("{actors} actor(s), {stage}, {what}: {part}"),
-                                unit,
-                                v,
-                            ));
-                        }
-                    }
-                }
+            },
+            Some(Variant::NoOverlap) => (", ticks wait for updates", "-serial", Some("runtime.overlap_updates=false")),
+        }
+    }
+}
+
+/// Train `case` through the real processes: its run id and progress lines (one stage each).
+fn train_system_case(
+    args: &BenchArgs,
+    default: &Config,
+    runs: &Path,
+    case: &SystemCase,
+) -> Result<(String, Vec<serde_json::Value>)> {
+    let (actors, training) = (case.actors, case.training);
+    let (_, tag, set) = case.variant_args(default);
+    // The 4-actor trainings, which the ratios read, run longer: their first few hundred ticks
+    // fill the replays to the warm-up and build libtorch's kernels, and a short run has few
+    // progress lines inside one stage.
+    let ticks = match (args.quick, actors == 4 && training) {
+        (true, false) => 300,
+        (true, true) => 600,
+        (false, false) => 800,
+        (false, true) => 2000,
+    };
+    let id = format!("bench-{actors}-{}{tag}", if training { "train" } else { "act" });
+    // The stages alternate every 200 ticks or so (300 in the short form): with
+    // M_w / M_c = 1 an iteration of B environment steps has B / (N + 1) ticks in
+    // each stage.
+    let steps = ticks * (actors as u64 + 1) / 2;
+    let mut sets = [
+        format!("run.out_dir=\"{}\"", runs.display()),
+        format!("run.total_steps={steps}"),
+        format!("run.log_every={SYSTEM_LOG_EVERY}"),
+        "runtime.checkpoint_every_ticks=0".into(),
+        format!("adrl.iterations={}", (ticks / 400).max(1)),
+        "adrl.stage_ratio_first=1.0".into(),
+        "adrl.stage_ratio_last=1.0".into(),
+        format!("ddpg.updates_per_tick={}", if training { default.ddpg.updates_per_tick } else { 0.0 }),
+    ]
+    .to_vec();
+    if args.quick {
+        // 300 ticks do not fill a replay to the default warm-up: start updating as
+        // soon as one batch is there, so the short form measures training too.
+        sets.push(format!("ddpg.warmup={}", default.ddpg.batch_size));
+    }
+    let mut c = std::process::Command::new(std::env::current_exe()?);
+    c.args(["train", "--actors", &actors.to_string(), "--run-id", &id]);
+    for s in &sets {
+        c.args(["--set", s]);
+    }
+    if let Some(set) = set {
+        c.args(["--set", set]);
+    }
+    let status = c.stdout(std::process::Stdio::null()).stderr(std::process::Stdio::null()).status()?;
+    anyhow::ensure!(status.success(), "benchmark training {id} failed ({status}); see {}", runs.join(&id).display());
+    let text = std::fs::read_to_string(runs.join(&id).join("metrics/train.jsonl"))?;
+    let lines: Vec<serde_json::Value> = text.lines().filter_map(|l| serde_json::from_str(l).ok()).collect();
+    Ok((id, whole_stage_lines(&lines, SYSTEM_LOG_EVERY).into_iter().cloned().collect()))
+}
+
+/// The rows of one system training: ticks/s per stage (and its ratio to the limit), the
+/// CPU per tick, the actors' steps, the updates/s.
+fn system_case_rows(
+    run: &Path,
+    lines: &[serde_json::Value],
+    case: &SystemCase,
+    default: &Config,
+    limits: &std::collections::BTreeMap<String, f64>,
+) -> Vec<Measurement> {
+    let (actors, training, variant) = (case.actors, case.training, case.variant);
+    let (suffix, _, _) = case.variant_args(default);
+    let lines: Vec<&serde_json::Value> = lines.iter().collect();
+    let mut out = Vec::new();
+    let what = if training { "acting + training" } else { "acting only" };
+    for (stage, lockstep) in [("independent", false), ("lockstep", true)] {
+        let stage_lines: Vec<&serde_json::Value> = lines
+            .iter()
+            .copied()
+            .filter(|l| l["lockstep"] == lockstep)
+            // With training, only lines where it ran (not the replay warm-up).
+            .filter(|l| !training || l["updates_per_s"].as_f64().is_some_and(|u| u > 0.0))
+            .collect();
+        let v: Vec<f64> = stage_lines.iter().filter_map(|l| l["ticks_per_s"].as_f64()).collect();
+        if v.is_empty() {
+            continue;
+        }
+        let m = summarise("system", &format!("{actors} actor(s), {stage}, {what}{suffix}"), "ticks/s", v);
+        if actors == 4 && variant.is_none() {
+            let key = format!("hopper-stairs 4-view ticks, two cores, {what}");
+            if let Some(limit) = limits.get(&key) {
+                println!(
+                    "{:<10} {:<44} {:>12.2} {:<14} (1.0 = the limit of its parts)",
+                    "system",
+                    "  ratio to the two-core limit",
+                    m.median / limit,
+                    "x"
+                );
             }
-            if actors == 4 && variant.is_none() {
-                out.extend(actor_step_rows(&runs.join(&id), &format!("{actors} actor(s), {what}")));
-            }
-            if training {
-                let u: Vec<f64> = lines
-                    .iter()
-                    .filter(|l| l["lockstep"] == false)
-                    .filter_map(|l| l["updates_per_s"].as_f64())
-                    .filter(|&u| u > 0.0)
-                    .collect();
-                if !u.is_empty() {
-                    out.push(summarise(
-                        "system",
-                        &format!("{actors} actor(s), learner updates (all workers), independent{suffix}"),
-                        "updates/s",
-                        u,
-                    ));
+        }
+        out.push(m);
+        if actors == 4 && variant.is_none() && !lockstep {
+            for (part, unit, v) in cpu_per_tick(&stage_lines) {
+                if !v.is_empty() {
+                    out.push(summarise("system", &format!("{actors} actor(s), {stage}, {what}: {part}"), unit, v));
                 }
             }
         }
     }
-    Ok(out)
+    if actors == 4 && variant.is_none() {
+        out.extend(actor_step_rows(run, &format!("{actors} actor(s), {what}")));
+    }
+    if training {
+        let u: Vec<f64> = lines
+            .iter()
+            .filter(|l| l["lockstep"] == false)
+            .filter_map(|l| l["updates_per_s"].as_f64())
+            .filter(|&u| u > 0.0)
+            .collect();
+        if !u.is_empty() {
+            out.push(summarise(
+                "system",
+                &format!("{actors} actor(s), learner updates (all workers), independent{suffix}"),
+                "updates/s",
+                u,
+            ));
+        }
+    }
+    out
 }
 
 /// The progress lines of `train.jsonl` that measure one stage alone: not the first (it
