@@ -152,9 +152,17 @@ fn row(name: &str, unit: &str, v: Vec<f64>) -> Measurement {
     m
 }
 
-/// Per-tick exchange with `n` echo actors over iceoryx2, then the same bytes over UDS.
-/// (For these rows `max` holds the p99.)
+/// Per-tick exchange with `n` echo actors over iceoryx2, then the same bytes over UDS and
+/// over zenoh. (For these rows `max` holds the p99.)
 pub fn run(n: usize, frame_bytes: usize, ticks: usize, blob_floats: usize) -> Result<Vec<Measurement>> {
+    let mut out = iceoryx_rows(n, frame_bytes, ticks, blob_floats)?;
+    out.push(uds_row(n, frame_bytes, ticks)?);
+    out.extend(zenoh_rows(n, frame_bytes, ticks, blob_floats)?);
+    Ok(out)
+}
+
+/// The exchange and the parameter broadcast over iceoryx2 (the local actors' path).
+fn iceoryx_rows(n: usize, frame_bytes: usize, ticks: usize, blob_floats: usize) -> Result<Vec<Measurement>> {
     let run_id = format!("bench-transport-{}", std::process::id());
     let chans = RunChannels::new(&run_id)?;
     let node = chans.node("bench-learner")?;
@@ -248,8 +256,11 @@ pub fn run(n: usize, frame_bytes: usize, ticks: usize, blob_floats: usize) -> Re
     }
     drop((steps, listener, control, notifier, params, steps_ev, control_ev, node));
     let _ = protocol::remove_run_files(&run_id);
+    Ok(out)
+}
 
-    // The same exchange over Unix domain sockets.
+/// The same exchange's round trip over Unix domain sockets.
+fn uds_row(n: usize, frame_bytes: usize, ticks: usize) -> Result<Measurement> {
     let path = format!("/tmp/adrl-bench-{}.sock", std::process::id());
     let _ = std::fs::remove_file(&path);
     let server = UnixListener::bind(&path)?;
@@ -293,9 +304,8 @@ pub fn run(n: usize, frame_bytes: usize, ticks: usize, blob_floats: usize) -> Re
         let _ = c.wait();
     }
     let _ = std::fs::remove_file(&path);
-    out.push(row(&format!("unix socket tick round trip, {n} views x {kb:.0} KB"), "us", uds_rt));
-    out.extend(zenoh_rows(n, frame_bytes, ticks, blob_floats)?);
-    Ok(out)
+    let kb = frame_bytes as f64 / 1024.0;
+    Ok(row(&format!("unix socket tick round trip, {n} views x {kb:.0} KB"), "us", uds_rt))
 }
 
 /// The same exchange and broadcast over zenoh on loopback TCP (the remote actors' path).
