@@ -11,6 +11,7 @@ use std::time::Instant;
 use adrl_common::config::{Config, LearnerParallelism, Task};
 use adrl_common::envs::{MultiViewEnv, ObsShape, TaskShape};
 use adrl_common::nets::{FeatureSource, NetSpec, WorkerNet};
+use adrl_learner::records::{ProgressLine, read_lines};
 use adrl_learner::replay::{Arrival, Replay};
 use adrl_learner::training::{GlobalLearner, GroupBatch, Pooling, Workers};
 use anyhow::Result;
@@ -758,7 +759,7 @@ fn train_system_case(
     default: &Config,
     runs: &Path,
     case: &SystemCase,
-) -> Result<(String, Vec<serde_json::Value>)> {
+) -> Result<(String, Vec<ProgressLine>)> {
     let (actors, training) = (case.actors, case.training);
     let (_, tag, set) = case.variant_args(default);
     // The 4-actor trainings, which the ratios read, run longer: their first few hundred ticks
@@ -801,8 +802,7 @@ fn train_system_case(
     }
     let status = c.stdout(std::process::Stdio::null()).stderr(std::process::Stdio::null()).status()?;
     anyhow::ensure!(status.success(), "benchmark training {id} failed ({status}); see {}", runs.join(&id).display());
-    let text = std::fs::read_to_string(runs.join(&id).join("metrics/train.jsonl"))?;
-    let lines: Vec<serde_json::Value> = text.lines().filter_map(|l| serde_json::from_str(l).ok()).collect();
+    let lines: Vec<ProgressLine> = read_lines(&runs.join(&id).join("metrics/train.jsonl"))?;
     Ok((id, whole_stage_lines(&lines, SYSTEM_LOG_EVERY).into_iter().cloned().collect()))
 }
 
@@ -810,25 +810,23 @@ fn train_system_case(
 /// CPU per tick, the actors' steps, the updates/s.
 fn system_case_rows(
     run: &Path,
-    lines: &[serde_json::Value],
+    lines: &[ProgressLine],
     case: &SystemCase,
     default: &Config,
     limits: &std::collections::BTreeMap<String, f64>,
 ) -> Vec<Measurement> {
     let (actors, training, variant) = (case.actors, case.training, case.variant);
     let (suffix, _, _) = case.variant_args(default);
-    let lines: Vec<&serde_json::Value> = lines.iter().collect();
     let mut out = Vec::new();
     let what = if training { "acting + training" } else { "acting only" };
     for (stage, lockstep) in [("independent", false), ("lockstep", true)] {
-        let stage_lines: Vec<&serde_json::Value> = lines
+        let stage_lines: Vec<&ProgressLine> = lines
             .iter()
-            .copied()
-            .filter(|l| l["lockstep"] == lockstep)
+            .filter(|l| l.lockstep == Some(lockstep))
             // With training, only lines where it ran (not the replay warm-up).
-            .filter(|l| !training || l["updates_per_s"].as_f64().is_some_and(|u| u > 0.0))
+            .filter(|l| !training || l.updates_per_s > 0.0)
             .collect();
-        let v: Vec<f64> = stage_lines.iter().filter_map(|l| l["ticks_per_s"].as_f64()).collect();
+        let v: Vec<f64> = stage_lines.iter().map(|l| l.ticks_per_s).collect();
         if v.is_empty() {
             continue;
         }
@@ -858,12 +856,8 @@ fn system_case_rows(
         out.extend(actor_step_rows(run, &format!("{actors} actor(s), {what}")));
     }
     if training {
-        let u: Vec<f64> = lines
-            .iter()
-            .filter(|l| l["lockstep"] == false)
-            .filter_map(|l| l["updates_per_s"].as_f64())
-            .filter(|&u| u > 0.0)
-            .collect();
+        let u: Vec<f64> =
+            lines.iter().filter(|l| l.lockstep == Some(false)).map(|l| l.updates_per_s).filter(|&u| u > 0.0).collect();
         if !u.is_empty() {
             out.push(summarise(
                 "system",
@@ -881,12 +875,12 @@ fn system_case_rows(
 /// stage at its end; ADRL's global-stage ticks run the joint update, twice as slow), not the
 /// one in which the updates began (the replay's warm-up ended inside it), and not a last,
 /// partial one.
-fn whole_stage_lines(lines: &[serde_json::Value], log_every: u64) -> Vec<&serde_json::Value> {
-    let training = |l: &serde_json::Value| l["updates_per_s"].as_f64().is_some_and(|u| u > 0.0);
+fn whole_stage_lines(lines: &[ProgressLine], log_every: u64) -> Vec<&ProgressLine> {
+    let training = |l: &ProgressLine| l.updates_per_s > 0.0;
     lines
         .windows(2)
-        .filter(|w| w[0]["lockstep"] == w[1]["lockstep"] && training(&w[0]) == training(&w[1]))
-        .filter(|w| w[1]["tick"].as_u64().zip(w[0]["tick"].as_u64()).is_some_and(|(b, a)| b - a == log_every))
+        .filter(|w| w[0].lockstep == w[1].lockstep && training(&w[0]) == training(&w[1]))
+        .filter(|w| w[1].tick.checked_sub(w[0].tick) == Some(log_every))
         .map(|w| &w[1])
         .collect()
 }
@@ -896,16 +890,17 @@ fn whole_stage_lines(lines: &[serde_json::Value], log_every: u64) -> Vec<&serde_
 /// training thread and libtorch's threads) and everything else (the actors, on a quiet
 /// machine). Set against the parts measured alone, this says whether a training loses its
 /// time to idle cores or to work the parts do not have.
-fn cpu_per_tick(lines: &[&serde_json::Value]) -> Vec<(&'static str, &'static str, Vec<f64>)> {
+fn cpu_per_tick(lines: &[&ProgressLine]) -> Vec<(&'static str, &'static str, Vec<f64>)> {
     let mut busy = Vec::new();
     let (mut machine, mut tick_loop, mut training, mut rest) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
     for l in lines {
-        let (Some(ticks_s), cpu) = (l["ticks_per_s"].as_f64().filter(|&t| t > 0.0), &l["cpu"]) else {
+        let (ticks_s, Some(cpu)) = (l.ticks_per_s, &l.cpu) else { continue };
+        if ticks_s <= 0.0 {
             continue;
-        };
+        }
         let ms = |cores_worth: f64| 1000.0 * cores_worth / ticks_s;
-        let cores = cpu["cores"].as_f64().unwrap_or(1.0);
-        let (b, learner, lp) = (cpu["machine_busy"].as_f64(), cpu["learner"].as_f64(), cpu["tick_loop"].as_f64());
+        let cores = cpu.cores as f64;
+        let (b, learner, lp) = (cpu.machine_busy, cpu.learner, cpu.tick_loop);
         if let Some(b) = b {
             busy.push(100.0 * b);
             machine.push(ms(b * cores));
@@ -1099,7 +1094,9 @@ mod tests {
 
     #[test]
     fn a_stage_is_measured_on_the_lines_it_fills_alone() {
-        let line = |tick: u64, lockstep: bool, updates: f64| serde_json::json!({"tick": tick, "lockstep": lockstep, "updates_per_s": updates, "ticks_per_s": tick as f64});
+        let line = |tick: u64, lockstep: bool, updates: f64| -> ProgressLine {
+            serde_json::from_value(serde_json::json!({"tick": tick, "updates": 0, "lockstep": lockstep, "updates_per_s": updates, "ticks_per_s": tick as f64})).unwrap()
+        };
         let lines = [
             line(50, false, 0.0),  // start-up
             line(100, false, 0.0), // acting, warm-up
@@ -1111,7 +1108,7 @@ mod tests {
             line(400, false, 15.0),
             line(420, false, 15.0), // the last, partial line
         ];
-        let kept: Vec<u64> = whole_stage_lines(&lines, 50).iter().filter_map(|l| l["tick"].as_u64()).collect();
+        let kept: Vec<u64> = whole_stage_lines(&lines, 50).iter().map(|l| l.tick).collect();
         assert_eq!(kept, vec![100, 200, 300, 400]);
     }
 
@@ -1119,8 +1116,11 @@ mod tests {
     fn a_lines_cpu_is_split_per_tick() {
         // 40 ticks/s; two cores 75% busy = 1.5 cores = 37.5 ms a tick; the learner 1.0 core
         // (25 ms), of it the tick loop 0.2 (5 ms).
-        let line = serde_json::json!({"ticks_per_s": 40.0, "cpu": {"cores": 2, "machine_busy": 0.75, "learner": 1.0, "tick_loop": 0.2}});
-        let no_cpu = serde_json::json!({"ticks_per_s": 40.0});
+        let parse = |v: serde_json::Value| -> ProgressLine { serde_json::from_value(v).unwrap() };
+        let line = parse(
+            serde_json::json!({"tick": 40, "updates": 0, "updates_per_s": 0.0, "ticks_per_s": 40.0, "cpu": {"cores": 2, "machine_busy": 0.75, "learner": 1.0, "tick_loop": 0.2}}),
+        );
+        let no_cpu = parse(serde_json::json!({"tick": 80, "updates": 0, "updates_per_s": 0.0, "ticks_per_s": 40.0}));
         let rows = cpu_per_tick(&[&line, &no_cpu]);
         let get = |name: &str| rows.iter().find(|r| r.0 == name).map(|r| r.2.clone()).unwrap();
         let close = |v: Vec<f64>, x: f64| v.len() == 1 && (v[0] - x).abs() < 1e-9;
