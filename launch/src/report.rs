@@ -26,6 +26,7 @@ use anyhow::{Context, Result, bail};
 use crate::eval::{EpisodeResult, EvalResult, ReferencePolicy, mean_std};
 use crate::stats::{Seeds, fmt_difference, fmt_difference_to};
 use adrl_learner::evaluation::EvaluationLine;
+use adrl_learner::records::{ProgressLine, read_lines};
 
 #[derive(clap::Args, Debug)]
 pub struct ReportArgs {
@@ -171,7 +172,7 @@ pub fn load_run(dir: &Path) -> Result<RunInfo> {
     let trained_under =
         (e.env_noise_var > 0.0 || e.perturbed_view_var > 0.0 || e.irrelevant_views > 0).then_some(trained);
     let train = dir.join("metrics/train.jsonl");
-    let critics = if train.exists() { last_critics(&crate::plot::read_jsonl(&train)?) } else { BTreeMap::new() };
+    let critics = if train.exists() { last_critics(&read_lines::<ProgressLine>(&train)?) } else { BTreeMap::new() };
     let eval_lines = dir.join("metrics/eval.jsonl");
     let evaluations = if eval_lines.exists() {
         crate::plot::read_jsonl(&eval_lines)?
@@ -204,10 +205,9 @@ pub fn load_run(dir: &Path) -> Result<RunInfo> {
 }
 
 /// Q and the return that followed, per network, from the last progress line that has them.
-fn last_critics(train: &[serde_json::Value]) -> BTreeMap<String, (f64, f64)> {
-    let critics = |line: &serde_json::Value| -> BTreeMap<String, (f64, f64)> {
-        let Some(nets) = line["diagnostics"].as_object() else { return BTreeMap::new() };
-        nets.iter().filter_map(|(name, d)| Some((name.clone(), (d["q"].as_f64()?, d["mc_return"].as_f64()?)))).collect()
+fn last_critics(train: &[ProgressLine]) -> BTreeMap<String, (f64, f64)> {
+    let critics = |line: &ProgressLine| -> BTreeMap<String, (f64, f64)> {
+        line.diagnostics.iter().map(|(name, d)| (name.clone(), (d.q, d.mc_return))).collect()
     };
     train.iter().rev().map(critics).find(|c| !c.is_empty()).unwrap_or_default()
 }

@@ -421,6 +421,8 @@ fn losses_of(critic: &Tensor, actor: &Tensor) -> Vec<Losses> {
 /// share of components at the bounds (|a| > 0.99), the share past `DEAD_TANH` (no gradient
 /// at all) and the mean |pre-tanh| value.
 #[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+// Archived runs before `dead` (and `pre_tanh`) existed read with those at 0.
+#[serde(default)]
 pub struct Diagnostics {
     pub q: f64,
     pub mc_return: f64,
