@@ -324,102 +324,23 @@ fn zenoh_rows(n: usize, frame_bytes: usize, ticks: usize, blob_floats: usize) ->
         endpoint.clone(),
     ];
     let mut children = spawn_echoes(n, &extra)?;
-    let exchange = |tick: u64, want_version: Option<u64>, patience: Duration| -> Result<Option<f64>> {
-        let t0 = Instant::now();
-        let c = tick_control(tick);
-        learner.send_control(&c)?;
-        let mut got = 0;
-        while got < n {
-            if t0.elapsed() > patience {
-                return Ok(None);
-            }
-            let Some(msg) = learner.wait(Duration::from_millis(20)) else { continue };
-            if let Some((h, _)) = decode::<StepHeader>(&msg)
-                && h.tick == tick
-            {
-                if want_version.is_some_and(|v| h.param_version < v) {
-                    return Ok(Some(-1.0));
-                }
-                got += 1;
-            }
-        }
-        Ok(Some(t0.elapsed().as_secs_f64() * 1e6))
-    };
+    let mut z = ZenohExchange { learner, n, tick: 0, lost: 0 };
     // Subscriptions propagate after the connection: tick until every echo answers.
-    let (mut tick, t0) = (0u64, Instant::now());
-    loop {
-        tick += 1;
-        if exchange(tick, None, Duration::from_millis(500))?.is_some() {
-            break;
-        }
+    let t0 = Instant::now();
+    while z.exchange(None, Duration::from_millis(500))?.is_none() {
         if t0.elapsed() > Duration::from_secs(30) {
             bail!("zenoh echo actors never answered");
         }
     }
-    // Controls and blobs go out with CongestionControl::Drop (a hung remote actor must not
-    // stall the learner), so on a starved machine a control can be dropped behind a blob in
-    // the send queue and its tick never answered. The runtime masks such a tick by its
-    // deadline; the bench retries it under a new tick, leaves it out of the round trips, and
-    // says how many it retried.
-    const PATIENCE: Duration = Duration::from_secs(1);
-    const MAX_LOST: usize = 25;
-    let mut lost = 0usize;
-    let mut lose = || -> Result<()> {
-        lost += 1;
-        if lost > MAX_LOST {
-            bail!("zenoh echo actors left {MAX_LOST} ticks unanswered for {PATIENCE:?} each; is the machine starved?");
-        }
-        Ok(())
-    };
-    let mut rt = Vec::new();
-    let mut k = 0;
-    while k < ticks + 50 {
-        tick += 1;
-        match exchange(tick, None, PATIENCE)? {
-            Some(r) => {
-                if k >= 50 {
-                    rt.push(r);
-                }
-                k += 1;
-            }
-            None => lose()?,
-        }
-    }
-    let blob = vec![0.25f32; blob_floats];
-    let mut bc = Vec::new();
-    for v in 1..=20u64 {
-        let t0 = Instant::now();
-        let send = || -> Result<()> {
-            for w in 0..n {
-                learner.send_params(w, w, v, &blob)?;
-            }
-            Ok(())
-        };
-        send()?;
-        // A dropped blob is replaced by the next broadcast in the runtime; here by a resend
-        // after 50 ticks without it, its time counted in the row.
-        let mut waited = 0;
-        loop {
-            tick += 1;
-            match exchange(tick, Some(v), PATIENCE)? {
-                Some(r) if r >= 0.0 => break,
-                Some(_) => waited += 1,
-                None => lose()?,
-            }
-            if waited == 50 {
-                send()?;
-                waited = 0;
-            }
-        }
-        bc.push(t0.elapsed().as_secs_f64() * 1e3);
-    }
-    if lost > 0 {
-        println!("transport  zenoh: {lost} ticks unanswered within {PATIENCE:?} (a control dropped), retried");
+    let rt = z.round_trips(ticks)?;
+    let bc = z.broadcasts(blob_floats)?;
+    if z.lost > 0 {
+        println!("transport  zenoh: {} ticks unanswered within {PATIENCE:?} (a control dropped), retried", z.lost);
     }
     let bye =
         Control { version: PROTOCOL_VERSION, kind: ControlKind::Shutdown, expect_mask: u32::MAX, ..Default::default() };
     for _ in 0..3 {
-        let _ = learner.send_control(&bye);
+        let _ = z.learner.send_control(&bye);
         std::thread::sleep(Duration::from_millis(20));
     }
     for c in children.iter_mut() {
@@ -434,4 +355,104 @@ fn zenoh_rows(n: usize, frame_bytes: usize, ticks: usize, blob_floats: usize) ->
             bc,
         ),
     ])
+}
+
+// Controls and blobs go out with CongestionControl::Drop (a hung remote actor must not
+// stall the learner), so on a starved machine a control can be dropped behind a blob in
+// the send queue and its tick never answered. The runtime masks such a tick by its
+// deadline; the bench retries it under a new tick, leaves it out of the round trips, and
+// says how many it retried.
+const PATIENCE: Duration = Duration::from_secs(1);
+const MAX_LOST: usize = 25;
+
+/// The learner's side of the zenoh exchange with `n` echo actors.
+struct ZenohExchange {
+    learner: LearnerEndpoint,
+    n: usize,
+    tick: u64,
+    /// Ticks left unanswered within `PATIENCE` so far.
+    lost: usize,
+}
+
+impl ZenohExchange {
+    /// One tick: its round trip (us), -1 if an echo answered with a parameter version
+    /// below `want_version`, None if not every echo answered within `patience`.
+    fn exchange(&mut self, want_version: Option<u64>, patience: Duration) -> Result<Option<f64>> {
+        self.tick += 1;
+        let (t0, tick) = (Instant::now(), self.tick);
+        self.learner.send_control(&tick_control(tick))?;
+        let mut got = 0;
+        while got < self.n {
+            if t0.elapsed() > patience {
+                return Ok(None);
+            }
+            let Some(msg) = self.learner.wait(Duration::from_millis(20)) else { continue };
+            if let Some((h, _)) = decode::<StepHeader>(&msg)
+                && h.tick == tick
+            {
+                if want_version.is_some_and(|v| h.param_version < v) {
+                    return Ok(Some(-1.0));
+                }
+                got += 1;
+            }
+        }
+        Ok(Some(t0.elapsed().as_secs_f64() * 1e6))
+    }
+
+    fn lose(&mut self) -> Result<()> {
+        self.lost += 1;
+        if self.lost > MAX_LOST {
+            bail!("zenoh echo actors left {MAX_LOST} ticks unanswered for {PATIENCE:?} each; is the machine starved?");
+        }
+        Ok(())
+    }
+
+    /// `ticks` round trips after 50 of warm-up (us).
+    fn round_trips(&mut self, ticks: usize) -> Result<Vec<f64>> {
+        let (mut rt, mut k) = (Vec::new(), 0);
+        while k < ticks + 50 {
+            match self.exchange(None, PATIENCE)? {
+                Some(r) => {
+                    if k >= 50 {
+                        rt.push(r);
+                    }
+                    k += 1;
+                }
+                None => self.lose()?,
+            }
+        }
+        Ok(rt)
+    }
+
+    /// 20 broadcasts of a blob to every echo, each until a tick carries it (ms).
+    fn broadcasts(&mut self, blob_floats: usize) -> Result<Vec<f64>> {
+        let blob = vec![0.25f32; blob_floats];
+        let mut bc = Vec::new();
+        for v in 1..=20u64 {
+            let t0 = Instant::now();
+            let send = |z: &Self| -> Result<()> {
+                for w in 0..z.n {
+                    z.learner.send_params(w, w, v, &blob)?;
+                }
+                Ok(())
+            };
+            send(self)?;
+            // A dropped blob is replaced by the next broadcast in the runtime; here by a
+            // resend after 50 ticks without it, its time counted in the row.
+            let mut waited = 0;
+            loop {
+                match self.exchange(Some(v), PATIENCE)? {
+                    Some(r) if r >= 0.0 => break,
+                    Some(_) => waited += 1,
+                    None => self.lose()?,
+                }
+                if waited == 50 {
+                    send(self)?;
+                    waited = 0;
+                }
+            }
+            bc.push(t0.elapsed().as_secs_f64() * 1e3);
+        }
+        Ok(bc)
+    }
 }
