@@ -159,67 +159,21 @@ fn learner_rows(
     let d = &cfg.ddpg;
     let mut rng = <rand::rngs::StdRng as rand::SeedableRng>::seed_from_u64(1);
     let mut group = Workers::new(spec, views, tch::Device::Cpu, d.actor_lr, d.critic_lr);
-    let mut singles: Vec<Workers> =
-        (0..views).map(|_| Workers::new(spec, 1, tch::Device::Cpu, d.actor_lr, d.critic_lr)).collect();
-    let n = if paper { 2 } else { 5 * scale };
+    let timer = Timer { n: if paper { 2 } else { 5 * scale }, reps };
     let mut ctx = TrainContext { rng: &mut rng, device: tch::Device::Cpu, ticks: 1 };
     let (batch, _, _) = own_batches(&replays, d.batch_size, 1, false, &mut ctx).expect("filled replays");
-    let one: Vec<GroupBatch> = (0..views).map(|m| batch.member(m)).collect();
-    let mut rows = Vec::new();
-    let per = |f: &mut dyn FnMut()| {
-        let t0 = Instant::now();
-        for _ in 0..n {
-            f();
-        }
-        t0.elapsed().as_secs_f64() * 1e3 / n as f64
-    };
-    let batched = measure("learner", &format!("{label}: 4 workers, one update each, batched"), "ms", reps, || {
-        Ok(per(&mut || {
-            group.update(&batch, d.gamma, d.tau, None);
-        }))
+    let batched = timer.measure(&format!("{label}: 4 workers, one update each, batched"), &mut || {
+        group.update(&batch, d.gamma, d.tau, None);
     })?;
-    // With the threads the learner runs on (`net.learner_threads`, 0 = one per core), both
-    // ways of using them (`net.learner_parallelism`); the configured one is the learner's.
-    let threads = cfg.net.learner_threads();
-    let mut threaded = Vec::new();
-    if threads > 1 {
-        tch::set_num_threads(threads);
-        let intra_op =
-            measure("learner", &format!("{label}: 4 workers, batched, {threads} intra-op threads"), "ms", reps, || {
-                Ok(per(&mut || {
-                    group.update(&batch, d.gamma, d.tau, None);
-                }))
-            });
-        tch::set_num_threads(1);
-        group.set_member_threads(threads as usize);
-        let members =
-            measure("learner", &format!("{label}: 4 workers, members on {threads} threads"), "ms", reps, || {
-                Ok(per(&mut || {
-                    group.update(&batch, d.gamma, d.tau, None);
-                }))
-            });
-        group.set_member_threads(1);
-        let (intra_op, members) = (intra_op?, members?);
-        println!(
-            "{:<10} {:<44} {:>12.2} {:<14}",
-            "learner",
-            "  members on threads vs intra-op",
-            intra_op.median / members.median,
-            "x"
-        );
-        threaded = match cfg.net.learner_parallelism {
-            LearnerParallelism::Members => vec![members, intra_op],
-            LearnerParallelism::IntraOp => vec![intra_op, members],
-        };
-    }
-    let sequential =
-        measure("learner", &format!("{label}: 4 workers, one update each, one after another"), "ms", reps, || {
-            Ok(per(&mut || {
-                for (s, b) in singles.iter_mut().zip(&one) {
-                    s.update(b, d.gamma, d.tau, None);
-                }
-            }))
-        })?;
+    let threaded = threaded_update_rows(label, cfg, &timer, &mut group, &batch)?;
+    let mut singles: Vec<Workers> =
+        (0..views).map(|_| Workers::new(spec, 1, tch::Device::Cpu, d.actor_lr, d.critic_lr)).collect();
+    let one: Vec<GroupBatch> = (0..views).map(|m| batch.member(m)).collect();
+    let sequential = timer.measure(&format!("{label}: 4 workers, one update each, one after another"), &mut || {
+        for (s, b) in singles.iter_mut().zip(&one) {
+            s.update(b, d.gamma, d.tau, None);
+        }
+    })?;
     println!(
         "{:<10} {:<44} {:>12.2} {:<14}",
         "learner",
@@ -227,67 +181,14 @@ fn learner_rows(
         sequential.median / batched.median,
         "x"
     );
-    // The batched update's parts, as `Workers::update` runs them.
-    let (mut fwd, mut bwd, mut opt, mut target, mut blobs, mut sample) = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0);
-    for _ in 0..n {
-        let t = Instant::now();
-        let _ = own_batches(&replays, d.batch_size, 1, false, &mut ctx);
-        sample += t.elapsed().as_secs_f64();
-        let t = Instant::now();
-        group.critic_opt.zero_grad();
-        let e = group.encode(&batch);
-        let lc = group.critic_losses(&batch, &e, d.gamma).sum(tch::Kind::Float);
-        fwd += t.elapsed().as_secs_f64();
-        let t = Instant::now();
-        lc.backward();
-        bwd += t.elapsed().as_secs_f64();
-        let t = Instant::now();
-        group.critic_opt.step();
-        group.actor_opt.zero_grad();
-        opt += t.elapsed().as_secs_f64();
-        let t = Instant::now();
-        let la = group.actor_losses(&batch, &e).sum(tch::Kind::Float);
-        fwd += t.elapsed().as_secs_f64();
-        let t = Instant::now();
-        la.backward();
-        bwd += t.elapsed().as_secs_f64();
-        let t = Instant::now();
-        group.actor_opt.step();
-        opt += t.elapsed().as_secs_f64();
-        let t = Instant::now();
-        group.soft_update(d.tau);
-        target += t.elapsed().as_secs_f64();
-        let t = Instant::now();
-        for m in 0..views {
-            std::hint::black_box(group.params_of(m));
-        }
-        blobs += t.elapsed().as_secs_f64();
-    }
-    let ms = |x: f64| x * 1e3 / n as f64;
-    for (part, v) in [
-        ("replay sample (4 batches)", sample),
-        ("forward (encoders, critic and actor losses)", fwd),
-        ("backward", bwd),
-        ("optimiser (Adam, both stores)", opt),
-        ("target update", target),
-        ("parameter copy (4 blobs, once per broadcast)", blobs),
-    ] {
-        rows.push(summarise("learner", &format!("{label}: batched update, {part}"), "ms", vec![ms(v)]));
-    }
+    let mut rows = update_part_rows(label, cfg, timer.n, &mut group, &batch, &replays, &mut ctx);
+    let threads = cfg.net.learner_threads();
     if threads > 1 {
         // The gathers split their samples over the learner's libtorch threads.
         tch::set_num_threads(threads);
-        rows.push(measure(
-            "learner",
-            &format!("{label}: replay sample (4 batches), {threads} threads"),
-            "ms",
-            reps,
-            || {
-                Ok(per(&mut || {
-                    std::hint::black_box(own_batches(&replays, d.batch_size, 1, false, &mut ctx));
-                }))
-            },
-        )?);
+        rows.push(timer.measure(&format!("{label}: replay sample (4 batches), {threads} threads"), &mut || {
+            std::hint::black_box(own_batches(&replays, d.batch_size, 1, false, &mut ctx));
+        })?);
         tch::set_num_threads(1);
     }
     let ups = 1e3 / batched.median;
@@ -304,16 +205,129 @@ fn learner_rows(
         tch::Device::Cpu,
         (d.actor_lr, d.critic_lr),
     );
-    rows.push(measure("learner", &format!("{label}: ADRL joint update (4 workers + global)"), "ms", reps, || {
-        Ok(per(&mut || {
-            global.update(&mut group, &lb, d.gamma, d.tau);
-        }))
+    rows.push(timer.measure(&format!("{label}: ADRL joint update (4 workers + global)"), &mut || {
+        global.update(&mut group, &lb, d.gamma, d.tau);
     })?);
     let cost = UpdateCost { one_thread_ms: batched.median, threaded_ms: threaded.first().map(|m| m.median) };
     rows.insert(0, sequential);
     rows.extend(threaded);
     rows.insert(0, batched);
     Ok((cost, rows))
+}
+
+/// `reps` measurements of the mean time (ms) of `n` calls.
+struct Timer {
+    n: usize,
+    reps: usize,
+}
+
+impl Timer {
+    fn measure(&self, name: &str, f: &mut dyn FnMut()) -> Result<Measurement> {
+        measure("learner", name, "ms", self.reps, || {
+            let t0 = Instant::now();
+            for _ in 0..self.n {
+                f();
+            }
+            Ok(t0.elapsed().as_secs_f64() * 1e3 / self.n as f64)
+        })
+    }
+}
+
+/// The batched update with the threads the learner runs on (`net.learner_threads`, 0 = one
+/// per core), both ways of using them (`net.learner_parallelism`); the configured one first.
+fn threaded_update_rows(
+    label: &str,
+    cfg: &Config,
+    timer: &Timer,
+    group: &mut Workers,
+    batch: &GroupBatch,
+) -> Result<Vec<Measurement>> {
+    let (d, threads) = (&cfg.ddpg, cfg.net.learner_threads());
+    if threads <= 1 {
+        return Ok(Vec::new());
+    }
+    tch::set_num_threads(threads);
+    let intra_op = timer.measure(&format!("{label}: 4 workers, batched, {threads} intra-op threads"), &mut || {
+        group.update(batch, d.gamma, d.tau, None);
+    });
+    tch::set_num_threads(1);
+    group.set_member_threads(threads as usize);
+    let members = timer.measure(&format!("{label}: 4 workers, members on {threads} threads"), &mut || {
+        group.update(batch, d.gamma, d.tau, None);
+    });
+    group.set_member_threads(1);
+    let (intra_op, members) = (intra_op?, members?);
+    println!(
+        "{:<10} {:<44} {:>12.2} {:<14}",
+        "learner",
+        "  members on threads vs intra-op",
+        intra_op.median / members.median,
+        "x"
+    );
+    Ok(match cfg.net.learner_parallelism {
+        LearnerParallelism::Members => vec![members, intra_op],
+        LearnerParallelism::IntraOp => vec![intra_op, members],
+    })
+}
+
+/// The batched update's parts, as `Workers::update` runs them, `n` times.
+fn update_part_rows(
+    label: &str,
+    cfg: &Config,
+    n: usize,
+    group: &mut Workers,
+    batch: &GroupBatch,
+    replays: &[Replay],
+    ctx: &mut adrl_learner::algorithms::TrainContext,
+) -> Vec<Measurement> {
+    let d = &cfg.ddpg;
+    let (mut fwd, mut bwd, mut opt, mut target, mut blobs, mut sample) = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0);
+    for _ in 0..n {
+        let t = Instant::now();
+        let _ = adrl_learner::algorithms::own_batches(replays, d.batch_size, 1, false, ctx);
+        sample += t.elapsed().as_secs_f64();
+        let t = Instant::now();
+        group.critic_opt.zero_grad();
+        let e = group.encode(batch);
+        let lc = group.critic_losses(batch, &e, d.gamma).sum(tch::Kind::Float);
+        fwd += t.elapsed().as_secs_f64();
+        let t = Instant::now();
+        lc.backward();
+        bwd += t.elapsed().as_secs_f64();
+        let t = Instant::now();
+        group.critic_opt.step();
+        group.actor_opt.zero_grad();
+        opt += t.elapsed().as_secs_f64();
+        let t = Instant::now();
+        let la = group.actor_losses(batch, &e).sum(tch::Kind::Float);
+        fwd += t.elapsed().as_secs_f64();
+        let t = Instant::now();
+        la.backward();
+        bwd += t.elapsed().as_secs_f64();
+        let t = Instant::now();
+        group.actor_opt.step();
+        opt += t.elapsed().as_secs_f64();
+        let t = Instant::now();
+        group.soft_update(d.tau);
+        target += t.elapsed().as_secs_f64();
+        let t = Instant::now();
+        for m in 0..group.members() {
+            std::hint::black_box(group.params_of(m));
+        }
+        blobs += t.elapsed().as_secs_f64();
+    }
+    let ms = |x: f64| x * 1e3 / n as f64;
+    [
+        ("replay sample (4 batches)", sample),
+        ("forward (encoders, critic and actor losses)", fwd),
+        ("backward", bwd),
+        ("optimiser (Adam, both stores)", opt),
+        ("target update", target),
+        ("parameter copy (4 blobs, once per broadcast)", blobs),
+    ]
+    .into_iter()
+    .map(|(part, v)| summarise("learner", &format!("{label}: batched update, {part}"), "ms", vec![ms(v)]))
+    .collect()
 }
 
 /// One batched 4-worker update: on one thread (its CPU time) and on the learner's threads.
