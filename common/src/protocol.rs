@@ -514,3 +514,74 @@ pub fn wait_event(listener: &iceoryx2::port::listener::Listener<ipc::Service>, t
     }
     .context("waiting for an event")
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A step of actor 1 with a 12-byte frame and 2 features, as an actor sends it.
+    fn step() -> StepHeader {
+        StepHeader {
+            version: PROTOCOL_VERSION,
+            actor_id: 1,
+            action_dim: 3,
+            frame_len: 12,
+            feature_len: 2,
+            ..Default::default()
+        }
+    }
+
+    #[test]
+    fn a_well_formed_step_passes_its_checks() {
+        assert_eq!(step().check(12 + 8, 4, 12), Ok(()));
+    }
+
+    #[test]
+    fn every_malformed_step_is_refused_with_its_reason() {
+        let mut h = step();
+        h.version = PROTOCOL_VERSION + 1;
+        assert_eq!(h.check(20, 4, 12), Err(Rejected::WrongVersion));
+        let mut h = step();
+        h.actor_id = 4;
+        assert_eq!(h.check(20, 4, 12), Err(Rejected::UnknownActor), "actor ids run 0..actors");
+        // The payload is not what the header says it carries.
+        assert_eq!(step().check(19, 4, 12), Err(Rejected::WrongSize));
+        // A frame of another size than the run's.
+        assert_eq!(step().check(20, 4, 16), Err(Rejected::WrongSize));
+        let mut h = step();
+        h.action_dim = MAX_ACTION as u32 + 1;
+        assert_eq!(h.check(20, 4, 12), Err(Rejected::WrongSize));
+    }
+
+    #[test]
+    fn hellos_and_byes_carry_no_frame_yet_must_match_their_payload() {
+        let mut h = step();
+        h.flags = flags::HELLO;
+        h.frame_len = 0;
+        h.feature_len = 0;
+        assert_eq!(h.check(0, 4, 12), Ok(()), "a hello has no frame of the run's size");
+        assert_eq!(h.check(4, 4, 12), Err(Rejected::WrongSize));
+        h.flags = flags::BYE;
+        assert_eq!(h.check(0, 4, 12), Ok(()));
+    }
+
+    #[test]
+    fn a_payload_splits_into_its_frame_and_features() {
+        let h = step();
+        let mut payload: Vec<u8> = (0..12).collect();
+        payload.extend(crate::envs::f32_bytes(&[1.5, -2.0]));
+        let (frame, features) = split_step_payload(&h, &payload);
+        assert_eq!(frame, (0..12).collect::<Vec<u8>>());
+        assert_eq!(features, [1.5, -2.0]);
+    }
+
+    #[test]
+    fn runs_get_short_distinct_stable_file_prefixes() {
+        let (a, b) = (iox_prefix("hopper-stairs-20261221-120000"), iox_prefix("hopper-stairs-20261221-120001"));
+        assert_ne!(a, b);
+        assert_eq!(a, iox_prefix("hopper-stairs-20261221-120000"), "the prefix finds a run's files again");
+        // Socket paths are limited to 108 bytes: the prefix stays short whatever the id.
+        assert_eq!(iox_prefix(&"x".repeat(500)).len(), a.len());
+        assert!(a.starts_with("adrl_") && a.ends_with('_'));
+    }
+}
