@@ -43,6 +43,10 @@ pub struct Experiment {
     /// `section.key=value` overrides for every run.
     #[serde(default)]
     pub set: Vec<String>,
+    /// `section.key=value` overrides for every run of one task, after `set` (e.g. a longer
+    /// episode for Car-Track, whose lap takes ~40 s where a hopper's episode is 20 s).
+    #[serde(default)]
+    pub task_set: std::collections::BTreeMap<Task, Vec<String>>,
     /// Evaluation episodes (absent: the config's eval.episodes).
     #[serde(default)]
     pub eval_episodes: Option<usize>,
@@ -113,6 +117,13 @@ impl Experiment {
         })?;
         if e.methods.is_empty() || e.tasks.is_empty() || e.seeds.is_empty() || e.scenarios.is_empty() {
             bail!("experiment file {}: methods, tasks, seeds and scenarios must not be empty", path.display());
+        }
+        if let Some(t) = e.task_set.keys().find(|t| !e.tasks.contains(t)) {
+            bail!(
+                "experiment file {}: task_set has {}, which is not one of its tasks; add it to tasks or remove it",
+                path.display(),
+                t.name()
+            );
         }
         let base = repository_of(path);
         if let Some(c) = &e.config
@@ -186,6 +197,7 @@ impl Experiment {
             ov.push(format!("run.actors={n}"));
         }
         ov.extend(self.set.iter().cloned());
+        ov.extend(self.task_set.get(&task).into_iter().flatten().cloned());
         ov.extend(m.set.iter().cloned());
         if let Some(v) = &m.variant {
             ov.push(format!("run.variant=\"{v}\""));
@@ -550,6 +562,31 @@ mod tests {
         std::fs::write(&file, format!("{head}{}", control.replace("eps0.1\"\nset", "Eps 0.1\"\nset"))).unwrap();
         let err = format!("{:#}", Experiment::load(&file).unwrap().plan().unwrap_err());
         assert!(err.contains("run.variant = 'Eps 0.1'"), "{err}");
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn a_task_set_applies_to_that_tasks_runs_only() {
+        let dir = std::env::temp_dir().join(format!("adrl-task-set-test-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let file = dir.join("e.toml");
+        let body = "name = \"t\"\nout_dir = \"runs-t\"\ntasks = [\"hopper-stairs\", \"car-track\"]\nseeds = [1]\n\
+                    set = [\"env.max_episode_steps=1000\"]\n\
+                    [task_set]\n\"car-track\" = [\"env.max_episode_steps=2000\", \"env.action_repeat=2\"]\n\
+                    [[scenarios]]\nenv_noise_var = 0.0\n[[methods]]\nalgo = \"ddpg\"\n";
+        std::fs::write(&file, body).unwrap();
+        let plan = Experiment::load(&file).unwrap().plan().unwrap();
+        let env = |task: Task| plan.iter().find(|p| p.config.env.task == task).map(|p| p.config.env.clone()).unwrap();
+        assert_eq!((env(Task::HopperStairs).max_episode_steps, env(Task::CarTrack).max_episode_steps), (1000, 2000));
+        assert_eq!(env(Task::CarTrack).action_repeat, 2);
+        // A task_set for a task the experiment does not run is a mistake, said in one line.
+        std::fs::write(
+            &file,
+            body.replace("tasks = [\"hopper-stairs\", \"car-track\"]", "tasks = [\"hopper-stairs\"]"),
+        )
+        .unwrap();
+        let err = format!("{:#}", Experiment::load(&file).unwrap_err());
+        assert!(err.contains("task_set has car-track") && err.lines().count() == 1, "{err}");
         std::fs::remove_dir_all(&dir).unwrap();
     }
 
