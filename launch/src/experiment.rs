@@ -245,8 +245,8 @@ impl Experiment {
 
 impl Experiment {
     /// The reference policies (zero action, uniform random) on every task under every
-    /// scenario of the plan, in the experiment's environment settings (its base config and
-    /// `set`), with its evaluation episodes: read from `<archive or out_dir>/reference/`, and
+    /// scenario of the plan, in the experiment's environment settings (its base config,
+    /// `set` and the task's `task_set`), with its evaluation episodes: read from `<archive or out_dir>/reference/`, and
     /// evaluated where missing (physics only, a second or two each).
     fn reference_evaluations(&self, plan: &[PlannedRun]) -> Result<Vec<EvalResult>> {
         let dir = self.archive.as_ref().unwrap_or(&self.out_dir);
@@ -260,6 +260,8 @@ impl Experiment {
         for &task in &self.tasks {
             let mut ov = self.set.clone();
             ov.push(format!("env.task=\"{}\"", task.name()));
+            // The task's own settings (episode length, action repeat), as its runs have them.
+            ov.extend(self.task_set.get(&task).into_iter().flatten().cloned());
             let cfg = Config::load(self.config.as_deref(), &ov)
                 .with_context(|| format!("experiment {}: the reference policies on {}", self.name, task.name()))?;
             for s in &scenarios {

@@ -14,6 +14,22 @@ pub use crate::evaluation::EvaluationLine;
 pub use crate::runtime::CpuShares;
 use crate::training::Diagnostics;
 
+/// serde_json writes a NaN or infinite f64 as null: read such a null back as NaN, so that a
+/// diverged critic's numbers never make its run's metrics unreadable.
+pub fn f64_or_nan<'de, D: serde::Deserializer<'de>>(d: D) -> Result<f64, D::Error> {
+    Ok(Option::<f64>::deserialize(d)?.unwrap_or(f64::NAN))
+}
+
+/// `f64_or_nan` for every element of a list.
+pub fn vec_f64_or_nan<'de, D: serde::Deserializer<'de>>(d: D) -> Result<Vec<f64>, D::Error> {
+    Ok(Vec::<Option<f64>>::deserialize(d)?.into_iter().map(|v| v.unwrap_or(f64::NAN)).collect())
+}
+
+/// `f64_or_nan` for every value of a map.
+pub fn map_f64_or_nan<'de, D: serde::Deserializer<'de>>(d: D) -> Result<BTreeMap<String, f64>, D::Error> {
+    Ok(BTreeMap::<String, Option<f64>>::deserialize(d)?.into_iter().map(|(k, v)| (k, v.unwrap_or(f64::NAN))).collect())
+}
+
 /// One finished episode: a worker's own (workers' stage) or the global policy's (lockstep).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct EpisodeLine {
@@ -52,8 +68,11 @@ impl EpisodeLine {
 /// Where the tick loop's time went in a progress window, as shares of its wall time.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
 pub struct TimeShares {
+    #[serde(deserialize_with = "f64_or_nan")]
     pub waiting_for_actors: f64,
+    #[serde(deserialize_with = "f64_or_nan")]
     pub waiting_for_updates: f64,
+    #[serde(deserialize_with = "f64_or_nan")]
     pub training: f64,
 }
 
@@ -70,7 +89,9 @@ pub struct ProgressLine {
     pub iteration: Option<usize>,
     #[serde(default)]
     pub lockstep: Option<bool>,
+    #[serde(deserialize_with = "f64_or_nan")]
     pub ticks_per_s: f64,
+    #[serde(deserialize_with = "f64_or_nan")]
     pub updates_per_s: f64,
     #[serde(default)]
     pub live: u32,
@@ -79,18 +100,18 @@ pub struct ProgressLine {
     #[serde(default)]
     pub cpu: Option<CpuShares>,
     /// Mean return of the last 20 episodes.
-    #[serde(default)]
+    #[serde(default, deserialize_with = "f64_or_nan")]
     pub mean_return: f64,
-    #[serde(default)]
+    #[serde(default, deserialize_with = "vec_f64_or_nan")]
     pub eps: Vec<f64>,
-    #[serde(default)]
+    #[serde(default, deserialize_with = "vec_f64_or_nan")]
     pub attention: Vec<f64>,
-    #[serde(default)]
+    #[serde(default, deserialize_with = "vec_f64_or_nan")]
     pub attention_g: Vec<f64>,
     /// Mean delta(A_k) (eq:delta0) over the window's lockstep steps.
-    #[serde(default)]
+    #[serde(default, deserialize_with = "f64_or_nan")]
     pub deviation: f64,
-    #[serde(default)]
+    #[serde(default, deserialize_with = "map_f64_or_nan")]
     pub losses: BTreeMap<String, f64>,
     #[serde(default)]
     pub worker_replay: Vec<usize>,
@@ -131,4 +152,25 @@ pub fn read_lines<T: for<'de> Deserialize<'de>>(path: &std::path::Path) -> anyho
             }
         })
         .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_progress_line_of_a_diverged_run_reads_its_nulls_as_nan() {
+        // What serde_json writes for a NaN loss, Q and attention weight.
+        let line = r#"{"tick":100,"updates":50,"ticks_per_s":20.0,"updates_per_s":null,"losses":{"critic":null,"actor":0.5},
+            "attention":[0.5,null],"diagnostics":{"global":{"q":null,"mc_return":3.0,"saturated":1.0,"pre_tanh":null,"dead":0.0}}}"#;
+        let l: ProgressLine = serde_json::from_str(&line.replace('\n', "")).unwrap();
+        assert!(l.updates_per_s.is_nan() && l.losses["critic"].is_nan() && l.losses["actor"] == 0.5);
+        assert!(l.attention[0] == 0.5 && l.attention[1].is_nan());
+        let d = &l.diagnostics["global"];
+        assert!(d.q.is_nan() && d.pre_tanh.is_nan() && d.mc_return == 3.0);
+        // A line written now reads back as it was.
+        let again: ProgressLine = serde_json::from_str(&serde_json::to_string(&l).unwrap()).unwrap();
+        assert_eq!(again.tick, 100);
+        assert!(again.losses["critic"].is_nan());
+    }
 }

@@ -424,11 +424,16 @@ fn losses_of(critic: &Tensor, actor: &Tensor) -> Vec<Losses> {
 // Archived runs before `dead` (and `pre_tanh`) existed read with those at 0.
 #[serde(default)]
 pub struct Diagnostics {
+    #[serde(deserialize_with = "crate::records::f64_or_nan")]
     pub q: f64,
+    #[serde(deserialize_with = "crate::records::f64_or_nan")]
     pub mc_return: f64,
+    #[serde(deserialize_with = "crate::records::f64_or_nan")]
     pub saturated: f64,
+    #[serde(deserialize_with = "crate::records::f64_or_nan")]
     pub pre_tanh: f64,
     /// Share of components with |u| > `DEAD_TANH`: an actor's critic cannot move them.
+    #[serde(deserialize_with = "crate::records::f64_or_nan")]
     pub dead: f64,
 }
 
