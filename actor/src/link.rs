@@ -26,13 +26,9 @@ impl Link {
         let chans = RunChannels::new(run_id)?;
         let node = chans.node(&format!("actor-{id}"))?;
         let publisher = chans.steps_publisher(&node, max_payload)?;
-        let steps_event = chans.event(&node, "steps")?;
-        let notifier =
-            steps_event.notifier_builder().create().map_err(|e| anyhow::anyhow!("iceoryx2: notifier: {e:?}"))?;
+        let notifier = chans.notifier(&node, "steps")?;
         let control = chans.control_subscriber(&node)?;
-        let control_event = chans.event(&node, "control")?;
-        let listener =
-            control_event.listener_builder().create().map_err(|e| anyhow::anyhow!("iceoryx2: listener: {e:?}"))?;
+        let listener = chans.listener(&node, "control")?;
         let params = chans.param_subscriber(&node, id)?;
         Ok(Link::Local { publisher, notifier, control, listener, params, _node: node })
     }

@@ -16,6 +16,8 @@ use std::time::Duration;
 
 use anyhow::{Context, Result, anyhow};
 use iceoryx2::port::BackpressureAction;
+use iceoryx2::port::listener::Listener;
+use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
@@ -364,6 +366,16 @@ impl RunChannels {
             .max_nodes(MAX_STEP_PUBLISHERS + MAX_SUBSCRIBERS)
             .open_or_create()
             .map_err(ioerr("event service"))
+    }
+
+    /// A listener on the event `what` ("steps" or "control"): where a waiter sleeps.
+    pub fn listener(&self, node: &Node<ipc::Service>, what: &str) -> Result<Listener<ipc::Service>> {
+        self.event(node, what)?.listener_builder().create().map_err(ioerr("event listener"))
+    }
+
+    /// A notifier of the event `what`: wakes its listeners.
+    pub fn notifier(&self, node: &Node<ipc::Service>, what: &str) -> Result<Notifier<ipc::Service>> {
+        self.event(node, what)?.notifier_builder().create().map_err(ioerr("event notifier"))
     }
 }
 

@@ -79,11 +79,9 @@ pub fn echo(a: EchoArgs) -> Result<()> {
     let chans = RunChannels::new(&a.run_id)?;
     let node = chans.node(&format!("echo-{}", a.id))?;
     let publisher = chans.steps_publisher(&node, frame.len() + 4 * features.len())?;
-    let steps_ev = chans.event(&node, "steps")?;
-    let notifier = steps_ev.notifier_builder().create().map_err(|e| anyhow::anyhow!("{e:?}"))?;
+    let notifier = chans.notifier(&node, "steps")?;
     let control = chans.control_subscriber(&node)?;
-    let control_ev = chans.event(&node, "control")?;
-    let listener = control_ev.listener_builder().create().map_err(|e| anyhow::anyhow!("{e:?}"))?;
+    let listener = chans.listener(&node, "control")?;
     let params = chans.param_subscriber(&node, a.id)?;
     let mut param_version = 0;
     let t0 = Instant::now();
@@ -167,11 +165,9 @@ fn iceoryx_rows(n: usize, frame_bytes: usize, ticks: usize, blob_floats: usize) 
     let chans = RunChannels::new(&run_id)?;
     let node = chans.node("bench-learner")?;
     let steps = chans.steps_subscriber(&node)?;
-    let steps_ev = chans.event(&node, "steps")?;
-    let listener = steps_ev.listener_builder().create().map_err(|e| anyhow::anyhow!("{e:?}"))?;
+    let listener = chans.listener(&node, "steps")?;
     let control = chans.control_publisher(&node)?;
-    let control_ev = chans.event(&node, "control")?;
-    let notifier = control_ev.notifier_builder().create().map_err(|e| anyhow::anyhow!("{e:?}"))?;
+    let notifier = chans.notifier(&node, "control")?;
     let params: Vec<_> = (0..n).map(|w| chans.param_publisher(&node, w, blob_floats)).collect::<Result<_>>()?;
     let extra = vec!["--run-id".to_string(), run_id.clone(), "--frame-bytes".into(), frame_bytes.to_string()];
     let mut children = spawn_echoes(n, &extra)?;
@@ -254,7 +250,7 @@ fn iceoryx_rows(n: usize, frame_bytes: usize, ticks: usize, blob_floats: usize) 
     for c in children.iter_mut() {
         let _ = c.wait();
     }
-    drop((steps, listener, control, notifier, params, steps_ev, control_ev, node));
+    drop((steps, listener, control, notifier, params, node));
     let _ = protocol::remove_run_files(&run_id);
     Ok(out)
 }

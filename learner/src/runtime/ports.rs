@@ -32,17 +32,9 @@ impl Ports {
         let chans = RunChannels::new(run_id)?;
         let node = chans.node("learner")?;
         let steps = chans.steps_subscriber(&node)?;
-        let listener = chans
-            .event(&node, "steps")?
-            .listener_builder()
-            .create()
-            .map_err(|e| anyhow::anyhow!("iceoryx2: listener: {e:?}"))?;
+        let listener = chans.listener(&node, "steps")?;
         let control = chans.control_publisher(&node)?;
-        let notifier = chans
-            .event(&node, "control")?
-            .notifier_builder()
-            .create()
-            .map_err(|e| anyhow::anyhow!("iceoryx2: notifier: {e:?}"))?;
+        let notifier = chans.notifier(&node, "control")?;
         // One publisher per actor that runs a worker network (none under central inference).
         let params: Vec<(usize, usize, ParamPublisher)> = (0..views)
             .filter_map(|a| algorithms::actor_plan(cfg, a).network.map(|w| (a, w)))
