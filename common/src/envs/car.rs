@@ -284,6 +284,18 @@ impl Track {
         TrackPosition { index, lateral: t[0] * dy - t[1] * dx, arc: self.arc[index] }
     }
 
+    /// The road's rule: the car's centre, `lateral` metres from the centre line, is within
+    /// the edges.
+    pub fn on_road(&self, lateral: f64) -> bool {
+        lateral.abs() <= self.width / 2.0
+    }
+
+    /// The other rule: `heading` is within 90 degrees of the driving direction at `index`.
+    pub fn faces_forwards(&self, index: usize, heading: [f64; 2]) -> bool {
+        let t = self.tangent[index];
+        heading[0] * t[0] + heading[1] * t[1] >= 0.0
+    }
+
     /// The point `ahead` metres further along the centre line from sample `index`, moved
     /// `side` half-widths to the left (+1: left edge, -1: right edge).
     pub fn point_ahead(&self, index: usize, ahead: f64, side: f64) -> [f64; 2] {
@@ -364,7 +376,7 @@ impl Track {
     pub fn range_finders(&self, p: [f64; 2], heading: [f64; 2], hint: usize) -> [f64; 19] {
         let on_road = |q: [f64; 2], hint: usize| {
             let pos = self.locate(q, Some(hint));
-            (pos.lateral.abs() <= self.width / 2.0, pos.index)
+            (self.on_road(pos.lateral), pos.index)
         };
         let mut out = [0.0; 19];
         if !on_road(p, hint).0 {

@@ -169,10 +169,9 @@ pub fn drive(env: &mut MultiViewEnv, driver: &Driver, seed: u64, laps: f64) -> R
         }
         if step.terminated {
             let (p, t) = (env.car_pose().expect("a car"), &car::all_tracks()[pose.track]);
-            let tg = t.tangent[p.index];
-            out.ending = if p.lateral.abs() > t.width / 2.0 {
+            out.ending = if !t.on_road(p.lateral) {
                 Ending::OffRoad
-            } else if p.heading[0] * tg[0] + p.heading[1] * tg[1] < 0.0 {
+            } else if !t.faces_forwards(p.index, p.heading) {
                 Ending::Backwards
             } else {
                 Ending::Stalled

@@ -511,9 +511,9 @@ impl MultiViewEnv {
                 delta -= t.length;
             }
             let v = [(p[0] - before[0]) / dt, (p[1] - before[1]) / dt];
-            let (h, tg) = (self.heading(), t.tangent[pos.index]);
-            let on_road = pos.lateral.abs() <= t.width / 2.0;
-            let forwards = h[0] * tg[0] + h[1] * tg[1] >= 0.0;
+            let tg = t.tangent[pos.index];
+            let on_road = t.on_road(pos.lateral);
+            let forwards = t.faces_forwards(pos.index, self.heading());
             // gym_torcs: leaving the road costs the block's reward, and past the first
             // seconds a car slower than a walk along the track is stalled.
             let r = if on_road { car::reward(v, &pos, t) } else { self.cfg.car_off_track_reward };
