@@ -841,6 +841,9 @@ impl Config {
         v.at_least("env.max_episode_steps", e.max_episode_steps, 1);
         v.non_negative("env.env_noise_var", e.env_noise_var);
         v.non_negative("env.perturbed_view_var", e.perturbed_view_var);
+        v.finite("env.car_off_track_reward", e.car_off_track_reward);
+        v.non_negative("env.car_stall_after_s", e.car_stall_after_s);
+        v.non_negative("env.car_min_progress_kmh", e.car_min_progress_kmh);
         v.at_least("net.conv_filters", n.conv_filters, 1);
         v.at_least("net.conv_kernel", n.conv_kernel, 1);
         v.at_least("net.bottleneck", n.bottleneck, 0);
@@ -892,7 +895,7 @@ impl Config {
     /// The first rule of the views and the tasks a config breaks.
     fn env_error(&self) -> Option<String> {
         let (e, ev) = (&self.env, &self.eval);
-        let checks: [(bool, String); 7] = [
+        let checks: [(bool, String); 6] = [
             (
                 !e.keypoint_velocity || e.observation == Observation::Keypoints,
                 "env.keypoint_velocity is for keypoint views: set env.observation = \"keypoints\" or leave it false"
@@ -917,14 +920,6 @@ impl Config {
                     crate::envs::car::TEST_TRACK,
                     crate::envs::car::TRAINING_TRACKS - 1
                 ),
-            ),
-            (
-                e.car_off_track_reward.is_finite()
-                    && e.car_stall_after_s.is_finite()
-                    && e.car_stall_after_s >= 0.0
-                    && e.car_min_progress_kmh.is_finite()
-                    && e.car_min_progress_kmh >= 0.0,
-                "env.car_off_track_reward must be finite, env.car_stall_after_s and env.car_min_progress_kmh finite and >= 0".into(),
             ),
             (
                 ev.track.is_none_or(|t| t < crate::envs::car::TRACKS),
