@@ -20,6 +20,10 @@ pub struct ExperimentArgs {
     /// Print the runs and evaluations it would do, and stop.
     #[arg(long)]
     pub dry_run: bool,
+    /// Run only these of the file's seeds (e.g. `--seeds 2,3`), in the file's order; the
+    /// report then covers them alone.
+    #[arg(long, value_delimiter = ',')]
+    pub seeds: Vec<u64>,
 }
 
 /// An experiment file.
@@ -149,6 +153,22 @@ impl Experiment {
             );
         }
         Ok(e)
+    }
+
+    /// Keep only `seeds` (all of them when empty); a seed the file does not list is refused,
+    /// since its runs would be named like the file's but planned by no one.
+    pub fn keep_seeds(&mut self, seeds: &[u64]) -> Result<()> {
+        if let Some(s) = seeds.iter().find(|s| !self.seeds.contains(s)) {
+            bail!(
+                "experiment {}: --seeds {s} is not one of the file's seeds {:?}; add it to the file's seeds",
+                self.name,
+                self.seeds
+            );
+        }
+        if !seeds.is_empty() {
+            self.seeds.retain(|s| seeds.contains(s));
+        }
+        Ok(())
     }
 
     /// Every run, with its resolved config (so a bad override fails before anything runs).
@@ -374,7 +394,8 @@ mod archive {
 }
 
 pub fn run(args: ExperimentArgs) -> Result<()> {
-    let exp = Experiment::load(&args.file)?;
+    let mut exp = Experiment::load(&args.file)?;
+    exp.keep_seeds(&args.seeds)?;
     let plan = exp.plan()?;
     let evals: usize = plan.iter().map(|p| p.scenarios.len()).sum();
     println!("[experiment] {}: {} runs, {evals} evaluations; runs in {}", exp.name, plan.len(), exp.out_dir.display());
@@ -540,6 +561,20 @@ mod tests {
             n += 1;
         }
         assert!(n >= 6, "expected the paper-scale and CPU variants of three experiments, found {n}");
+    }
+
+    #[test]
+    fn seeds_from_the_command_line_pick_from_the_files_and_refuse_others() {
+        let file = Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/experiments/ladder-l1.toml");
+        let mut e = Experiment::load(&file).unwrap();
+        assert_eq!(e.seeds, [1, 2, 3]);
+        e.keep_seeds(&[]).unwrap();
+        assert_eq!(e.seeds, [1, 2, 3], "no --seeds: every seed");
+        e.keep_seeds(&[3, 2]).unwrap();
+        assert_eq!(e.seeds, [2, 3], "the file's order");
+        assert!(e.plan().unwrap().iter().all(|p| p.config.run.seed != 1));
+        let err = format!("{:#}", e.keep_seeds(&[7]).unwrap_err());
+        assert!(err.contains("--seeds 7 is not one of the file's seeds [2, 3]"), "{err}");
     }
 
     #[test]
