@@ -77,7 +77,7 @@ fn every_baseline_trains_through_the_real_processes_and_its_policy_evaluates() {
     assert_eq!(r["scenario"]["env_noise_var"], 0.05);
     for e in eps {
         let len = e["length"].as_u64().unwrap();
-        assert!(len >= 1 && len <= 25, "{e}");
+        assert!((1..=25).contains(&len), "{e}");
         assert!(e["terminated"] == true || len == 25, "an episode ended early without terminating: {e}");
         assert!(e["time"].as_f64().unwrap() > 0.0);
     }

@@ -11,9 +11,10 @@ use std::time::Instant;
 use adrl_common::config::{Config, LearnerParallelism, Task};
 use adrl_common::envs::{MultiViewEnv, ObsShape, TaskShape};
 use adrl_common::nets::{FeatureSource, NetSpec, WorkerNet};
+use adrl_learner::algorithms::adrl::global::AttentionGlobal;
 use adrl_learner::records::{ProgressLine, read_lines};
 use adrl_learner::replay::{Arrival, Replay};
-use adrl_learner::training::{GlobalLearner, GroupBatch, Pooling, Workers};
+use adrl_learner::training::{GroupBatch, Workers};
 use anyhow::Result;
 use serde::Serialize;
 
@@ -153,7 +154,7 @@ fn learner_rows(
     scale: usize,
     paper: bool,
 ) -> Result<(UpdateCost, Vec<Measurement>)> {
-    use adrl_learner::algorithms::{TrainContext, own_batches};
+    use adrl_learner::algorithms::{TrainContext, off_policy::own_batches};
     let views = 4;
     let replays: Vec<Replay> = (0..views).map(|w| synthetic_replay(cfg, obs, 1, w)).collect();
     let d = &cfg.ddpg;
@@ -194,14 +195,14 @@ fn learner_rows(
     let ups = 1e3 / batched.median;
     rows.push(summarise("learner", &format!("{label}: batched 4-worker updates"), "updates/s", vec![ups]));
     // ADRL's global stage: one joint update of the four workers and the global network on
-    // a lockstep batch (eq:pool, eq:r_c), as `GlobalLearner::update` runs it per tick.
+    // a lockstep batch (eq:pool, eq:r_c), as `AttentionGlobal::update` runs it per tick.
     let lockstep = synthetic_replay(cfg, obs, views, 0);
     let lb = lockstep.sample(d.batch_size, None, ctx.rng, tch::Device::Cpu).expect("filled replay");
-    let mut global = GlobalLearner::new(
+    let mut global = AttentionGlobal::new(
         spec,
         views,
         cfg.adrl.attention_init,
-        Pooling::Attention(cfg.adrl.global_stage),
+        cfg.adrl.global_stage,
         tch::Device::Cpu,
         (d.actor_lr, d.critic_lr),
     );
@@ -284,7 +285,7 @@ fn update_part_rows(
     let (mut fwd, mut bwd, mut opt, mut target, mut blobs, mut sample) = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0);
     for _ in 0..n {
         let t = Instant::now();
-        let _ = adrl_learner::algorithms::own_batches(replays, d.batch_size, 1, false, ctx);
+        let _ = adrl_learner::algorithms::off_policy::own_batches(replays, d.batch_size, 1, false, ctx);
         sample += t.elapsed().as_secs_f64();
         let t = Instant::now();
         group.critic_opt.zero_grad();

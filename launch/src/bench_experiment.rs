@@ -22,8 +22,9 @@ use std::time::Instant;
 use adrl_common::config::{Algo, Config};
 use adrl_common::envs::{MultiViewEnv, ObsShape};
 use adrl_common::nets::NetSpec;
+use adrl_learner::algorithms::adrl::global::AttentionGlobal;
 use adrl_learner::records::{ProgressLine, read_lines};
-use adrl_learner::training::{GlobalLearner, Pooling, Workers};
+use adrl_learner::training::Workers;
 use anyhow::{Context, Result};
 
 use crate::bench::{BenchArgs, Measurement, summarise, synthetic_replay};
@@ -199,7 +200,7 @@ fn train(case: &Case, cfg: &Config, steps: u64, dir: &Path) -> Result<Trained> {
 /// The case's update alone, ms per update for each stage (workers' or DDPG's, then ADRL's
 /// joint one), with the learner's threads, on synthetic batches; and its rows.
 fn update_alone(case: &Case, cfg: &Config, reps: usize) -> Result<([f64; 2], Vec<Measurement>)> {
-    use adrl_learner::algorithms::{TrainContext, own_batches};
+    use adrl_learner::algorithms::{TrainContext, off_policy::own_batches};
     let shape = MultiViewEnv::new(cfg, &[])?.shape();
     let spec = NetSpec::new(cfg, &shape);
     let d = &cfg.ddpg;
@@ -237,11 +238,11 @@ fn update_alone(case: &Case, cfg: &Config, reps: usize) -> Result<([f64; 2], Vec
     if case.algo == Algo::Adrl {
         let lockstep = synthetic_replay(cfg, shape.obs, n, 0);
         let lb = lockstep.sample(d.batch_size, None, ctx.rng, tch::Device::Cpu).context("filled replay")?;
-        let mut global = GlobalLearner::new(
+        let mut global = AttentionGlobal::new(
             &spec,
             n,
             cfg.adrl.attention_init,
-            Pooling::Attention(cfg.adrl.global_stage),
+            cfg.adrl.global_stage,
             tch::Device::Cpu,
             (d.actor_lr, d.critic_lr),
         );
@@ -250,7 +251,7 @@ fn update_alone(case: &Case, cfg: &Config, reps: usize) -> Result<([f64; 2], Vec
         let (mut as_run, mut on_all) = (Vec::new(), Vec::new());
         for _ in 0..reps.max(1) {
             for (t, v) in [(cfg.net.lockstep_threads(), &mut as_run), (cfg.net.learner_threads(), &mut on_all)] {
-                global.update_threads = t;
+                global.learner.update_threads = t;
                 v.push(per(&mut || {
                     global.update(&mut workers, &lb, d.gamma, d.tau);
                 })?);

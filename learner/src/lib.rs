@@ -8,7 +8,6 @@ pub mod checkpoint;
 pub mod combine;
 pub mod device;
 pub mod evaluation;
-pub mod onpolicy;
 pub mod policy;
 pub mod records;
 pub mod replay;

@@ -13,14 +13,12 @@
 
 use std::collections::HashMap;
 
-use adrl_common::config::GlobalStage;
 use adrl_common::nets::{
     Adam, AdamSlices, MemberSlice, Mlp, NetSpec, WorkerLayers, WorkerNet, flatten_variables, policy, soft_update,
     sorted_variables, value,
 };
 use tch::{Device, Kind, Tensor, nn};
 
-use crate::attention::{attention_weights, pooled_state};
 use crate::replay::Batch;
 
 /// N workers' networks, target networks and optimisers (N = 1 for DDPG and D3PG).
@@ -300,7 +298,7 @@ impl Workers {
     }
 
     pub fn load_named(&mut self, prefix: &str, saved: &HashMap<String, Tensor>) -> anyhow::Result<()> {
-        crate::algorithms::copy_saved(self.named_tensors(prefix), saved)?;
+        crate::algorithms::off_policy::copy_saved(self.named_tensors(prefix), saved)?;
         load_optimisers(prefix, [&mut self.critic_opt, &mut self.actor_opt], saved)
     }
 }
@@ -319,7 +317,7 @@ fn critic_losses(net: &WorkerLayers, target: &WorkerLayers, b: &GroupBatch, e: &
 }
 
 /// The workers' critic losses against the targets' Q'(s', mu'(s')) = `qn` [N, B, 1].
-fn critic_losses_to(net: &WorkerLayers, b: &GroupBatch, e: &Encoded, qn: &Tensor, gamma: f64) -> Tensor {
+pub(crate) fn critic_losses_to(net: &WorkerLayers, b: &GroupBatch, e: &Encoded, qn: &Tensor, gamma: f64) -> Tensor {
     let q = net.q(&e.z, &b.action);
     let y: Tensor = tch::no_grad(|| &b.reward + (1.0 - &b.terminated) * qn * gamma);
     masked_means(&(q - y).square(), &b.both_live)
@@ -328,13 +326,13 @@ fn critic_losses_to(net: &WorkerLayers, b: &GroupBatch, e: &Encoded, qn: &Tensor
 /// What the target workers make of s' (no gradient): their actors' hidden layers h'^(w) on
 /// z', and Q'^(w)(z', mu'^(w)(z')) [N, B, 1]. The workers' TD targets and eq:pool at s'
 /// (the global critic's target) both need them: computed once per joint update.
-struct NextView {
-    hidden: Tensor,
-    q: Tensor,
+pub(crate) struct NextView {
+    pub hidden: Tensor,
+    pub q: Tensor,
 }
 
 impl NextView {
-    fn of(target: &WorkerLayers, z_next: &Tensor) -> NextView {
+    pub fn of(target: &WorkerLayers, z_next: &Tensor) -> NextView {
         tch::no_grad(|| {
             let hidden = target.actor.hidden(z_next);
             let q = target.q(z_next, &target.actor.head(&hidden).tanh());
@@ -359,7 +357,7 @@ fn pre_tanh_term(pre: &Tensor, lambda: f64) -> Tensor {
 
 /// A deterministic actor's loss on features x: -mean Q(x, tanh(u)) with u = mu(x), plus
 /// `ddpg.pre_tanh_penalty`'s term (mu^c, FT-COMB's actor).
-fn deterministic_actor_loss(critic: &Mlp, actor: &Mlp, x: &Tensor, pre_tanh_penalty: f64) -> Tensor {
+pub(crate) fn deterministic_actor_loss(critic: &Mlp, actor: &Mlp, x: &Tensor, pre_tanh_penalty: f64) -> Tensor {
     let pre = actor.forward(x);
     let loss = -value(critic, x, &pre.tanh()).mean(Kind::Float);
     if pre_tanh_penalty > 0.0 { loss + pre_tanh_term(&pre, pre_tanh_penalty).mean(Kind::Float) } else { loss }
@@ -410,7 +408,7 @@ impl MemberGroupUpdate {
 }
 
 /// Per-member losses [N] as numbers.
-fn losses_of(critic: &Tensor, actor: &Tensor) -> Vec<Losses> {
+pub(crate) fn losses_of(critic: &Tensor, actor: &Tensor) -> Vec<Losses> {
     let (c, a) = (adrl_common::nets::to_vec(critic), adrl_common::nets::to_vec(actor));
     c.into_iter().zip(a).map(|(critic, actor)| Losses { critic: critic as f64, actor: actor as f64 }).collect()
 }
@@ -502,19 +500,11 @@ fn load_optimisers(
     actor_opt.load_state(&format!("{prefix}.actor_opt"), saved)
 }
 
-/// How the global network sees the views.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Pooling {
-    /// ADRL: x_k = attention-weighted sum of the workers' features x^(w) (eq:pool); which
-    /// layers x^(w) comes from, and where the global losses reach, is `GlobalStage`'s.
-    Attention(GlobalStage),
-    /// FT-COMB: the concatenation of all views' features (dead views: zeros); the encoders
-    /// are trained by this network's critic loss.
-    Concat,
-}
-
-/// The global network: actor mu^c and critic Q^c on the pooled state, and the attention
-/// parameters g (one per view), which live with the critic (its loss trains them).
+/// A global network: actor mu^c and critic Q^c on a state `feat` wide that the method
+/// builds from its views (ADRL: eq:pool's x_k, `algorithms::adrl::global`; FT-COMB: the
+/// views' features side by side, `algorithms::ft_comb`), and the attention parameters g
+/// (one per view), which live with the critic (its loss trains them; FT-COMB never uses
+/// them, and keeps them so that both methods' checkpoints have one layout).
 pub struct GlobalNet {
     pub critic_vs: nn::VarStore,
     pub actor_vs: nn::VarStore,
@@ -526,15 +516,9 @@ pub struct GlobalNet {
 }
 
 impl GlobalNet {
-    pub fn new(spec: &NetSpec, views: usize, attention_init: f64, pooling: Pooling, device: Device) -> GlobalNet {
+    pub fn new(spec: &NetSpec, feat: i64, views: usize, attention_init: f64, device: Device) -> GlobalNet {
         let critic_vs = nn::VarStore::new(device);
         let actor_vs = nn::VarStore::new(device);
-        let feat = match pooling {
-            // x^(w) = the worker actor's last hidden layer (its width is the last of net.fc).
-            Pooling::Attention(stage) if stage.pools_actor_hidden() => *spec.fc.last().expect("net.fc has a layer"),
-            Pooling::Attention(_) => spec.feature_dim(),
-            Pooling::Concat => spec.feature_dim() * views as i64,
-        };
         let critic = Mlp::new(&(critic_vs.root() / "qc"), feat + spec.action_dim, &spec.fc, 1);
         let actor = Mlp::new(&(actor_vs.root() / "muc"), feat, &spec.fc, spec.action_dim);
         let g = critic_vs.root().var("attention_g", &[views as i64], nn::Init::Const(attention_init));
@@ -553,29 +537,28 @@ impl GlobalNet {
     }
 }
 
+/// A global network with its target and optimisers: what ADRL's and FT-COMB's global
+/// updates share. How the state is pooled, and which losses reach the workers, is each
+/// method's own.
 pub struct GlobalLearner {
     pub net: GlobalNet,
     pub target: GlobalNet,
     pub critic_opt: Adam,
     pub actor_opt: Adam,
-    pub pooling: Pooling,
     /// `ddpg.pre_tanh_penalty` of the global actor's loss.
     pub pre_tanh_penalty: f64,
     /// libtorch's intra-op threads for this learner's updates (0: the caller's;
     /// `net.lockstep_update_threads`). Its updates run in the lockstep stages, while the
     /// actors wait for the next global action.
     pub update_threads: i32,
-    /// `adrl.attention = "uniform"`: p = 1/N over the live views (g is multiplied by 0,
-    /// so softmax(0 * f) is uniform and g gets no gradient).
-    pub uniform_attention: bool,
 }
 
 /// libtorch's intra-op threads of this thread set for a scope (0: left as they are), and
 /// set back when the scope ends.
-struct IntraOpThreads(i32);
+pub struct IntraOpThreads(i32);
 
 impl IntraOpThreads {
-    fn set(threads: i32) -> IntraOpThreads {
+    pub fn set(threads: i32) -> IntraOpThreads {
         let before = tch::get_num_threads();
         if threads > 0 && threads != before {
             tch::set_num_threads(threads);
@@ -592,56 +575,23 @@ impl Drop for IntraOpThreads {
     }
 }
 
-#[derive(Debug, Clone, Default, serde::Serialize)]
-pub struct GlobalLosses {
-    pub critic: f64,
-    pub actor: f64,
-    pub workers: Vec<Losses>,
-    /// Mean attention weight of each view over the batch.
-    pub attention: Vec<f64>,
-}
-
 impl GlobalLearner {
+    /// A global network on a `feat`-wide state, its target a copy of it.
     pub fn new(
         spec: &NetSpec,
+        feat: i64,
         views: usize,
         attention_init: f64,
-        pooling: Pooling,
         device: Device,
         (actor_lr, critic_lr): (f64, f64),
     ) -> GlobalLearner {
-        let net = GlobalNet::new(spec, views, attention_init, pooling, device);
-        let target = GlobalNet::new(spec, views, attention_init, pooling, device);
+        let net = GlobalNet::new(spec, feat, views, attention_init, device);
+        let target = GlobalNet::new(spec, feat, views, attention_init, device);
         soft_update(&target.critic_flat, &net.critic_flat, 1.0);
         soft_update(&target.actor_flat, &net.actor_flat, 1.0);
         let critic_opt = Adam::new(&net.critic_flat, sorted_variables(&net.critic_vs, ""), critic_lr);
         let actor_opt = Adam::new(&net.actor_flat, sorted_variables(&net.actor_vs, ""), actor_lr);
-        GlobalLearner {
-            net,
-            target,
-            critic_opt,
-            actor_opt,
-            pooling,
-            pre_tanh_penalty: 0.0,
-            update_threads: 0,
-            uniform_attention: false,
-        }
-    }
-
-    /// p = 1/N instead of eq:pool's learnt weights (`uniform_attention`).
-    pub fn with_uniform_attention(mut self, uniform: bool) -> GlobalLearner {
-        self.uniform_attention = uniform;
-        self
-    }
-
-    /// g of eq:pool as the pooling uses it (the network's, or with `target` the target
-    /// network's): zeros under uniform attention.
-    fn attention_g(&self) -> Tensor {
-        self.as_pooled(&self.net.g)
-    }
-
-    fn as_pooled(&self, g: &Tensor) -> Tensor {
-        if self.uniform_attention { g.zeros_like() } else { g.shallow_clone() }
+        GlobalLearner { net, target, critic_opt, actor_opt, pre_tanh_penalty: 0.0, update_threads: 0 }
     }
 
     /// Its updates on `threads` intra-op threads (`update_threads`).
@@ -667,220 +617,44 @@ impl GlobalLearner {
     }
 
     pub fn load_named(&mut self, prefix: &str, saved: &HashMap<String, Tensor>) -> anyhow::Result<()> {
-        crate::algorithms::copy_saved(self.named_tensors(prefix), saved)?;
+        crate::algorithms::off_policy::copy_saved(self.named_tensors(prefix), saved)?;
         load_optimisers(prefix, [&mut self.critic_opt, &mut self.actor_opt], saved)
     }
 
-    /// The routing of ADRL's global stage (None for FT-COMB).
-    fn stage(&self) -> Option<GlobalStage> {
-        match self.pooling {
-            Pooling::Attention(stage) => Some(stage),
-            Pooling::Concat => None,
-        }
+    /// mu^c's loss on the state `x` (detached by the caller where it must train mu^c only).
+    pub fn actor_loss(&self, x: &Tensor) -> Tensor {
+        deterministic_actor_loss(&self.net.critic, &self.net.actor, x, self.pre_tanh_penalty)
     }
 
-    /// eq:pool over the workers' encoder outputs z [N, B, F] (detached): x_k = sum_w
-    /// p^(w) x^(w) with p = softmax(g_w f_w) over the views `live` ([B, N]) marks, f_w =
-    /// Q^(w)(z, a^(w)) (eq:critic) with a^(w) detached. Paper routing: x^(w) = the actors'
-    /// hidden FC layers on z; encoder routing: x^(w) = z. With `grad`, x^(w) and f_w keep
-    /// their gradients to the workers' FC layers; the encoders never get one here.
-    /// Returns (x_k [B, D], p [B, N]).
-    pub fn pool(
-        net: &WorkerNet,
-        z: &Tensor,
-        live: &Tensor,
-        g: &Tensor,
-        stage: GlobalStage,
-        grad: bool,
-    ) -> (Tensor, Tensor) {
-        let run = || {
-            let h = net.layers.actor.hidden(z);
-            let a = net.layers.actor.head(&h).tanh().detach();
-            let f = net.q(z, &a);
-            let x = if stage.pools_actor_hidden() { h } else { z.shallow_clone() };
-            (x, f)
-        };
-        let (x, f) = if grad { run() } else { tch::no_grad(run) };
-        Self::pool_of(&x, &f, live, g)
-    }
-
-    /// eq:pool on the workers' x^(w) [N, B, D] and f_w [N, B, 1]: (x_k [B, D], p [B, N]).
-    fn pool_of(x: &Tensor, f: &Tensor, live: &Tensor, g: &Tensor) -> (Tensor, Tensor) {
-        let p = attention_weights(g, &f.squeeze_dim(2).transpose(0, 1), live);
-        (pooled_state(&p, &x.transpose(0, 1)), p)
-    }
-
-    /// mu^c's input in the global actor loss: x_k detached, so that the loss trains mu^c
-    /// only (the paper's policy gradient with respect to theta^{mu^c}); under
-    /// `PaperActorThroughX` x_k recomputed with its gradient to the workers' actor FC layers.
-    fn actor_input(workers: &Workers, e: &Encoded, b: &Batch, g: &Tensor, stage: GlobalStage, x: &Tensor) -> Tensor {
-        match stage {
-            GlobalStage::PaperActorThroughX => Self::pool(&workers.net, &e.detached, &b.live, g, stage, true).0,
-            GlobalStage::Paper | GlobalStage::Encoder => x.detach(),
-        }
-    }
-
-    /// The joint update of the global stage on one batch of lockstep steps (all views),
-    /// in two phases:
-    /// 1. critics: every worker's critic on its own view (its encoder's only gradient) and
-    ///    Q^c on x_k with r^c (eq:r_c); the latter trains g and, through f_w, the workers'
-    ///    critic FC layers, and (paper routing) through x^(w) their actor FC layers;
-    /// 2. actors: every worker's actor on its own view and mu^c on x_k detached (under
-    ///    `PaperActorThroughX`: recomputed with the gradient to the workers' actor FC
-    ///    layers); the workers' actor FC layers then take one Adam step on both phases'
-    ///    gradients.
-    ///
-    /// The workers' own losses use r^c under the paper routing and r under the encoder one.
-    pub fn update(&mut self, workers: &mut Workers, b: &Batch, gamma: f64, tau: f64) -> GlobalLosses {
-        let _threads = IntraOpThreads::set(self.update_threads);
-        let stage = self.stage().expect("the joint update pools with attention");
-        let views = workers.members();
-        let worker_reward = if stage.pools_actor_hidden() { &b.reward_c } else { &b.reward };
-        let gb = GroupBatch::of_views(b, worker_reward);
-        workers.observe_inputs(&gb.obs, None);
-        workers.critic_opt.zero_grad();
-        workers.actor_opt.zero_grad();
-        self.critic_opt.zero_grad();
-        self.actor_opt.zero_grad();
-        let e = workers.encode(&gb);
-        let next = NextView::of(&workers.target.layers, &e.z_next);
-
-        // Phase 1: critics.
-        let lc = critic_losses_to(&workers.net.layers, &gb, &e, &next.q, gamma);
-        let g = self.attention_g();
-        let (x, p) = Self::pool(&workers.net, &e.detached, &b.live, &g, stage, true);
-        let qc = value(&self.net.critic, &x, &b.action);
-        let y: Tensor = tch::no_grad(|| {
-            let xn_w = if stage.pools_actor_hidden() { &next.hidden } else { &e.z_next };
-            let (xn, _) = Self::pool_of(xn_w, &next.q, &b.next_live, &self.as_pooled(&self.target.g));
-            let an = policy(&self.target.actor, &xn);
-            &b.reward_c + (1.0 - &b.terminated) * value(&self.target.critic, &xn, &an) * gamma
-        });
-        let lgc = (qc - y).square().mean(Kind::Float);
-        (lc.sum(Kind::Float) + &lgc).backward();
-        workers.critic_opt.step();
-        self.critic_opt.step();
-
-        // Phase 2: actors. The workers' actor gradients of phase 1 stay and add up.
-        let la = workers.actor_losses(&gb, &e);
-        let xa = Self::actor_input(workers, &e, b, &g, stage, &x);
-        let lga = deterministic_actor_loss(&self.net.critic, &self.net.actor, &xa, self.pre_tanh_penalty);
-        (la.sum(Kind::Float) + &lga).backward();
-        workers.actor_opt.step();
-        workers.soft_update(tau);
-        self.actor_opt.step();
+    /// The critic's and actor's targets a step of `tau` toward the networks.
+    pub fn soft_update_targets(&self, tau: f64) {
         soft_update(&self.target.critic_flat, &self.net.critic_flat, tau);
         soft_update(&self.target.actor_flat, &self.net.actor_flat, tau);
-        let attention = adrl_common::nets::to_vec(&p.mean_dim(0, false, Kind::Float));
-        GlobalLosses {
-            critic: lgc.double_value(&[]),
-            actor: lga.double_value(&[]),
-            workers: losses_of(&lc, &la),
-            attention: attention.into_iter().take(views).map(f64::from).collect(),
-        }
     }
 
-    /// `Diagnostics` of the global network (ADRL's pooled state, FT-COMB's concatenation).
-    pub fn diagnose(&self, workers: &Workers, b: &Batch, mc: &Tensor) -> Diagnostics {
+    /// `Diagnostics` of the network on the state `x` of a batch with these actions.
+    pub fn diagnose_at(&self, x: &Tensor, action: &Tensor, mc: &Tensor) -> Diagnostics {
+        Diagnostics::of(&value(&self.net.critic, x, action), mc, &self.net.actor.forward(x))
+    }
+
+    /// a^c = mu^c(x) for one pooled state.
+    pub fn act_on(&self, x: &[f32]) -> Vec<f32> {
         tch::no_grad(|| {
-            let x = match self.stage() {
-                Some(stage) => {
-                    let z = workers.net.features(&views_of(&b.obs));
-                    Self::pool(&workers.net, &z, &b.live, &self.attention_g(), stage, false).0
-                }
-                None => Self::concat(&workers.net, &views_of(&b.obs), &b.live),
-            };
-            Diagnostics::of(&value(&self.net.critic, &x, &b.action), mc, &self.net.actor.forward(&x))
-        })
-    }
-
-    /// FT-COMB's state: the views' features side by side ([B, N * F]), zeros for dead
-    /// views (`live` [B, N]). The features keep their gradient: this network's critic loss
-    /// trains the encoders. `obs`: [N, B, ...].
-    pub fn concat(net: &WorkerNet, obs: &[Tensor], live: &Tensor) -> Tensor {
-        let z = net.features(obs);
-        let mask = live.transpose(0, 1).unsqueeze(2).to_kind(Kind::Float);
-        let b = z.size()[1];
-        (z * mask).transpose(0, 1).reshape([b, -1])
-    }
-
-    /// FT-COMB: one DDPG update of the network on the concatenated features; the critic
-    /// loss trains Q, and through the features every view's encoder.
-    pub fn update_concat(&mut self, workers: &mut Workers, b: &Batch, gamma: f64, tau: f64) -> Losses {
-        let _threads = IntraOpThreads::set(self.update_threads);
-        workers.observe_inputs(&views_of(&b.obs), None);
-        workers.critic_opt.zero_grad();
-        self.critic_opt.zero_grad();
-        let x = Self::concat(&workers.net, &views_of(&b.obs), &b.live);
-        let q = value(&self.net.critic, &x, &b.action);
-        let y: Tensor = tch::no_grad(|| {
-            let xn = Self::concat(&workers.target, &views_of(&b.next_obs), &b.next_live);
-            let an = policy(&self.target.actor, &xn);
-            &b.reward + (1.0 - &b.terminated) * value(&self.target.critic, &xn, &an) * gamma
-        });
-        let lc = (q - y).square().mean(Kind::Float);
-        lc.backward();
-        // Only the encoders have gradients in the workers' critic store (their own Q heads
-        // are unused and never move: their gradients, hence Adam's moments, stay zero).
-        workers.critic_opt.step();
-        self.critic_opt.step();
-        self.actor_opt.zero_grad();
-        let xd = x.detach();
-        let la = deterministic_actor_loss(&self.net.critic, &self.net.actor, &xd, self.pre_tanh_penalty);
-        la.backward();
-        self.actor_opt.step();
-        soft_update(&workers.target.critic_flat, &workers.net.critic_flat, tau);
-        soft_update(&self.target.critic_flat, &self.net.critic_flat, tau);
-        soft_update(&self.target.actor_flat, &self.net.actor_flat, tau);
-        Losses { critic: lc.double_value(&[]), actor: la.double_value(&[]) }
-    }
-
-    /// The global action for one lockstep step from the actors' reports. Attention:
-    /// p = softmax(g_w f_w) over live views (eq:pool), x_k = sum p x^(w), a^c = mu^c(x_k).
-    /// Concat (FT-COMB): a = mu([x^(1) .. x^(N)]), p = 1/N for the record.
-    pub fn act(&self, features: &[Vec<f32>], f: &[f64], live: &[bool]) -> (Vec<f32>, Vec<f64>) {
-        let dim = features.iter().find(|x| !x.is_empty()).map(|x| x.len()).unwrap_or(0);
-        let (xk, p) = match self.pooling {
-            Pooling::Attention(_) => {
-                let g = if self.uniform_attention { vec![0.0; f.len()] } else { self.net.g_values() };
-                let p = crate::attention::attention_weights_plain(&g, f, live);
-                let mut xk = vec![0f32; dim];
-                for (w, x) in features.iter().enumerate() {
-                    if live[w] && x.len() == dim {
-                        for (acc, v) in xk.iter_mut().zip(x) {
-                            *acc += p[w] as f32 * v;
-                        }
-                    }
-                }
-                (xk, p)
-            }
-            Pooling::Concat => {
-                let mut xk = vec![0f32; dim * features.len()];
-                for (w, x) in features.iter().enumerate() {
-                    if live[w] && x.len() == dim {
-                        xk[w * dim..(w + 1) * dim].copy_from_slice(x);
-                    }
-                }
-                (xk, vec![1.0 / features.len().max(1) as f64; features.len()])
-            }
-        };
-        let dim = xk.len();
-        let a = tch::no_grad(|| {
-            let x = Tensor::from_slice(&xk).view([1, dim as i64]).to_device(self.net.g.device());
+            let x = Tensor::from_slice(x).view([1, x.len() as i64]).to_device(self.net.g.device());
             adrl_common::nets::to_vec(&policy(&self.net.actor, &x))
-        });
-        (a, p)
+        })
     }
 }
 
+/// What the tests of the learners (here, ADRL's and FT-COMB's) build their cases from.
 #[cfg(test)]
-mod tests {
+pub(crate) mod test_support {
     use super::*;
     use crate::replay::{Arrival, Replay};
     use adrl_common::protocol::flags;
     use rand::SeedableRng;
 
-    fn spec() -> NetSpec {
+    pub fn spec() -> NetSpec {
         NetSpec {
             input: adrl_common::nets::NetInput::Pixels { channels: 3, side: 12 },
             conv_strides: vec![2, 2],
@@ -894,7 +668,7 @@ mod tests {
         }
     }
 
-    fn lockstep_replay(views: usize) -> Replay {
+    pub fn lockstep_replay(views: usize) -> Replay {
         let mut r = Replay::new(views, adrl_common::envs::ObsShape::Pixels { side: 12 }, 1, 2, 64);
         let mut rng = rand::rngs::StdRng::seed_from_u64(4);
         for k in 0..40 {
@@ -913,7 +687,7 @@ mod tests {
     }
 
     /// Sum of |grad| over the variables whose name contains `part`.
-    fn grad_sum(net: &WorkerNet, part: &str) -> f64 {
+    pub fn grad_sum(net: &WorkerNet, part: &str) -> f64 {
         net.named_variables()
             .iter()
             .filter(|(n, _)| n.contains(part))
@@ -921,72 +695,8 @@ mod tests {
             .sum()
     }
 
-    #[test]
-    fn the_global_losses_never_reach_the_encoders_and_reach_the_workers_fc_layers_as_routed() {
-        for stage in [GlobalStage::Paper, GlobalStage::PaperActorThroughX, GlobalStage::Encoder] {
-            let views = 3;
-            let workers = Workers::new(&spec(), views, Device::Cpu, 1e-3, 1e-3);
-            let global = GlobalLearner::new(&spec(), views, 0.1, Pooling::Attention(stage), Device::Cpu, (1e-3, 1e-3));
-            let mut rng = rand::rngs::StdRng::seed_from_u64(5);
-            let b = lockstep_replay(views).sample(8, None, &mut rng, Device::Cpu).unwrap();
-            // The encoders' output as the joint update gets it: detached.
-            let z = workers.net.features(&views_of(&b.obs)).detach();
-            let (x, _) = GlobalLearner::pool(&workers.net, &z, &b.live, &global.net.g, stage, true);
-            let critic = value(&global.net.critic, &x, &b.action).mean(Kind::Float);
-            let actor = value(&global.net.critic, &x, &policy(&global.net.actor, &x)).mean(Kind::Float);
-            (critic + actor).backward();
-            assert_eq!(grad_sum(&workers.net, "enc."), 0.0, "{stage:?}: an encoder got a global gradient");
-            assert!(grad_sum(&workers.net, "critic/q.") > 0.0, "{stage:?}: f_w must carry the gradient to Q^(w)'s FC");
-            let actor_fc = grad_sum(&workers.net, "actor/mu.");
-            if stage.pools_actor_hidden() {
-                assert!(actor_fc > 0.0, "{stage:?}: x^(w) must carry the gradient to mu^(w)'s FC");
-            } else {
-                assert_eq!(actor_fc, 0.0, "x^(w) is the detached encoder output");
-            }
-            assert!(global.net.g.grad().abs().sum(Kind::Float).double_value(&[]) > 0.0, "g must be trained");
-        }
-    }
-
-    #[test]
-    fn uniform_attention_weighs_every_live_view_alike_and_leaves_g_alone() {
-        let views = 3;
-        let mut workers = Workers::new(&spec(), views, Device::Cpu, 1e-3, 1e-3);
-        let mut global =
-            GlobalLearner::new(&spec(), views, 0.1, Pooling::Attention(GlobalStage::Paper), Device::Cpu, (1e-3, 1e-3))
-                .with_uniform_attention(true);
-        let mut rng = rand::rngs::StdRng::seed_from_u64(5);
-        let b = lockstep_replay(views).sample(8, None, &mut rng, Device::Cpu).unwrap();
-        let g_before = global.net.g_values();
-        let losses = global.update(&mut workers, &b, 0.99, 0.01);
-        for p in &losses.attention {
-            assert!((p - 1.0 / 3.0).abs() < 1e-6, "uniform over the live views: {:?}", losses.attention);
-        }
-        assert_eq!(global.net.g_values(), g_before, "g is not trained under uniform attention");
-        // Neither g of the network nor of its target enters the update: two learners that
-        // differ only in g compute the same losses.
-        let twin = |g: f64| {
-            tch::manual_seed(11);
-            let mut w = Workers::new(&spec(), views, Device::Cpu, 1e-3, 1e-3);
-            let mut l = GlobalLearner::new(
-                &spec(),
-                views,
-                g,
-                Pooling::Attention(GlobalStage::Paper),
-                Device::Cpu,
-                (1e-3, 1e-3),
-            )
-            .with_uniform_attention(true);
-            let _ = tch::no_grad(|| l.target.g.fill_(-g));
-            l.update(&mut w, &b, 0.99, 0.01).critic
-        };
-        assert_eq!(twin(0.1), twin(3.0));
-        let features = vec![vec![1.0f32; 16]; views];
-        let (_, p) = global.act(&features, &[5.0, -3.0, 0.5], &[true, false, true]);
-        assert_eq!(p, vec![0.5, 0.0, 0.5], "the acting path: 1/N over the live views only");
-    }
-
     /// A copy of every member's networks and targets.
-    fn copy(of: &Workers) -> Workers {
+    pub fn copy(of: &Workers) -> Workers {
         let mut c = Workers::new(&spec(), of.members(), Device::Cpu, 1e-3, 1e-3);
         c.net.copy_from(&of.net);
         c.target.copy_from(&of.target);
@@ -994,7 +704,7 @@ mod tests {
     }
 
     /// Adam's first moments (after one step: 0.1 * the gradient) of variables named `part`.
-    fn moments(w: &Workers, part: &str) -> Vec<f32> {
+    pub fn moments(w: &Workers, part: &str) -> Vec<f32> {
         let mut m = w.critic_opt.state("c");
         m.extend(w.actor_opt.state("a"));
         m.iter()
@@ -1002,65 +712,15 @@ mod tests {
             .flat_map(|(_, t)| adrl_common::nets::to_vec(t))
             .collect()
     }
+}
 
-    #[test]
-    fn a_joint_update_moves_encoders_only_by_their_own_loss_and_fc_layers_by_the_global_one() {
-        // Same start, two runs: the joint update, and the workers' own DDPG update on their
-        // views alone (with the reward the routing gives the workers). The encoders must end
-        // identical: the global losses add nothing to them. The FC layers the global losses
-        // reach get another gradient (paper routing: actor and critic FC; encoder routing:
-        // critic FC, through f_w); Adam's first step is about lr * sign(gradient) whatever
-        // its size, so the gradients are compared through Adam's first moments.
-        for stage in [GlobalStage::Paper, GlobalStage::PaperActorThroughX, GlobalStage::Encoder] {
-            let views = 2;
-            let mut joint = Workers::new(&spec(), views, Device::Cpu, 1e-3, 1e-3);
-            let mut g = GlobalLearner::new(&spec(), views, 0.1, Pooling::Attention(stage), Device::Cpu, (1e-3, 1e-3));
-            // Copies, not seeds: other tests draw from libtorch's global generator concurrently.
-            let mut alone = copy(&joint);
-            let mut rng = rand::rngs::StdRng::seed_from_u64(6);
-            let b = lockstep_replay(views).sample(8, None, &mut rng, Device::Cpu).unwrap();
-            g.update(&mut joint, &b, 0.99, 0.01);
-            let reward = if stage.pools_actor_hidden() { &b.reward_c } else { &b.reward };
-            alone.update(&GroupBatch::of_views(&b, reward), 0.99, 0.01, None);
-            for ((n, x), (_, y)) in joint.net.encoder_variables().iter().zip(alone.net.encoder_variables()) {
-                let diff = (x - y).abs().max().double_value(&[]);
-                assert!(diff < 1e-7, "{stage:?}: {n} differs by {diff}");
-            }
-            let moved = |part: &str| {
-                moments(&joint, part).iter().zip(moments(&alone, part)).map(|(p, q)| (p - q).abs()).fold(0f32, f32::max)
-            };
-            assert!(moved("q.fc") > 0.0, "{stage:?}: the critic FC layers got no global gradient");
-            if stage.pools_actor_hidden() {
-                assert!(moved("mu.fc") > 0.0, "{stage:?}: the actor FC layers got no global gradient");
-            }
-        }
-    }
-
-    #[test]
-    fn the_global_actor_loss_trains_mu_c_alone_except_under_the_through_x_routing() {
-        for stage in [GlobalStage::Paper, GlobalStage::PaperActorThroughX, GlobalStage::Encoder] {
-            let views = 2;
-            let workers = Workers::new(&spec(), views, Device::Cpu, 1e-3, 1e-3);
-            let global = GlobalLearner::new(&spec(), views, 0.1, Pooling::Attention(stage), Device::Cpu, (1e-3, 1e-3));
-            let mut rng = rand::rngs::StdRng::seed_from_u64(7);
-            let b = lockstep_replay(views).sample(8, None, &mut rng, Device::Cpu).unwrap();
-            let e = workers.encode(&GroupBatch::of_views(&b, &b.reward_c));
-            let (x, _) = GlobalLearner::pool(&workers.net, &e.detached, &b.live, &global.net.g, stage, true);
-            let xa = GlobalLearner::actor_input(&workers, &e, &b, &global.net.g, stage, &x);
-            deterministic_actor_loss(&global.net.critic, &global.net.actor, &xa, 0.0).backward();
-            let actor_fc = grad_sum(&workers.net, "actor/mu.");
-            let mu_c: f64 = sorted_variables(&global.net.actor_vs, "")
-                .iter()
-                .map(|(_, t)| t.grad().abs().sum(Kind::Float).double_value(&[]))
-                .sum();
-            assert!(mu_c > 0.0, "{stage:?}: mu^c got no gradient");
-            if stage == GlobalStage::PaperActorThroughX {
-                assert!(actor_fc > 0.0, "{stage:?}: the global actor loss must reach mu^(w)'s FC");
-            } else {
-                assert_eq!(actor_fc, 0.0, "{stage:?}: the global actor loss moved the workers' actor FC");
-            }
-        }
-    }
+#[cfg(test)]
+mod tests {
+    use super::test_support::*;
+    use super::*;
+    use crate::replay::{Arrival, Replay};
+    use adrl_common::protocol::flags;
+    use rand::SeedableRng;
 
     #[test]
     fn a_group_update_equals_each_worker_updated_alone() {
@@ -1119,46 +779,6 @@ mod tests {
                 assert!((a.critic - b.critic).abs() < 1e-6 && (a.actor - b.actor).abs() < 1e-6, "{a:?} / {b:?}");
             }
         }
-    }
-
-    #[test]
-    fn ft_comb_concatenates_every_views_features_and_trains_the_encoders() {
-        let views = 3;
-        let mut workers = Workers::new(&spec(), views, Device::Cpu, 1e-3, 1e-3);
-        let mut ft = GlobalLearner::new(&spec(), views, 0.0, Pooling::Concat, Device::Cpu, (1e-3, 1e-3));
-        let mut rng = rand::rngs::StdRng::seed_from_u64(8);
-        let b = lockstep_replay(views).sample(8, None, &mut rng, Device::Cpu).unwrap();
-        let obs = views_of(&b.obs);
-        let x = GlobalLearner::concat(&workers.net, &obs, &b.live);
-        let f = spec().feature_dim();
-        assert_eq!(x.size(), vec![8, views as i64 * f]);
-        // View 1's block is worker 1's features of view 1.
-        let own = workers.net.features(&obs).get(1);
-        assert!((x.narrow(1, f, f) - own).abs().max().double_value(&[]) < 1e-6);
-        // A dead view contributes zeros.
-        let dead = b.live.copy();
-        let _ = dead.select(1, 2).fill_(0);
-        let xd = GlobalLearner::concat(&workers.net, &obs, &dead);
-        assert_eq!(xd.narrow(1, 2 * f, f).abs().sum(Kind::Float).double_value(&[]), 0.0);
-        // The acting path gives the same layout: features side by side.
-        let feats: Vec<Vec<f32>> = (0..views).map(|v| vec![0.1 * v as f32; f as usize]).collect();
-        let (a, p) = ft.act(&feats, &[0.0; 3], &[true; 3]);
-        assert_eq!((a.len(), p.len()), (2, 3));
-        let enc = |w: &Workers| -> Vec<f32> {
-            w.net.encoder_variables().iter().flat_map(|(_, t)| adrl_common::nets::to_vec(t)).collect()
-        };
-        let heads = |w: &Workers| -> Vec<f32> {
-            w.net
-                .named_variables()
-                .iter()
-                .filter(|(n, _)| n.contains("q."))
-                .flat_map(|(_, t)| adrl_common::nets::to_vec(t))
-                .collect()
-        };
-        let (enc_before, heads_before) = (enc(&workers), heads(&workers));
-        ft.update_concat(&mut workers, &b, 0.99, 0.01);
-        assert_ne!(enc_before, enc(&workers), "FT-COMB's critic loss must train the encoders");
-        assert_eq!(heads_before, heads(&workers), "the workers' own Q heads are not FT-COMB's and must not move");
     }
 
     #[test]
@@ -1225,8 +845,8 @@ mod tests {
             let added = (penalised[m as usize] - plain[m as usize]) as f64;
             assert!((added - term).abs() < 1e-5, "worker {m}: added {added}, lambda mean u^2 = {term}");
         }
-        let global = GlobalLearner::new(&spec(), 2, 0.1, Pooling::Concat, Device::Cpu, (1e-3, 1e-3));
-        let x = GlobalLearner::concat(&workers.net, &views_of(&b.obs), &b.live).detach();
+        let global = GlobalLearner::new(&spec(), 2 * spec().feature_dim(), 2, 0.1, Device::Cpu, (1e-3, 1e-3));
+        let x = crate::algorithms::ft_comb::concat(&workers.net, &views_of(&b.obs), &b.live).detach();
         let (c, a) = (&global.net.critic, &global.net.actor);
         let added =
             (deterministic_actor_loss(c, a, &x, lambda) - deterministic_actor_loss(c, a, &x, 0.0)).double_value(&[]);

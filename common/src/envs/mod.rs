@@ -1083,12 +1083,8 @@ mod render_tests {
                     y.push(*f);
                 }
             }
-            for v in 0..4 {
-                assert_eq!(
-                    actors[v].frame(0),
-                    all.frame(v),
-                    "camera {v} at step {k}: its noise depends on the process"
-                );
+            for (v, actor) in actors.iter().enumerate() {
+                assert_eq!(actor.frame(0), all.frame(v), "camera {v} at step {k}: its noise depends on the process");
             }
             let a = [0.3 * (k as f32 * 0.7).sin(), -0.2, 0.1];
             for env in actors.iter_mut().chain([&mut all]) {

@@ -2,13 +2,13 @@
 //! and V(s) on the front camera, one world per actor. A central learner receives every
 //! actor's experience and applies it synchronously, which is A3C's A2C form: when every
 //! actor has `a3c.n_steps` steps, one gradient step on the whole rollout. In terms of the
-//! shared on-policy update (`crate::onpolicy`): lambda = 1 (n-step returns), one epoch,
+//! shared on-policy update (`super::onpolicy`): lambda = 1 (n-step returns), one epoch,
 //! one batch, no clipping, so the surrogate ratio * A has exactly A3C's gradient
 //! A * grad log pi.
 
 use adrl_common::config::Config;
 
-use crate::onpolicy::{OnPolicyMethod, OnPolicyParams, UpdateRule};
+use super::onpolicy::{OnPolicyMethod, OnPolicyParams, UpdateRule};
 
 pub struct NStepPolicyGradient;
 

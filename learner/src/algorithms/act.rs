@@ -13,12 +13,12 @@ use anyhow::{Result, bail};
 use rand::rngs::StdRng;
 use tch::Tensor;
 
+use super::off_policy::{Bookkeeping, DIAGNOSTIC_BATCH, add_noise, lockstep_batch, lockstep_summary, push_lockstep};
 use super::{
-    ActorPlan, Bookkeeping, BuildContext, DIAGNOSTIC_BATCH, LockstepAction, LockstepStep, LockstepStored, LogWindow,
-    Method, MethodKind, TrainContext, plans,
+    ActingPolicy, ActorPlan, BuildContext, Checkpointed, Learn, Lockstep, LockstepAction, LockstepStep, LockstepStored,
+    LogWindow, Method, MethodKind, Reporting, Stages, TrainContext, plans,
 };
 use crate::combine::{self, Rule};
-use crate::replay::{Arrival, Replay};
 use crate::training::{Diagnostics, GroupBatch, Workers};
 
 pub struct Act {
@@ -52,31 +52,23 @@ impl MethodKind for Act {
     }
 }
 
-/// Store a lockstep step in a replay of all views (shared by the lockstep baselines).
-pub fn push_lockstep(replay: &mut Replay, step: &LockstepStep, reward_c: f64) {
-    replay.push(Arrival {
-        frames: &step.frames,
-        live_mask: step.live_mask,
-        flags: step.flags,
-        action: step.action,
-        reward: step.reward as f32,
-        reward_c: reward_c as f32,
-    });
-}
-
-/// a + eps N(0, 1), clipped to the action range.
-pub fn add_noise(a: &mut [f32], eps: f64, rng: &mut StdRng) {
-    for x in a.iter_mut() {
-        let n: f32 = rand::RngExt::sample(rng, rand_distr::StandardNormal);
-        *x = (*x + eps as f32 * n).clamp(-1.0, 1.0);
+impl Method for Act {
+    fn lockstep(&mut self) -> Option<&mut dyn Lockstep> {
+        Some(self)
     }
 }
 
-impl Method for Act {
+impl Stages for Act {
     fn stage(&self) -> Stage {
         Stage::Lockstep
     }
 
+    fn progress_label(&self) -> String {
+        self.cfg.run.algo.label().to_string()
+    }
+}
+
+impl Lockstep for Act {
     fn store_lockstep(&mut self, step: &LockstepStep) -> Result<LockstepStored> {
         push_lockstep(&mut self.book.replays[0], step, step.reward);
         Ok(LockstepStored::default())
@@ -88,7 +80,9 @@ impl Method for Act {
         add_noise(&mut action, self.cfg.adrl.eps_init, rng);
         LockstepAction { action, attention: Vec::new() }
     }
+}
 
+impl Learn for Act {
     fn train(&mut self, ctx: &mut TrainContext) -> Result<u64> {
         let d = &self.cfg.ddpg;
         let mut done = 0;
@@ -104,6 +98,22 @@ impl Method for Act {
         Ok(done)
     }
 
+    fn diagnostics(&self, ctx: &mut TrainContext) -> BTreeMap<String, Diagnostics> {
+        let mut out = BTreeMap::new();
+        if let Some((b, mc)) = self.book.replays[0].sample_with_returns(DIAGNOSTIC_BATCH, None, ctx.rng, ctx.device) {
+            let n = self.workers.members() as i64;
+            let gb = GroupBatch::of_views(&b, &b.reward);
+            for (w, d) in
+                self.workers.diagnose(&gb, &mc.unsqueeze(0).expand([n, -1, -1], false)).into_iter().enumerate()
+            {
+                out.insert(format!("worker{w}"), d);
+            }
+        }
+        out
+    }
+}
+
+impl ActingPolicy for Act {
     fn worker_params(&self) -> Vec<(usize, Vec<f32>)> {
         (0..self.workers.members()).map(|w| (w, self.workers.params_of(w))).collect()
     }
@@ -112,6 +122,14 @@ impl Method for Act {
         self.workers.net.num_params()
     }
 
+    fn act_deterministic(&self, obs: &[Vec<f32>]) -> (Vec<f32>, Vec<f64>) {
+        let actions: Vec<Vec<f32>> =
+            self.workers.net.evaluate_members(obs, FeatureSource::Encoder).into_iter().map(|e| e.1).collect();
+        ((self.rule)(&actions, &vec![true; actions.len()]), Vec::new())
+    }
+}
+
+impl Checkpointed for Act {
     fn checkpoint_tensors(&self) -> Vec<(String, Tensor)> {
         self.workers.named_tensors("workers")
     }
@@ -127,27 +145,11 @@ impl Method for Act {
     fn bookkeeping_mut(&mut self) -> Option<&mut Bookkeeping> {
         Some(&mut self.book)
     }
+}
 
-    fn progress_label(&self) -> String {
-        self.cfg.run.algo.label().to_string()
-    }
-
+impl Reporting for Act {
     fn log_window(&mut self) -> LogWindow {
         self.book.window(self.cfg.adrl.eps_init, self.workers.members(), true)
-    }
-
-    fn diagnostics(&self, ctx: &mut TrainContext) -> BTreeMap<String, Diagnostics> {
-        let mut out = BTreeMap::new();
-        if let Some((b, mc)) = self.book.replays[0].sample_with_returns(DIAGNOSTIC_BATCH, None, ctx.rng, ctx.device) {
-            let n = self.workers.members() as i64;
-            let gb = GroupBatch::of_views(&b, &b.reward);
-            for (w, d) in
-                self.workers.diagnose(&gb, &mc.unsqueeze(0).expand([n, -1, -1], false)).into_iter().enumerate()
-            {
-                out.insert(format!("worker{w}"), d);
-            }
-        }
-        out
     }
 
     fn summary_fields(&self) -> serde_json::Map<String, serde_json::Value> {
@@ -157,26 +159,4 @@ impl Method for Act {
     fn memory_note(&self) -> String {
         format!("replay {} B per lockstep step", self.book.replays[0].bytes_per_arrival())
     }
-
-    fn act_deterministic(&self, obs: &[Vec<f32>]) -> (Vec<f32>, Vec<f64>) {
-        let actions: Vec<Vec<f32>> =
-            self.workers.net.evaluate_members(obs, FeatureSource::Encoder).into_iter().map(|e| e.1).collect();
-        ((self.rule)(&actions, &vec![true; actions.len()]), Vec::new())
-    }
-}
-
-/// A training batch of a lockstep replay once it holds `ddpg.warmup` steps.
-pub fn lockstep_batch(replay: &Replay, cfg: &Config, ctx: &mut TrainContext) -> Option<crate::replay::Batch> {
-    if replay.len() < cfg.ddpg.warmup {
-        return None;
-    }
-    replay.sample(cfg.ddpg.batch_size, None, ctx.rng, ctx.device)
-}
-
-/// summary.json fields of a method with one lockstep replay.
-pub fn lockstep_summary(replay: &Replay) -> serde_json::Map<String, serde_json::Value> {
-    let mut m = serde_json::Map::new();
-    m.insert("global_replay_size".into(), serde_json::json!(replay.len()));
-    m.insert("bytes_per_global_arrival".into(), serde_json::json!(replay.bytes_per_arrival()));
-    m
 }

@@ -11,9 +11,10 @@ use adrl_common::protocol::Stage;
 use anyhow::Result;
 use tch::Tensor;
 
+use super::off_policy::{Bookkeeping, DIAGNOSTIC_BATCH, push_own_steps};
 use super::{
-    ActorPlan, Bookkeeping, BuildContext, DIAGNOSTIC_BATCH, LogWindow, Method, MethodKind, Replies, TrainContext,
-    plans, push_own_steps,
+    ActingPolicy, ActorPlan, BuildContext, Checkpointed, Learn, LogWindow, Method, MethodKind, OwnEpisodes, Replies,
+    Reporting, Stages, TrainContext, plans,
 };
 use crate::replay::Replay;
 use crate::training::{Diagnostics, GroupBatch, Workers};
@@ -43,6 +44,12 @@ impl MethodKind for Ddpg {
 }
 
 impl Method for Ddpg {
+    fn own_episodes(&mut self) -> Option<&mut dyn OwnEpisodes> {
+        Some(self)
+    }
+}
+
+impl Stages for Ddpg {
     fn stage(&self) -> Stage {
         Stage::Independent
     }
@@ -57,11 +64,19 @@ impl Method for Ddpg {
         Some(u64::MAX)
     }
 
+    fn progress_label(&self) -> String {
+        self.cfg.run.algo.label().to_string()
+    }
+}
+
+impl OwnEpisodes for Ddpg {
     fn store_own_episodes(&mut self, _stage: Stage, replies: &Replies) -> Result<()> {
         push_own_steps(&mut self.book.replays, replies);
         Ok(())
     }
+}
 
+impl Learn for Ddpg {
     fn train(&mut self, ctx: &mut TrainContext) -> Result<u64> {
         let d = &self.cfg.ddpg;
         let mut done = 0;
@@ -81,6 +96,18 @@ impl Method for Ddpg {
         Ok(done)
     }
 
+    fn diagnostics(&self, ctx: &mut TrainContext) -> BTreeMap<String, Diagnostics> {
+        // On the fullest ring (every ring holds the same network's experience).
+        let ring = self.book.replays.iter().max_by_key(|r| r.len()).expect("one ring per actor");
+        let mut out = BTreeMap::new();
+        if let Some((b, mc)) = ring.sample_with_returns(DIAGNOSTIC_BATCH, None, ctx.rng, ctx.device) {
+            out.insert("net".to_string(), self.learner.diagnose(&GroupBatch::of_own(&[b]), &mc.unsqueeze(0))[0]);
+        }
+        out
+    }
+}
+
+impl ActingPolicy for Ddpg {
     fn worker_params(&self) -> Vec<(usize, Vec<f32>)> {
         vec![(0, self.learner.params_of(0))]
     }
@@ -89,6 +116,12 @@ impl Method for Ddpg {
         self.learner.net.num_params()
     }
 
+    fn act_deterministic(&self, obs: &[Vec<f32>]) -> (Vec<f32>, Vec<f64>) {
+        (self.learner.net.evaluate(&obs[0], FeatureSource::Encoder).1, Vec::new())
+    }
+}
+
+impl Checkpointed for Ddpg {
     fn checkpoint_tensors(&self) -> Vec<(String, Tensor)> {
         self.learner.named_tensors("workers")
     }
@@ -104,23 +137,11 @@ impl Method for Ddpg {
     fn bookkeeping_mut(&mut self) -> Option<&mut Bookkeeping> {
         Some(&mut self.book)
     }
+}
 
-    fn progress_label(&self) -> String {
-        self.cfg.run.algo.label().to_string()
-    }
-
+impl Reporting for Ddpg {
     fn log_window(&mut self) -> LogWindow {
         self.book.window(self.cfg.adrl.eps_init, self.book.replays.len(), false)
-    }
-
-    fn diagnostics(&self, ctx: &mut TrainContext) -> BTreeMap<String, Diagnostics> {
-        // On the fullest ring (every ring holds the same network's experience).
-        let ring = self.book.replays.iter().max_by_key(|r| r.len()).expect("one ring per actor");
-        let mut out = BTreeMap::new();
-        if let Some((b, mc)) = ring.sample_with_returns(DIAGNOSTIC_BATCH, None, ctx.rng, ctx.device) {
-            out.insert("net".to_string(), self.learner.diagnose(&GroupBatch::of_own(&[b]), &mc.unsqueeze(0))[0]);
-        }
-        out
     }
 
     fn summary_fields(&self) -> serde_json::Map<String, serde_json::Value> {
@@ -134,9 +155,5 @@ impl Method for Ddpg {
 
     fn memory_note(&self) -> String {
         format!("replay {} B per step", self.book.replays[0].bytes_per_arrival())
-    }
-
-    fn act_deterministic(&self, obs: &[Vec<f32>]) -> (Vec<f32>, Vec<f64>) {
-        (self.learner.net.evaluate(&obs[0], FeatureSource::Encoder).1, Vec::new())
     }
 }

@@ -8,8 +8,9 @@
 //! replies, how it picks the learner's actions (lockstep, central inference), how it trains,
 //! what it publishes, what it checkpoints and what its trained policy does in `adrl eval`.
 //!
-//! Adding a method: one file here implementing [`Method`] and [`MethodKind`], one variant
-//! of `config::Algo`, one line in [`REGISTRY`].
+//! Adding a method: one file or folder here with a struct implementing [`MethodKind`] and
+//! the roles of [`Method`] (the stage capabilities only for the stages it has), one variant
+//! of `config::Algo`, one line in [`REGISTRY`]. DDPG-style methods share `off_policy`.
 
 pub mod a3c;
 pub mod act;
@@ -17,6 +18,8 @@ pub mod adrl;
 pub mod d3pg;
 pub mod ddpg;
 pub mod ft_comb;
+pub mod off_policy;
+pub mod onpolicy;
 pub mod ppo;
 
 use std::collections::{BTreeMap, HashMap};
@@ -31,7 +34,8 @@ use tch::{Device, Tensor};
 
 use crate::replay::Replay;
 use crate::schedule::SchedulePosition;
-use crate::training::{Diagnostics, GroupBatch, UpdateClock};
+use crate::training::Diagnostics;
+use off_policy::Bookkeeping;
 
 pub use adrl_common::nets::ActorPlan;
 
@@ -176,11 +180,58 @@ pub struct LogWindow {
     pub global_replay: usize,
 }
 
-/// One learning method: ADRL or a baseline. The runtime calls these per tick, in this
-/// order: `stage`, then (per stage) `exploration` / `directed_actions`; after the replies,
-/// `store_*`, `lockstep_action`, `after_tick`; then `train`, on the runtime's training
-/// thread (hence `Send`), which may still run while the next independent ticks go out.
-pub trait Method: Send {
+/// One learning method: ADRL or a baseline, as the roles below. The runtime calls them
+/// per tick, in this order: [`Stages::stage`], then (per stage) `exploration` /
+/// [`CentralInference::directed_actions`]; after the replies, the stage's storage
+/// ([`OwnEpisodes`] or [`Lockstep`]), [`Lockstep::lockstep_action`], `after_tick`; then
+/// [`Learn::train`], on the runtime's training thread (hence `Send`), which may still run
+/// while the next independent ticks go out.
+///
+/// The stage-specific roles are capabilities a method has or has not (`None`): a
+/// schedule that asks for a stage whose role the method lacks is refused by the runtime in
+/// one line, rather than by a default body that fails.
+pub trait Method: Stages + Learn + ActingPolicy + Checkpointed + Reporting + Send {
+    /// Independent or directed stages: storing each actor's own episodes.
+    fn own_episodes(&mut self) -> Option<&mut dyn OwnEpisodes> {
+        None
+    }
+
+    /// Directed stage: the learner picks the actors' actions (PPO, A3C).
+    fn central_inference(&mut self) -> Option<&mut dyn CentralInference> {
+        None
+    }
+
+    /// Lockstep stage: one shared world, its steps stored and its actions chosen here.
+    fn lockstep(&mut self) -> Option<&mut dyn Lockstep> {
+        None
+    }
+}
+
+/// The stage roles as the runtime asks for them: a schedule that asks for a stage whose
+/// role its method lacks is a bug in that method, refused in one line.
+impl dyn Method {
+    pub fn own_episodes_role(&mut self) -> Result<&mut dyn OwnEpisodes> {
+        let label = self.progress_label();
+        self.own_episodes().ok_or_else(|| lacks(&label, "independent or directed"))
+    }
+
+    pub fn central_inference_role(&mut self) -> Result<&mut dyn CentralInference> {
+        let label = self.progress_label();
+        self.central_inference().ok_or_else(|| lacks(&label, "directed"))
+    }
+
+    pub fn lockstep_role(&mut self) -> Result<&mut dyn Lockstep> {
+        let label = self.progress_label();
+        self.lockstep().ok_or_else(|| lacks(&label, "lockstep"))
+    }
+}
+
+fn lacks(method: &str, stage: &str) -> anyhow::Error {
+    anyhow::anyhow!("{method} has no {stage} stage, yet its schedule asked for one (a bug in the method's Stages)")
+}
+
+/// Which stage each tick is, and where the method's schedule stands.
+pub trait Stages {
     /// The stage of the coming tick.
     fn stage(&self) -> Stage;
 
@@ -197,30 +248,6 @@ pub trait Method: Send {
         None
     }
 
-    /// Directed stage (central inference): actions for the addressed actors that are inside
-    /// an episode; the others start a new one.
-    fn directed_actions(&mut self, _addressed: &[usize], _rng: &mut StdRng) -> Vec<(usize, Vec<f32>)> {
-        Vec::new()
-    }
-
-    /// Store the replies of an independent or directed tick.
-    fn store_own_episodes(&mut self, _stage: Stage, _replies: &Replies) -> Result<()> {
-        bail!("this method has no independent or directed stage")
-    }
-
-    /// Store one step of the shared world (lockstep stage).
-    fn store_lockstep(&mut self, _step: &LockstepStep) -> Result<LockstepStored> {
-        bail!("this method has no lockstep stage")
-    }
-
-    /// The action every actor applies next, from the state `step` reported.
-    fn lockstep_action(&mut self, _step: &LockstepStep, _rng: &mut StdRng) -> LockstepAction {
-        unreachable!("this method has no lockstep stage")
-    }
-
-    /// An actor missed a tick (dead or masked): whatever episode of its the method tracks is gone.
-    fn actor_lost(&mut self, _actor: usize) {}
-
     /// Count the tick in the method's schedule; Some(line) when the stage changed.
     fn after_tick(&mut self, _tick: &TickProgress) -> Option<String> {
         None
@@ -236,15 +263,63 @@ pub trait Method: Send {
         false
     }
 
+    /// The stage part of the progress line ("it 2/4 global", "DDPG").
+    fn progress_label(&self) -> String;
+}
+
+/// Storage of the actors' own episodes (independent and directed ticks).
+pub trait OwnEpisodes {
+    /// Store the replies of an independent or directed tick.
+    fn store_own_episodes(&mut self, stage: Stage, replies: &Replies) -> Result<()>;
+
+    /// An actor missed a tick (dead or masked): whatever episode of its the method tracks is gone.
+    fn actor_lost(&mut self, _actor: usize) {}
+}
+
+/// Central inference (directed stage).
+pub trait CentralInference {
+    /// Actions for the addressed actors that are inside an episode; the others start a new one.
+    fn directed_actions(&mut self, addressed: &[usize], rng: &mut StdRng) -> Vec<(usize, Vec<f32>)>;
+}
+
+/// The lockstep stage: every actor steps one shared world with the learner's action.
+pub trait Lockstep {
+    /// Store one step of the shared world.
+    fn store_lockstep(&mut self, step: &LockstepStep) -> Result<LockstepStored>;
+
+    /// The action every actor applies next, from the state `step` reported.
+    fn lockstep_action(&mut self, step: &LockstepStep, rng: &mut StdRng) -> LockstepAction;
+}
+
+/// Training, and what the trained networks say about themselves.
+pub trait Learn {
     /// One tick's worth of training; returns the number of updates made.
     fn train(&mut self, ctx: &mut TrainContext) -> Result<u64>;
 
+    /// `Diagnostics` of the method's networks by name ("global", "worker0", "net"), on a
+    /// fresh sample of finished episodes from their replays; empty where it has none.
+    fn diagnostics(&self, _ctx: &mut TrainContext) -> BTreeMap<String, Diagnostics> {
+        BTreeMap::new()
+    }
+}
+
+/// What the method publishes and how its trained policy acts.
+pub trait ActingPolicy {
     /// Parameter blobs of the worker networks actors run: (worker index, flat parameters).
     fn worker_params(&self) -> Vec<(usize, Vec<f32>)>;
 
     /// Parameters in one worker blob (0 when no actor runs a network).
     fn params_per_worker(&self) -> usize;
 
+    /// The deterministic policy: an action from one observation per camera of
+    /// `ActorPlan`s (CHW floats in [0, 1]), and the attention weights where the method has
+    /// them.
+    fn act_deterministic(&self, obs: &[Vec<f32>]) -> (Vec<f32>, Vec<f64>);
+}
+
+/// What a checkpoint holds of the method. The defaults checkpoint a DDPG-style method's
+/// [`Bookkeeping`] (replays and update budget); the on-policy ones have none.
+pub trait Checkpointed {
     /// Every network, target network and optimiser state, by name (shares storage).
     fn checkpoint_tensors(&self) -> Vec<(String, Tensor)>;
 
@@ -252,7 +327,7 @@ pub trait Method: Send {
     fn load_checkpoint_tensors(&mut self, saved: &HashMap<String, Tensor>) -> Result<()>;
 
     /// The replay memories, update clock and losses of a DDPG-style method (None for the
-    /// on-policy ones); the defaults below checkpoint and restore them.
+    /// on-policy ones).
     fn bookkeeping(&self) -> Option<&Bookkeeping> {
         None
     }
@@ -288,18 +363,12 @@ pub trait Method: Send {
         }
         Ok(())
     }
+}
 
-    /// The stage part of the progress line ("it 2/4 global", "DDPG").
-    fn progress_label(&self) -> String;
-
+/// What the method adds to the progress line, `metrics/train.jsonl` and `summary.json`.
+pub trait Reporting {
     /// The log window since the last call (and start a new one).
     fn log_window(&mut self) -> LogWindow;
-
-    /// `Diagnostics` of the method's networks by name ("global", "worker0", "net"), on a
-    /// fresh sample of finished episodes from their replays; empty where it has none.
-    fn diagnostics(&self, _ctx: &mut TrainContext) -> BTreeMap<String, Diagnostics> {
-        BTreeMap::new()
-    }
 
     /// Extra fields of `summary.json` (replay sizes, exploration, schedule position).
     fn summary_fields(&self) -> serde_json::Map<String, serde_json::Value> {
@@ -309,39 +378,6 @@ pub trait Method: Send {
     /// A line for the learner's start-up message about its memory.
     fn memory_note(&self) -> String {
         "no replay".into()
-    }
-
-    /// The deterministic policy: an action from one observation per camera of
-    /// `ActorPlan`s (CHW floats in [0, 1]), and the attention weights where the method has
-    /// them.
-    fn act_deterministic(&self, obs: &[Vec<f32>]) -> (Vec<f32>, Vec<f64>);
-}
-
-/// What the DDPG-style methods keep besides their networks.
-pub struct Bookkeeping {
-    /// In a fixed order per method (ADRL: the workers' own, then the lockstep one).
-    pub replays: Vec<Replay>,
-    pub clock: UpdateClock,
-    /// The latest loss of each network, for the logs.
-    pub losses: BTreeMap<String, f64>,
-}
-
-impl Bookkeeping {
-    pub fn new(replays: Vec<Replay>) -> Bookkeeping {
-        Bookkeeping { replays, clock: UpdateClock::default(), losses: BTreeMap::new() }
-    }
-
-    /// A log window with a fixed exploration level for `actors` actors, the losses, and
-    /// the replay sizes (worker replays unless `lockstep`).
-    pub fn window(&self, eps: f64, actors: usize, lockstep: bool) -> LogWindow {
-        let sizes: Vec<usize> = self.replays.iter().map(|r| r.len()).collect();
-        LogWindow {
-            eps: vec![eps; actors],
-            losses: self.losses.clone(),
-            worker_replay: if lockstep { Vec::new() } else { sizes.clone() },
-            global_replay: if lockstep { sizes.iter().sum() } else { 0 },
-            ..Default::default()
-        }
     }
 }
 
@@ -409,56 +445,6 @@ pub fn distinct_cameras(cfg: &Config) -> Vec<usize> {
     c
 }
 
-/// Store each actor's reply of an independent tick in that actor's replay.
-pub fn push_own_steps(replays: &mut [Replay], replies: &Replies) {
-    for (&w, r) in replies {
-        let dim = replays[w].action_dim;
-        replays[w].push(crate::replay::Arrival {
-            frames: &r.frame,
-            live_mask: 1,
-            flags: r.header.flags,
-            action: r.applied_action(dim),
-            reward: r.header.reward as f32,
-            reward_c: r.header.reward as f32,
-        });
-    }
-}
-
-/// One batch per worker from its own replay, as one group batch; `active` marks the
-/// workers whose replay has `warmup` arrivals (the others ride along with a copy of
-/// another's batch and count zero). None before any replay is ready. With `returns`, only
-/// transitions of finished episodes, and their discounted returns [N, B, 1].
-pub fn own_batches(
-    replays: &[Replay],
-    n: usize,
-    warmup: usize,
-    returns: bool,
-    ctx: &mut TrainContext,
-) -> Option<(GroupBatch, Vec<bool>, Option<Tensor>)> {
-    let mut drawn: Vec<Option<(crate::replay::Batch, Option<Tensor>)>> = replays
-        .iter()
-        .map(|r| {
-            if r.len() < warmup {
-                return None;
-            }
-            if returns {
-                r.sample_with_returns(n, None, ctx.rng, ctx.device).map(|(b, g)| (b, Some(g)))
-            } else {
-                r.sample(n, None, ctx.rng, ctx.device).map(|b| (b, None))
-            }
-        })
-        .collect();
-    let active: Vec<bool> = drawn.iter().map(|d| d.is_some()).collect();
-    let stand_in =
-        drawn.iter().flatten().next().map(|(b, g)| (b.shallow_clone(), g.as_ref().map(|g| g.shallow_clone())))?;
-    for d in drawn.iter_mut().filter(|d| d.is_none()) {
-        *d = Some((stand_in.0.shallow_clone(), stand_in.1.as_ref().map(|g| g.shallow_clone())));
-    }
-    let (batches, mc): (Vec<crate::replay::Batch>, Vec<Option<Tensor>>) = drawn.into_iter().flatten().unzip();
-    let mc = returns.then(|| Tensor::stack(&mc.into_iter().flatten().collect::<Vec<_>>(), 0));
-    Some((GroupBatch::of_own(&batches), active, mc))
-}
-
 /// Plans shared by several methods.
 pub mod plans {
     use super::*;
@@ -478,27 +464,6 @@ pub mod plans {
         ActorPlan { camera: 0, network: None, features: FeatureSource::Encoder }
     }
 }
-
-/// Copy saved tensors into named live ones (weights, targets, Adam moments); the `.steps`
-/// counters of Adam are loaded by the optimisers themselves.
-pub fn copy_saved(named: Vec<(String, Tensor)>, saved: &HashMap<String, Tensor>) -> Result<()> {
-    tch::no_grad(|| -> Result<()> {
-        for (n, mut t) in named {
-            if n.ends_with(".steps") {
-                continue;
-            }
-            let src = saved.get(&n).ok_or_else(|| anyhow::anyhow!("the checkpoint lacks '{n}'"))?;
-            if src.size() != t.size() {
-                bail!("the checkpoint's '{n}' has shape {:?}, the network {:?}", src.size(), t.size());
-            }
-            t.copy_(src);
-        }
-        Ok(())
-    })
-}
-
-/// Transitions sampled for each diagnostics window.
-pub const DIAGNOSTIC_BATCH: usize = 256;
 
 /// Whether `algo` gives its actors different cameras (ADRL and the multi-view baselines)
 /// rather than copies of the front one.

@@ -2,11 +2,11 @@
 //! per actor, the learner choosing every action (central inference, `Stage::Directed`),
 //! so each rollout holds the behaviour policy's exact log-probabilities. When every actor
 //! has `ppo.rollout_steps` steps: GAE(lambda) advantages, normalised per minibatch, then
-//! `ppo.epochs` passes of clipped-surrogate minibatch steps (`crate::onpolicy`).
+//! `ppo.epochs` passes of clipped-surrogate minibatch steps (`super::onpolicy`).
 
 use adrl_common::config::Config;
 
-use crate::onpolicy::{OnPolicyMethod, OnPolicyParams, UpdateRule};
+use super::onpolicy::{OnPolicyMethod, OnPolicyParams, UpdateRule};
 
 pub struct ClippedSurrogate;
 

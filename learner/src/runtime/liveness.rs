@@ -319,7 +319,9 @@ impl Learner {
         for w in 0..self.views {
             if ctrl.expect_mask & (1 << w) != 0 && !replies.contains_key(&w) {
                 self.settle()?;
-                super::training_thread::lock(&self.trainee)?.method.actor_lost(w);
+                if let Some(own) = super::training_thread::lock(&self.trainee)?.method.own_episodes() {
+                    own.actor_lost(w);
+                }
                 let slot = &mut self.slots[w];
                 // Its answer, if it comes, is stale: the episode it continues is broken.
                 slot.episode = None;

@@ -98,7 +98,7 @@ impl Learner {
             prev_worker_actions: &lock.worker_actions,
             prev_live: &lock.live,
         };
-        let stored = training_thread::lock(&self.trainee)?.method.store_lockstep(&step)?;
+        let stored = training_thread::lock(&self.trainee)?.method.lockstep_role()?.store_lockstep(&step)?;
         for &w in replies.keys() {
             self.counters.actors[w].stored += 1;
         }
@@ -126,7 +126,7 @@ impl Learner {
         let next = {
             let mut t = training_thread::lock(&self.trainee)?;
             let Trainee { method, rng } = &mut *t;
-            let mut next = method.lockstep_action(&step, rng);
+            let mut next = method.lockstep_role()?.lockstep_action(&step, rng);
             if self.warming_up() {
                 // The ddpg.random_steps warm-up: a uniformly random action for everyone.
                 next.action.iter_mut().for_each(|a| *a = rand::RngExt::random_range(rng, -1.0f32..=1.0));

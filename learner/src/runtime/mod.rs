@@ -383,7 +383,7 @@ impl Learner {
             self.absorb(done);
         }
         for (replies, progress) in std::mem::take(&mut self.deferred) {
-            lock(&self.trainee)?.method.store_own_episodes(progress.stage, &replies)?;
+            lock(&self.trainee)?.method.own_episodes_role()?.store_own_episodes(progress.stage, &replies)?;
             self.stored(&progress)?;
         }
         Ok(())
@@ -498,7 +498,7 @@ impl Learner {
                 let acted = {
                     let mut t = lock(&self.trainee)?;
                     let Trainee { method, rng } = &mut *t;
-                    method.directed_actions(&addressed, rng)
+                    method.central_inference_role()?.directed_actions(&addressed, rng)
                 };
                 for (w, a) in &acted {
                     c.actions[*w][..self.action_dim].copy_from_slice(a);
@@ -570,7 +570,7 @@ impl Learner {
             return Ok(());
         }
         self.settle()?;
-        lock(&self.trainee)?.method.store_own_episodes(stage, &replies)?;
+        lock(&self.trainee)?.method.own_episodes_role()?.store_own_episodes(stage, &replies)?;
         self.stored(&progress)
     }
 

@@ -8,7 +8,9 @@
 //!   learner pools the workers' features with the attention weights (eq:pool) over their
 //!   critics' values (eq:critic), penalises the reward by the workers' disagreement
 //!   (eq:delta0, eq:r_c), and trains the global network, the attention and the workers
-//!   (`GlobalLearner::update`). The deviation also sets each worker's eps^(w).
+//!   (`global::AttentionGlobal::update`). The deviation also sets each worker's eps^(w).
+
+pub mod global;
 
 use std::collections::{BTreeMap, HashMap};
 
@@ -20,21 +22,22 @@ use rand::rngs::StdRng;
 use serde::{Deserialize, Serialize};
 use tch::Tensor;
 
-use super::act::{add_noise, push_lockstep};
+use super::off_policy::{add_noise, own_batches, push_lockstep, push_own_steps};
 use super::{
-    ActorPlan, BuildContext, LockstepAction, LockstepStep, LockstepStored, LogWindow, Method, MethodKind, Replies,
-    TickProgress, TrainContext, own_batches, plans, push_own_steps,
+    ActingPolicy, ActorPlan, BuildContext, Checkpointed, Learn, Lockstep, LockstepAction, LockstepStep, LockstepStored,
+    LogWindow, Method, MethodKind, OwnEpisodes, Replies, Reporting, Stages, TickProgress, TrainContext, plans,
 };
 use crate::attention::{ExplorationLevels, deviations, modified_reward};
 use crate::replay::Replay;
 use crate::schedule::{Schedule, SchedulePosition};
-use crate::training::{Diagnostics, GlobalLearner, Pooling, UpdateClock, Workers};
+use crate::training::{Diagnostics, UpdateClock, Workers};
+use global::AttentionGlobal;
 
 pub struct Adrl {
     cfg: Config,
     /// One worker per camera, updated together.
     workers: Workers,
-    global: GlobalLearner,
+    global: AttentionGlobal,
     /// Worker w's own episodes (workers' stage).
     worker_replays: Vec<Replay>,
     /// Lockstep steps with every view's frame, a^c, r and r^c (global stage).
@@ -72,16 +75,17 @@ impl MethodKind for Adrl {
             workers: Workers::new(&spec, views, ctx.device, d.actor_lr, d.critic_lr)
                 .with_member_threads(ctx.cfg.net.member_threads())
                 .with_pre_tanh_penalty(d.pre_tanh_penalty),
-            global: GlobalLearner::new(
+            global: AttentionGlobal::new(
                 &spec,
                 views,
                 cfg.adrl.attention_init,
-                Pooling::Attention(cfg.adrl.global_stage),
+                cfg.adrl.global_stage,
                 ctx.device,
                 (d.actor_lr, d.critic_lr),
             )
-            .with_pre_tanh_penalty(d.pre_tanh_penalty)
-            .with_update_threads(ctx.cfg.net.lockstep_threads())
+            .map_learner(|l| {
+                l.with_pre_tanh_penalty(d.pre_tanh_penalty).with_update_threads(ctx.cfg.net.lockstep_threads())
+            })
             .with_uniform_attention(cfg.adrl.attention == AttentionMode::Uniform),
             worker_replays: (0..views).map(|_| ctx.replay(1)).collect(),
             global_replay: ctx.replay(views),
@@ -156,6 +160,16 @@ impl Adrl {
 }
 
 impl Method for Adrl {
+    fn own_episodes(&mut self) -> Option<&mut dyn OwnEpisodes> {
+        Some(self)
+    }
+
+    fn lockstep(&mut self) -> Option<&mut dyn Lockstep> {
+        Some(self)
+    }
+}
+
+impl Stages for Adrl {
     fn stage(&self) -> Stage {
         Schedule::stage(&self.state.position)
     }
@@ -170,11 +184,42 @@ impl Method for Adrl {
         (!self.state.position.lockstep).then_some(self.state.position.stage_end)
     }
 
+    fn after_tick(&mut self, tick: &TickProgress) -> Option<String> {
+        let pos = self.schedule.position(tick.env_steps);
+        if pos == self.state.position {
+            return None;
+        }
+        self.state.position = pos;
+        Some(self.stage_line())
+    }
+
+    fn schedule_position(&self) -> Option<SchedulePosition> {
+        Some(self.state.position)
+    }
+
+    fn schedule_done(&self) -> bool {
+        self.schedule.finished(&self.state.position)
+    }
+
+    fn progress_label(&self) -> String {
+        let pos = self.state.position;
+        format!(
+            "it {}/{} {}",
+            (pos.iteration + 1).min(self.schedule.iterations),
+            self.schedule.iterations,
+            if pos.lockstep { "global" } else { "workers" }
+        )
+    }
+}
+
+impl OwnEpisodes for Adrl {
     fn store_own_episodes(&mut self, _stage: Stage, replies: &Replies) -> Result<()> {
         push_own_steps(&mut self.worker_replays, replies);
         Ok(())
     }
+}
 
+impl Lockstep for Adrl {
     fn store_lockstep(&mut self, step: &LockstepStep) -> Result<LockstepStored> {
         let reward_c = if step.first {
             0.0
@@ -205,24 +250,9 @@ impl Method for Adrl {
         self.attention_count += 1;
         LockstepAction { action, attention: p }
     }
+}
 
-    fn after_tick(&mut self, tick: &TickProgress) -> Option<String> {
-        let pos = self.schedule.position(tick.env_steps);
-        if pos == self.state.position {
-            return None;
-        }
-        self.state.position = pos;
-        Some(self.stage_line())
-    }
-
-    fn schedule_position(&self) -> Option<SchedulePosition> {
-        Some(self.state.position)
-    }
-
-    fn schedule_done(&self) -> bool {
-        self.schedule.finished(&self.state.position)
-    }
-
+impl Learn for Adrl {
     fn train(&mut self, ctx: &mut TrainContext) -> Result<u64> {
         let mut clock = UpdateClock { budget: self.state.update_budget };
         let due = clock.tick(self.cfg.ddpg.updates_per_tick, ctx.ticks);
@@ -230,6 +260,22 @@ impl Method for Adrl {
         Ok((0..due).filter(|_| self.update(ctx)).count() as u64)
     }
 
+    fn diagnostics(&self, ctx: &mut TrainContext) -> BTreeMap<String, Diagnostics> {
+        let mut out = BTreeMap::new();
+        let n = super::off_policy::DIAGNOSTIC_BATCH;
+        if let Some((b, mc)) = self.global_replay.sample_with_returns(n, None, ctx.rng, ctx.device) {
+            out.insert("global".to_string(), self.global.diagnose(&self.workers, &b, &mc));
+        }
+        if let Some((b, active, Some(mc))) = own_batches(&self.worker_replays, n, 2, true, ctx) {
+            for (w, d) in self.workers.diagnose(&b, &mc).into_iter().enumerate().filter(|(w, _)| active[*w]) {
+                out.insert(format!("worker{w}"), d);
+            }
+        }
+        out
+    }
+}
+
+impl ActingPolicy for Adrl {
     fn worker_params(&self) -> Vec<(usize, Vec<f32>)> {
         (0..self.workers.members()).map(|w| (w, self.workers.params_of(w))).collect()
     }
@@ -238,15 +284,25 @@ impl Method for Adrl {
         self.workers.net.num_params()
     }
 
+    fn act_deterministic(&self, obs: &[Vec<f32>]) -> (Vec<f32>, Vec<f64>) {
+        let source = feature_source(self.cfg.adrl.global_stage);
+        let evals = self.workers.net.evaluate_members(obs, source);
+        let features: Vec<Vec<f32>> = evals.iter().map(|e| e.0.clone()).collect();
+        let f: Vec<f64> = evals.iter().map(|e| e.2 as f64).collect();
+        self.global.act(&features, &f, &vec![true; evals.len()])
+    }
+}
+
+impl Checkpointed for Adrl {
     fn checkpoint_tensors(&self) -> Vec<(String, Tensor)> {
         let mut v = self.workers.named_tensors("workers");
-        v.extend(self.global.named_tensors("g"));
+        v.extend(self.global.learner.named_tensors("g"));
         v
     }
 
     fn load_checkpoint_tensors(&mut self, saved: &HashMap<String, Tensor>) -> Result<()> {
         self.workers.load_named("workers", saved)?;
-        self.global.load_named("g", saved)
+        self.global.learner.load_named("g", saved)
     }
 
     fn state(&self) -> serde_json::Value {
@@ -277,17 +333,9 @@ impl Method for Adrl {
         self.worker_replays = replays;
         Ok(())
     }
+}
 
-    fn progress_label(&self) -> String {
-        let pos = self.state.position;
-        format!(
-            "it {}/{} {}",
-            (pos.iteration + 1).min(self.schedule.iterations),
-            self.schedule.iterations,
-            if pos.lockstep { "global" } else { "workers" }
-        )
-    }
-
+impl Reporting for Adrl {
     fn log_window(&mut self) -> LogWindow {
         // Empty when no lockstep step happened since the last window (no attention computed).
         let attention = if self.attention_count == 0 {
@@ -300,25 +348,11 @@ impl Method for Adrl {
         LogWindow {
             eps: (0..self.workers.members()).map(|w| self.state.exploration.eps(w)).collect(),
             attention,
-            attention_g: self.global.net.g_values(),
+            attention_g: self.global.learner.net.g_values(),
             losses: self.losses.clone(),
             worker_replay: self.worker_replays.iter().map(|r| r.len()).collect(),
             global_replay: self.global_replay.len(),
         }
-    }
-
-    fn diagnostics(&self, ctx: &mut TrainContext) -> BTreeMap<String, Diagnostics> {
-        let mut out = BTreeMap::new();
-        let n = super::DIAGNOSTIC_BATCH;
-        if let Some((b, mc)) = self.global_replay.sample_with_returns(n, None, ctx.rng, ctx.device) {
-            out.insert("global".to_string(), self.global.diagnose(&self.workers, &b, &mc));
-        }
-        if let Some((b, active, Some(mc))) = own_batches(&self.worker_replays, n, 2, true, ctx) {
-            for (w, d) in self.workers.diagnose(&b, &mc).into_iter().enumerate().filter(|(w, _)| active[*w]) {
-                out.insert(format!("worker{w}"), d);
-            }
-        }
-        out
     }
 
     fn summary_fields(&self) -> serde_json::Map<String, serde_json::Value> {
@@ -326,7 +360,7 @@ impl Method for Adrl {
         m.insert("position".into(), serde_json::to_value(self.state.position).expect("serialises"));
         let eps: Vec<f64> = (0..self.workers.members()).map(|w| self.state.exploration.eps(w)).collect();
         m.insert("eps".into(), serde_json::json!(eps));
-        m.insert("attention_g".into(), serde_json::json!(self.global.net.g_values()));
+        m.insert("attention_g".into(), serde_json::json!(self.global.learner.net.g_values()));
         m.insert(
             "worker_replay_sizes".into(),
             serde_json::json!(self.worker_replays.iter().map(|r| r.len()).collect::<Vec<_>>()),
@@ -343,13 +377,5 @@ impl Method for Adrl {
             self.worker_replays[0].bytes_per_arrival(),
             self.global_replay.bytes_per_arrival()
         )
-    }
-
-    fn act_deterministic(&self, obs: &[Vec<f32>]) -> (Vec<f32>, Vec<f64>) {
-        let source = feature_source(self.cfg.adrl.global_stage);
-        let evals = self.workers.net.evaluate_members(obs, source);
-        let features: Vec<Vec<f32>> = evals.iter().map(|e| e.0.clone()).collect();
-        let f: Vec<f64> = evals.iter().map(|e| e.2 as f64).collect();
-        self.global.act(&features, &f, &vec![true; evals.len()])
     }
 }

@@ -451,14 +451,26 @@ impl<R: UpdateRule> crate::algorithms::MethodKind for OnPolicyMethod<R> {
 }
 
 impl<R: UpdateRule> crate::algorithms::Method for OnPolicyMethod<R> {
+    fn own_episodes(&mut self) -> Option<&mut dyn crate::algorithms::OwnEpisodes> {
+        Some(self)
+    }
+
+    fn central_inference(&mut self) -> Option<&mut dyn crate::algorithms::CentralInference> {
+        Some(self)
+    }
+}
+
+impl<R: UpdateRule> crate::algorithms::Stages for OnPolicyMethod<R> {
     fn stage(&self) -> adrl_common::protocol::Stage {
         adrl_common::protocol::Stage::Directed
     }
 
-    fn directed_actions(&mut self, addressed: &[usize], rng: &mut rand::rngs::StdRng) -> Vec<(usize, Vec<f32>)> {
-        self.learner.act(addressed, rng)
+    fn progress_label(&self) -> String {
+        self.cfg.run.algo.label().to_string()
     }
+}
 
+impl<R: UpdateRule> crate::algorithms::OwnEpisodes for OnPolicyMethod<R> {
     /// Each step joins the rollout of the policy that chose its action.
     fn store_own_episodes(
         &mut self,
@@ -474,7 +486,15 @@ impl<R: UpdateRule> crate::algorithms::Method for OnPolicyMethod<R> {
     fn actor_lost(&mut self, actor: usize) {
         self.learner.forget(actor);
     }
+}
 
+impl<R: UpdateRule> crate::algorithms::CentralInference for OnPolicyMethod<R> {
+    fn directed_actions(&mut self, addressed: &[usize], rng: &mut rand::rngs::StdRng) -> Vec<(usize, Vec<f32>)> {
+        self.learner.act(addressed, rng)
+    }
+}
+
+impl<R: UpdateRule> crate::algorithms::Learn for OnPolicyMethod<R> {
     /// One update per full rollout, then the rollout is gone.
     fn train(&mut self, ctx: &mut crate::algorithms::TrainContext) -> anyhow::Result<u64> {
         if !self.learner.ready() {
@@ -492,7 +512,9 @@ impl<R: UpdateRule> crate::algorithms::Method for OnPolicyMethod<R> {
         }
         Ok(1)
     }
+}
 
+impl<R: UpdateRule> crate::algorithms::ActingPolicy for OnPolicyMethod<R> {
     fn worker_params(&self) -> Vec<(usize, Vec<f32>)> {
         Vec::new()
     }
@@ -501,6 +523,12 @@ impl<R: UpdateRule> crate::algorithms::Method for OnPolicyMethod<R> {
         0
     }
 
+    fn act_deterministic(&self, obs: &[Vec<f32>]) -> (Vec<f32>, Vec<f64>) {
+        (self.learner.net.mean_action(&obs[0]), Vec::new())
+    }
+}
+
+impl<R: UpdateRule> crate::algorithms::Checkpointed for OnPolicyMethod<R> {
     /// The network and Adam, not the half-collected rollout: a resume loses at most one.
     fn checkpoint_tensors(&self) -> Vec<(String, Tensor)> {
         self.learner.checkpoint_tensors()
@@ -509,21 +537,15 @@ impl<R: UpdateRule> crate::algorithms::Method for OnPolicyMethod<R> {
     fn load_checkpoint_tensors(&mut self, saved: &std::collections::HashMap<String, Tensor>) -> anyhow::Result<()> {
         self.learner.load_checkpoint(saved)
     }
+}
 
-    fn progress_label(&self) -> String {
-        self.cfg.run.algo.label().to_string()
-    }
-
+impl<R: UpdateRule> crate::algorithms::Reporting for OnPolicyMethod<R> {
     fn log_window(&mut self) -> crate::algorithms::LogWindow {
         crate::algorithms::LogWindow { losses: self.losses.clone(), ..Default::default() }
     }
 
     fn memory_note(&self) -> String {
         "on-policy: no replay".into()
-    }
-
-    fn act_deterministic(&self, obs: &[Vec<f32>]) -> (Vec<f32>, Vec<f64>) {
-        (self.learner.net.mean_action(&obs[0]), Vec::new())
     }
 }
 

@@ -1,0 +1,322 @@
+//! ADRL's global network: eq:pool's attention over the workers' features, the joint
+//! update of the global stage, and the global action a^c.
+
+use adrl_common::config::GlobalStage;
+use adrl_common::nets::{NetSpec, WorkerNet, value};
+use tch::{Device, Kind, Tensor};
+
+use crate::attention::{attention_weights, pooled_state};
+use crate::replay::Batch;
+use crate::training::{
+    Diagnostics, Encoded, GlobalLearner, GroupBatch, IntraOpThreads, Losses, NextView, Workers, critic_losses_to,
+    losses_of, views_of,
+};
+
+/// The global actor-critic on x_k (eq:pool), g, and the routing of the global stage.
+pub struct AttentionGlobal {
+    pub learner: GlobalLearner,
+    /// Which layers x^(w) comes from, and where the global losses reach.
+    pub stage: GlobalStage,
+    /// `adrl.attention = "uniform"`: p = 1/N over the live views (g is multiplied by 0,
+    /// so softmax(0 * f) is uniform and g gets no gradient).
+    pub uniform_attention: bool,
+}
+
+#[derive(Debug, Clone, Default, serde::Serialize)]
+pub struct GlobalLosses {
+    pub critic: f64,
+    pub actor: f64,
+    pub workers: Vec<Losses>,
+    /// Mean attention weight of each view over the batch.
+    pub attention: Vec<f64>,
+}
+
+impl AttentionGlobal {
+    pub fn new(
+        spec: &NetSpec,
+        views: usize,
+        attention_init: f64,
+        stage: GlobalStage,
+        device: Device,
+        lrs: (f64, f64),
+    ) -> AttentionGlobal {
+        // x^(w) = the worker actor's last hidden layer (its width is the last of net.fc),
+        // or the encoder's output.
+        let feat =
+            if stage.pools_actor_hidden() { *spec.fc.last().expect("net.fc has a layer") } else { spec.feature_dim() };
+        let learner = GlobalLearner::new(spec, feat, views, attention_init, device, lrs);
+        AttentionGlobal { learner, stage, uniform_attention: false }
+    }
+
+    /// The global learner's own settings (its pre-tanh penalty, its update threads).
+    pub fn map_learner(mut self, f: impl FnOnce(GlobalLearner) -> GlobalLearner) -> AttentionGlobal {
+        self.learner = f(self.learner);
+        self
+    }
+
+    /// p = 1/N instead of eq:pool's learnt weights (`uniform_attention`).
+    pub fn with_uniform_attention(mut self, uniform: bool) -> AttentionGlobal {
+        self.uniform_attention = uniform;
+        self
+    }
+
+    /// g of eq:pool as the pooling uses it: zeros under uniform attention.
+    fn attention_g(&self) -> Tensor {
+        self.as_pooled(&self.learner.net.g)
+    }
+
+    fn as_pooled(&self, g: &Tensor) -> Tensor {
+        if self.uniform_attention { g.zeros_like() } else { g.shallow_clone() }
+    }
+
+    /// eq:pool over the workers' encoder outputs z [N, B, F] (detached): x_k = sum_w
+    /// p^(w) x^(w) with p = softmax(g_w f_w) over the views `live` ([B, N]) marks, f_w =
+    /// Q^(w)(z, a^(w)) (eq:critic) with a^(w) detached. Paper routing: x^(w) = the actors'
+    /// hidden FC layers on z; encoder routing: x^(w) = z. With `grad`, x^(w) and f_w keep
+    /// their gradients to the workers' FC layers; the encoders never get one here.
+    /// Returns (x_k [B, D], p [B, N]).
+    pub fn pool(
+        net: &WorkerNet,
+        z: &Tensor,
+        live: &Tensor,
+        g: &Tensor,
+        stage: GlobalStage,
+        grad: bool,
+    ) -> (Tensor, Tensor) {
+        let run = || {
+            let h = net.layers.actor.hidden(z);
+            let a = net.layers.actor.head(&h).tanh().detach();
+            let f = net.q(z, &a);
+            let x = if stage.pools_actor_hidden() { h } else { z.shallow_clone() };
+            (x, f)
+        };
+        let (x, f) = if grad { run() } else { tch::no_grad(run) };
+        Self::pool_of(&x, &f, live, g)
+    }
+
+    /// eq:pool on the workers' x^(w) [N, B, D] and f_w [N, B, 1]: (x_k [B, D], p [B, N]).
+    fn pool_of(x: &Tensor, f: &Tensor, live: &Tensor, g: &Tensor) -> (Tensor, Tensor) {
+        let p = attention_weights(g, &f.squeeze_dim(2).transpose(0, 1), live);
+        (pooled_state(&p, &x.transpose(0, 1)), p)
+    }
+
+    /// mu^c's input in the global actor loss: x_k detached, so that the loss trains mu^c
+    /// only (the paper's policy gradient with respect to theta^{mu^c}); under
+    /// `PaperActorThroughX` x_k recomputed with its gradient to the workers' actor FC layers.
+    fn actor_input(workers: &Workers, e: &Encoded, b: &Batch, g: &Tensor, stage: GlobalStage, x: &Tensor) -> Tensor {
+        match stage {
+            GlobalStage::PaperActorThroughX => Self::pool(&workers.net, &e.detached, &b.live, g, stage, true).0,
+            GlobalStage::Paper | GlobalStage::Encoder => x.detach(),
+        }
+    }
+
+    /// The joint update of the global stage on one batch of lockstep steps (all views),
+    /// in two phases:
+    /// 1. critics: every worker's critic on its own view (its encoder's only gradient) and
+    ///    Q^c on x_k with r^c (eq:r_c); the latter trains g and, through f_w, the workers'
+    ///    critic FC layers, and (paper routing) through x^(w) their actor FC layers;
+    /// 2. actors: every worker's actor on its own view and mu^c on x_k detached (under
+    ///    `PaperActorThroughX`: recomputed with the gradient to the workers' actor FC
+    ///    layers); the workers' actor FC layers then take one Adam step on both phases'
+    ///    gradients.
+    ///
+    /// The workers' own losses use r^c under the paper routing and r under the encoder one.
+    pub fn update(&mut self, workers: &mut Workers, b: &Batch, gamma: f64, tau: f64) -> GlobalLosses {
+        let _threads = IntraOpThreads::set(self.learner.update_threads);
+        let stage = self.stage;
+        let views = workers.members();
+        let worker_reward = if stage.pools_actor_hidden() { &b.reward_c } else { &b.reward };
+        let gb = GroupBatch::of_views(b, worker_reward);
+        workers.observe_inputs(&gb.obs, None);
+        workers.critic_opt.zero_grad();
+        workers.actor_opt.zero_grad();
+        self.learner.critic_opt.zero_grad();
+        self.learner.actor_opt.zero_grad();
+        let e = workers.encode(&gb);
+        let next = NextView::of(&workers.target.layers, &e.z_next);
+
+        // Phase 1: critics.
+        let lc = critic_losses_to(&workers.net.layers, &gb, &e, &next.q, gamma);
+        let g = self.attention_g();
+        let (x, p) = Self::pool(&workers.net, &e.detached, &b.live, &g, stage, true);
+        let (net, target) = (&self.learner.net, &self.learner.target);
+        let qc = value(&net.critic, &x, &b.action);
+        let y: Tensor = tch::no_grad(|| {
+            let xn_w = if stage.pools_actor_hidden() { &next.hidden } else { &e.z_next };
+            let (xn, _) = Self::pool_of(xn_w, &next.q, &b.next_live, &self.as_pooled(&target.g));
+            let an = adrl_common::nets::policy(&target.actor, &xn);
+            &b.reward_c + (1.0 - &b.terminated) * value(&target.critic, &xn, &an) * gamma
+        });
+        let lgc = (qc - y).square().mean(Kind::Float);
+        (lc.sum(Kind::Float) + &lgc).backward();
+        workers.critic_opt.step();
+        self.learner.critic_opt.step();
+
+        // Phase 2: actors. The workers' actor gradients of phase 1 stay and add up.
+        let la = workers.actor_losses(&gb, &e);
+        let xa = Self::actor_input(workers, &e, b, &g, stage, &x);
+        let lga = self.learner.actor_loss(&xa);
+        (la.sum(Kind::Float) + &lga).backward();
+        workers.actor_opt.step();
+        workers.soft_update(tau);
+        self.learner.actor_opt.step();
+        self.learner.soft_update_targets(tau);
+        let attention = adrl_common::nets::to_vec(&p.mean_dim(0, false, Kind::Float));
+        GlobalLosses {
+            critic: lgc.double_value(&[]),
+            actor: lga.double_value(&[]),
+            workers: losses_of(&lc, &la),
+            attention: attention.into_iter().take(views).map(f64::from).collect(),
+        }
+    }
+
+    /// `Diagnostics` of the global network on the pooled state of a lockstep batch.
+    pub fn diagnose(&self, workers: &Workers, b: &Batch, mc: &Tensor) -> Diagnostics {
+        tch::no_grad(|| {
+            let z = workers.net.features(&views_of(&b.obs));
+            let x = Self::pool(&workers.net, &z, &b.live, &self.attention_g(), self.stage, false).0;
+            self.learner.diagnose_at(&x, &b.action, mc)
+        })
+    }
+
+    /// The global action for one lockstep step from the actors' reports: p =
+    /// softmax(g_w f_w) over live views (eq:pool), x_k = sum p x^(w), a^c = mu^c(x_k).
+    pub fn act(&self, features: &[Vec<f32>], f: &[f64], live: &[bool]) -> (Vec<f32>, Vec<f64>) {
+        let dim = features.iter().find(|x| !x.is_empty()).map(|x| x.len()).unwrap_or(0);
+        let g = if self.uniform_attention { vec![0.0; f.len()] } else { self.learner.net.g_values() };
+        let p = crate::attention::attention_weights_plain(&g, f, live);
+        let mut xk = vec![0f32; dim];
+        for (w, x) in features.iter().enumerate() {
+            if live[w] && x.len() == dim {
+                for (acc, v) in xk.iter_mut().zip(x) {
+                    *acc += p[w] as f32 * v;
+                }
+            }
+        }
+        (self.learner.act_on(&xk), p)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::training::deterministic_actor_loss;
+    use crate::training::test_support::*;
+    use adrl_common::nets::{policy, sorted_variables};
+    use rand::SeedableRng;
+
+    #[test]
+    fn the_global_losses_never_reach_the_encoders_and_reach_the_workers_fc_layers_as_routed() {
+        for stage in [GlobalStage::Paper, GlobalStage::PaperActorThroughX, GlobalStage::Encoder] {
+            let views = 3;
+            let workers = Workers::new(&spec(), views, Device::Cpu, 1e-3, 1e-3);
+            let global = AttentionGlobal::new(&spec(), views, 0.1, stage, Device::Cpu, (1e-3, 1e-3));
+            let mut rng = rand::rngs::StdRng::seed_from_u64(5);
+            let b = lockstep_replay(views).sample(8, None, &mut rng, Device::Cpu).unwrap();
+            // The encoders' output as the joint update gets it: detached.
+            let z = workers.net.features(&views_of(&b.obs)).detach();
+            let (x, _) = AttentionGlobal::pool(&workers.net, &z, &b.live, &global.learner.net.g, stage, true);
+            let critic = value(&global.learner.net.critic, &x, &b.action).mean(Kind::Float);
+            let actor = value(&global.learner.net.critic, &x, &policy(&global.learner.net.actor, &x)).mean(Kind::Float);
+            (critic + actor).backward();
+            assert_eq!(grad_sum(&workers.net, "enc."), 0.0, "{stage:?}: an encoder got a global gradient");
+            assert!(grad_sum(&workers.net, "critic/q.") > 0.0, "{stage:?}: f_w must carry the gradient to Q^(w)'s FC");
+            let actor_fc = grad_sum(&workers.net, "actor/mu.");
+            if stage.pools_actor_hidden() {
+                assert!(actor_fc > 0.0, "{stage:?}: x^(w) must carry the gradient to mu^(w)'s FC");
+            } else {
+                assert_eq!(actor_fc, 0.0, "x^(w) is the detached encoder output");
+            }
+            assert!(global.learner.net.g.grad().abs().sum(Kind::Float).double_value(&[]) > 0.0, "g must be trained");
+        }
+    }
+
+    #[test]
+    fn uniform_attention_weighs_every_live_view_alike_and_leaves_g_alone() {
+        let views = 3;
+        let mut workers = Workers::new(&spec(), views, Device::Cpu, 1e-3, 1e-3);
+        let mut global = AttentionGlobal::new(&spec(), views, 0.1, GlobalStage::Paper, Device::Cpu, (1e-3, 1e-3))
+            .with_uniform_attention(true);
+        let mut rng = rand::rngs::StdRng::seed_from_u64(5);
+        let b = lockstep_replay(views).sample(8, None, &mut rng, Device::Cpu).unwrap();
+        let g_before = global.learner.net.g_values();
+        let losses = global.update(&mut workers, &b, 0.99, 0.01);
+        for p in &losses.attention {
+            assert!((p - 1.0 / 3.0).abs() < 1e-6, "uniform over the live views: {:?}", losses.attention);
+        }
+        assert_eq!(global.learner.net.g_values(), g_before, "g is not trained under uniform attention");
+        // Neither g of the network nor of its target enters the update: two learners that
+        // differ only in g compute the same losses.
+        let twin = |g: f64| {
+            tch::manual_seed(11);
+            let mut w = Workers::new(&spec(), views, Device::Cpu, 1e-3, 1e-3);
+            let mut l = AttentionGlobal::new(&spec(), views, g, GlobalStage::Paper, Device::Cpu, (1e-3, 1e-3))
+                .with_uniform_attention(true);
+            let _ = tch::no_grad(|| l.learner.target.g.fill_(-g));
+            l.update(&mut w, &b, 0.99, 0.01).critic
+        };
+        assert_eq!(twin(0.1), twin(3.0));
+        let features = vec![vec![1.0f32; 16]; views];
+        let (_, p) = global.act(&features, &[5.0, -3.0, 0.5], &[true, false, true]);
+        assert_eq!(p, vec![0.5, 0.0, 0.5], "the acting path: 1/N over the live views only");
+    }
+
+    #[test]
+    fn a_joint_update_moves_encoders_only_by_their_own_loss_and_fc_layers_by_the_global_one() {
+        // Same start, two runs: the joint update, and the workers' own DDPG update on their
+        // views alone (with the reward the routing gives the workers). The encoders must end
+        // identical: the global losses add nothing to them. The FC layers the global losses
+        // reach get another gradient (paper routing: actor and critic FC; encoder routing:
+        // critic FC, through f_w); Adam's first step is about lr * sign(gradient) whatever
+        // its size, so the gradients are compared through Adam's first moments.
+        for stage in [GlobalStage::Paper, GlobalStage::PaperActorThroughX, GlobalStage::Encoder] {
+            let views = 2;
+            let mut joint = Workers::new(&spec(), views, Device::Cpu, 1e-3, 1e-3);
+            let mut g = AttentionGlobal::new(&spec(), views, 0.1, stage, Device::Cpu, (1e-3, 1e-3));
+            // Copies, not seeds: other tests draw from libtorch's global generator concurrently.
+            let mut alone = copy(&joint);
+            let mut rng = rand::rngs::StdRng::seed_from_u64(6);
+            let b = lockstep_replay(views).sample(8, None, &mut rng, Device::Cpu).unwrap();
+            g.update(&mut joint, &b, 0.99, 0.01);
+            let reward = if stage.pools_actor_hidden() { &b.reward_c } else { &b.reward };
+            alone.update(&GroupBatch::of_views(&b, reward), 0.99, 0.01, None);
+            for ((n, x), (_, y)) in joint.net.encoder_variables().iter().zip(alone.net.encoder_variables()) {
+                let diff = (x - y).abs().max().double_value(&[]);
+                assert!(diff < 1e-7, "{stage:?}: {n} differs by {diff}");
+            }
+            let moved = |part: &str| {
+                moments(&joint, part).iter().zip(moments(&alone, part)).map(|(p, q)| (p - q).abs()).fold(0f32, f32::max)
+            };
+            assert!(moved("q.fc") > 0.0, "{stage:?}: the critic FC layers got no global gradient");
+            if stage.pools_actor_hidden() {
+                assert!(moved("mu.fc") > 0.0, "{stage:?}: the actor FC layers got no global gradient");
+            }
+        }
+    }
+
+    #[test]
+    fn the_global_actor_loss_trains_mu_c_alone_except_under_the_through_x_routing() {
+        for stage in [GlobalStage::Paper, GlobalStage::PaperActorThroughX, GlobalStage::Encoder] {
+            let views = 2;
+            let workers = Workers::new(&spec(), views, Device::Cpu, 1e-3, 1e-3);
+            let global = AttentionGlobal::new(&spec(), views, 0.1, stage, Device::Cpu, (1e-3, 1e-3));
+            let mut rng = rand::rngs::StdRng::seed_from_u64(7);
+            let b = lockstep_replay(views).sample(8, None, &mut rng, Device::Cpu).unwrap();
+            let e = workers.encode(&GroupBatch::of_views(&b, &b.reward_c));
+            let (x, _) = AttentionGlobal::pool(&workers.net, &e.detached, &b.live, &global.learner.net.g, stage, true);
+            let xa = AttentionGlobal::actor_input(&workers, &e, &b, &global.learner.net.g, stage, &x);
+            deterministic_actor_loss(&global.learner.net.critic, &global.learner.net.actor, &xa, 0.0).backward();
+            let actor_fc = grad_sum(&workers.net, "actor/mu.");
+            let mu_c: f64 = sorted_variables(&global.learner.net.actor_vs, "")
+                .iter()
+                .map(|(_, t)| t.grad().abs().sum(Kind::Float).double_value(&[]))
+                .sum();
+            assert!(mu_c > 0.0, "{stage:?}: mu^c got no gradient");
+            if stage == GlobalStage::PaperActorThroughX {
+                assert!(actor_fc > 0.0, "{stage:?}: the global actor loss must reach mu^(w)'s FC");
+            } else {
+                assert_eq!(actor_fc, 0.0, "{stage:?}: the global actor loss moved the workers' actor FC");
+            }
+        }
+    }
+}
