@@ -56,46 +56,43 @@ pub enum Algo {
     FtComb,
 }
 
+/// Every algorithm: its name in configs (`run.algo`, as serde spells the variant; a test
+/// checks the two agree) and its label as the paper's tables print it. A new method is a
+/// variant above and one row here.
+const ALGOS: [(Algo, &str, &str); 9] = [
+    (Algo::Adrl, "adrl", "ADRL"),
+    (Algo::Ddpg, "ddpg", "DDPG"),
+    (Algo::D3pg, "d3pg", "D3PG"),
+    (Algo::Ppo, "ppo", "PPO"),
+    (Algo::A3c, "a3c", "A3C"),
+    (Algo::ActAvg, "act-avg", "ACT-AVG"),
+    (Algo::ActCnt, "act-cnt", "ACT-CNT"),
+    (Algo::ActMjv, "act-mjv", "ACT-MJV"),
+    (Algo::FtComb, "ft-comb", "FT-COMB"),
+];
+
 impl Algo {
-    pub const ALL: [Algo; 9] = [
-        Algo::Adrl,
-        Algo::Ddpg,
-        Algo::D3pg,
-        Algo::Ppo,
-        Algo::A3c,
-        Algo::ActAvg,
-        Algo::ActCnt,
-        Algo::ActMjv,
-        Algo::FtComb,
-    ];
+    pub const ALL: [Algo; ALGOS.len()] = {
+        let mut all = [Algo::Adrl; ALGOS.len()];
+        let mut i = 0;
+        while i < ALGOS.len() {
+            all[i] = ALGOS[i].0;
+            i += 1;
+        }
+        all
+    };
+
+    fn row(self) -> &'static (Algo, &'static str, &'static str) {
+        ALGOS.iter().find(|r| r.0 == self).expect("every Algo has a row in ALGOS")
+    }
 
     pub fn name(self) -> &'static str {
-        match self {
-            Algo::Adrl => "adrl",
-            Algo::Ddpg => "ddpg",
-            Algo::D3pg => "d3pg",
-            Algo::Ppo => "ppo",
-            Algo::A3c => "a3c",
-            Algo::ActAvg => "act-avg",
-            Algo::ActCnt => "act-cnt",
-            Algo::ActMjv => "act-mjv",
-            Algo::FtComb => "ft-comb",
-        }
+        self.row().1
     }
 
     /// The name as the paper's tables print it.
     pub fn label(self) -> &'static str {
-        match self {
-            Algo::Adrl => "ADRL",
-            Algo::Ddpg => "DDPG",
-            Algo::D3pg => "D3PG",
-            Algo::Ppo => "PPO",
-            Algo::A3c => "A3C",
-            Algo::ActAvg => "ACT-AVG",
-            Algo::ActCnt => "ACT-CNT",
-            Algo::ActMjv => "ACT-MJV",
-            Algo::FtComb => "FT-COMB",
-        }
+        self.row().2
     }
 
     pub fn parse(s: &str) -> Result<Algo, String> {
@@ -1149,6 +1146,23 @@ mod tests {
         assert_eq!(paper.a3c, defaults.a3c);
         assert_eq!(paper.eval, defaults.eval);
         assert_eq!(paper.run.algo, Algo::Adrl);
+    }
+
+    #[test]
+    fn every_algorithm_has_one_row_of_names() {
+        use Algo::*;
+        let variants = [Adrl, Ddpg, D3pg, Ppo, A3c, ActAvg, ActCnt, ActMjv, FtComb];
+        for v in variants {
+            // Exhaustive: a new variant stops this compiling until it is listed here and in ALGOS.
+            match v {
+                Adrl | Ddpg | D3pg | Ppo | A3c | ActAvg | ActCnt | ActMjv | FtComb => {}
+            }
+            assert_eq!(Algo::ALL.iter().filter(|a| **a == v).count(), 1, "{v:?} needs exactly one row in ALGOS");
+        }
+        assert_eq!(Algo::ALL.len(), variants.len());
+        let names: std::collections::BTreeSet<&str> = Algo::ALL.iter().map(|a| a.name()).collect();
+        let labels: std::collections::BTreeSet<&str> = Algo::ALL.iter().map(|a| a.label()).collect();
+        assert_eq!((names.len(), labels.len()), (variants.len(), variants.len()), "names and labels are unique");
     }
 
     #[test]

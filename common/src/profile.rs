@@ -67,14 +67,19 @@ pub struct Stopwatch {
 }
 
 impl Stopwatch {
+    /// The wall clock is read first here and last in `elapsed`, so the CPU clock's interval
+    /// lies inside the wall clock's and CPU time never exceeds wall time (read the other way
+    /// round, the first clock read was CPU counted outside the wall interval).
     pub fn start() -> Stopwatch {
-        Stopwatch { cpu: thread_cpu_time(), wall: Instant::now() }
+        let wall = Instant::now();
+        Stopwatch { cpu: thread_cpu_time(), wall }
     }
 
     /// (CPU, wall) since the start; CPU is zero where the thread clock is missing.
     pub fn elapsed(&self) -> (Duration, Duration) {
         let cpu = self.cpu.zip(thread_cpu_time()).map_or(Duration::ZERO, |(a, b)| b.saturating_sub(a));
-        (cpu, self.wall.elapsed())
+        let wall = self.wall.elapsed();
+        (cpu, wall)
     }
 }
 

@@ -23,18 +23,23 @@ pub struct RenderArgs {
     pub steps: usize,
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
-    /// "pixels" (the frames), or "keypoints": each camera's keypoints drawn over its frame
-    /// (robot red, landmarks blue), to check the projection by eye.
-    #[arg(long, default_value = "pixels")]
-    pub observation: String,
+    /// What to draw: the frames, or each camera's keypoints over its frame.
+    #[arg(long, value_enum, default_value_t = Drawn::Pixels)]
+    pub observation: Drawn,
+}
+
+/// `adrl render --observation`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum Drawn {
+    /// The frames the pixel actors observe.
+    Pixels,
+    /// Each camera's keypoints drawn over its frame (robot red, landmarks blue), to check
+    /// the projection by eye.
+    Keypoints,
 }
 
 pub fn run(args: RenderArgs) -> Result<()> {
-    let keypoints = match args.observation.as_str() {
-        "pixels" => false,
-        "keypoints" => true,
-        other => anyhow::bail!("--observation {other}: use pixels or keypoints"),
-    };
+    let keypoints = args.observation == Drawn::Keypoints;
     let tasks: Vec<Task> = if args.task == "all" {
         Task::PAPER.to_vec()
     } else {
