@@ -487,6 +487,36 @@ mod tests {
     }
 
     #[test]
+    fn every_method_has_the_role_of_its_stage_and_a_missing_role_is_refused_in_one_line() {
+        for algo in Algo::ALL {
+            let mut cfg = Config::default();
+            cfg.run.algo = algo;
+            cfg.run.actors = if algo == Algo::Ddpg { 1 } else { 2 };
+            cfg.env.observation = adrl_common::config::Observation::State;
+            cfg.ddpg.replay_capacity = 64;
+            let task = TaskShape { action_dim: 3, obs: adrl_common::envs::ObsShape::Vector { dim: 5 } };
+            let mut m = build(&cfg, task, Device::Cpu).unwrap();
+            let has = match m.stage() {
+                Stage::Independent => m.own_episodes_role().is_ok(),
+                Stage::Directed => m.own_episodes_role().is_ok() && m.central_inference_role().is_ok(),
+                Stage::Lockstep => m.lockstep_role().is_ok(),
+            };
+            assert!(has, "{algo:?} lacks the role of its first stage {:?}", m.stage());
+        }
+        let mut cfg = Config::default();
+        cfg.run.algo = Algo::FtComb;
+        cfg.env.observation = adrl_common::config::Observation::State;
+        cfg.ddpg.replay_capacity = 64;
+        let task = TaskShape { action_dim: 3, obs: adrl_common::envs::ObsShape::Vector { dim: 5 } };
+        let mut m = build(&cfg, task, Device::Cpu).unwrap();
+        let err = m.own_episodes_role().err().expect("FT-COMB has only the lockstep stage").to_string();
+        assert_eq!(
+            err,
+            "FT-COMB has no independent or directed stage, yet its schedule asked for one (a bug in the method's Stages)"
+        );
+    }
+
+    #[test]
     fn actors_get_the_cameras_and_networks_of_their_method() {
         let plans = |algo: Algo| {
             let mut c = Config::default();
