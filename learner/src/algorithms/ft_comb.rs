@@ -105,8 +105,11 @@ impl Learn for FtComb {
     fn diagnostics(&self, ctx: &mut TrainContext) -> BTreeMap<String, Diagnostics> {
         let mut out = BTreeMap::new();
         if let Some((b, mc)) = self.book.replays[0].sample_with_returns(DIAGNOSTIC_BATCH, None, ctx.rng, ctx.device) {
-            let x = tch::no_grad(|| concat(&self.encoders.net, &views_of(&b.obs), &b.live));
-            out.insert("net".to_string(), tch::no_grad(|| self.net.diagnose_at(&x, &b.action, &mc)));
+            let d = tch::no_grad(|| {
+                let x = concat(&self.encoders.net, &views_of(&b.obs), &b.live);
+                self.net.diagnose_at(&x, &b.action, &mc)
+            });
+            out.insert("net".to_string(), d);
         }
         out
     }

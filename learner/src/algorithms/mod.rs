@@ -211,18 +211,27 @@ pub trait Method: Stages + Learn + ActingPolicy + Checkpointed + Reporting + Sen
 /// role its method lacks is a bug in that method, refused in one line.
 impl dyn Method {
     pub fn own_episodes_role(&mut self) -> Result<&mut dyn OwnEpisodes> {
-        let label = self.progress_label();
-        self.own_episodes().ok_or_else(|| lacks(&label, "independent or directed"))
+        // Probed first: the label is formatted only for the refusal, not on every tick.
+        if self.own_episodes().is_none() {
+            return Err(lacks(&self.progress_label(), "independent or directed"));
+        }
+        Ok(self.own_episodes().expect("probed above"))
     }
 
     pub fn central_inference_role(&mut self) -> Result<&mut dyn CentralInference> {
-        let label = self.progress_label();
-        self.central_inference().ok_or_else(|| lacks(&label, "directed"))
+        // Probed first: the label is formatted only for the refusal, not on every tick.
+        if self.central_inference().is_none() {
+            return Err(lacks(&self.progress_label(), "directed"));
+        }
+        Ok(self.central_inference().expect("probed above"))
     }
 
     pub fn lockstep_role(&mut self) -> Result<&mut dyn Lockstep> {
-        let label = self.progress_label();
-        self.lockstep().ok_or_else(|| lacks(&label, "lockstep"))
+        // Probed first: the label is formatted only for the refusal, not on every tick.
+        if self.lockstep().is_none() {
+            return Err(lacks(&self.progress_label(), "lockstep"));
+        }
+        Ok(self.lockstep().expect("probed above"))
     }
 }
 
@@ -488,14 +497,17 @@ mod tests {
 
     #[test]
     fn every_method_has_the_role_of_its_stage_and_a_missing_role_is_refused_in_one_line() {
-        for algo in Algo::ALL {
+        let built = |algo: Algo| {
             let mut cfg = Config::default();
             cfg.run.algo = algo;
             cfg.run.actors = if algo == Algo::Ddpg { 1 } else { 2 };
             cfg.env.observation = adrl_common::config::Observation::State;
             cfg.ddpg.replay_capacity = 64;
             let task = TaskShape { action_dim: 3, obs: adrl_common::envs::ObsShape::Vector { dim: 5 } };
-            let mut m = build(&cfg, task, Device::Cpu).unwrap();
+            build(&cfg, task, Device::Cpu).unwrap()
+        };
+        for algo in Algo::ALL {
+            let mut m = built(algo);
             let has = match m.stage() {
                 Stage::Independent => m.own_episodes_role().is_ok(),
                 Stage::Directed => m.own_episodes_role().is_ok() && m.central_inference_role().is_ok(),
@@ -503,12 +515,7 @@ mod tests {
             };
             assert!(has, "{algo:?} lacks the role of its first stage {:?}", m.stage());
         }
-        let mut cfg = Config::default();
-        cfg.run.algo = Algo::FtComb;
-        cfg.env.observation = adrl_common::config::Observation::State;
-        cfg.ddpg.replay_capacity = 64;
-        let task = TaskShape { action_dim: 3, obs: adrl_common::envs::ObsShape::Vector { dim: 5 } };
-        let mut m = build(&cfg, task, Device::Cpu).unwrap();
+        let mut m = built(Algo::FtComb);
         let err = m.own_episodes_role().err().expect("FT-COMB has only the lockstep stage").to_string();
         assert_eq!(
             err,
