@@ -1,6 +1,6 @@
 //! `adrl doctor`: what this build and machine can do, one line each, before a user spends
 //! an hour on a run that cannot work here: libtorch and whether it has CUDA, MuJoCo, the
-//! headless renderer, the cores.
+//! headless renderer, the cores, the matrix-product rate.
 
 use std::time::Instant;
 
@@ -25,6 +25,7 @@ pub fn run() -> Result<()> {
     } else {
         println!("          net.device = \"cuda\" is refused; {CUDA_BUILD_HINT}");
     }
+    println!("blas      {}", crate::mkl_dispatch::summary());
     println!("mujoco    {}", adrl_common::envs::mujoco_version());
     println!("rendering {}", rendering());
     let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);

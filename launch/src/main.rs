@@ -10,6 +10,7 @@ mod doctor;
 mod drive;
 mod eval;
 mod experiment;
+mod mkl_dispatch;
 mod plot;
 mod render;
 mod report;
