@@ -302,7 +302,10 @@ pub struct NetConfig {
     /// Intra-op threads of the updates that run while the actors wait for a lockstep
     /// action (ADRL's joint update, FT-COMB's); 0 = `learner_threads`. Default 1: two
     /// threads made the joint update alone 1.26x faster, but a real 100k run's lockstep
-    /// stage ran at 7.7-16 ticks/s with them against 14-29 with one (docs/bench.md).
+    /// stage ran at 7.7-16 ticks/s with them against 14-29 with one (docs/bench.md). Under
+    /// `learner_parallelism = "members"` ADRL's joint update spreads its workers over the
+    /// learner's threads instead, each group on one libtorch thread, and this applies to
+    /// FT-COMB's and to the joint update under `adrl.global_stage = "paper-actor-through-x"`.
     pub lockstep_update_threads: i32,
     /// Vector views (keypoints, state): standardise every input dimension with its running
     /// mean and standard deviation over the training batches (clipped to +-10), as

@@ -191,6 +191,15 @@ impl Mlp {
         self.head(&self.hidden(x))
     }
 
+    /// Its variables (handles to the same tensors), layer by layer.
+    pub fn variables(&self) -> Vec<Tensor> {
+        self.layers
+            .iter()
+            .flat_map(|l| [Some(l.ws.shallow_clone()), l.bs.as_ref().map(|b| b.shallow_clone())])
+            .flatten()
+            .collect()
+    }
+
     /// The hidden layers' output (after the last ReLU); the input itself without hidden layers.
     pub fn hidden(&self, x: &Tensor) -> Tensor {
         let mut x = x.shallow_clone();
@@ -325,6 +334,11 @@ impl EnsembleMlp {
     /// The same MLP with `f` applied to each variable, layer by layer.
     pub fn map(&self, f: &mut dyn FnMut(&Tensor) -> Tensor) -> EnsembleMlp {
         EnsembleMlp { layers: self.layers.iter().map(|l| l.map(f)).collect() }
+    }
+
+    /// Its variables (handles to the same tensors), layer by layer.
+    pub fn variables(&self) -> Vec<Tensor> {
+        self.layers.iter().flat_map(|l| [l.ws.shallow_clone(), l.bs.shallow_clone()]).collect()
     }
 }
 

@@ -38,8 +38,8 @@ struct Case {
     origin: &'static str,
     algo: Algo,
     actors: usize,
-    /// `net.lockstep_update_threads` (None: the config's).
-    lockstep_threads: Option<i32>,
+    /// `net.learner_threads` (None: the config's).
+    learner_threads: Option<i32>,
 }
 
 const CASES: [Case; 3] = [
@@ -50,7 +50,7 @@ const CASES: [Case; 3] = [
         origin: "configs/anchor-hopper-ddpg.toml",
         algo: Algo::Ddpg,
         actors: 1,
-        lockstep_threads: None,
+        learner_threads: None,
     },
     Case {
         key: "keypoints-ddpg",
@@ -59,7 +59,7 @@ const CASES: [Case; 3] = [
         origin: "configs/keypoints.toml",
         algo: Algo::Ddpg,
         actors: 1,
-        lockstep_threads: None,
+        learner_threads: None,
     },
     Case {
         key: "keypoints-adrl",
@@ -68,20 +68,21 @@ const CASES: [Case; 3] = [
         origin: "configs/keypoints.toml",
         algo: Algo::Adrl,
         actors: 4,
-        lockstep_threads: None,
+        learner_threads: None,
     },
 ];
 
-/// The A/B of `net.lockstep_update_threads` (the full section only): ADRL's run with the
-/// joint update on all the learner's threads (the default is one).
-const LOCKSTEP_ON_ALL_THREADS: Case = Case {
-    key: "keypoints-adrl-lockstep-all-threads",
-    what: "keypoints ADRL (4 views), joint update on all the learner's threads",
+/// The A/B of the member threads (the full section only): ADRL's run with the learner on
+/// one thread (`net.learner_threads = 1`), so that neither stage's update spreads its
+/// workers over the cores.
+const ONE_LEARNER_THREAD: Case = Case {
+    key: "keypoints-adrl-one-thread",
+    what: "keypoints ADRL (4 views), the learner on one thread",
     toml: include_str!("../../configs/keypoints.toml"),
     origin: "configs/keypoints.toml",
     algo: Algo::Adrl,
     actors: 4,
-    lockstep_threads: Some(0),
+    learner_threads: Some(1),
 };
 
 /// What the training of one case did while it trained: wall seconds and environment steps,
@@ -104,7 +105,7 @@ pub fn run(args: &BenchArgs) -> Result<(Vec<Measurement>, Ratios)> {
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir)?;
     let (mut rows, mut ratios) = (Vec::new(), Vec::new());
-    let ab = if args.quick { None } else { Some(&LOCKSTEP_ON_ALL_THREADS) };
+    let ab = if args.quick { None } else { Some(&ONE_LEARNER_THREAD) };
     for case in CASES.iter().chain(ab) {
         let cfg = case_config(case)?;
         let trained = train(case, &cfg, steps, &dir)?;
@@ -148,8 +149,8 @@ fn case_config(case: &Case) -> Result<Config> {
     let mut cfg = Config::from_toml(case.toml, case.origin)?;
     cfg.run.algo = case.algo;
     cfg.run.actors = case.actors;
-    if let Some(threads) = case.lockstep_threads {
-        cfg.net.lockstep_update_threads = threads;
+    if let Some(threads) = case.learner_threads {
+        cfg.net.learner_threads = threads;
     }
     cfg.validate().map_err(|e| anyhow::anyhow!("{}: {e}", case.origin))?;
     Ok(cfg)
@@ -226,15 +227,25 @@ fn update_alone(case: &Case, cfg: &Config, reps: usize) -> Result<([f64; 2], Vec
     };
     let mut times = [0.0; 2];
     let mut rows = Vec::new();
-    let mut v = Vec::new();
+    // As the run updates (its member threads) and, interleaved in the same reps, with every
+    // member on the calling thread: the A/B of `net.learner_parallelism = "members"`.
+    let (threads, mut as_run, mut on_one) = (cfg.net.member_threads(), Vec::new(), Vec::new());
     for _ in 0..reps.max(1) {
-        v.push(per(&mut || {
-            workers.update(&batch, d.gamma, d.tau, None);
-        })?);
+        for (t, v) in [(threads, &mut as_run), (1, &mut on_one)] {
+            workers.set_member_threads(t);
+            v.push(per(&mut || {
+                workers.update(&batch, d.gamma, d.tau, None);
+            })?);
+        }
     }
-    let m = summarise("experiment", &format!("{}: {} update alone", case.what, stage_name(case, 0)), "ms", v);
+    workers.set_member_threads(threads);
+    let m = summarise("experiment", &format!("{}: {} update alone", case.what, stage_name(case, 0)), "ms", as_run);
     times[0] = m.median;
     rows.push(m);
+    if workers.member_threads > 1 {
+        let what = format!("{}: {} update alone on one thread", case.what, stage_name(case, 0));
+        rows.push(summarise("experiment", &what, "ms", on_one));
+    }
     if case.algo == Algo::Adrl {
         let lockstep = synthetic_replay(cfg, shape.obs, n, 0);
         let lb = lockstep.sample(d.batch_size, None, ctx.rng, tch::Device::Cpu).context("filled replay")?;
@@ -246,22 +257,26 @@ fn update_alone(case: &Case, cfg: &Config, reps: usize) -> Result<([f64; 2], Vec
             tch::Device::Cpu,
             (d.actor_lr, d.critic_lr),
         );
-        // On the lockstep threads (what the run does) and, interleaved in the same reps, on
-        // all the learner's threads: the A/B of `net.lockstep_update_threads`.
-        let (mut as_run, mut on_all) = (Vec::new(), Vec::new());
+        global.learner.update_threads = cfg.net.lockstep_threads();
+        // As the run does it (the workers over the member threads) and, interleaved, on the
+        // calling thread alone.
+        let (mut as_run, mut on_one) = (Vec::new(), Vec::new());
         for _ in 0..reps.max(1) {
-            for (t, v) in [(cfg.net.lockstep_threads(), &mut as_run), (cfg.net.learner_threads(), &mut on_all)] {
-                global.learner.update_threads = t;
+            for (t, v) in [(threads, &mut as_run), (1, &mut on_one)] {
+                workers.set_member_threads(t);
                 v.push(per(&mut || {
                     global.update(&mut workers, &lb, d.gamma, d.tau);
                 })?);
             }
         }
+        workers.set_member_threads(threads);
         let m = summarise("experiment", &format!("{}: {} update alone", case.what, stage_name(case, 1)), "ms", as_run);
         times[1] = m.median;
         rows.push(m);
-        let what = format!("{}: {} update alone on all the learner's threads", case.what, stage_name(case, 1));
-        rows.push(summarise("experiment", &what, "ms", on_all));
+        if workers.member_threads > 1 {
+            let what = format!("{}: {} update alone on one thread", case.what, stage_name(case, 1));
+            rows.push(summarise("experiment", &what, "ms", on_one));
+        }
     }
     tch::set_num_threads(outer);
     Ok((times, rows))

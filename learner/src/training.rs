@@ -231,28 +231,7 @@ impl Workers {
                 }
             })
             .collect();
-        let outer_threads = tch::get_num_threads();
-        let run = move |job: MemberGroupUpdate| {
-            tch::set_num_threads(1);
-            job.run(gamma, tau, critic_step, actor_step)
-        };
-        let results: Vec<(Tensor, Tensor)> = std::thread::scope(|scope| {
-            let mut jobs = jobs;
-            let own = jobs.remove(0);
-            let others: Vec<_> = jobs
-                .into_iter()
-                .map(|job| {
-                    scope.spawn(move || {
-                        adrl_common::nets::flush_denormals();
-                        run(job)
-                    })
-                })
-                .collect();
-            let mut out = vec![run(own)];
-            out.extend(others.into_iter().map(|h| h.join().unwrap_or_else(|p| std::panic::resume_unwind(p))));
-            out
-        });
-        tch::set_num_threads(outer_threads);
+        let (results, ()) = on_member_threads(jobs, |job| job.run(gamma, tau, critic_step, actor_step), || ());
         let (lc, la): (Vec<Tensor>, Vec<Tensor>) = results.into_iter().unzip();
         losses_of(&Tensor::cat(&lc, 0), &Tensor::cat(&la, 0))
     }
@@ -303,8 +282,62 @@ impl Workers {
     }
 }
 
+/// `f` on every item, each on a thread with one libtorch thread: the first on the calling
+/// thread, every other on a scoped thread of its own; then `also` on the calling thread,
+/// while the others may still run. The results in the items' order, and `also`'s.
+pub(crate) fn on_member_threads<T: Send, R: Send, A>(
+    items: Vec<T>,
+    f: impl Fn(T) -> R + Sync,
+    also: impl FnOnce() -> A,
+) -> (Vec<R>, A) {
+    let outer_threads = tch::get_num_threads();
+    let run = |item: T| {
+        tch::set_num_threads(1);
+        f(item)
+    };
+    let out = std::thread::scope(|scope| {
+        let mut items = items;
+        let own = items.remove(0);
+        let others: Vec<_> = items
+            .into_iter()
+            .map(|item| {
+                scope.spawn(|| {
+                    adrl_common::nets::flush_denormals();
+                    run(item)
+                })
+            })
+            .collect();
+        let mut out = vec![run(own)];
+        let also = also();
+        out.extend(others.into_iter().map(|h| h.join().unwrap_or_else(|p| std::panic::resume_unwind(p))));
+        (out, also)
+    });
+    tch::set_num_threads(outer_threads);
+    out
+}
+
+/// One Adam step of a group's variables (`MemberSlice`), each with its own gradient.
+///
+/// # Safety
+/// As `AdamSlices::step`: the variables are this group's own part of the step's store, and
+/// no other thread steps, reads or writes them meanwhile.
+pub(crate) unsafe fn step_slices(vars: &[Tensor], step: AdamSlices) {
+    // SAFETY: the caller's guarantee, variable by variable.
+    vars.iter().for_each(|v| unsafe { step.step(v) });
+}
+
+/// The soft target update of one group: its target slices a step of `tau` toward its own.
+pub(crate) fn soft_update_slices(target: &MemberSlice, net: &MemberSlice, tau: f64) {
+    tch::no_grad(|| {
+        let pairs = target.critic_vars.iter().zip(&net.critic_vars);
+        for (t, s) in pairs.chain(target.actor_vars.iter().zip(&net.actor_vars)) {
+            let _ = t.shallow_clone().lerp_(s, tau);
+        }
+    });
+}
+
 /// `Workers::encode` on any layers (all members, or a `MemberSlice`'s).
-fn encode(net: &WorkerLayers, target: &WorkerLayers, b: &GroupBatch) -> Encoded {
+pub(crate) fn encode(net: &WorkerLayers, target: &WorkerLayers, b: &GroupBatch) -> Encoded {
     let z = net.features(&b.obs);
     let z_next = tch::no_grad(|| target.features(&b.next_obs));
     Encoded { detached: z.detach(), z, z_next }
@@ -341,10 +374,34 @@ impl NextView {
     }
 }
 
+/// A critic's variables made constants for the passes built while this lives. An actor
+/// loss needs dQ/da, never the critic's own gradient there (the critic has taken its step,
+/// and its gradient is cleared before the next one), so libtorch leaves out the critic's
+/// weight-gradient products: about a tenth of a DDPG update's multiply-adds. Autograd fixes
+/// what a backward computes when the pass is built, so the scope may end before `backward`.
+pub(crate) struct FrozenCritic(Vec<Tensor>);
+
+impl FrozenCritic {
+    pub(crate) fn new(variables: Vec<Tensor>) -> FrozenCritic {
+        FrozenCritic(variables.into_iter().map(|v| v.set_requires_grad(false)).collect())
+    }
+}
+
+impl Drop for FrozenCritic {
+    fn drop(&mut self) {
+        for v in &self.0 {
+            let _ = v.set_requires_grad(true);
+        }
+    }
+}
+
 /// `Workers::actor_losses` on any layers.
-fn actor_losses(net: &WorkerLayers, b: &GroupBatch, e: &Encoded, pre_tanh_penalty: f64) -> Tensor {
+pub(crate) fn actor_losses(net: &WorkerLayers, b: &GroupBatch, e: &Encoded, pre_tanh_penalty: f64) -> Tensor {
     let pre = net.actor.forward(&e.detached);
-    let q = net.q(&e.detached, &pre.tanh());
+    let q = {
+        let _frozen = FrozenCritic::new(net.critic.variables());
+        net.q(&e.detached, &pre.tanh())
+    };
     let loss = -masked_means(&q, &b.live);
     if pre_tanh_penalty > 0.0 { loss + masked_means(&pre_tanh_term(&pre, pre_tanh_penalty), &b.live) } else { loss }
 }
@@ -359,7 +416,11 @@ fn pre_tanh_term(pre: &Tensor, lambda: f64) -> Tensor {
 /// `ddpg.pre_tanh_penalty`'s term (mu^c, FT-COMB's actor).
 pub(crate) fn deterministic_actor_loss(critic: &Mlp, actor: &Mlp, x: &Tensor, pre_tanh_penalty: f64) -> Tensor {
     let pre = actor.forward(x);
-    let loss = -value(critic, x, &pre.tanh()).mean(Kind::Float);
+    let q = {
+        let _frozen = FrozenCritic::new(critic.variables());
+        value(critic, x, &pre.tanh())
+    };
+    let loss = -q.mean(Kind::Float);
     if pre_tanh_penalty > 0.0 { loss + pre_tanh_term(&pre, pre_tanh_penalty).mean(Kind::Float) } else { loss }
 }
 
@@ -392,17 +453,12 @@ impl MemberGroupUpdate {
         // SAFETY: each group's slices are its own members' parts of the stores, disjoint from
         // every other group's; the stores' `Adam`s outlive the scope these groups run in,
         // and nothing else uses the stores until every group is done.
-        unsafe { self.net.critic_vars.iter().for_each(|v| critic_step.step(v)) };
+        unsafe { step_slices(&self.net.critic_vars, critic_step) };
         let la = actor_losses(net, b, &e, self.pre_tanh_penalty);
         weighted_sum(&la, self.weight.as_ref()).backward();
         // SAFETY: as for the critic's step.
-        unsafe { self.net.actor_vars.iter().for_each(|v| actor_step.step(v)) };
-        tch::no_grad(|| {
-            let pairs = self.target.critic_vars.iter().zip(&self.net.critic_vars);
-            for (t, s) in pairs.chain(self.target.actor_vars.iter().zip(&self.net.actor_vars)) {
-                let _ = t.shallow_clone().lerp_(s, tau);
-            }
-        });
+        unsafe { step_slices(&self.net.actor_vars, actor_step) };
+        soft_update_slices(&self.target, &self.net, tau);
         (lc.detach(), la.detach())
     }
 }
@@ -686,6 +742,13 @@ pub(crate) mod test_support {
         r
     }
 
+    /// Three batches of 8 lockstep steps of `views` views.
+    pub fn lockstep_batches(views: usize, seed: u64) -> Vec<Batch> {
+        let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
+        let replay = lockstep_replay(views);
+        (0..3).map(|_| replay.sample(8, None, &mut rng, Device::Cpu).unwrap()).collect()
+    }
+
     /// Sum of |grad| over the variables whose name contains `part`.
     pub fn grad_sum(net: &WorkerNet, part: &str) -> f64 {
         net.named_variables()
@@ -753,9 +816,7 @@ mod tests {
         // moments after a few updates (one worker left out of one of them) as the batched
         // update on one thread, with the members split evenly and unevenly.
         let views = 3;
-        let mut rng = rand::rngs::StdRng::seed_from_u64(11);
-        let replay = lockstep_replay(views);
-        let batches: Vec<Batch> = (0..3).map(|_| replay.sample(8, None, &mut rng, Device::Cpu).unwrap()).collect();
+        let batches = lockstep_batches(views, 11);
         let train = |threads: usize| {
             tch::manual_seed(5);
             let mut w = Workers::new(&spec(), views, Device::Cpu, 1e-3, 1e-3).with_member_threads(threads);
@@ -852,6 +913,38 @@ mod tests {
             (deterministic_actor_loss(c, a, &x, lambda) - deterministic_actor_loss(c, a, &x, 0.0)).double_value(&[]);
         let term = lambda * a.forward(&x).square().mean(Kind::Float).double_value(&[]);
         assert!((added - term).abs() < 1e-5, "mu^c: added {added}, lambda mean u^2 = {term}");
+    }
+
+    #[test]
+    fn an_actor_loss_trains_the_actor_as_before_and_gives_its_critic_no_gradient() {
+        let mut workers = Workers::new(&spec(), 2, Device::Cpu, 1e-3, 1e-3);
+        let mut rng = rand::rngs::StdRng::seed_from_u64(10);
+        let b = lockstep_replay(2).sample(8, None, &mut rng, Device::Cpu).unwrap();
+        let gb = GroupBatch::of_views(&b, &b.reward);
+        let e = workers.encode(&gb);
+        let actor_grads = |w: &Workers| -> Vec<Vec<f32>> {
+            w.net.layers.actor.variables().iter().map(|v| adrl_common::nets::to_vec(&v.grad())).collect()
+        };
+        // The loss as it was written before the critic was frozen, for the reference.
+        let pre = workers.net.layers.actor.forward(&e.detached);
+        (-masked_means(&workers.net.q(&e.detached, &pre.tanh()), &gb.live)).sum(Kind::Float).backward();
+        let reference = actor_grads(&workers);
+        assert!(grad_sum(&workers.net, "critic/q.") > 0.0, "the unfrozen pass reaches the critic");
+        workers.critic_opt.zero_grad();
+        workers.actor_opt.zero_grad();
+        workers.actor_losses(&gb, &e).sum(Kind::Float).backward();
+        assert_eq!(actor_grads(&workers), reference, "the actor's gradient is unchanged");
+        assert_eq!(grad_sum(&workers.net, "critic/q."), 0.0, "the critic's weight gradients were computed");
+        assert!(
+            workers.net.layers.critic.variables().iter().all(|v| v.requires_grad()),
+            "the critic trains again after the actor's pass"
+        );
+        // mu^c's loss alike.
+        let global = GlobalLearner::new(&spec(), spec().feature_dim(), 2, 0.1, Device::Cpu, (1e-3, 1e-3));
+        global.actor_loss(&e.detached.get(0)).backward();
+        let critic_grad: f64 = global.net.critic.variables().iter().map(|v| v.grad().defined() as u8 as f64).sum();
+        assert_eq!(critic_grad, 0.0, "Q^c got a gradient from mu^c's loss");
+        assert!(global.net.actor.variables().iter().all(|v| v.grad().defined()), "mu^c got no gradient");
     }
 
     /// The reason for the penalty: past |u| ~ 9, tanh'(u) is 0 in f32, so a saturated actor

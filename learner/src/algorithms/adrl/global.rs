@@ -2,14 +2,14 @@
 //! update of the global stage, and the global action a^c.
 
 use adrl_common::config::GlobalStage;
-use adrl_common::nets::{NetSpec, WorkerNet, value};
+use adrl_common::nets::{AdamSlices, MemberSlice, NetSpec, WorkerLayers, value};
 use tch::{Device, Kind, Tensor};
 
 use crate::attention::{attention_weights, pooled_state};
 use crate::replay::Batch;
 use crate::training::{
-    Diagnostics, Encoded, GlobalLearner, GroupBatch, IntraOpThreads, Losses, NextView, Workers, critic_losses_to,
-    losses_of, views_of,
+    Diagnostics, Encoded, GlobalLearner, GroupBatch, IntraOpThreads, Losses, NextView, Workers, actor_losses,
+    critic_losses_to, encode, losses_of, on_member_threads, soft_update_slices, step_slices, views_of,
 };
 
 /// The global actor-critic on x_k (eq:pool), g, and the routing of the global stage.
@@ -76,22 +76,26 @@ impl AttentionGlobal {
     /// their gradients to the workers' FC layers; the encoders never get one here.
     /// Returns (x_k [B, D], p [B, N]).
     pub fn pool(
-        net: &WorkerNet,
+        net: &WorkerLayers,
         z: &Tensor,
         live: &Tensor,
         g: &Tensor,
         stage: GlobalStage,
         grad: bool,
     ) -> (Tensor, Tensor) {
-        let run = || {
-            let h = net.layers.actor.hidden(z);
-            let a = net.layers.actor.head(&h).tanh().detach();
-            let f = net.q(z, &a);
-            let x = if stage.pools_actor_hidden() { h } else { z.shallow_clone() };
-            (x, f)
-        };
-        let (x, f) = if grad { run() } else { tch::no_grad(run) };
+        let (x, f) =
+            if grad { Self::pool_inputs(net, z, stage) } else { tch::no_grad(|| Self::pool_inputs(net, z, stage)) };
         Self::pool_of(&x, &f, live, g)
+    }
+
+    /// What eq:pool takes from the workers `net` on z [N, B, F]: x^(w) [N, B, D] and f_w
+    /// [N, B, 1], as `pool` says.
+    fn pool_inputs(net: &WorkerLayers, z: &Tensor, stage: GlobalStage) -> (Tensor, Tensor) {
+        let h = net.actor.hidden(z);
+        let a = net.actor.head(&h).tanh().detach();
+        let f = net.q(z, &a);
+        let x = if stage.pools_actor_hidden() { h } else { z.shallow_clone() };
+        (x, f)
     }
 
     /// eq:pool on the workers' x^(w) [N, B, D] and f_w [N, B, 1]: (x_k [B, D], p [B, N]).
@@ -105,7 +109,7 @@ impl AttentionGlobal {
     /// `PaperActorThroughX` x_k recomputed with its gradient to the workers' actor FC layers.
     fn actor_input(workers: &Workers, e: &Encoded, b: &Batch, g: &Tensor, stage: GlobalStage, x: &Tensor) -> Tensor {
         match stage {
-            GlobalStage::PaperActorThroughX => Self::pool(&workers.net, &e.detached, &b.live, g, stage, true).0,
+            GlobalStage::PaperActorThroughX => Self::pool(&workers.net.layers, &e.detached, &b.live, g, stage, true).0,
             GlobalStage::Paper | GlobalStage::Encoder => x.detach(),
         }
     }
@@ -121,13 +125,19 @@ impl AttentionGlobal {
     ///    gradients.
     ///
     /// The workers' own losses use r^c under the paper routing and r under the encoder one.
+    ///
+    /// With the workers' update spread over threads (`Workers::member_threads`), so is this
+    /// one (`update_member_groups`), except under `PaperActorThroughX`.
     pub fn update(&mut self, workers: &mut Workers, b: &Batch, gamma: f64, tau: f64) -> GlobalLosses {
-        let _threads = IntraOpThreads::set(self.learner.update_threads);
         let stage = self.stage;
         let views = workers.members();
         let worker_reward = if stage.pools_actor_hidden() { &b.reward_c } else { &b.reward };
         let gb = GroupBatch::of_views(b, worker_reward);
         workers.observe_inputs(&gb.obs, None);
+        if workers.member_threads > 1 && stage != GlobalStage::PaperActorThroughX {
+            return self.update_member_groups(workers, b, &gb, gamma, tau);
+        }
+        let _threads = IntraOpThreads::set(self.learner.update_threads);
         workers.critic_opt.zero_grad();
         workers.actor_opt.zero_grad();
         self.learner.critic_opt.zero_grad();
@@ -138,16 +148,9 @@ impl AttentionGlobal {
         // Phase 1: critics.
         let lc = critic_losses_to(&workers.net.layers, &gb, &e, &next.q, gamma);
         let g = self.attention_g();
-        let (x, p) = Self::pool(&workers.net, &e.detached, &b.live, &g, stage, true);
-        let (net, target) = (&self.learner.net, &self.learner.target);
-        let qc = value(&net.critic, &x, &b.action);
-        let y: Tensor = tch::no_grad(|| {
-            let xn_w = if stage.pools_actor_hidden() { &next.hidden } else { &e.z_next };
-            let (xn, _) = Self::pool_of(xn_w, &next.q, &b.next_live, &self.as_pooled(&target.g));
-            let an = adrl_common::nets::policy(&target.actor, &xn);
-            &b.reward_c + (1.0 - &b.terminated) * value(&target.critic, &xn, &an) * gamma
-        });
-        let lgc = (qc - y).square().mean(Kind::Float);
+        let (x, p) = Self::pool(&workers.net.layers, &e.detached, &b.live, &g, stage, true);
+        let xn_w = if stage.pools_actor_hidden() { &next.hidden } else { &e.z_next };
+        let lgc = self.global_critic_loss(&x, b, xn_w, &next.q, gamma);
         (lc.sum(Kind::Float) + &lgc).backward();
         workers.critic_opt.step();
         self.learner.critic_opt.step();
@@ -170,11 +173,115 @@ impl AttentionGlobal {
         }
     }
 
+    /// `update` with the workers spread over `workers.member_threads` groups, each on a
+    /// thread with one libtorch thread, and the global network's part on the calling thread
+    /// beside its own group: in the lockstep stage the actors wait for the global action, so
+    /// the second core is otherwise idle. The same computation in three rounds: (1) each
+    /// group's passes, its critic losses and what eq:pool takes (x^(w), f_w); (2) on the
+    /// calling thread, Q^c's loss on the pooled state, its backward and step, which give
+    /// each group the gradient at its x^(w) and f_w that one backward through both would
+    /// pass it; (3) each group's backward of its losses with those gradients, its critic
+    /// step, actor loss and step, and target update, while the calling thread also trains
+    /// mu^c. Only the order of floating-point sums differs from `update`. Not under
+    /// `PaperActorThroughX`, whose mu^c loss reaches every group's actor layers again.
+    fn update_member_groups(
+        &mut self,
+        workers: &mut Workers,
+        b: &Batch,
+        gb: &GroupBatch,
+        gamma: f64,
+        tau: f64,
+    ) -> GlobalLosses {
+        let (n, groups, stage) = (workers.members(), workers.member_threads, self.stage);
+        let (critic_step, actor_step) =
+            (workers.critic_opt.slices_for_next_step(), workers.actor_opt.slices_for_next_step());
+        let jobs: Vec<JointGroup> = (0..groups)
+            .map(|g| {
+                let (first, end) = (g * n / groups, (g + 1) * n / groups);
+                JointGroup {
+                    net: workers.net.member_slice(first, end - first, true),
+                    target: workers.target.member_slice(first, end - first, false),
+                    batch: gb.members(first, end - first),
+                    pre_tanh_penalty: workers.pre_tanh_penalty,
+                }
+            })
+            .collect();
+        // Round 1.
+        let (passes, ()) = on_member_threads(
+            jobs,
+            |job| {
+                let p = job.passes(gamma, stage);
+                (job, p)
+            },
+            || (),
+        );
+        // Round 2: Q^c on leaves standing for the groups' x^(w) and f_w.
+        self.learner.critic_opt.zero_grad();
+        self.learner.actor_opt.zero_grad();
+        let joined = |part: fn(&GroupPasses) -> &Tensor| {
+            Tensor::cat(&passes.iter().map(|(_, p)| part(p).detach()).collect::<Vec<_>>(), 0)
+        };
+        let x_in = joined(|p| &p.x).set_requires_grad(stage.pools_actor_hidden());
+        let f_in = joined(|p| &p.f).set_requires_grad(true);
+        let (x, p) = Self::pool_of(&x_in, &f_in, &b.live, &self.attention_g());
+        let lgc = self.global_critic_loss(&x, b, &joined(|p| p.next_pooled()), &joined(|p| &p.next.q), gamma);
+        lgc.backward();
+        self.learner.critic_opt.step();
+        let grad_at = |t: &Tensor| {
+            let g = t.grad();
+            if g.defined() { g } else { t.zeros_like() }
+        };
+        let (dx, df) = (grad_at(&x_in), grad_at(&f_in));
+        // Round 3.
+        let mut first = 0;
+        let finishing: Vec<_> = passes
+            .into_iter()
+            .map(|(job, p)| {
+                let k = job.batch.action.size()[0];
+                let at = first;
+                first += k;
+                (job, p, dx.narrow(0, at, k), df.narrow(0, at, k))
+            })
+            .collect();
+        let (losses, lga) = on_member_threads(
+            finishing,
+            |(job, p, dx, df)| job.finish(p, &dx, &df, tau, critic_step, actor_step),
+            || {
+                let lga = self.learner.actor_loss(&x.detach());
+                lga.backward();
+                self.learner.actor_opt.step();
+                self.learner.soft_update_targets(tau);
+                lga
+            },
+        );
+        let (lc, la): (Vec<Tensor>, Vec<Tensor>) = losses.into_iter().unzip();
+        let attention = adrl_common::nets::to_vec(&p.mean_dim(0, false, Kind::Float));
+        GlobalLosses {
+            critic: lgc.double_value(&[]),
+            actor: lga.double_value(&[]),
+            workers: losses_of(&Tensor::cat(&lc, 0), &Tensor::cat(&la, 0)),
+            attention: attention.into_iter().take(n).map(f64::from).collect(),
+        }
+    }
+
+    /// Q^c's TD loss on the pooled state x of batch `b` (eq:critic with r^c, eq:r_c): the
+    /// target pools the target workers' x'^(w) [N, B, D] and Q'^(w) [N, B, 1] at s'.
+    fn global_critic_loss(&self, x: &Tensor, b: &Batch, xn_w: &Tensor, qn_w: &Tensor, gamma: f64) -> Tensor {
+        let (net, target) = (&self.learner.net, &self.learner.target);
+        let qc = value(&net.critic, x, &b.action);
+        let y: Tensor = tch::no_grad(|| {
+            let (xn, _) = Self::pool_of(xn_w, qn_w, &b.next_live, &self.as_pooled(&target.g));
+            let an = adrl_common::nets::policy(&target.actor, &xn);
+            &b.reward_c + (1.0 - &b.terminated) * value(&target.critic, &xn, &an) * gamma
+        });
+        (qc - y).square().mean(Kind::Float)
+    }
+
     /// `Diagnostics` of the global network on the pooled state of a lockstep batch.
     pub fn diagnose(&self, workers: &Workers, b: &Batch, mc: &Tensor) -> Diagnostics {
         tch::no_grad(|| {
             let z = workers.net.features(&views_of(&b.obs));
-            let x = Self::pool(&workers.net, &z, &b.live, &self.attention_g(), self.stage, false).0;
+            let x = Self::pool(&workers.net.layers, &z, &b.live, &self.attention_g(), self.stage, false).0;
             self.learner.diagnose_at(&x, &b.action, mc)
         })
     }
@@ -197,6 +304,72 @@ impl AttentionGlobal {
     }
 }
 
+/// One group of workers in `AttentionGlobal::update_member_groups`: owned views of its
+/// members' parameters and batch, so that it can run on a thread of its own.
+struct JointGroup {
+    net: MemberSlice,
+    target: MemberSlice,
+    batch: GroupBatch,
+    pre_tanh_penalty: f64,
+}
+
+/// A group's passes of round 1, kept for its backward in round 3.
+struct GroupPasses {
+    e: Encoded,
+    next: NextView,
+    stage: GlobalStage,
+    /// The group's critic losses [k].
+    lc: Tensor,
+    /// x^(w) [k, B, D] and f_w [k, B, 1], with their gradients to the group's FC layers.
+    x: Tensor,
+    f: Tensor,
+}
+
+impl GroupPasses {
+    /// What eq:pool takes from the group's targets at s'.
+    fn next_pooled(&self) -> &Tensor {
+        if self.stage.pools_actor_hidden() { &self.next.hidden } else { &self.e.z_next }
+    }
+}
+
+impl JointGroup {
+    fn passes(&self, gamma: f64, stage: GlobalStage) -> GroupPasses {
+        let (net, target) = (&self.net.layers, &self.target.layers);
+        let e = encode(net, target, &self.batch);
+        let next = NextView::of(target, &e.z_next);
+        let lc = critic_losses_to(net, &self.batch, &e, &next.q, gamma);
+        let (x, f) = AttentionGlobal::pool_inputs(net, &e.detached, stage);
+        GroupPasses { e, next, stage, lc, x, f }
+    }
+
+    /// Round 3: the backward of the group's critic losses with Q^c's gradients `dx`, `df` at
+    /// its x^(w) and f_w, the critic step, the actor loss (its gradient adds to round 1's
+    /// at the actor layers) and step, the target update. Returns the losses ([k], [k]).
+    fn finish(
+        self,
+        p: GroupPasses,
+        dx: &Tensor,
+        df: &Tensor,
+        tau: f64,
+        critic_step: AdamSlices,
+        actor_step: AdamSlices,
+    ) -> (Tensor, Tensor) {
+        let carried = (&p.f * df).sum(Kind::Float);
+        let carried = if p.x.requires_grad() { carried + (&p.x * dx).sum(Kind::Float) } else { carried };
+        (p.lc.sum(Kind::Float) + carried).backward();
+        // SAFETY: each group's slices are its own members' parts of the stores, disjoint from
+        // every other group's; the stores' `Adam`s outlive the scope these groups run in,
+        // and nothing else uses the stores until every group is done.
+        unsafe { step_slices(&self.net.critic_vars, critic_step) };
+        let la = actor_losses(&self.net.layers, &self.batch, &p.e, self.pre_tanh_penalty);
+        la.sum(Kind::Float).backward();
+        // SAFETY: as for the critic's step.
+        unsafe { step_slices(&self.net.actor_vars, actor_step) };
+        soft_update_slices(&self.target, &self.net, tau);
+        (p.lc.detach(), la.detach())
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -204,6 +377,15 @@ mod tests {
     use crate::training::test_support::*;
     use adrl_common::nets::{policy, sorted_variables};
     use rand::SeedableRng;
+
+    /// `to`'s networks, targets and Adam moments set to `from`'s.
+    fn copy_global(from: &AttentionGlobal, to: &AttentionGlobal) {
+        tch::no_grad(|| {
+            for ((_, a), (_, b)) in from.learner.named_tensors("g").iter().zip(to.learner.named_tensors("g")) {
+                let _ = b.shallow_clone().copy_(a);
+            }
+        });
+    }
 
     #[test]
     fn the_global_losses_never_reach_the_encoders_and_reach_the_workers_fc_layers_as_routed() {
@@ -215,7 +397,7 @@ mod tests {
             let b = lockstep_replay(views).sample(8, None, &mut rng, Device::Cpu).unwrap();
             // The encoders' output as the joint update gets it: detached.
             let z = workers.net.features(&views_of(&b.obs)).detach();
-            let (x, _) = AttentionGlobal::pool(&workers.net, &z, &b.live, &global.learner.net.g, stage, true);
+            let (x, _) = AttentionGlobal::pool(&workers.net.layers, &z, &b.live, &global.learner.net.g, stage, true);
             let critic = value(&global.learner.net.critic, &x, &b.action).mean(Kind::Float);
             let actor = value(&global.learner.net.critic, &x, &policy(&global.learner.net.actor, &x)).mean(Kind::Float);
             (critic + actor).backward();
@@ -247,12 +429,15 @@ mod tests {
         assert_eq!(global.learner.net.g_values(), g_before, "g is not trained under uniform attention");
         // Neither g of the network nor of its target enters the update: two learners that
         // differ only in g compute the same losses.
+        // Copies, not seeds: other tests draw from libtorch's global generator concurrently.
+        let (base, base_global) =
+            (copy(&workers), AttentionGlobal::new(&spec(), views, 0.1, GlobalStage::Paper, Device::Cpu, (1e-3, 1e-3)));
         let twin = |g: f64| {
-            tch::manual_seed(11);
-            let mut w = Workers::new(&spec(), views, Device::Cpu, 1e-3, 1e-3);
+            let mut w = copy(&base);
             let mut l = AttentionGlobal::new(&spec(), views, g, GlobalStage::Paper, Device::Cpu, (1e-3, 1e-3))
                 .with_uniform_attention(true);
-            let _ = tch::no_grad(|| l.learner.target.g.fill_(-g));
+            copy_global(&base_global, &l);
+            let _ = tch::no_grad(|| (l.learner.net.g.fill_(g), l.learner.target.g.fill_(-g)));
             l.update(&mut w, &b, 0.99, 0.01).critic
         };
         assert_eq!(twin(0.1), twin(3.0));
@@ -295,6 +480,40 @@ mod tests {
     }
 
     #[test]
+    fn the_joint_update_spread_over_member_threads_computes_the_joint_update() {
+        // The same networks, targets and Adam moments (workers' and global) after a few
+        // updates as on one thread, for both routings the threads take; the losses and the
+        // attention alike.
+        let views = 3;
+        let batches = lockstep_batches(views, 12);
+        for stage in [GlobalStage::Paper, GlobalStage::Encoder] {
+            let mut serial = Workers::new(&spec(), views, Device::Cpu, 1e-3, 1e-3);
+            let mut global = AttentionGlobal::new(&spec(), views, 0.1, stage, Device::Cpu, (1e-3, 1e-3));
+            let mut spread = copy(&serial).with_member_threads(2);
+            assert_eq!(spread.member_threads, 2);
+            let mut twin = AttentionGlobal::new(&spec(), views, 0.1, stage, Device::Cpu, (1e-3, 1e-3));
+            copy_global(&global, &twin);
+            for b in &batches {
+                let (one, two) = (global.update(&mut serial, b, 0.99, 0.01), twin.update(&mut spread, b, 0.99, 0.01));
+                let pairs = [(one.critic, two.critic), (one.actor, two.actor)].into_iter();
+                let pairs = pairs.chain(one.attention.iter().copied().zip(two.attention.iter().copied()));
+                let pairs = pairs.chain(
+                    one.workers.iter().zip(&two.workers).flat_map(|(a, b)| [(a.critic, b.critic), (a.actor, b.actor)]),
+                );
+                for (a, b) in pairs {
+                    assert!((a - b).abs() < 1e-5, "{stage:?}: a loss or weight {a} / {b} on two threads");
+                }
+            }
+            let mut tensors = serial.named_tensors("w").into_iter().zip(spread.named_tensors("w")).collect::<Vec<_>>();
+            tensors.extend(global.learner.named_tensors("g").into_iter().zip(twin.learner.named_tensors("g")));
+            for ((name, a), (_, b)) in tensors {
+                let diff = (&a - &b).abs().max().double_value(&[]);
+                assert!(diff < 1e-5, "{stage:?}: {name} differs by {diff} on two threads");
+            }
+        }
+    }
+
+    #[test]
     fn the_global_actor_loss_trains_mu_c_alone_except_under_the_through_x_routing() {
         for stage in [GlobalStage::Paper, GlobalStage::PaperActorThroughX, GlobalStage::Encoder] {
             let views = 2;
@@ -303,7 +522,8 @@ mod tests {
             let mut rng = rand::rngs::StdRng::seed_from_u64(7);
             let b = lockstep_replay(views).sample(8, None, &mut rng, Device::Cpu).unwrap();
             let e = workers.encode(&GroupBatch::of_views(&b, &b.reward_c));
-            let (x, _) = AttentionGlobal::pool(&workers.net, &e.detached, &b.live, &global.learner.net.g, stage, true);
+            let (x, _) =
+                AttentionGlobal::pool(&workers.net.layers, &e.detached, &b.live, &global.learner.net.g, stage, true);
             let xa = AttentionGlobal::actor_input(&workers, &e, &b, &global.learner.net.g, stage, &x);
             deterministic_actor_loss(&global.learner.net.critic, &global.learner.net.actor, &xa, 0.0).backward();
             let actor_fc = grad_sum(&workers.net, "actor/mu.");
