@@ -26,8 +26,14 @@ pub struct CpuShares {
     /// The cores `machine_busy` is a share of: those `/proc/stat` counts, not this thread's
     /// affinity (a pinned tick loop would read 1 of 2).
     pub cores: usize,
-    /// Busy share of all cores (0..=1), from every process on the machine.
+    /// Busy share of all cores (0..=1), from every process on the machine; the
+    /// hypervisor's `steal` included (the guest could not run then either).
     pub machine_busy: Option<f64>,
+    /// Share of all cores' time (0..=1) the hypervisor gave to other guests while this
+    /// machine had work (`/proc/stat`'s steal): on a shared VM, the part of a slow window
+    /// that is not the run's doing. Absent in lines written before it was recorded.
+    #[serde(default)]
+    pub steal: Option<f64>,
     /// Cores' worth taken by this process.
     pub learner: Option<f64>,
     /// Cores' worth taken by the thread that made the marks (the tick loop).
@@ -49,13 +55,21 @@ impl CpuMark {
                 .machine
                 .map(|m| m.cores)
                 .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get())),
-            machine_busy: self.machine.zip(later.machine).and_then(|(a, b)| {
-                let total = b.total.saturating_sub(a.total);
-                (total > 0).then(|| b.busy.saturating_sub(a.busy) as f64 / total as f64)
-            }),
+            machine_busy: self.machine_share(later, |m| m.busy),
+            steal: self.machine_share(later, |m| m.steal),
             learner: per_wall(self.process, later.process),
             tick_loop: per_wall(self.thread, later.thread),
         }
+    }
+}
+
+impl CpuMark {
+    /// The share of all cores' ticks from `self` to `later` that `part` counts.
+    fn machine_share(&self, later: &CpuMark, part: fn(&MachineTicks) -> u64) -> Option<f64> {
+        self.machine.zip(later.machine).and_then(|(a, b)| {
+            let total = b.total.saturating_sub(a.total);
+            (total > 0).then(|| part(&b).saturating_sub(part(&a)) as f64 / total as f64)
+        })
     }
 }
 
@@ -63,6 +77,7 @@ impl CpuMark {
 #[derive(Clone, Copy, Debug, PartialEq)]
 struct MachineTicks {
     busy: u64,
+    steal: u64,
     total: u64,
     cores: usize,
 }
@@ -88,7 +103,7 @@ fn parse_proc_stat(text: &str) -> Option<MachineTicks> {
         .filter(|l| l.strip_prefix("cpu").is_some_and(|n| n.starts_with(|c: char| c.is_ascii_digit())))
         .count()
         .max(1);
-    Some(MachineTicks { busy: total - idle, total, cores })
+    Some(MachineTicks { busy: total - idle, steal: v.get(7).copied().unwrap_or(0), total, cores })
 }
 
 fn machine_ticks() -> Option<MachineTicks> {
@@ -112,8 +127,10 @@ mod tests {
     #[test]
     fn proc_stat_busy_excludes_idle_and_iowait() {
         let text =
-            "cpu  100 5 50 800 20 3 2 0 0 0\ncpu0 50 2 25 400 10 1 1 0 0 0\ncpu1 50 3 25 400 10 2 1 0 0 0\nintr 7\n";
-        assert_eq!(parse_proc_stat(text), Some(MachineTicks { busy: 160, total: 980, cores: 2 }));
+            "cpu  100 5 50 800 20 3 2 40 0 0\ncpu0 50 2 25 400 10 1 1 20 0 0\ncpu1 50 3 25 400 10 2 1 20 0 0\nintr 7\n";
+        assert_eq!(parse_proc_stat(text), Some(MachineTicks { busy: 200, steal: 40, total: 1020, cores: 2 }));
+        // A kernel without the steal column (before 2.6.11) counts none.
+        assert_eq!(parse_proc_stat("cpu 1 2 3 4 5\ncpu0 1 2 3 4 5\n").map(|m| m.steal), Some(0));
         assert_eq!(parse_proc_stat("intr 1 2 3\n"), None);
         assert_eq!(parse_proc_stat("cpu 1 2\n"), None);
     }
@@ -134,5 +151,7 @@ mod tests {
         assert!(learner + 0.02 >= tick_loop, "{s:?}");
         let busy = s.machine_busy.expect("/proc/stat on Linux");
         assert!((0.0..=1.0).contains(&busy), "{s:?}");
+        let steal = s.steal.expect("/proc/stat on Linux");
+        assert!((0.0..=busy).contains(&steal), "{s:?}");
     }
 }

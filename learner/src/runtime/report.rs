@@ -256,8 +256,13 @@ impl Learner {
             .unwrap_or_default();
         let mean_ret = self.recent_returns.iter().sum::<f64>() / self.recent_returns.len().max(1) as f64;
         let live = self.live_mask().count_ones();
+        // A shared VM's slow window, said where it happens (2% and more of all cores).
+        let steal_note = match cpu.steal {
+            Some(s) if s >= 0.02 => format!("; {:.0}% of the CPU stolen by the hypervisor", 100.0 * s),
+            _ => String::new(),
+        };
         eprintln!(
-            "learner: step {}/{} (tick {}) | {} | live {live}/{} | return(last {}) {:.2} | {:.1} ticks/s {:.1} updates/s (waiting for actors {:.0}%, for updates {:.0}%; training {:.0}%) | eps {} | attention {}{diag_note}",
+            "learner: step {}/{} (tick {}) | {} | live {live}/{} | return(last {}) {:.2} | {:.1} ticks/s {:.1} updates/s (waiting for actors {:.0}%, for updates {:.0}%; training {:.0}%{steal_note}) | eps {} | attention {}{diag_note}",
             self.counters.env_steps,
             self.cfg.run.total_steps,
             self.counters.tick,
