@@ -214,38 +214,12 @@ fn update_alone(case: &Case, cfg: &Config, reps: usize) -> Result<([f64; 2], Vec
     let (batch, _, _) = own_batches(&replays, d.batch_size, 1, false, &mut ctx).context("filled replays")?;
     let mut workers =
         Workers::new(&spec, n, tch::Device::Cpu, d.actor_lr, d.critic_lr).with_member_threads(cfg.net.member_threads());
-    let per = |f: &mut dyn FnMut()| -> Result<f64> {
-        let k = 40;
-        for _ in 0..5 {
-            f();
-        }
-        let t0 = Instant::now();
-        for _ in 0..k {
-            f();
-        }
-        Ok(t0.elapsed().as_secs_f64() * 1e3 / k as f64)
-    };
     let mut times = [0.0; 2];
     let mut rows = Vec::new();
-    // As the run updates (its member threads) and, interleaved in the same reps, with every
-    // member on the calling thread: the A/B of `net.learner_parallelism = "members"`.
-    let (threads, mut as_run, mut on_one) = (cfg.net.member_threads(), Vec::new(), Vec::new());
-    for _ in 0..reps.max(1) {
-        for (t, v) in [(threads, &mut as_run), (1, &mut on_one)] {
-            workers.set_member_threads(t);
-            v.push(per(&mut || {
-                workers.update(&batch, d.gamma, d.tau, None);
-            })?);
-        }
-    }
-    workers.set_member_threads(threads);
-    let m = summarise("experiment", &format!("{}: {} update alone", case.what, stage_name(case, 0)), "ms", as_run);
-    times[0] = m.median;
-    rows.push(m);
-    if workers.member_threads > 1 {
-        let what = format!("{}: {} update alone on one thread", case.what, stage_name(case, 0));
-        rows.push(summarise("experiment", &what, "ms", on_one));
-    }
+    let mut workers_update = |w: &mut Workers| {
+        w.update(&batch, d.gamma, d.tau, None);
+    };
+    times[0] = threads_ab(case, 0, reps, &mut workers, &mut workers_update, &mut rows);
     if case.algo == Algo::Adrl {
         let lockstep = synthetic_replay(cfg, shape.obs, n, 0);
         let lb = lockstep.sample(d.batch_size, None, ctx.rng, tch::Device::Cpu).context("filled replay")?;
@@ -258,28 +232,55 @@ fn update_alone(case: &Case, cfg: &Config, reps: usize) -> Result<([f64; 2], Vec
             (d.actor_lr, d.critic_lr),
         );
         global.learner.update_threads = cfg.net.lockstep_threads();
-        // As the run does it (the workers over the member threads) and, interleaved, on the
-        // calling thread alone.
-        let (mut as_run, mut on_one) = (Vec::new(), Vec::new());
-        for _ in 0..reps.max(1) {
-            for (t, v) in [(threads, &mut as_run), (1, &mut on_one)] {
-                workers.set_member_threads(t);
-                v.push(per(&mut || {
-                    global.update(&mut workers, &lb, d.gamma, d.tau);
-                })?);
-            }
-        }
-        workers.set_member_threads(threads);
-        let m = summarise("experiment", &format!("{}: {} update alone", case.what, stage_name(case, 1)), "ms", as_run);
-        times[1] = m.median;
-        rows.push(m);
-        if workers.member_threads > 1 {
-            let what = format!("{}: {} update alone on one thread", case.what, stage_name(case, 1));
-            rows.push(summarise("experiment", &what, "ms", on_one));
-        }
+        let mut joint_update = |w: &mut Workers| {
+            global.update(w, &lb, d.gamma, d.tau);
+        };
+        times[1] = threads_ab(case, 1, reps, &mut workers, &mut joint_update, &mut rows);
     }
     tch::set_num_threads(outer);
     Ok((times, rows))
+}
+
+/// `update` timed as the run does it (the workers over their member threads) and,
+/// interleaved in the same reps, with every member on the calling thread: the A/B of
+/// `net.learner_parallelism = "members"`. Pushes the rows of `stage`; returns the
+/// as-run median (ms per update).
+fn threads_ab(
+    case: &Case,
+    stage: usize,
+    reps: usize,
+    workers: &mut Workers,
+    update: &mut dyn FnMut(&mut Workers),
+    rows: &mut Vec<Measurement>,
+) -> f64 {
+    let threads = workers.member_threads;
+    let mut per = |w: &mut Workers| -> f64 {
+        let k = 40;
+        for _ in 0..5 {
+            update(w);
+        }
+        let t0 = Instant::now();
+        for _ in 0..k {
+            update(w);
+        }
+        t0.elapsed().as_secs_f64() * 1e3 / k as f64
+    };
+    let (mut as_run, mut on_one) = (Vec::new(), Vec::new());
+    for _ in 0..reps.max(1) {
+        for (t, v) in [(threads, &mut as_run), (1, &mut on_one)] {
+            workers.set_member_threads(t);
+            v.push(per(workers));
+        }
+    }
+    workers.set_member_threads(threads);
+    let what = format!("{}: {} update alone", case.what, stage_name(case, stage));
+    let m = summarise("experiment", &what, "ms", as_run);
+    let median = m.median;
+    rows.push(m);
+    if threads > 1 {
+        rows.push(summarise("experiment", &format!("{what} on one thread"), "ms", on_one));
+    }
+    median
 }
 
 /// The same update in PyTorch (`launch/peer/update.py` in the peer's venv), ms per update

@@ -217,21 +217,17 @@ impl Workers {
     /// pieces. Two threads of intra-op parallelism meet at every kernel, so an actor holding
     /// one core stalls both; here it delays one group (docs/bench.md).
     fn update_member_groups(&mut self, b: &GroupBatch, gamma: f64, tau: f64, weight: Option<Tensor>) -> Vec<Losses> {
-        let (n, groups) = (self.members(), self.member_threads);
         let (critic_step, actor_step) = (self.critic_opt.slices_for_next_step(), self.actor_opt.slices_for_next_step());
-        let jobs: Vec<MemberGroupUpdate> = (0..groups)
+        let jobs: Vec<(MemberGroup, Option<Tensor>)> = self
+            .member_groups(b)
+            .into_iter()
             .map(|g| {
-                let (first, end) = (g * n / groups, (g + 1) * n / groups);
-                MemberGroupUpdate {
-                    net: self.net.member_slice(first, end - first, true),
-                    target: self.target.member_slice(first, end - first, false),
-                    batch: b.members(first, end - first),
-                    weight: weight.as_ref().map(|w| w.narrow(0, first as i64, (end - first) as i64)),
-                    pre_tanh_penalty: self.pre_tanh_penalty,
-                }
+                let w = weight.as_ref().map(|w| w.narrow(0, g.first as i64, g.count as i64));
+                (g, w)
             })
             .collect();
-        let (results, ()) = on_member_threads(jobs, |job| job.run(gamma, tau, critic_step, actor_step), || ());
+        let (results, ()) =
+            on_member_threads(jobs, |(g, w)| g.update(w.as_ref(), gamma, tau, critic_step, actor_step), || ());
         let (lc, la): (Vec<Tensor>, Vec<Tensor>) = results.into_iter().unzip();
         losses_of(&Tensor::cat(&lc, 0), &Tensor::cat(&la, 0))
     }
@@ -321,13 +317,13 @@ pub(crate) fn on_member_threads<T: Send, R: Send, A>(
 /// # Safety
 /// As `AdamSlices::step`: the variables are this group's own part of the step's store, and
 /// no other thread steps, reads or writes them meanwhile.
-pub(crate) unsafe fn step_slices(vars: &[Tensor], step: AdamSlices) {
+unsafe fn step_slices(vars: &[Tensor], step: AdamSlices) {
     // SAFETY: the caller's guarantee, variable by variable.
     vars.iter().for_each(|v| unsafe { step.step(v) });
 }
 
 /// The soft target update of one group: its target slices a step of `tau` toward its own.
-pub(crate) fn soft_update_slices(target: &MemberSlice, net: &MemberSlice, tau: f64) {
+fn soft_update_slices(target: &MemberSlice, net: &MemberSlice, tau: f64) {
     tch::no_grad(|| {
         let pairs = target.critic_vars.iter().zip(&net.critic_vars);
         for (t, s) in pairs.chain(target.actor_vars.iter().zip(&net.actor_vars)) {
@@ -396,7 +392,7 @@ impl Drop for FrozenCritic {
 }
 
 /// `Workers::actor_losses` on any layers.
-pub(crate) fn actor_losses(net: &WorkerLayers, b: &GroupBatch, e: &Encoded, pre_tanh_penalty: f64) -> Tensor {
+fn actor_losses(net: &WorkerLayers, b: &GroupBatch, e: &Encoded, pre_tanh_penalty: f64) -> Tensor {
     let pre = net.actor.forward(&e.detached);
     let q = {
         let _frozen = FrozenCritic::new(net.critic.variables());
@@ -432,34 +428,77 @@ fn weighted_sum(losses: &Tensor, weight: Option<&Tensor>) -> Tensor {
     }
 }
 
-/// One group's share of `Workers::update_member_groups`: owned views of its members'
-/// parameters and batch, so that it can run on a thread of its own.
-struct MemberGroupUpdate {
-    net: MemberSlice,
-    target: MemberSlice,
-    batch: GroupBatch,
-    weight: Option<Tensor>,
-    pre_tanh_penalty: f64,
+/// Members `first..first + count` of a `Workers`, for a thread of their own: owned views
+/// of their parameters and their part of a batch (`Workers::member_groups`).
+pub(crate) struct MemberGroup {
+    pub net: MemberSlice,
+    pub target: MemberSlice,
+    pub batch: GroupBatch,
+    pub pre_tanh_penalty: f64,
+    pub first: usize,
+    pub count: usize,
 }
 
-impl MemberGroupUpdate {
-    /// `Workers::update`'s steps on this group: critic loss, its Adam step, actor loss on
-    /// the stepped critic, its Adam step, target update. Returns the losses ([k], [k]).
-    fn run(self, gamma: f64, tau: f64, critic_step: AdamSlices, actor_step: AdamSlices) -> (Tensor, Tensor) {
+impl Workers {
+    /// The members split into `member_threads` contiguous groups, with their parts of `b`.
+    pub(crate) fn member_groups(&self, b: &GroupBatch) -> Vec<MemberGroup> {
+        let (n, groups) = (self.members(), self.member_threads);
+        (0..groups)
+            .map(|g| {
+                let (first, count) = (g * n / groups, (g + 1) * n / groups - g * n / groups);
+                MemberGroup {
+                    net: self.net.member_slice(first, count, true),
+                    target: self.target.member_slice(first, count, false),
+                    batch: b.members(first, count),
+                    pre_tanh_penalty: self.pre_tanh_penalty,
+                    first,
+                    count,
+                }
+            })
+            .collect()
+    }
+}
+
+impl MemberGroup {
+    /// `Workers::update`'s steps on this group: critic loss, then `step_actor` (each
+    /// member's losses weighted by `weight`). Returns the losses ([k], [k]).
+    fn update(
+        self,
+        weight: Option<&Tensor>,
+        gamma: f64,
+        tau: f64,
+        critic_step: AdamSlices,
+        actor_step: AdamSlices,
+    ) -> (Tensor, Tensor) {
         let (net, target, b) = (&self.net.layers, &self.target.layers, &self.batch);
         let e = encode(net, target, b);
         let lc = critic_losses(net, target, b, &e, gamma);
-        weighted_sum(&lc, self.weight.as_ref()).backward();
+        weighted_sum(&lc, weight).backward();
+        let la = self.step_actor(&e, weight, tau, critic_step, actor_step);
+        (lc.detach(), la)
+    }
+
+    /// What follows the backward of the group's critic losses: the critic's Adam step, the
+    /// actor loss on the stepped critic (weighted by `weight`) and its step, the target
+    /// update. Returns the actor losses [k].
+    pub(crate) fn step_actor(
+        &self,
+        e: &Encoded,
+        weight: Option<&Tensor>,
+        tau: f64,
+        critic_step: AdamSlices,
+        actor_step: AdamSlices,
+    ) -> Tensor {
         // SAFETY: each group's slices are its own members' parts of the stores, disjoint from
         // every other group's; the stores' `Adam`s outlive the scope these groups run in,
         // and nothing else uses the stores until every group is done.
         unsafe { step_slices(&self.net.critic_vars, critic_step) };
-        let la = actor_losses(net, b, &e, self.pre_tanh_penalty);
-        weighted_sum(&la, self.weight.as_ref()).backward();
+        let la = actor_losses(&self.net.layers, &self.batch, e, self.pre_tanh_penalty);
+        weighted_sum(&la, weight).backward();
         // SAFETY: as for the critic's step.
         unsafe { step_slices(&self.net.actor_vars, actor_step) };
         soft_update_slices(&self.target, &self.net, tau);
-        (lc.detach(), la.detach())
+        la.detach()
     }
 }
 

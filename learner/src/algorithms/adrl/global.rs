@@ -2,14 +2,14 @@
 //! update of the global stage, and the global action a^c.
 
 use adrl_common::config::GlobalStage;
-use adrl_common::nets::{AdamSlices, MemberSlice, NetSpec, WorkerLayers, value};
+use adrl_common::nets::{AdamSlices, NetSpec, WorkerLayers, value};
 use tch::{Device, Kind, Tensor};
 
 use crate::attention::{attention_weights, pooled_state};
 use crate::replay::Batch;
 use crate::training::{
-    Diagnostics, Encoded, GlobalLearner, GroupBatch, IntraOpThreads, Losses, NextView, Workers, actor_losses,
-    critic_losses_to, encode, losses_of, on_member_threads, soft_update_slices, step_slices, views_of,
+    Diagnostics, Encoded, GlobalLearner, GroupBatch, IntraOpThreads, Losses, MemberGroup, NextView, Workers,
+    critic_losses_to, encode, losses_of, on_member_threads, views_of,
 };
 
 /// The global actor-critic on x_k (eq:pool), g, and the routing of the global stage.
@@ -149,8 +149,7 @@ impl AttentionGlobal {
         let lc = critic_losses_to(&workers.net.layers, &gb, &e, &next.q, gamma);
         let g = self.attention_g();
         let (x, p) = Self::pool(&workers.net.layers, &e.detached, &b.live, &g, stage, true);
-        let xn_w = if stage.pools_actor_hidden() { &next.hidden } else { &e.z_next };
-        let lgc = self.global_critic_loss(&x, b, xn_w, &next.q, gamma);
+        let lgc = self.global_critic_loss(&x, b, next_pool_input(stage, &next, &e.z_next), &next.q, gamma);
         (lc.sum(Kind::Float) + &lgc).backward();
         workers.critic_opt.step();
         self.learner.critic_opt.step();
@@ -192,20 +191,10 @@ impl AttentionGlobal {
         gamma: f64,
         tau: f64,
     ) -> GlobalLosses {
-        let (n, groups, stage) = (workers.members(), workers.member_threads, self.stage);
+        let (n, stage) = (workers.members(), self.stage);
         let (critic_step, actor_step) =
             (workers.critic_opt.slices_for_next_step(), workers.actor_opt.slices_for_next_step());
-        let jobs: Vec<JointGroup> = (0..groups)
-            .map(|g| {
-                let (first, end) = (g * n / groups, (g + 1) * n / groups);
-                JointGroup {
-                    net: workers.net.member_slice(first, end - first, true),
-                    target: workers.target.member_slice(first, end - first, false),
-                    batch: gb.members(first, end - first),
-                    pre_tanh_penalty: workers.pre_tanh_penalty,
-                }
-            })
-            .collect();
+        let jobs = workers.member_groups(gb);
         // Round 1.
         let (passes, ()) = on_member_threads(
             jobs,
@@ -233,14 +222,11 @@ impl AttentionGlobal {
         };
         let (dx, df) = (grad_at(&x_in), grad_at(&f_in));
         // Round 3.
-        let mut first = 0;
         let finishing: Vec<_> = passes
             .into_iter()
             .map(|(job, p)| {
-                let k = job.batch.action.size()[0];
-                let at = first;
-                first += k;
-                (job, p, dx.narrow(0, at, k), df.narrow(0, at, k))
+                let (first, count) = (job.first as i64, job.count as i64);
+                (job, p, dx.narrow(0, first, count), df.narrow(0, first, count))
             })
             .collect();
         let (losses, lga) = on_member_threads(
@@ -304,13 +290,10 @@ impl AttentionGlobal {
     }
 }
 
-/// One group of workers in `AttentionGlobal::update_member_groups`: owned views of its
-/// members' parameters and batch, so that it can run on a thread of its own.
-struct JointGroup {
-    net: MemberSlice,
-    target: MemberSlice,
-    batch: GroupBatch,
-    pre_tanh_penalty: f64,
+/// x'^(w) for eq:pool at s' as `stage` routes it: the target workers' actor hidden layers,
+/// or their encoders' z'.
+fn next_pool_input<'a>(stage: GlobalStage, next: &'a NextView, z_next: &'a Tensor) -> &'a Tensor {
+    if stage.pools_actor_hidden() { &next.hidden } else { z_next }
 }
 
 /// A group's passes of round 1, kept for its backward in round 3.
@@ -328,11 +311,12 @@ struct GroupPasses {
 impl GroupPasses {
     /// What eq:pool takes from the group's targets at s'.
     fn next_pooled(&self) -> &Tensor {
-        if self.stage.pools_actor_hidden() { &self.next.hidden } else { &self.e.z_next }
+        next_pool_input(self.stage, &self.next, &self.e.z_next)
     }
 }
 
-impl JointGroup {
+/// A group of workers in `AttentionGlobal::update_member_groups`'s rounds.
+impl MemberGroup {
     fn passes(&self, gamma: f64, stage: GlobalStage) -> GroupPasses {
         let (net, target) = (&self.net.layers, &self.target.layers);
         let e = encode(net, target, &self.batch);
@@ -357,16 +341,8 @@ impl JointGroup {
         let carried = (&p.f * df).sum(Kind::Float);
         let carried = if p.x.requires_grad() { carried + (&p.x * dx).sum(Kind::Float) } else { carried };
         (p.lc.sum(Kind::Float) + carried).backward();
-        // SAFETY: each group's slices are its own members' parts of the stores, disjoint from
-        // every other group's; the stores' `Adam`s outlive the scope these groups run in,
-        // and nothing else uses the stores until every group is done.
-        unsafe { step_slices(&self.net.critic_vars, critic_step) };
-        let la = actor_losses(&self.net.layers, &self.batch, &p.e, self.pre_tanh_penalty);
-        la.sum(Kind::Float).backward();
-        // SAFETY: as for the critic's step.
-        unsafe { step_slices(&self.net.actor_vars, actor_step) };
-        soft_update_slices(&self.target, &self.net, tau);
-        (p.lc.detach(), la.detach())
+        let la = self.step_actor(&p.e, None, tau, critic_step, actor_step);
+        (p.lc.detach(), la)
     }
 }
 
