@@ -1,9 +1,10 @@
 //! What the ADRL actor and learner processes share.
 //!
-//! - `config`: typed hyper-parameters, the one source of truth (TOML under `configs/`).
+//! - `config`: typed hyper-parameters, the one source of truth (TOML under `configs/`):
+//!   the `adrl-config` crate (serde and TOML only), re-exported here.
 //! - `envs`: the multi-view MuJoCo tasks and frame processing.
 //! - `profile`: what a thread's work costs, phase by phase (CPU and wall).
-pub mod config;
+pub use adrl_config as config;
 pub mod envs;
 pub mod nets;
 pub mod profile;

@@ -37,9 +37,7 @@ use std::fmt::Write;
 use rand::{RngExt, SeedableRng, rngs::StdRng};
 
 /// Tracks in the world: 0-4 train, 5 tests.
-pub const TRACKS: usize = 6;
-pub const TEST_TRACK: usize = 5;
-pub const TRAINING_TRACKS: usize = 5;
+pub use crate::config::car_tracks::{TEST_TRACK, TRACKS, TRAINING_TRACKS};
 /// Distance between the tracks' centres along x: they never overlap.
 const TRACK_SPACING: f64 = 400.0;
 /// Texture resolution: metres per pixel of the track images.

@@ -49,20 +49,7 @@ pub fn key(run_id: &str, what: &str) -> String {
     format!("adrl/{run_id}/{what}")
 }
 
-/// Check an endpoint the way the config and the command line take it: `tcp/HOST:PORT`.
-pub fn check_endpoint(endpoint: &str) -> Result<(), String> {
-    let Some(addr) = endpoint.strip_prefix("tcp/").or_else(|| endpoint.strip_prefix("tls/")) else {
-        return Err(format!(
-            "'{endpoint}' is not a TCP endpoint; write tcp/HOST:PORT (e.g. tcp/0.0.0.0:7447), or tls/HOST:PORT encrypted"
-        ));
-    };
-    match addr.rsplit_once(':') {
-        Some((host, port)) if !host.is_empty() && port.parse::<u16>().is_ok_and(|p| p > 0) => Ok(()),
-        _ => {
-            Err(format!("'{endpoint}' has no HOST:PORT after its scheme; write tcp/HOST:PORT (e.g. tcp/10.0.0.1:7447)"))
-        }
-    }
-}
+pub use crate::config::check_endpoint;
 
 /// TLS on a zenoh session (a `tls/HOST:PORT` endpoint): the learner presents a certificate,
 /// an actor checks it against the CA that signed it. It encrypts and authenticates the

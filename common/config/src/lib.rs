@@ -9,8 +9,32 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
+/// Car-Track's tracks as the config checks `env.track` against them (`envs::car` builds
+/// them): six seeded loops, the last held out for testing.
+pub mod car_tracks {
+    pub const TRACKS: usize = 6;
+    pub const TEST_TRACK: usize = 5;
+    pub const TRAINING_TRACKS: usize = 5;
+}
+
+/// Check an endpoint the way the config and the command line take it: `tcp/HOST:PORT`
+/// (or `tls/HOST:PORT`).
+pub fn check_endpoint(endpoint: &str) -> Result<(), String> {
+    let Some(addr) = endpoint.strip_prefix("tcp/").or_else(|| endpoint.strip_prefix("tls/")) else {
+        return Err(format!(
+            "'{endpoint}' is not a TCP endpoint; write tcp/HOST:PORT (e.g. tcp/0.0.0.0:7447), or tls/HOST:PORT encrypted"
+        ));
+    };
+    match addr.rsplit_once(':') {
+        Some((host, port)) if !host.is_empty() && port.parse::<u16>().is_ok_and(|p| p > 0) => Ok(()),
+        _ => {
+            Err(format!("'{endpoint}' has no HOST:PORT after its scheme; write tcp/HOST:PORT (e.g. tcp/10.0.0.1:7447)"))
+        }
+    }
+}
+
 /// The CPU-sized default run, embedded so `adrl train` works without any file.
-pub const DEFAULT_CONFIG_TOML: &str = include_str!("../../configs/default.toml");
+pub const DEFAULT_CONFIG_TOML: &str = include_str!("../../../configs/default.toml");
 
 /// Largest number of views (cameras) a task offers; also the protocol's actor-id bound.
 pub const MAX_VIEWS: usize = 4;
@@ -529,7 +553,7 @@ pub struct EvalConfig {
 impl EvalConfig {
     /// Car-Track: the track evaluations drive.
     pub fn track(&self) -> usize {
-        self.track.unwrap_or(crate::envs::car::TEST_TRACK)
+        self.track.unwrap_or(crate::car_tracks::TEST_TRACK)
     }
 
     /// The environment settings of an evaluation: training's, on the evaluation track.
@@ -910,20 +934,20 @@ impl Config {
                 format!("env.irrelevant_views must leave one relevant camera: use 0..{}", MAX_VIEWS - 1),
             ),
             (
-                e.track.is_none_or(|t| t < crate::envs::car::TRACKS),
-                format!("env.track must be a track index 0..{} (5 is the test track)", crate::envs::car::TRACKS),
+                e.track.is_none_or(|t| t < crate::car_tracks::TRACKS),
+                format!("env.track must be a track index 0..{} (5 is the test track)", crate::car_tracks::TRACKS),
             ),
             (
-                e.task != Task::CarTrack || e.track != Some(crate::envs::car::TEST_TRACK) || e.train_on_test_track,
+                e.task != Task::CarTrack || e.track != Some(crate::car_tracks::TEST_TRACK) || e.train_on_test_track,
                 format!(
                     "env.track = {} is the held-out test track the evaluations drive: train on 0-{} (or leave env.track out), or set env.train_on_test_track = true if that is meant",
-                    crate::envs::car::TEST_TRACK,
-                    crate::envs::car::TRAINING_TRACKS - 1
+                    crate::car_tracks::TEST_TRACK,
+                    crate::car_tracks::TRAINING_TRACKS - 1
                 ),
             ),
             (
-                ev.track.is_none_or(|t| t < crate::envs::car::TRACKS),
-                format!("eval.track must be a track index 0..{} (5 is the test track)", crate::envs::car::TRACKS),
+                ev.track.is_none_or(|t| t < crate::car_tracks::TRACKS),
+                format!("eval.track must be a track index 0..{} (5 is the test track)", crate::car_tracks::TRACKS),
             ),
         ];
         first_failed(checks)
@@ -980,7 +1004,7 @@ impl Config {
     fn runtime_error(&self) -> Result<(), String> {
         let (r, rt) = (&self.run, &self.runtime);
         if let Some(l) = &rt.listen {
-            crate::protocol::remote::check_endpoint(l).map_err(|e| format!("runtime.listen: {e}"))?;
+            check_endpoint(l).map_err(|e| format!("runtime.listen: {e}"))?;
         }
         let tls_listen = rt.listen.as_deref().is_some_and(|l| l.starts_with("tls/"));
         match (&rt.tls_certificate, &rt.tls_private_key) {
@@ -1121,7 +1145,7 @@ mod tests {
 
     #[test]
     fn every_config_file_loads_and_validates() {
-        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs");
+        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs");
         let mut n = 0;
         for e in std::fs::read_dir(&dir).unwrap().flatten() {
             let p = e.path();
@@ -1136,7 +1160,7 @@ mod tests {
     #[test]
     fn embedded_default_loads_and_paper_config_matches_struct_defaults() {
         Config::load(None, &[]).unwrap();
-        let paper = Config::from_toml(include_str!("../../configs/paper.toml"), "paper.toml").unwrap();
+        let paper = Config::from_toml(include_str!("../../../configs/paper.toml"), "paper.toml").unwrap();
         let defaults = Config::default();
         // The one difference: the paper's scale is a GPU run, the defaults train anywhere.
         assert_eq!(paper.net.device, TrainingDevice::Cuda);
@@ -1282,7 +1306,7 @@ mod tests {
         let err = Config::load(None, &on_test).unwrap_err().to_string();
         assert!(err.contains("env.train_on_test_track") && err.lines().count() == 1, "{err}");
         let meant = [on_test[0].clone(), on_test[1].clone(), "env.train_on_test_track=true".into()];
-        assert_eq!(Config::load(None, &meant).unwrap().env.track, Some(crate::envs::car::TEST_TRACK));
+        assert_eq!(Config::load(None, &meant).unwrap().env.track, Some(crate::car_tracks::TEST_TRACK));
         assert!(Config::load(None, &[on_test[0].clone(), "env.track=4".into()]).is_ok());
     }
 
@@ -1290,7 +1314,7 @@ mod tests {
     fn car_track_evaluates_on_the_test_track_unless_told_otherwise() {
         let c = Config::load(None, &["env.task=car-track".into()]).unwrap();
         assert_eq!(c.env.track, None, "training cycles over the five training tracks");
-        assert_eq!(c.eval.env(&c.env).track, Some(crate::envs::car::TEST_TRACK));
+        assert_eq!(c.eval.env(&c.env).track, Some(crate::car_tracks::TEST_TRACK));
         let c = Config::load(None, &["env.task=car-track".into(), "eval.track=2".into()]).unwrap();
         assert_eq!(c.eval.env(&c.env).track, Some(2));
         let hopper = Config::load(None, &[]).unwrap();
