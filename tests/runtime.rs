@@ -21,7 +21,7 @@ fn keypoint_views_run_both_stages_with_four_actors_and_end_cleanly() {
     );
 }
 
-/// `ddpg.update_during_random = false`: no update while the actor acts at random, updates
+/// `exploration.update_during_random = false`: no update while the actor acts at random, updates
 /// after; true: updates from `warmup` stored steps on. (Counts per tick are not asserted:
 /// the tiny settings ask for `ddpg.updates_per_tick = 0.5`, `tiny_overrides`; the "half
 /// the updates" once thought a finding was that, docs/ladder/README.md.) With `net.input_norm` the
@@ -43,8 +43,8 @@ fn updates_wait_for_the_end_of_the_random_steps_and_input_statistics_are_learnt(
             "net.input_norm=true".into(),
             "ddpg.batch_size=32".into(),
             "ddpg.warmup=50".into(),
-            "ddpg.random_steps=300".into(),
-            format!("ddpg.update_during_random={}", !gate),
+            "exploration.random_steps=300".into(),
+            format!("exploration.update_during_random={}", !gate),
             "run.total_steps=600".into(),
             "run.log_every=100".into(),
         ];

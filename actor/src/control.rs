@@ -1,8 +1,8 @@
 //! What a control message asks of an actor: pure decisions, tested without processes.
 
+use adrl_common::exploration;
 use adrl_common::protocol::{Control, ControlKind, PROTOCOL_VERSION, Stage};
-use rand::{Rng, RngExt};
-use rand_distr::StandardNormal;
+use rand::Rng;
 
 /// Independent-stage reset seed of actor `id`'s `episode`-th episode.
 pub fn independent_seed(base: u64, id: usize, episode: u64) -> u64 {
@@ -59,11 +59,14 @@ pub fn action(c: &Control, id: usize, dim: usize, worker_action: &[f32], noise: 
         Stage::Lockstep => c.action[..dim].to_vec(),
         Stage::Directed => c.actions[id][..dim].to_vec(),
         Stage::Independent if c.random_mask & (1 << id) != 0 => {
-            (0..dim).map(|_| noise.random_range(-1.0f32..=1.0)).collect()
+            let mut a = vec![0.0; dim];
+            exploration::uniform_fill(&mut a, noise);
+            a
         }
         Stage::Independent => {
-            let eps = c.eps[id];
-            worker_action.iter().map(|&a| (a + eps * noise.sample::<f32, _>(StandardNormal)).clamp(-1.0, 1.0)).collect()
+            let mut a = worker_action.to_vec();
+            exploration::add_gaussian_noise(&mut a, c.eps[id], noise);
+            a
         }
     }
 }

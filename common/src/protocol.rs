@@ -96,7 +96,7 @@ pub struct Control {
     /// just joined, or one of their steps was lost).
     pub reset_mask: u32,
     /// Independent stage: actors (bit w) that act uniformly at random this tick instead of
-    /// mu(s) + eps N(0, 1) (the `ddpg.random_steps` warm-up).
+    /// mu(s) + eps N(0, 1) (the `exploration.random_steps` warm-up).
     pub random_mask: u32,
     /// Wall-clock time of the send (ns since the epoch): the actors, idle while they wait
     /// for it, measure the learner -> actor latency.

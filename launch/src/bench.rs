@@ -164,7 +164,7 @@ fn learner_rows(
     let mut ctx = TrainContext { rng: &mut rng, device: tch::Device::Cpu, ticks: 1 };
     let (batch, _, _) = own_batches(&replays, d.batch_size, 1, false, &mut ctx).expect("filled replays");
     let batched = timer.measure(&format!("{label}: 4 workers, one update each, batched"), &mut || {
-        group.update(&batch, d.gamma, d.tau, None);
+        group.update(&batch, cfg.returns.gamma, d.tau, None);
     })?;
     let threaded = threaded_update_rows(label, cfg, &timer, &mut group, &batch)?;
     let mut singles: Vec<Workers> =
@@ -172,7 +172,7 @@ fn learner_rows(
     let one: Vec<GroupBatch> = (0..views).map(|m| batch.member(m)).collect();
     let sequential = timer.measure(&format!("{label}: 4 workers, one update each, one after another"), &mut || {
         for (s, b) in singles.iter_mut().zip(&one) {
-            s.update(b, d.gamma, d.tau, None);
+            s.update(b, cfg.returns.gamma, d.tau, None);
         }
     })?;
     println!(
@@ -207,7 +207,7 @@ fn learner_rows(
         (d.actor_lr, d.critic_lr),
     );
     rows.push(timer.measure(&format!("{label}: ADRL joint update (4 workers + global)"), &mut || {
-        global.update(&mut group, &lb, d.gamma, d.tau);
+        global.update(&mut group, &lb, cfg.returns.gamma, d.tau);
     })?);
     let cost = UpdateCost { one_thread_ms: batched.median, threaded_ms: threaded.first().map(|m| m.median) };
     rows.insert(0, sequential);
@@ -249,12 +249,12 @@ fn threaded_update_rows(
     }
     tch::set_num_threads(threads);
     let intra_op = timer.measure(&format!("{label}: 4 workers, batched, {threads} intra-op threads"), &mut || {
-        group.update(batch, d.gamma, d.tau, None);
+        group.update(batch, cfg.returns.gamma, d.tau, None);
     });
     tch::set_num_threads(1);
     group.set_member_threads(threads as usize);
     let members = timer.measure(&format!("{label}: 4 workers, members on {threads} threads"), &mut || {
-        group.update(batch, d.gamma, d.tau, None);
+        group.update(batch, cfg.returns.gamma, d.tau, None);
     });
     group.set_member_threads(1);
     let (intra_op, members) = (intra_op?, members?);
@@ -290,7 +290,7 @@ fn update_part_rows(
         let t = Instant::now();
         group.critic_opt.zero_grad();
         let e = group.encode(batch);
-        let lc = group.critic_losses(batch, &e, d.gamma).sum(tch::Kind::Float);
+        let lc = group.critic_losses(batch, &e, cfg.returns.gamma).sum(tch::Kind::Float);
         fwd += t.elapsed().as_secs_f64();
         let t = Instant::now();
         lc.backward();

@@ -169,7 +169,7 @@ fn train(case: &Case, cfg: &Config, steps: u64, dir: &Path) -> Result<Trained> {
         format!("run.algo=\"{}\"", case.algo.name()),
         format!("run.total_steps={steps}"),
         format!("run.log_every={log_every}"),
-        "ddpg.random_steps=0".into(),
+        "exploration.random_steps=0".into(),
         format!("ddpg.warmup={}", 2 * cfg.ddpg.batch_size),
         "eval.every_steps=0".into(),
         "runtime.checkpoint_every_ticks=0".into(),
@@ -217,7 +217,7 @@ fn update_alone(case: &Case, cfg: &Config, reps: usize) -> Result<([f64; 2], Vec
     let mut times = [0.0; 2];
     let mut rows = Vec::new();
     let mut workers_update = |w: &mut Workers| {
-        w.update(&batch, d.gamma, d.tau, None);
+        w.update(&batch, cfg.returns.gamma, d.tau, None);
     };
     times[0] = threads_ab(case, 0, reps, &mut workers, &mut workers_update, &mut rows);
     if case.algo == Algo::Adrl {
@@ -233,7 +233,7 @@ fn update_alone(case: &Case, cfg: &Config, reps: usize) -> Result<([f64; 2], Vec
         );
         global.learner.update_threads = cfg.net.lockstep_threads();
         let mut joint_update = |w: &mut Workers| {
-            global.update(w, &lb, d.gamma, d.tau);
+            global.update(w, &lb, cfg.returns.gamma, d.tau);
         };
         times[1] = threads_ab(case, 1, reps, &mut workers, &mut joint_update, &mut rows);
     }

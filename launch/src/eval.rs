@@ -13,7 +13,7 @@ use adrl_learner::evaluation::play_episodes;
 pub use adrl_learner::evaluation::{EpisodeResult, mean_std};
 use adrl_learner::policy::TrainedPolicy;
 use anyhow::{Context, Result, bail};
-use rand::{RngExt, SeedableRng, rngs::StdRng};
+use rand::{SeedableRng, rngs::StdRng};
 use serde::{Deserialize, Serialize};
 
 #[derive(clap::Args, Debug)]
@@ -199,7 +199,11 @@ pub fn evaluate_reference(
     let act = |_: &[Vec<f32>]| -> (Vec<f32>, Vec<f64>) {
         let a = match policy {
             ReferencePolicy::Zero => vec![0.0; dim],
-            ReferencePolicy::Random => (0..dim).map(|_| rng.borrow_mut().random_range(-1.0..=1.0)).collect(),
+            ReferencePolicy::Random => {
+                let mut a = vec![0.0; dim];
+                adrl_common::exploration::uniform_fill(&mut a, &mut *rng.borrow_mut());
+                a
+            }
         };
         (a, Vec::new())
     };

@@ -66,8 +66,8 @@ pub fn modified_reward(reward: f64, deviation_weight: f64, deltas: &[f64], live:
 /// [eps_min, eps_max]. Dividing by the action dimension makes delta a mean squared
 /// per-dimension disagreement (0 when the workers agree, 4 at most for actions in [-1, 1]),
 /// so one scale fits every task. eps^c is the mean of the eps^(w). Before any deviation is
-/// measured, eps^(w) is eps_init, the DDPG level; a step with fewer than two live views has
-/// nobody to deviate from and records nothing, so a run with one view stays at eps_init
+/// measured, eps^(w) is `init` (`exploration.noise_std`, the DDPG level); a step with fewer than
+/// two live views has nobody to deviate from and records nothing, so a run with one view stays at it
 /// (ADRL with N_w = 1 is DDPG), and a transient loss of views keeps the windowed mean.
 #[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
 pub struct ExplorationLevels {
@@ -81,13 +81,18 @@ pub struct ExplorationLevels {
 }
 
 impl ExplorationLevels {
-    pub fn new(workers: usize, action_dim: usize, cfg: &adrl_common::config::AdrlConfig) -> ExplorationLevels {
+    pub fn new(
+        workers: usize,
+        action_dim: usize,
+        cfg: &adrl_common::config::AdrlConfig,
+        init: f64,
+    ) -> ExplorationLevels {
         ExplorationLevels {
             window: cfg.eps_window,
             scale: cfg.eps_scale,
             min: cfg.eps_min,
             max: cfg.eps_max,
-            init: cfg.eps_init,
+            init,
             action_dim: action_dim.max(1),
             history: vec![Default::default(); workers],
         }
@@ -214,11 +219,10 @@ mod tests {
             eps_scale: 1.0,
             eps_min: 0.0,
             eps_max: 1.0,
-            eps_init: 0.3,
             ..Default::default()
         };
         // 2-d actions: eps = mean(delta) / 2.
-        let mut e = ExplorationLevels::new(3, 2, &cfg);
+        let mut e = ExplorationLevels::new(3, 2, &cfg, 0.3);
         assert_eq!(e.eps(0), 0.3);
         e.record(&[0.2, 1.0, 0.0], &[true, true, false]);
         e.record(&[0.4, 1.0, 0.0], &[true, true, false]);
@@ -236,12 +240,11 @@ mod tests {
             eps_scale: 1.0,
             eps_min: 0.05,
             eps_max: 0.5,
-            eps_init: 0.3,
             ..Default::default()
         };
         // A deviation that grows from 0 to 1.5 per dimension (3-d actions) over 100 steps:
         // eps follows it, rising through intermediate values, from eps_min to eps_max.
-        let mut e = ExplorationLevels::new(2, 3, &cfg);
+        let mut e = ExplorationLevels::new(2, 3, &cfg, 0.3);
         let mut seen = Vec::new();
         for k in 0..100 {
             let d = 3.0 * 1.5 * k as f64 / 99.0;
@@ -259,7 +262,7 @@ mod tests {
         }
         assert!((e.eps(0) - 0.1).abs() < 1e-9, "{}", e.eps(0));
         // One live view: no deviation, nothing recorded, eps stays at the DDPG level.
-        let mut one = ExplorationLevels::new(2, 3, &cfg);
+        let mut one = ExplorationLevels::new(2, 3, &cfg, 0.3);
         for _ in 0..50 {
             one.record(&deviations(&[vec![0.9; 3], vec![-0.9; 3]], &[true, false]), &[true, false]);
         }

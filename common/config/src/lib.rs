@@ -45,6 +45,8 @@ pub struct Config {
     pub run: RunConfig,
     pub env: EnvConfig,
     pub net: NetConfig,
+    pub returns: ReturnsConfig,
+    pub exploration: ExplorationConfig,
     pub ddpg: DdpgConfig,
     pub adrl: AdrlConfig,
     pub ppo: PpoConfig,
@@ -430,11 +432,61 @@ impl NetConfig {
     }
 }
 
+/// What every method maximises: the discounted return.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ReturnsConfig {
+    /// The discount of every method's returns (the critics' targets, GAE, the Monte-Carlo
+    /// returns the diagnostics compare Q with).
+    pub gamma: f64,
+}
+
+impl Default for ReturnsConfig {
+    fn default() -> Self {
+        ReturnsConfig { gamma: 0.99 }
+    }
+}
+
+/// How every off-policy method explores (DDPG, D3PG, ACT-*, FT-COMB, ADRL), in the actor
+/// process and in the learner's central inference alike: the first `random_steps` act
+/// uniformly at random, then a = mu(s) + eps N(0, 1), clamped to [-1, 1], with eps =
+/// `noise_std` (ADRL: eps^(w) of its deviation rule, `noise_std` until one is measured).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ExplorationConfig {
+    /// eps of the DDPG-style methods; ADRL's eps^(w) before any deviation has been
+    /// measured and with fewer than two live views.
+    pub noise_std: f64,
+    /// The first this many environment steps act uniformly at random (warm-up data).
+    pub random_steps: u64,
+    /// Whether the networks may train while the actors still act at random (the first
+    /// `random_steps`). false: the first update waits for the end of the random steps
+    /// (and for `ddpg.warmup` stored transitions), so no network trains for thousands of
+    /// updates on data its policy never produced; true: only `ddpg.warmup` gates them (the
+    /// behaviour of the runs before 2026-12-20).
+    pub update_during_random: bool,
+}
+
+impl Default for ExplorationConfig {
+    fn default() -> Self {
+        ExplorationConfig { noise_std: 0.3, random_steps: 0, update_during_random: true }
+    }
+}
+
+/// Keys that moved to another section, as (old, new). A run folder written before the move
+/// (an archive, a run to resume) is read with each old key under its new name; a `--set`
+/// of an old key is refused with the new name.
+pub const MOVED_KEYS: [(&str, &str); 4] = [
+    ("ddpg.gamma", "returns.gamma"),
+    ("adrl.eps_init", "exploration.noise_std"),
+    ("ddpg.random_steps", "exploration.random_steps"),
+    ("ddpg.update_during_random", "exploration.update_during_random"),
+];
+
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct DdpgConfig {
     pub replay_capacity: usize,
-    pub gamma: f64,
     pub actor_lr: f64,
     pub critic_lr: f64,
     pub batch_size: usize,
@@ -444,14 +496,6 @@ pub struct DdpgConfig {
     pub warmup: usize,
     /// Gradient updates per network per environment tick.
     pub updates_per_tick: f64,
-    /// The first this many environment steps act uniformly at random (warm-up data).
-    pub random_steps: u64,
-    /// Whether the networks may train while the actors still act at random (the first
-    /// `random_steps`). false: the first update waits for the end of the random steps
-    /// (and for `warmup` stored transitions), so no network trains for thousands of updates
-    /// on data its policy never produced; true: only `warmup` gates them (the behaviour of
-    /// the runs before 2026-12-20).
-    pub update_during_random: bool,
     /// lambda of lambda * mean(u^2) over a deterministic actor's pre-tanh outputs u, added
     /// to its loss: every DDPG-family actor (DDPG, D3PG, the workers of ACT-* and ADRL,
     /// ADRL's mu^c, FT-COMB's actor). 0 is the paper's DDPG. Why it exists: Adam divides
@@ -483,14 +527,11 @@ pub struct AdrlConfig {
     pub eps_scale: f64,
     pub eps_min: f64,
     pub eps_max: f64,
-    /// eps before any deviation has been measured, with fewer than two live views, and the
-    /// fixed level of the DDPG-style baselines.
-    pub eps_init: f64,
     /// How the global stage trains the workers: "paper", "paper-actor-through-x" or
     /// "encoder" (see `GlobalStage`).
     pub global_stage: GlobalStage,
     /// The global network's warm-up: its first this many lockstep steps act uniformly at
-    /// random (0: none, the paper's). `ddpg.random_steps` gives the workers' replays their
+    /// random (0: none, the paper's). `exploration.random_steps` gives the workers' replays their
     /// random-action cover; the global replay only ever holds lockstep steps, which come
     /// after it, so without this mu^c's critic sees nothing but its own first policy.
     pub global_random_steps: u64,
@@ -673,15 +714,12 @@ impl Default for DdpgConfig {
     fn default() -> Self {
         DdpgConfig {
             replay_capacity: 100_000,
-            gamma: 0.99,
             actor_lr: 1e-4,
             critic_lr: 1e-3,
             batch_size: 32,
             tau: 0.001,
             warmup: 1000,
             updates_per_tick: 1.0,
-            random_steps: 0,
-            update_during_random: true,
             pre_tanh_penalty: 0.0,
         }
     }
@@ -699,7 +737,6 @@ impl Default for AdrlConfig {
             eps_scale: 1.0,
             eps_min: 0.05,
             eps_max: 0.5,
-            eps_init: 0.3,
             global_stage: GlobalStage::Paper,
             global_random_steps: 0,
             attention: AttentionMode::Learned,
@@ -784,6 +821,9 @@ pub struct ConfigError(pub String);
 impl Config {
     /// Parse TOML text (unknown keys and wrong types are errors), then validate ranges.
     pub fn from_toml(text: &str, origin: &str) -> Result<Config, ConfigError> {
+        if let Some(moved) = with_moved_keys_renamed(text) {
+            return Config::from_toml(&moved, origin);
+        }
         let cfg: Config = toml::from_str(text).map_err(|e| {
             let msg = e.message().trim().to_string();
             let at = e
@@ -875,7 +915,7 @@ impl Config {
         v.at_least("net.lockstep_update_threads", n.lockstep_update_threads, 0);
         v.positive("ddpg.actor_lr", d.actor_lr);
         v.positive("ddpg.critic_lr", d.critic_lr);
-        v.in_unit("ddpg.gamma", d.gamma);
+        v.in_unit("returns.gamma", self.returns.gamma);
         v.in_unit("ddpg.tau", d.tau);
         v.at_least("ddpg.batch_size", d.batch_size, 1);
         v.non_negative("ddpg.updates_per_tick", d.updates_per_tick);
@@ -889,7 +929,7 @@ impl Config {
         v.non_negative("adrl.eps_scale", a.eps_scale);
         v.non_negative("adrl.eps_min", a.eps_min);
         v.non_negative("adrl.eps_max", a.eps_max);
-        v.non_negative("adrl.eps_init", a.eps_init);
+        v.non_negative("exploration.noise_std", self.exploration.noise_std);
         v.at_least("ppo.rollout_steps", p.rollout_steps, 1);
         v.at_least("ppo.epochs", p.epochs, 1);
         v.at_least("ppo.minibatch_size", p.minibatch_size, 1);
@@ -1118,10 +1158,35 @@ fn key_at(text: &str, offset: usize) -> Option<String> {
     })
 }
 
+/// `text` with every key of [`MOVED_KEYS`] under its new name, if it has any (and the new
+/// name is not set too); None when nothing moved or the text is not TOML (the caller
+/// reports that).
+fn with_moved_keys_renamed(text: &str) -> Option<String> {
+    let mut doc: toml::Table = text.parse().ok()?;
+    let mut moved = false;
+    for (old, new) in MOVED_KEYS {
+        let (old_section, old_key) = old.split_once('.').expect("section.key");
+        let (new_section, new_key) = new.split_once('.').expect("section.key");
+        let Some(value) = doc.get_mut(old_section).and_then(|t| t.as_table_mut()).and_then(|t| t.remove(old_key))
+        else {
+            continue;
+        };
+        moved = true;
+        let target = doc.entry(new_section).or_insert_with(|| toml::Value::Table(toml::Table::new()));
+        if let Some(t) = target.as_table_mut() {
+            t.entry(new_key).or_insert(value);
+        }
+    }
+    moved.then(|| toml::to_string(&doc).expect("a parsed table serialises"))
+}
+
 fn apply_override(doc: &mut toml::Table, ov: &str) -> Result<(), ConfigError> {
     let (key, value) = ov.split_once('=').ok_or_else(|| {
         ConfigError(format!("--set '{ov}': expected section.key=value, e.g. --set ddpg.batch_size=64"))
     })?;
+    if let Some((old, new)) = MOVED_KEYS.iter().find(|(old, _)| *old == key.trim()) {
+        return Err(ConfigError(format!("--set '{ov}': {old} is now {new}; write --set {new}={}", value.trim())));
+    }
     let value: toml::Value = match format!("v = {value}").parse::<toml::Table>() {
         Ok(mut t) => t.remove("v").expect("just inserted"),
         Err(_) => toml::Value::String(value.to_string()),
@@ -1142,6 +1207,35 @@ fn apply_override(doc: &mut toml::Table, ov: &str) -> Result<(), ConfigError> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_config_written_before_keys_moved_is_read_with_them_in_their_new_place() {
+        let old = "[ddpg]\ngamma = 0.95\nrandom_steps = 700\nupdate_during_random = false\nbatch_size = 64\n[adrl]\neps_init = 0.1\n";
+        let c = Config::from_toml(old, "old.toml").unwrap();
+        assert_eq!((c.returns.gamma, c.exploration.noise_std), (0.95, 0.1));
+        assert_eq!(
+            (c.exploration.random_steps, c.exploration.update_during_random, c.ddpg.batch_size),
+            (700, false, 64)
+        );
+        // The new name wins where a file has both (a --set over an old file).
+        let both = format!("{old}[returns]\ngamma = 0.9\n");
+        assert_eq!(Config::from_toml(&both, "both.toml").unwrap().returns.gamma, 0.9);
+        // Written again, it has the new keys alone.
+        let again = c.to_toml();
+        assert!(again.contains("[exploration]") && !again.contains("eps_init"), "{again}");
+        assert_eq!(Config::from_toml(&again, "again.toml").unwrap(), c);
+    }
+
+    #[test]
+    fn a_set_of_a_moved_key_names_its_new_place() {
+        let err = Config::load(None, &["adrl.eps_init=0.2".into()]).unwrap_err().to_string();
+        assert!(
+            err.contains("adrl.eps_init is now exploration.noise_std; write --set exploration.noise_std=0.2"),
+            "{err}"
+        );
+        let c = Config::load(None, &["exploration.noise_std=0.2".into()]).unwrap();
+        assert_eq!(c.exploration.noise_std, 0.2);
+    }
 
     #[test]
     fn every_config_file_loads_and_validates() {

@@ -21,7 +21,7 @@ impl UpdateRule for NStepPolicyGradient {
             minibatch: None,
             lr: a.lr,
             clip: None,
-            gamma: cfg.ddpg.gamma,
+            gamma: cfg.returns.gamma,
             gae_lambda: 1.0,
             value_coef: a.value_coef,
             entropy_coef: a.entropy_coef,

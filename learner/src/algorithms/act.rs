@@ -7,13 +7,14 @@
 use std::collections::{BTreeMap, HashMap};
 
 use adrl_common::config::Config;
+use adrl_common::exploration::add_gaussian_noise;
 use adrl_common::nets::FeatureSource;
 use adrl_common::protocol::Stage;
 use anyhow::{Result, bail};
 use rand::rngs::StdRng;
 use tch::Tensor;
 
-use super::off_policy::{Bookkeeping, DIAGNOSTIC_BATCH, add_noise, lockstep_batch, lockstep_summary, push_lockstep};
+use super::off_policy::{Bookkeeping, DIAGNOSTIC_BATCH, lockstep_batch, lockstep_summary, push_lockstep};
 use super::{
     ActingPolicy, ActorPlan, BuildContext, Checkpointed, Learn, Lockstep, LockstepAction, LockstepStep, LockstepStored,
     LogWindow, Method, MethodKind, Reporting, Stages, TrainContext, plans,
@@ -77,7 +78,7 @@ impl Lockstep for Act {
     fn lockstep_action(&mut self, step: &LockstepStep, rng: &mut StdRng) -> LockstepAction {
         let reports = step.view_reports(self.workers.members(), self.book.replays[0].action_dim);
         let mut action = (self.rule)(&reports.worker_actions, &step.live);
-        add_noise(&mut action, self.cfg.adrl.eps_init, rng);
+        add_gaussian_noise(&mut action, self.cfg.exploration.noise_std as f32, rng);
         LockstepAction { action, attention: Vec::new() }
     }
 }
@@ -88,7 +89,8 @@ impl Learn for Act {
         let mut done = 0;
         for _ in 0..self.book.clock.tick(d.updates_per_tick, ctx.ticks) {
             let Some(batch) = lockstep_batch(&self.book.replays[0], &self.cfg, ctx) else { continue };
-            let losses = self.workers.update(&GroupBatch::of_views(&batch, &batch.reward), d.gamma, d.tau, None);
+            let losses =
+                self.workers.update(&GroupBatch::of_views(&batch, &batch.reward), self.cfg.returns.gamma, d.tau, None);
             for (w, l) in losses.iter().enumerate() {
                 self.book.losses.insert(format!("worker{w}_critic"), l.critic);
                 self.book.losses.insert(format!("worker{w}_actor"), l.actor);
@@ -149,7 +151,7 @@ impl Checkpointed for Act {
 
 impl Reporting for Act {
     fn log_window(&mut self) -> LogWindow {
-        self.book.window(self.cfg.adrl.eps_init, self.workers.members(), true)
+        self.book.window(self.cfg.exploration.noise_std, self.workers.members(), true)
     }
 
     fn summary_fields(&self) -> serde_json::Map<String, serde_json::Value> {

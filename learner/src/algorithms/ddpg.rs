@@ -56,7 +56,7 @@ impl Stages for Ddpg {
 
     /// A fixed exploration level (the deviation-driven one is ADRL's).
     fn exploration(&self, _actor: usize) -> f64 {
-        self.cfg.adrl.eps_init
+        self.cfg.exploration.noise_std
     }
 
     /// One stage and a fixed eps for the whole run.
@@ -88,7 +88,7 @@ impl Learn for Ddpg {
             let Some(batch) = Replay::sample_union(&self.book.replays, d.batch_size, ctx.rng, ctx.device) else {
                 continue;
             };
-            let l = self.learner.update(&GroupBatch::of_own(&[batch]), d.gamma, d.tau, None)[0];
+            let l = self.learner.update(&GroupBatch::of_own(&[batch]), self.cfg.returns.gamma, d.tau, None)[0];
             self.book.losses.insert("critic".into(), l.critic);
             self.book.losses.insert("actor".into(), l.actor);
             done += 1;
@@ -141,13 +141,13 @@ impl Checkpointed for Ddpg {
 
 impl Reporting for Ddpg {
     fn log_window(&mut self) -> LogWindow {
-        self.book.window(self.cfg.adrl.eps_init, self.book.replays.len(), false)
+        self.book.window(self.cfg.exploration.noise_std, self.book.replays.len(), false)
     }
 
     fn summary_fields(&self) -> serde_json::Map<String, serde_json::Value> {
         let r = &self.book.replays;
         let mut m = serde_json::Map::new();
-        m.insert("eps".into(), serde_json::json!(vec![self.cfg.adrl.eps_init; r.len()]));
+        m.insert("eps".into(), serde_json::json!(vec![self.cfg.exploration.noise_std; r.len()]));
         m.insert("worker_replay_sizes".into(), serde_json::json!(r.iter().map(|r| r.len()).collect::<Vec<_>>()));
         m.insert("bytes_per_worker_arrival".into(), serde_json::json!(r[0].bytes_per_arrival()));
         m

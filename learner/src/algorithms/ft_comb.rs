@@ -6,13 +6,14 @@
 use std::collections::{BTreeMap, HashMap};
 
 use adrl_common::config::Config;
+use adrl_common::exploration::add_gaussian_noise;
 use adrl_common::nets::FeatureSource;
 use adrl_common::protocol::Stage;
 use anyhow::Result;
 use rand::rngs::StdRng;
 use tch::Tensor;
 
-use super::off_policy::{Bookkeeping, DIAGNOSTIC_BATCH, add_noise, lockstep_batch, lockstep_summary, push_lockstep};
+use super::off_policy::{Bookkeeping, DIAGNOSTIC_BATCH, lockstep_batch, lockstep_summary, push_lockstep};
 use super::{
     ActingPolicy, ActorPlan, BuildContext, Checkpointed, Learn, Lockstep, LockstepAction, LockstepStep, LockstepStored,
     LogWindow, Method, MethodKind, Reporting, Stages, TrainContext, plans,
@@ -83,7 +84,7 @@ impl Lockstep for FtComb {
     fn lockstep_action(&mut self, step: &LockstepStep, rng: &mut StdRng) -> LockstepAction {
         let r = step.view_reports(self.encoders.members(), self.book.replays[0].action_dim);
         let mut action = act(&self.net, &r.features, &step.live);
-        add_noise(&mut action, self.cfg.adrl.eps_init, rng);
+        add_gaussian_noise(&mut action, self.cfg.exploration.noise_std as f32, rng);
         LockstepAction { action, attention: Vec::new() }
     }
 }
@@ -94,7 +95,7 @@ impl Learn for FtComb {
         let mut done = 0;
         for _ in 0..self.book.clock.tick(d.updates_per_tick, ctx.ticks) {
             let Some(batch) = lockstep_batch(&self.book.replays[0], &self.cfg, ctx) else { continue };
-            let l = update(&mut self.net, &mut self.encoders, &batch, d.gamma, d.tau);
+            let l = update(&mut self.net, &mut self.encoders, &batch, self.cfg.returns.gamma, d.tau);
             self.book.losses.insert("critic".into(), l.critic);
             self.book.losses.insert("actor".into(), l.actor);
             done += 1;
@@ -154,7 +155,7 @@ impl Checkpointed for FtComb {
 
 impl Reporting for FtComb {
     fn log_window(&mut self) -> LogWindow {
-        self.book.window(self.cfg.adrl.eps_init, self.encoders.members(), true)
+        self.book.window(self.cfg.exploration.noise_std, self.encoders.members(), true)
     }
 
     fn summary_fields(&self) -> serde_json::Map<String, serde_json::Value> {

@@ -161,7 +161,7 @@ impl BuildContext<'_> {
     /// A replay memory of `views` views at `ddpg.replay_capacity`.
     pub fn replay(&self, views: usize) -> Replay {
         Replay::new(views, self.task.obs, self.cfg.env.frame_stack, self.task.action_dim, self.cfg.ddpg.replay_capacity)
-            .with_discount(self.cfg.ddpg.gamma)
+            .with_discount(self.cfg.returns.gamma)
     }
 }
 

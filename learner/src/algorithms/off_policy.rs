@@ -6,7 +6,6 @@ use std::collections::{BTreeMap, HashMap};
 
 use adrl_common::config::Config;
 use anyhow::{Result, bail};
-use rand::rngs::StdRng;
 use tch::Tensor;
 
 use super::{LockstepStep, LogWindow, Replies, TrainContext};
@@ -122,14 +121,6 @@ pub fn push_lockstep(replay: &mut Replay, step: &LockstepStep, reward_c: f64) {
         reward: step.reward as f32,
         reward_c: reward_c as f32,
     });
-}
-
-/// a + eps N(0, 1), clipped to the action range.
-pub fn add_noise(a: &mut [f32], eps: f64, rng: &mut StdRng) {
-    for x in a.iter_mut() {
-        let n: f32 = rand::RngExt::sample(rng, rand_distr::StandardNormal);
-        *x = (*x + eps as f32 * n).clamp(-1.0, 1.0);
-    }
 }
 
 /// A training batch of a lockstep replay once it holds `ddpg.warmup` steps.

@@ -19,7 +19,7 @@ impl UpdateRule for ClippedSurrogate {
             minibatch: Some(p.minibatch_size),
             lr: p.lr,
             clip: Some(p.clip),
-            gamma: cfg.ddpg.gamma,
+            gamma: cfg.returns.gamma,
             gae_lambda: p.gae_lambda,
             value_coef: p.value_coef,
             entropy_coef: p.entropy_coef,

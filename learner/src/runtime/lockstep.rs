@@ -128,8 +128,8 @@ impl Learner {
             let Trainee { method, rng } = &mut *t;
             let mut next = method.lockstep_role()?.lockstep_action(&step, rng);
             if self.warming_up() {
-                // The ddpg.random_steps warm-up: a uniformly random action for everyone.
-                next.action.iter_mut().for_each(|a| *a = rand::RngExt::random_range(rng, -1.0f32..=1.0));
+                // The exploration.random_steps warm-up: a uniformly random action for everyone.
+                adrl_common::exploration::uniform_fill(&mut next.action, rng);
             }
             next
         };

@@ -416,16 +416,16 @@ impl Learner {
         Ok(())
     }
 
-    /// The first `ddpg.random_steps` environment steps act uniformly at random.
+    /// The first `exploration.random_steps` environment steps act uniformly at random.
     fn warming_up(&self) -> bool {
-        self.counters.env_steps < self.cfg.ddpg.random_steps
+        self.counters.env_steps < self.cfg.exploration.random_steps
     }
 
-    /// No update is due yet: the actors still act at random (`ddpg.random_steps`) and
-    /// `ddpg.update_during_random` is false. The on-policy methods, whose actions are never
+    /// No update is due yet: the actors still act at random (`exploration.random_steps`) and
+    /// `exploration.update_during_random` is false. The on-policy methods, whose actions are never
     /// random, train from the start.
     fn updates_wait_for_the_policy(&self) -> Result<bool> {
-        if self.cfg.ddpg.update_during_random || !self.warming_up() {
+        if self.cfg.exploration.update_during_random || !self.warming_up() {
             return Ok(false);
         }
         Ok(lock(&self.trainee)?.method.stage() != Stage::Directed)
@@ -605,7 +605,7 @@ impl Learner {
     /// The updates due on the ticks since the last hand-over go to the training thread.
     fn hand_over(&mut self) -> Result<()> {
         let (ticks, before) = (std::mem::take(&mut self.untrained_ticks), self.counters.updates);
-        // `ddpg.update_during_random = false`: ticks that acted at random owe no updates.
+        // `exploration.update_during_random = false`: ticks that acted at random owe no updates.
         let ticks = if self.updates_wait_for_the_policy()? { 0 } else { ticks };
         let every = self.cfg.runtime.param_every_updates;
         self.trainer.as_mut().context("the training thread is not running")?.start(ticks, before, every)

@@ -15,6 +15,7 @@ pub mod global;
 use std::collections::{BTreeMap, HashMap};
 
 use adrl_common::config::{AttentionMode, Config, GlobalStage};
+use adrl_common::exploration::add_gaussian_noise;
 use adrl_common::nets::FeatureSource;
 use adrl_common::protocol::Stage;
 use anyhow::{Result, bail};
@@ -22,7 +23,7 @@ use rand::rngs::StdRng;
 use serde::{Deserialize, Serialize};
 use tch::Tensor;
 
-use super::off_policy::{add_noise, own_batches, push_lockstep, push_own_steps};
+use super::off_policy::{own_batches, push_lockstep, push_own_steps};
 use super::{
     ActingPolicy, ActorPlan, BuildContext, Checkpointed, Learn, Lockstep, LockstepAction, LockstepStep, LockstepStored,
     LogWindow, Method, MethodKind, OwnEpisodes, Replies, Reporting, Stages, TickProgress, TrainContext, plans,
@@ -91,7 +92,7 @@ impl MethodKind for Adrl {
             global_replay: ctx.replay(views),
             state: AdrlState {
                 position: schedule.position(0),
-                exploration: ExplorationLevels::new(views, ctx.task.action_dim, &cfg.adrl),
+                exploration: ExplorationLevels::new(views, ctx.task.action_dim, &cfg.adrl, cfg.exploration.noise_std),
                 update_budget: 0.0,
                 global_actions: 0,
             },
@@ -137,7 +138,7 @@ impl Adrl {
             && self.global_replay.len() >= d.warmup
             && let Some(batch) = self.global_replay.sample(d.batch_size, None, ctx.rng, ctx.device)
         {
-            let l = self.global.update(&mut self.workers, &batch, d.gamma, d.tau);
+            let l = self.global.update(&mut self.workers, &batch, self.cfg.returns.gamma, d.tau);
             self.losses.insert("global_critic".into(), l.critic);
             self.losses.insert("global_actor".into(), l.actor);
             for (w, wl) in l.workers.iter().enumerate() {
@@ -150,7 +151,7 @@ impl Adrl {
         let Some((batch, active, _)) = own_batches(&self.worker_replays, d.batch_size, d.warmup, false, ctx) else {
             return false;
         };
-        let losses = self.workers.update(&batch, d.gamma, d.tau, Some(&active));
+        let losses = self.workers.update(&batch, self.cfg.returns.gamma, d.tau, Some(&active));
         for (w, l) in losses.iter().enumerate().filter(|(w, _)| active[*w]) {
             self.losses.insert(format!("worker{w}_critic"), l.critic);
             self.losses.insert(format!("worker{w}_actor"), l.actor);
@@ -241,7 +242,7 @@ impl Lockstep for Adrl {
             // The global network's warm-up (adrl.global_random_steps).
             action.iter_mut().for_each(|a| *a = rand::RngExt::random_range(rng, -1.0f32..=1.0));
         } else {
-            add_noise(&mut action, self.state.exploration.eps_global(), rng);
+            add_gaussian_noise(&mut action, self.state.exploration.eps_global() as f32, rng);
         }
         self.state.global_actions += 1;
         for (acc, pw) in self.attention_sum.iter_mut().zip(&p) {
