@@ -750,20 +750,31 @@ struct SystemCase {
 }
 
 impl SystemCase {
-    /// (label suffix, run-id tag, the variant's override).
-    fn variant_args(&self, default: &Config) -> (&'static str, &'static str, Option<&'static str>) {
+    /// (label suffix, run-id tag).
+    fn variant_args(&self, default: &Config) -> (&'static str, &'static str) {
         match self.variant {
-            None => ("", "", None),
-            Some(Variant::OneThread) => (", 1 learner thread(s)", "-t1", Some("net.learner_threads=1")),
+            None => ("", ""),
+            Some(Variant::OneThread) => (", 1 learner thread(s)", "-t1"),
             Some(Variant::OtherParallelism) => match default.net.learner_parallelism {
-                LearnerParallelism::Members => {
-                    (", intra-op threads", "-intra-op", Some("net.learner_parallelism=\"intra-op\""))
-                }
-                LearnerParallelism::IntraOp => {
-                    (", members on threads", "-members", Some("net.learner_parallelism=\"members\""))
-                }
+                LearnerParallelism::Members => (", intra-op threads", "-intra-op"),
+                LearnerParallelism::IntraOp => (", members on threads", "-members"),
             },
-            Some(Variant::NoOverlap) => (", ticks wait for updates", "-serial", Some("runtime.overlap_updates=false")),
+            Some(Variant::NoOverlap) => (", ticks wait for updates", "-serial"),
+        }
+    }
+
+    /// The variant's change to the config.
+    fn apply_variant(&self, cfg: &mut Config) {
+        match self.variant {
+            None => {}
+            Some(Variant::OneThread) => cfg.net.learner_threads = 1,
+            Some(Variant::OtherParallelism) => {
+                cfg.net.learner_parallelism = match cfg.net.learner_parallelism {
+                    LearnerParallelism::Members => LearnerParallelism::IntraOp,
+                    LearnerParallelism::IntraOp => LearnerParallelism::Members,
+                }
+            }
+            Some(Variant::NoOverlap) => cfg.runtime.overlap_updates = false,
         }
     }
 }
@@ -776,7 +787,7 @@ fn train_system_case(
     case: &SystemCase,
 ) -> Result<(String, Vec<ProgressLine>)> {
     let (actors, training) = (case.actors, case.training);
-    let (_, tag, set) = case.variant_args(default);
+    let (_, tag) = case.variant_args(default);
     // The 4-actor trainings, which the ratios read, run longer: their first few hundred ticks
     // fill the replays to the warm-up and build libtorch's kernels, and a short run has few
     // progress lines inside one stage.
@@ -787,34 +798,30 @@ fn train_system_case(
         (false, true) => 2000,
     };
     let id = format!("bench-{actors}-{}{tag}", if training { "train" } else { "act" });
+    let mut cfg = default.clone();
+    cfg.run.out_dir = runs.to_path_buf();
+    cfg.run.actors = actors;
     // The stages alternate every 200 ticks or so (300 in the short form): with
     // M_w / M_c = 1 an iteration of B environment steps has B / (N + 1) ticks in
     // each stage.
-    let steps = ticks * (actors as u64 + 1) / 2;
-    let mut sets = [
-        format!("run.out_dir=\"{}\"", runs.display()),
-        format!("run.total_steps={steps}"),
-        format!("run.log_every={SYSTEM_LOG_EVERY}"),
-        "runtime.checkpoint_every_ticks=0".into(),
-        format!("adrl.iterations={}", (ticks / 400).max(1)),
-        "adrl.stage_ratio_first=1.0".into(),
-        "adrl.stage_ratio_last=1.0".into(),
-        format!("ddpg.updates_per_tick={}", if training { default.ddpg.updates_per_tick } else { 0.0 }),
-    ]
-    .to_vec();
+    cfg.run.total_steps = ticks * (actors as u64 + 1) / 2;
+    cfg.run.log_every = SYSTEM_LOG_EVERY;
+    cfg.runtime.checkpoint_every_ticks = 0;
+    cfg.adrl.iterations = (ticks / 400).max(1) as usize;
+    (cfg.adrl.stage_ratio_first, cfg.adrl.stage_ratio_last) = (1.0, 1.0);
+    cfg.ddpg.updates_per_tick = if training { default.ddpg.updates_per_tick } else { 0.0 };
     if args.quick {
         // 300 ticks do not fill a replay to the default warm-up: start updating as
         // soon as one batch is there, so the short form measures training too.
-        sets.push(format!("ddpg.warmup={}", default.ddpg.batch_size));
+        cfg.ddpg.warmup = default.ddpg.batch_size;
     }
+    case.apply_variant(&mut cfg);
+    cfg.validate().map_err(|e| anyhow::anyhow!("benchmark training {id}: {e}"))?;
+    std::fs::create_dir_all(runs)?;
+    let file = runs.join(format!("{id}.toml"));
+    std::fs::write(&file, cfg.to_toml())?;
     let mut c = std::process::Command::new(std::env::current_exe()?);
-    c.args(["train", "--actors", &actors.to_string(), "--run-id", &id]);
-    for s in &sets {
-        c.args(["--set", s]);
-    }
-    if let Some(set) = set {
-        c.args(["--set", set]);
-    }
+    c.args(["train", "--config"]).arg(&file).args(["--run-id", &id]);
     let status = c.stdout(std::process::Stdio::null()).stderr(std::process::Stdio::null()).status()?;
     anyhow::ensure!(status.success(), "benchmark training {id} failed ({status}); see {}", runs.join(&id).display());
     let lines: Vec<ProgressLine> = read_lines(&runs.join(&id).join("metrics/train.jsonl"))?;
@@ -831,7 +838,7 @@ fn system_case_rows(
     limits: &std::collections::BTreeMap<String, f64>,
 ) -> Vec<Measurement> {
     let (actors, training, variant) = (case.actors, case.training, case.variant);
-    let (suffix, _, _) = case.variant_args(default);
+    let (suffix, _) = case.variant_args(default);
     let mut out = Vec::new();
     let what = if training { "acting + training" } else { "acting only" };
     for (stage, lockstep) in [("independent", false), ("lockstep", true)] {

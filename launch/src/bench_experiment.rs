@@ -161,25 +161,22 @@ fn case_config(case: &Case) -> Result<Config> {
 /// that lie inside one stage with updates running at both ends (the first window with
 /// updates includes the warm-up).
 fn train(case: &Case, cfg: &Config, steps: u64, dir: &Path) -> Result<Trained> {
-    let file = dir.join(format!("{}.toml", case.key));
-    std::fs::write(&file, cfg.to_toml())?;
     let log_every = if case.actors == 4 { 100 } else { 250 };
-    let sets = [
-        format!("run.out_dir=\"{}\"", dir.display()),
-        format!("run.algo=\"{}\"", case.algo.name()),
-        format!("run.total_steps={steps}"),
-        format!("run.log_every={log_every}"),
-        "exploration.random_steps=0".into(),
-        format!("ddpg.warmup={}", 2 * cfg.ddpg.batch_size),
-        "eval.every_steps=0".into(),
-        "runtime.checkpoint_every_ticks=0".into(),
-    ];
+    let mut run = cfg.clone();
+    run.run.out_dir = dir.to_path_buf();
+    run.run.algo = case.algo;
+    run.run.actors = case.actors;
+    run.run.total_steps = steps;
+    run.run.log_every = log_every;
+    run.exploration.random_steps = 0;
+    run.ddpg.warmup = 2 * cfg.ddpg.batch_size;
+    run.eval.every_steps = 0;
+    run.runtime.checkpoint_every_ticks = 0;
+    run.validate().map_err(|e| anyhow::anyhow!("benchmark case {}: {e}", case.key))?;
+    let file = dir.join(format!("{}.toml", case.key));
+    std::fs::write(&file, run.to_toml())?;
     let mut c = std::process::Command::new(std::env::current_exe()?);
-    c.args(["train", "--config"]).arg(&file);
-    c.args(["--actors", &case.actors.to_string(), "--run-id", case.key]);
-    for s in &sets {
-        c.args(["--set", s]);
-    }
+    c.args(["train", "--config"]).arg(&file).args(["--run-id", case.key]);
     let status = c.stdout(std::process::Stdio::null()).stderr(std::process::Stdio::null()).status()?;
     anyhow::ensure!(status.success(), "benchmark training {} failed ({status}); see {}", case.key, dir.display());
     let lines: Vec<ProgressLine> = read_lines(&dir.join(case.key).join("metrics/train.jsonl"))?;

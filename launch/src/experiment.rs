@@ -104,7 +104,7 @@ pub struct ScenarioSpec {
 pub struct PlannedRun {
     pub run_id: String,
     pub dir: PathBuf,
-    pub overrides: Vec<String>,
+    /// The run's whole config, handed to `adrl train` as its file.
     pub config: Config,
     pub scenarios: Vec<Scenario>,
 }
@@ -206,34 +206,29 @@ impl Experiment {
 
     /// One run of the plan; None where a scenario-trained variant does not apply to the method.
     fn planned(&self, m: &Method, variant: Option<&ScenarioSpec>, task: Task, seed: u64) -> Result<Option<PlannedRun>> {
-        let mut ov = vec![
-            format!("run.out_dir=\"{}\"", self.out_dir.display()),
-            format!("run.algo=\"{}\"", m.algo.name()),
-            format!("env.task=\"{}\"", task.name()),
-            format!("run.seed={seed}"),
-        ];
-        let actors = m.actors.or((m.algo == Algo::Ddpg).then_some(1));
-        if let Some(n) = actors {
-            ov.push(format!("run.actors={n}"));
+        let context = || format!("experiment {}: method {} on {}", self.name, m.algo.name(), task.name());
+        let mut config = Config::load(self.config.as_deref(), &[]).with_context(context)?;
+        config.run.out_dir = self.out_dir.clone();
+        config.run.algo = m.algo;
+        config.env.task = task;
+        config.run.seed = seed;
+        if let Some(n) = m.actors.or((m.algo == Algo::Ddpg).then_some(1)) {
+            config.run.actors = n;
         }
-        ov.extend(self.set.iter().cloned());
-        ov.extend(self.task_set.get(&task).into_iter().flatten().cloned());
-        ov.extend(m.set.iter().cloned());
+        // The file's `set` lists may change any of the above, in this order.
+        let sets: Vec<String> =
+            self.set.iter().chain(self.task_set.get(&task).into_iter().flatten()).chain(&m.set).cloned().collect();
+        let mut config = config.with_overrides(&sets, &format!("experiment {}", self.name)).with_context(context)?;
         if let Some(v) = &m.variant {
-            ov.push(format!("run.variant=\"{v}\""));
+            config.run.variant = v.clone();
         }
         if let Some(s) = variant {
-            ov.extend([
-                format!("env.env_noise_var={}", s.env_noise_var),
-                format!("env.perturbed_view_var={}", s.perturbed_view_var),
-                format!("env.irrelevant_views={}", s.irrelevant_views),
-            ]);
-            if let Some(v) = s.perturbed_view {
-                ov.push(format!("env.perturbed_view={v}"));
-            }
+            config.env.env_noise_var = s.env_noise_var;
+            config.env.perturbed_view_var = s.perturbed_view_var;
+            config.env.irrelevant_views = s.irrelevant_views;
+            config.env.perturbed_view = s.perturbed_view.or(config.env.perturbed_view);
         }
-        let config = Config::load(self.config.as_deref(), &ov)
-            .with_context(|| format!("experiment {}: method {} on {}", self.name, m.algo.name(), task.name()))?;
+        config.validate().map_err(|e| anyhow::anyhow!("{}: {e}", context()))?;
         let n = config.run.actors;
         let method = match config.run.variant.as_str() {
             "" => m.algo.name().to_string(),
@@ -259,7 +254,7 @@ impl Experiment {
                 self.scenarios.iter().filter(applies).map(as_scenario).collect(),
             ),
         };
-        Ok(Some(PlannedRun { dir: self.out_dir.join(&run_id), run_id, overrides: ov, config, scenarios }))
+        Ok(Some(PlannedRun { dir: self.out_dir.join(&run_id), run_id, config, scenarios }))
     }
 }
 
@@ -515,15 +510,17 @@ fn train(exp: &Experiment, p: &PlannedRun, at: &Progress, stopped: &dyn Fn() -> 
             // Started but never checkpointed: nothing to keep.
             std::fs::remove_dir_all(&p.dir)?;
         }
-        if let Some(c) = &exp.config {
-            cmd.arg("--config").arg(c);
-        }
-        cmd.args(["--run-id", &p.run_id]);
-        for o in &p.overrides {
-            cmd.args(["--set", o]);
-        }
+        std::fs::create_dir_all(&exp.out_dir)?;
+        let planned = exp.out_dir.join(format!(".{}.planned.toml", p.run_id));
+        std::fs::write(&planned, p.config.to_toml())?;
+        cmd.arg("--config").arg(&planned).args(["--run-id", &p.run_id]);
     }
-    let status = cmd.status().context("cannot start adrl train")?;
+    let status = cmd.status().context("cannot start adrl train");
+    if !resume {
+        // The run folder has its own config.toml now; the handed file is not needed.
+        let _ = std::fs::remove_file(exp.out_dir.join(format!(".{}.planned.toml", p.run_id)));
+    }
+    let status = status?;
     if stopped() {
         bail!("experiment {} stopped by Ctrl-C during {}; start it again to resume", exp.name, p.run_id);
     }

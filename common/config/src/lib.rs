@@ -868,6 +868,19 @@ impl Config {
         Config::from_toml(&toml::to_string(&doc).expect("a parsed table serialises"), &format!("{origin} with --set"))
     }
 
+    /// This config with `key.path=value` overrides (a user's `--set` or an experiment file's
+    /// `set` lists) applied on top, checked as a whole; `origin` names them in errors.
+    pub fn with_overrides(&self, overrides: &[String], origin: &str) -> Result<Config, ConfigError> {
+        if overrides.is_empty() {
+            return Ok(self.clone());
+        }
+        let mut doc = toml::Table::try_from(self).expect("a config serialises to a table");
+        for ov in overrides {
+            apply_override(&mut doc, ov)?;
+        }
+        Config::from_toml(&toml::to_string(&doc).expect("a table serialises"), origin)
+    }
+
     pub fn to_toml(&self) -> String {
         toml::to_string(self).expect("config serialises")
     }
