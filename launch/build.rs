@@ -4,9 +4,21 @@
 //! device hooks register themselves when the library loads. torch-sys's link-search path
 //! (the CUDA libtorch's lib/) reaches this link too.
 //!
-//! Every build: export `mkl_serv_intel_cpu_true` from the binary, so that libtorch's MKL
+//! Every build: the commit it is built from (`ADRL_COMMIT`), and export `mkl_serv_intel_cpu_true` from the binary, so that libtorch's MKL
 //! calls adrl's answer instead of its own (launch/src/mkl_dispatch.rs says why).
 fn main() {
+    // The commit a run archive names as the build that archived it (launch/src/archive.rs).
+    let commit = std::process::Command::new("git")
+        .args(["rev-parse", "--short=12", "HEAD"])
+        .output()
+        .ok()
+        .filter(|o| o.status.success())
+        .map(|o| String::from_utf8_lossy(&o.stdout).trim().to_string())
+        .unwrap_or_else(|| "unknown".into());
+    println!("cargo:rustc-env=ADRL_COMMIT={commit}");
+    for git in ["../.git/HEAD", "../.git/refs/heads"] {
+        println!("cargo:rerun-if-changed={git}");
+    }
     println!("cargo:rustc-link-arg-bins=-Wl,--export-dynamic-symbol=mkl_serv_intel_cpu_true");
     println!("cargo:rerun-if-env-changed=ADRL_CUDA");
     if std::env::var("ADRL_CUDA").as_deref() == Ok("1") {

@@ -335,56 +335,11 @@ fn same_run(dir: &Path, p: &PlannedRun, experiment: &str) -> Result<()> {
 /// The results of finished runs, kept apart from their networks and replay.
 mod archive {
     use super::*;
-
-    /// What a report reads of a run (`report::load_run`), and the progress lines (attention,
-    /// saturation and Q against return over training, for `adrl plot`): small, and worth
-    /// committing.
-    const FILES: [&str; 5] =
-        ["config.toml", "summary.json", "metrics/episodes.jsonl", "metrics/eval.jsonl", "metrics/train.jsonl"];
+    pub use crate::archive::store;
 
     /// The archive holds the finished run and every evaluation the plan asks of it.
     pub fn holds_all(dir: &Path, p: &PlannedRun) -> bool {
         finished(dir) && missing_evaluations(dir, p).is_empty()
-    }
-
-    /// Copy a finished run's results (and all its evaluations) to `to`, replacing what was
-    /// there; written beside it first, so an interrupted copy leaves the old one whole. A file
-    /// the archive has and the run lacks is kept (a run folder from an older build, or
-    /// one pruned by hand, must not thin the committed archive out).
-    pub fn store(run: &Path, to: &Path) -> Result<()> {
-        // (Run ids hold dots, "noise0.01": no with_extension.)
-        let tmp = to.with_file_name(format!("{}.tmp", to.file_name().context("an archive folder")?.to_string_lossy()));
-        if tmp.exists() {
-            std::fs::remove_dir_all(&tmp)?;
-        }
-        std::fs::create_dir_all(tmp.join("metrics"))?;
-        std::fs::create_dir_all(tmp.join("eval"))?;
-        for f in FILES {
-            if run.join(f).exists() {
-                std::fs::copy(run.join(f), tmp.join(f))
-                    .with_context(|| format!("archiving {}", run.join(f).display()))?;
-            }
-        }
-        for e in std::fs::read_dir(run.join("eval")).into_iter().flatten().flatten() {
-            let path = e.path();
-            if path.extension().is_some_and(|x| x == "json") {
-                std::fs::copy(&path, tmp.join("eval").join(e.file_name()))?;
-            }
-        }
-        if to.exists() {
-            let archived_evals = std::fs::read_dir(to.join("eval")).into_iter().flatten().flatten();
-            let kept =
-                FILES.iter().map(PathBuf::from).chain(archived_evals.map(|e| Path::new("eval").join(e.file_name())));
-            for f in kept {
-                if to.join(&f).is_file() && !tmp.join(&f).exists() {
-                    std::fs::copy(to.join(&f), tmp.join(&f))
-                        .with_context(|| format!("keeping {} in the archive", to.join(&f).display()))?;
-                }
-            }
-            std::fs::remove_dir_all(to)?;
-        }
-        std::fs::rename(&tmp, to).with_context(|| format!("archiving {} in {}", run.display(), to.display()))?;
-        Ok(())
     }
 }
 
@@ -622,36 +577,5 @@ mod tests {
         let err = format!("{:#}", Experiment::load(&file).unwrap_err());
         assert!(err.contains("task_set has car-track") && err.lines().count() == 1, "{err}");
         std::fs::remove_dir_all(&dir).unwrap();
-    }
-
-    #[test]
-    fn storing_a_run_again_replaces_its_files_and_keeps_what_only_the_archive_has() {
-        let root = std::env::temp_dir().join(format!("adrl-archive-test-{}", std::process::id()));
-        let _ = std::fs::remove_dir_all(&root);
-        let (run, to) = (root.join("run"), root.join("archive").join("r-noise0.01"));
-        let write = |p: PathBuf, text: &str| {
-            std::fs::create_dir_all(p.parent().unwrap()).unwrap();
-            std::fs::write(p, text).unwrap();
-        };
-        for f in ["config.toml", "summary.json", "metrics/episodes.jsonl", "metrics/train.jsonl"] {
-            write(run.join(f), "first");
-        }
-        write(run.join("eval/noise0.01.json"), "first");
-        archive::store(&run, &to).unwrap();
-        assert_eq!(std::fs::read_to_string(to.join("metrics/train.jsonl")).unwrap(), "first");
-
-        // The run folder of an older build: no train.jsonl, one evaluation fewer, new summary.
-        std::fs::remove_file(run.join("metrics/train.jsonl")).unwrap();
-        std::fs::remove_file(run.join("eval/noise0.01.json")).unwrap();
-        write(run.join("summary.json"), "second");
-        write(run.join("eval/noise0.05.json"), "second");
-        archive::store(&run, &to).unwrap();
-        let read = |f: &str| std::fs::read_to_string(to.join(f)).unwrap();
-        assert_eq!(read("summary.json"), "second", "the run's own files replace the archived ones");
-        assert_eq!(read("metrics/train.jsonl"), "first", "a file only the archive has is kept");
-        assert_eq!(read("eval/noise0.01.json"), "first");
-        assert_eq!(read("eval/noise0.05.json"), "second");
-        assert!(!to.with_file_name("r-noise0.01.tmp").exists());
-        std::fs::remove_dir_all(&root).unwrap();
     }
 }

@@ -4,6 +4,7 @@
 //! the processes it starts; `adrl eval`, `adrl report` and `adrl experiment` make the paper's
 //! tables and figures; `adrl render` writes every camera of a task to PNG files.
 
+mod archive;
 mod bench;
 mod bench_experiment;
 mod doctor;
@@ -74,6 +75,9 @@ enum Command {
     Experiment(experiment::ExperimentArgs),
     /// Draw a run's learning curves and attention weights to PNG.
     Plot(plot::PlotArgs),
+    /// Compress archived run folders' metrics in place and write their manifests (what an
+    /// experiment does when it archives a run).
+    Archive(archive::ArchiveArgs),
     /// Time the parts: physics, rendering, networks, and the resulting step-rate limit.
     Bench(bench::BenchArgs),
     /// Step a task with a scripted action sequence and print state and frame hashes
@@ -199,6 +203,7 @@ fn run(cli: Cli) -> Result<i32> {
         Command::Doctor => doctor::run().map(|_| 0),
         Command::Bench(a) => bench::run(a).map(|_| 0),
         Command::Plot(a) => plot::run(a).map(|_| 0),
+        Command::Archive(a) => archive::run(a).map(|_| 0),
         Command::Eval(a) => eval::run(a).map(|_| 0),
         Command::Report(a) => report::run(a).map(|_| 0),
         Command::Experiment(a) => experiment::run(a).map(|_| 0),

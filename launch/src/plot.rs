@@ -133,7 +133,7 @@ pub fn plot_run(run: &Path, out: &Path) -> Result<Vec<PathBuf>> {
     }
     written.extend(plot_diagnostics(&train, out)?);
     let evals = run.join("metrics/eval.jsonl");
-    if evals.exists() {
+    if adrl_learner::records::metrics_exist(&evals) {
         let points: Vec<(f64, f64)> =
             read_jsonl(&evals)?.iter().filter_map(|e| Some((step_of(e), e["mean_return"].as_f64()?))).collect();
         if !points.is_empty() {

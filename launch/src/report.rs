@@ -26,7 +26,7 @@ use anyhow::{Context, Result, bail};
 use crate::eval::{EpisodeResult, EvalResult, ReferencePolicy, mean_std};
 use crate::stats::{Seeds, fmt_difference, fmt_difference_to};
 use adrl_learner::evaluation::EvaluationLine;
-use adrl_learner::records::{ProgressLine, read_lines};
+use adrl_learner::records::{ProgressLine, metrics_exist, read_lines};
 
 #[derive(clap::Args, Debug)]
 pub struct ReportArgs {
@@ -147,7 +147,7 @@ pub fn load_run(dir: &Path) -> Result<RunInfo> {
         }
     }
     let episodes = dir.join("metrics/episodes.jsonl");
-    let training = if episodes.exists() {
+    let training = if metrics_exist(&episodes) {
         crate::plot::read_jsonl(&episodes)?
             .iter()
             // Older runs logged ticks only.
@@ -172,9 +172,10 @@ pub fn load_run(dir: &Path) -> Result<RunInfo> {
     let trained_under =
         (e.env_noise_var > 0.0 || e.perturbed_view_var > 0.0 || e.irrelevant_views > 0).then_some(trained);
     let train = dir.join("metrics/train.jsonl");
-    let critics = if train.exists() { last_critics(&read_lines::<ProgressLine>(&train)?) } else { BTreeMap::new() };
+    let critics =
+        if metrics_exist(&train) { last_critics(&read_lines::<ProgressLine>(&train)?) } else { BTreeMap::new() };
     let eval_lines = dir.join("metrics/eval.jsonl");
-    let evaluations = if eval_lines.exists() {
+    let evaluations = if metrics_exist(&eval_lines) {
         crate::plot::read_jsonl(&eval_lines)?
             .into_iter()
             .enumerate()

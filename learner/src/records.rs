@@ -129,10 +129,7 @@ pub struct ProgressLine {
 /// by a running learner: it is left for the next read. A broken line elsewhere is an error
 /// naming the file, the line and the fix.
 pub fn read_lines<T: for<'de> Deserialize<'de>>(path: &std::path::Path) -> anyhow::Result<Vec<T>> {
-    use anyhow::Context;
-    let text = std::fs::read_to_string(path).with_context(|| {
-        format!("cannot read {}; is this a run folder that has trained for a while?", path.display())
-    })?;
+    let text = read_metrics_text(path)?;
     let lines: Vec<&str> = text.lines().collect();
     let being_written = (!text.ends_with('\n')).then(|| lines.len().saturating_sub(1));
     lines
@@ -152,6 +149,34 @@ pub fn read_lines<T: for<'de> Deserialize<'de>>(path: &std::path::Path) -> anyho
             }
         })
         .collect()
+}
+
+/// An archive keeps `x.jsonl` as `x.jsonl.zst` (zstd): the name a metrics file has in
+/// an archive.
+pub fn compressed_name(path: &std::path::Path) -> std::path::PathBuf {
+    let mut name = path.as_os_str().to_owned();
+    name.push(".zst");
+    name.into()
+}
+
+/// Whether a metrics file is there, as a run writes it or as an archive keeps it.
+pub fn metrics_exist(path: &std::path::Path) -> bool {
+    path.exists() || compressed_name(path).exists()
+}
+
+/// The text of a metrics file: `path` as a run writes it, or else its compressed archive
+/// copy (`path.zst`).
+pub fn read_metrics_text(path: &std::path::Path) -> anyhow::Result<String> {
+    use anyhow::Context;
+    let zst = compressed_name(path);
+    if !path.exists() && zst.exists() {
+        let bytes = std::fs::read(&zst).with_context(|| format!("cannot read {}", zst.display()))?;
+        let text = zstd::decode_all(bytes.as_slice())
+            .map_err(|e| anyhow::anyhow!("{} is not a whole zstd file ({e}); restore it from git", zst.display()))?;
+        return String::from_utf8(text).map_err(|_| anyhow::anyhow!("{} does not hold text", zst.display()));
+    }
+    std::fs::read_to_string(path)
+        .with_context(|| format!("cannot read {}; is this a run folder that has trained for a while?", path.display()))
 }
 
 #[cfg(test)]
