@@ -26,8 +26,119 @@ pub fn vec_f64_or_nan<'de, D: serde::Deserializer<'de>>(d: D) -> Result<Vec<f64>
 }
 
 /// `f64_or_nan` for every value of a map.
-pub fn map_f64_or_nan<'de, D: serde::Deserializer<'de>>(d: D) -> Result<BTreeMap<String, f64>, D::Error> {
-    Ok(BTreeMap::<String, Option<f64>>::deserialize(d)?.into_iter().map(|(k, v)| (k, v.unwrap_or(f64::NAN))).collect())
+pub fn map_f64_or_nan<'de, D, K>(d: D) -> Result<BTreeMap<K, f64>, D::Error>
+where
+    D: serde::Deserializer<'de>,
+    K: Deserialize<'de> + Ord,
+{
+    Ok(BTreeMap::<K, Option<f64>>::deserialize(d)?.into_iter().map(|(k, v)| (k, v.unwrap_or(f64::NAN))).collect())
+}
+
+/// Whose network a loss belongs to.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash)]
+pub enum LossNet {
+    /// The one network of DDPG, D3PG, FT-COMB, PPO and A3C.
+    Single,
+    /// Worker w of ACT-* and ADRL.
+    Worker(usize),
+    /// ADRL's global network (attention, mu^c, Q^c).
+    Global,
+}
+
+/// Which number of an update it is.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash)]
+pub enum LossTerm {
+    Critic,
+    Actor,
+    /// PPO's and A3C's update statistics.
+    Policy,
+    Value,
+    Entropy,
+    ApproxKl,
+    ClipFraction,
+}
+
+impl LossTerm {
+    const ALL: [LossTerm; 7] = [
+        LossTerm::Critic,
+        LossTerm::Actor,
+        LossTerm::Policy,
+        LossTerm::Value,
+        LossTerm::Entropy,
+        LossTerm::ApproxKl,
+        LossTerm::ClipFraction,
+    ];
+
+    fn name(self) -> &'static str {
+        match self {
+            LossTerm::Critic => "critic",
+            LossTerm::Actor => "actor",
+            LossTerm::Policy => "policy",
+            LossTerm::Value => "value",
+            LossTerm::Entropy => "entropy",
+            LossTerm::ApproxKl => "approx_kl",
+            LossTerm::ClipFraction => "clip_fraction",
+        }
+    }
+}
+
+/// A key of `losses` in `train.jsonl` (and a TensorBoard tag under `train/losses/`):
+/// "critic", "worker2_actor", "global_critic", "entropy".
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash)]
+pub struct LossKey {
+    pub net: LossNet,
+    pub term: LossTerm,
+}
+
+impl LossKey {
+    pub fn single(term: LossTerm) -> LossKey {
+        LossKey { net: LossNet::Single, term }
+    }
+    pub fn worker(w: usize, term: LossTerm) -> LossKey {
+        LossKey { net: LossNet::Worker(w), term }
+    }
+    pub fn global(term: LossTerm) -> LossKey {
+        LossKey { net: LossNet::Global, term }
+    }
+}
+
+impl std::fmt::Display for LossKey {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self.net {
+            LossNet::Single => write!(f, "{}", self.term.name()),
+            LossNet::Worker(w) => write!(f, "worker{w}_{}", self.term.name()),
+            LossNet::Global => write!(f, "global_{}", self.term.name()),
+        }
+    }
+}
+
+impl std::str::FromStr for LossKey {
+    type Err = String;
+    fn from_str(s: &str) -> Result<LossKey, String> {
+        let term = |t: &str| LossTerm::ALL.into_iter().find(|x| x.name() == t);
+        let worker = |rest: &str| {
+            let (w, t) = rest.split_once('_')?;
+            Some(LossKey::worker(w.parse().ok()?, term(t)?))
+        };
+        s.strip_prefix("global_")
+            .and_then(term)
+            .map(LossKey::global)
+            .or_else(|| s.strip_prefix("worker").and_then(worker))
+            .or_else(|| term(s).map(LossKey::single))
+            .ok_or_else(|| format!("'{s}' is not a loss of any method"))
+    }
+}
+
+impl Serialize for LossKey {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        s.collect_str(self)
+    }
+}
+
+impl<'de> Deserialize<'de> for LossKey {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<LossKey, D::Error> {
+        String::deserialize(d)?.parse().map_err(serde::de::Error::custom)
+    }
 }
 
 /// One finished episode: a worker's own (workers' stage) or the global policy's (lockstep).
@@ -112,7 +223,7 @@ pub struct ProgressLine {
     #[serde(default, deserialize_with = "f64_or_nan")]
     pub deviation: f64,
     #[serde(default, deserialize_with = "map_f64_or_nan")]
-    pub losses: BTreeMap<String, f64>,
+    pub losses: BTreeMap<LossKey, f64>,
     #[serde(default)]
     pub worker_replay: Vec<usize>,
     #[serde(default)]
@@ -189,13 +300,34 @@ mod tests {
         let line = r#"{"tick":100,"updates":50,"ticks_per_s":20.0,"updates_per_s":null,"losses":{"critic":null,"actor":0.5},
             "attention":[0.5,null],"diagnostics":{"global":{"q":null,"mc_return":3.0,"saturated":1.0,"pre_tanh":null,"dead":0.0}}}"#;
         let l: ProgressLine = serde_json::from_str(&line.replace('\n', "")).unwrap();
-        assert!(l.updates_per_s.is_nan() && l.losses["critic"].is_nan() && l.losses["actor"] == 0.5);
+        let critic = LossKey::single(LossTerm::Critic);
+        assert!(
+            l.updates_per_s.is_nan()
+                && l.losses[&critic].is_nan()
+                && l.losses[&LossKey::single(LossTerm::Actor)] == 0.5
+        );
         assert!(l.attention[0] == 0.5 && l.attention[1].is_nan());
         let d = &l.diagnostics["global"];
         assert!(d.q.is_nan() && d.pre_tanh.is_nan() && d.mc_return == 3.0);
         // A line written now reads back as it was.
         let again: ProgressLine = serde_json::from_str(&serde_json::to_string(&l).unwrap()).unwrap();
         assert_eq!(again.tick, 100);
-        assert!(again.losses["critic"].is_nan());
+        assert!(again.losses[&critic].is_nan());
+    }
+
+    #[test]
+    fn loss_keys_read_back_as_they_are_written_and_an_unknown_one_is_named() {
+        let keys = [
+            LossKey::single(LossTerm::Critic),
+            LossKey::worker(3, LossTerm::Actor),
+            LossKey::global(LossTerm::Critic),
+            LossKey::single(LossTerm::ClipFraction),
+        ];
+        let names: Vec<String> = keys.iter().map(|k| k.to_string()).collect();
+        assert_eq!(names, ["critic", "worker3_actor", "global_critic", "clip_fraction"]);
+        for (k, n) in keys.iter().zip(&names) {
+            assert_eq!(n.parse::<LossKey>().unwrap(), *k);
+        }
+        assert!("worker_x_actor".parse::<LossKey>().unwrap_err().contains("'worker_x_actor' is not a loss"));
     }
 }

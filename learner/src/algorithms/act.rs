@@ -20,6 +20,7 @@ use super::{
     LogWindow, Method, MethodKind, Reporting, Stages, TrainContext, plans,
 };
 use crate::combine::{self, Rule};
+use crate::records::{LossKey, LossTerm};
 use crate::training::{Diagnostics, GroupBatch, Workers};
 
 pub struct Act {
@@ -92,8 +93,8 @@ impl Learn for Act {
             let losses =
                 self.workers.update(&GroupBatch::of_views(&batch, &batch.reward), self.cfg.returns.gamma, d.tau, None);
             for (w, l) in losses.iter().enumerate() {
-                self.book.losses.insert(format!("worker{w}_critic"), l.critic);
-                self.book.losses.insert(format!("worker{w}_actor"), l.actor);
+                self.book.losses.insert(LossKey::worker(w, LossTerm::Critic), l.critic);
+                self.book.losses.insert(LossKey::worker(w, LossTerm::Actor), l.actor);
             }
             done += 1;
         }

@@ -16,6 +16,7 @@ use super::{
     ActingPolicy, ActorPlan, BuildContext, Checkpointed, Learn, LogWindow, Method, MethodKind, OwnEpisodes, Replies,
     Reporting, Stages, TrainContext, plans,
 };
+use crate::records::{LossKey, LossTerm};
 use crate::replay::Replay;
 use crate::training::{Diagnostics, GroupBatch, Workers};
 
@@ -89,8 +90,8 @@ impl Learn for Ddpg {
                 continue;
             };
             let l = self.learner.update(&GroupBatch::of_own(&[batch]), self.cfg.returns.gamma, d.tau, None)[0];
-            self.book.losses.insert("critic".into(), l.critic);
-            self.book.losses.insert("actor".into(), l.actor);
+            self.book.losses.insert(LossKey::single(LossTerm::Critic), l.critic);
+            self.book.losses.insert(LossKey::single(LossTerm::Actor), l.actor);
             done += 1;
         }
         Ok(done)

@@ -18,6 +18,7 @@ use super::{
     ActingPolicy, ActorPlan, BuildContext, Checkpointed, Learn, Lockstep, LockstepAction, LockstepStep, LockstepStored,
     LogWindow, Method, MethodKind, Reporting, Stages, TrainContext, plans,
 };
+use crate::records::{LossKey, LossTerm};
 use crate::replay::Batch;
 use crate::training::{Diagnostics, GlobalLearner, IntraOpThreads, Losses, Workers, views_of};
 use adrl_common::nets::{WorkerNet, policy, soft_update, value};
@@ -96,8 +97,8 @@ impl Learn for FtComb {
         for _ in 0..self.book.clock.tick(d.updates_per_tick, ctx.ticks) {
             let Some(batch) = lockstep_batch(&self.book.replays[0], &self.cfg, ctx) else { continue };
             let l = update(&mut self.net, &mut self.encoders, &batch, self.cfg.returns.gamma, d.tau);
-            self.book.losses.insert("critic".into(), l.critic);
-            self.book.losses.insert("actor".into(), l.actor);
+            self.book.losses.insert(LossKey::single(LossTerm::Critic), l.critic);
+            self.book.losses.insert(LossKey::single(LossTerm::Actor), l.actor);
             done += 1;
         }
         Ok(done)

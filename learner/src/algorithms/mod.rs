@@ -32,6 +32,7 @@ use anyhow::{Result, bail};
 use rand::rngs::StdRng;
 use tch::{Device, Tensor};
 
+use crate::records::LossKey;
 use crate::replay::Replay;
 use crate::schedule::SchedulePosition;
 use crate::training::Diagnostics;
@@ -175,7 +176,7 @@ pub struct LogWindow {
     pub attention: Vec<f64>,
     /// g_w of eq:pool (ADRL).
     pub attention_g: Vec<f64>,
-    pub losses: BTreeMap<String, f64>,
+    pub losses: BTreeMap<LossKey, f64>,
     pub worker_replay: Vec<usize>,
     pub global_replay: usize,
 }

@@ -9,6 +9,7 @@ use anyhow::{Result, bail};
 use tch::Tensor;
 
 use super::{LockstepStep, LogWindow, Replies, TrainContext};
+use crate::records::LossKey;
 use crate::replay::{Arrival, Replay};
 use crate::training::{GroupBatch, UpdateClock};
 
@@ -18,7 +19,7 @@ pub struct Bookkeeping {
     pub replays: Vec<Replay>,
     pub clock: UpdateClock,
     /// The latest loss of each network, for the logs.
-    pub losses: BTreeMap<String, f64>,
+    pub losses: BTreeMap<LossKey, f64>,
 }
 
 impl Bookkeeping {

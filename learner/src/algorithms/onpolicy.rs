@@ -16,6 +16,7 @@ use rand::seq::SliceRandom;
 use rand_distr::StandardNormal;
 use tch::{Device, Kind, Tensor, nn};
 
+use crate::records::{LossKey, LossTerm};
 use crate::replay::obs_to_tensor;
 use adrl_common::envs::ObsShape;
 
@@ -419,7 +420,7 @@ impl OnPolicyLearner {
 pub struct OnPolicyMethod<R> {
     cfg: Config,
     learner: OnPolicyLearner,
-    losses: std::collections::BTreeMap<String, f64>,
+    losses: std::collections::BTreeMap<LossKey, f64>,
     _rule: std::marker::PhantomData<fn() -> R>,
 }
 
@@ -502,13 +503,13 @@ impl<R: UpdateRule> crate::algorithms::Learn for OnPolicyMethod<R> {
         }
         let l = self.learner.update(ctx.rng);
         for (k, v) in [
-            ("policy", l.policy),
-            ("value", l.value),
-            ("entropy", l.entropy),
-            ("approx_kl", l.approx_kl),
-            ("clip_fraction", l.clip_fraction),
+            (LossTerm::Policy, l.policy),
+            (LossTerm::Value, l.value),
+            (LossTerm::Entropy, l.entropy),
+            (LossTerm::ApproxKl, l.approx_kl),
+            (LossTerm::ClipFraction, l.clip_fraction),
         ] {
-            self.losses.insert(k.into(), v);
+            self.losses.insert(LossKey::single(k), v);
         }
         Ok(1)
     }

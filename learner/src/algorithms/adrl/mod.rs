@@ -29,6 +29,7 @@ use super::{
     LogWindow, Method, MethodKind, OwnEpisodes, Replies, Reporting, Stages, TickProgress, TrainContext, plans,
 };
 use crate::attention::{ExplorationLevels, deviations, modified_reward};
+use crate::records::{LossKey, LossTerm};
 use crate::replay::Replay;
 use crate::schedule::{Schedule, SchedulePosition};
 use crate::training::{Diagnostics, UpdateClock, Workers};
@@ -45,7 +46,7 @@ pub struct Adrl {
     global_replay: Replay,
     schedule: Schedule,
     state: AdrlState,
-    losses: BTreeMap<String, f64>,
+    losses: BTreeMap<LossKey, f64>,
     attention_sum: Vec<f64>,
     attention_count: u64,
 }
@@ -139,11 +140,11 @@ impl Adrl {
             && let Some(batch) = self.global_replay.sample(d.batch_size, None, ctx.rng, ctx.device)
         {
             let l = self.global.update(&mut self.workers, &batch, self.cfg.returns.gamma, d.tau);
-            self.losses.insert("global_critic".into(), l.critic);
-            self.losses.insert("global_actor".into(), l.actor);
+            self.losses.insert(LossKey::global(LossTerm::Critic), l.critic);
+            self.losses.insert(LossKey::global(LossTerm::Actor), l.actor);
             for (w, wl) in l.workers.iter().enumerate() {
-                self.losses.insert(format!("worker{w}_critic"), wl.critic);
-                self.losses.insert(format!("worker{w}_actor"), wl.actor);
+                self.losses.insert(LossKey::worker(w, LossTerm::Critic), wl.critic);
+                self.losses.insert(LossKey::worker(w, LossTerm::Actor), wl.actor);
             }
             return true;
         }
@@ -153,8 +154,8 @@ impl Adrl {
         };
         let losses = self.workers.update(&batch, self.cfg.returns.gamma, d.tau, Some(&active));
         for (w, l) in losses.iter().enumerate().filter(|(w, _)| active[*w]) {
-            self.losses.insert(format!("worker{w}_critic"), l.critic);
-            self.losses.insert(format!("worker{w}_actor"), l.actor);
+            self.losses.insert(LossKey::worker(w, LossTerm::Critic), l.critic);
+            self.losses.insert(LossKey::worker(w, LossTerm::Actor), l.actor);
         }
         true
     }
