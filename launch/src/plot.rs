@@ -3,6 +3,8 @@
 
 use std::path::{Path, PathBuf};
 
+use adrl_learner::records::{EpisodeLine, EvaluationLine, ProgressLine, read_lines};
+use adrl_learner::training::Diagnostics;
 use anyhow::{Context, Result, bail};
 use plotters::prelude::*;
 
@@ -16,17 +18,6 @@ pub struct PlotArgs {
     /// Where to write the PNGs (default: the run's plots/ folder; needed for several runs).
     #[arg(long)]
     pub out: Option<PathBuf>,
-}
-
-/// A metrics file's lines as JSON values (`records::read_lines`: a half-written last line
-/// is left for the next read).
-pub(crate) fn read_jsonl(path: &Path) -> Result<Vec<serde_json::Value>> {
-    adrl_learner::records::read_lines(path)
-}
-
-/// The x of a metrics line: its environment step (older runs logged only ticks).
-fn step_of(line: &serde_json::Value) -> f64 {
-    line["env_steps"].as_f64().or(line["tick"].as_f64()).unwrap_or(0.0)
 }
 
 /// Moving average over the last `k` points.
@@ -95,12 +86,12 @@ pub(crate) fn line_chart_xy(
 /// Write learning.png and attention.png; returns the paths written.
 pub fn plot_run(run: &Path, out: &Path) -> Result<Vec<PathBuf>> {
     std::fs::create_dir_all(out)?;
-    let episodes = read_jsonl(&run.join("metrics/episodes.jsonl"))?;
+    let episodes: Vec<EpisodeLine> = read_lines(&run.join("metrics/episodes.jsonl"))?;
     let mut workers = Vec::new();
     let mut global = Vec::new();
     for e in &episodes {
-        let p = (step_of(e), e["return"].as_f64().unwrap_or(0.0));
-        if e["who"] == "global" { global.push(p) } else { workers.push(p) }
+        let p = (e.step() as f64, if e.ret.is_nan() { 0.0 } else { e.ret });
+        if e.who == "global" { global.push(p) } else { workers.push(p) }
     }
     let mut series = vec![("workers' episodes (mean of 20)".to_string(), smooth(&workers, 20))];
     if !global.is_empty() {
@@ -111,8 +102,8 @@ pub fn plot_run(run: &Path, out: &Path) -> Result<Vec<PathBuf>> {
     line_chart(&learning, "Episode return", "return", &series)?;
     written.push(learning);
 
-    let train = read_jsonl(&run.join("metrics/train.jsonl"))?;
-    let views = train.iter().filter_map(|t| t["attention"].as_array().map(|a| a.len())).max().unwrap_or(0);
+    let train: Vec<ProgressLine> = read_lines(&run.join("metrics/train.jsonl"))?;
+    let views = train.iter().map(|t| t.attention.len()).max().unwrap_or(0);
     let names = adrl_common::config::Config::load(Some(&run.join("config.toml")), &[])
         .map_or(adrl_common::envs::CAMERA_NAMES, |c| adrl_common::envs::camera_names(c.env.task));
     let attention: Vec<(String, Vec<(f64, f64)>)> = (0..views)
@@ -120,8 +111,8 @@ pub fn plot_run(run: &Path, out: &Path) -> Result<Vec<PathBuf>> {
             let s = train
                 .iter()
                 // Lines without lockstep steps carry no weights (older runs wrote zeros).
-                .filter(|t| t["attention"].as_array().is_some_and(|a| a.iter().any(|x| x.as_f64() != Some(0.0))))
-                .filter_map(|t| Some((step_of(t), t["attention"].get(v)?.as_f64()?)))
+                .filter(|t| t.attention.iter().any(|x| *x != 0.0))
+                .filter_map(|t| Some((t.step() as f64, *t.attention.get(v)?)).filter(|(_, p)| !p.is_nan()))
                 .collect();
             (format!("view {v} ({})", names.get(v).unwrap_or(&"?")), s)
         })
@@ -134,8 +125,9 @@ pub fn plot_run(run: &Path, out: &Path) -> Result<Vec<PathBuf>> {
     written.extend(plot_diagnostics(&train, out)?);
     let evals = run.join("metrics/eval.jsonl");
     if adrl_learner::records::metrics_exist(&evals) {
+        let lines: Vec<EvaluationLine> = read_lines(&evals)?;
         let points: Vec<(f64, f64)> =
-            read_jsonl(&evals)?.iter().filter_map(|e| Some((step_of(e), e["mean_return"].as_f64()?))).collect();
+            lines.iter().map(|e| (e.env_steps as f64, e.mean_return)).filter(|(_, r)| !r.is_nan()).collect();
         if !points.is_empty() {
             let path = out.join("evaluation.png");
             let series = vec![("deterministic policy (mean of the episodes)".to_string(), points)];
@@ -148,12 +140,8 @@ pub fn plot_run(run: &Path, out: &Path) -> Result<Vec<PathBuf>> {
 
 /// diagnostics.png (the critics' Q against the discounted return that followed) and
 /// saturation.png (the policies' share of actions at the bounds), from train.jsonl.
-fn plot_diagnostics(train: &[serde_json::Value], out: &Path) -> Result<Vec<PathBuf>> {
-    let mut names: Vec<String> = train
-        .iter()
-        .filter_map(|t| t["diagnostics"].as_object())
-        .flat_map(|d| d.keys().cloned().collect::<Vec<_>>())
-        .collect();
+fn plot_diagnostics(train: &[ProgressLine], out: &Path) -> Result<Vec<PathBuf>> {
+    let mut names: Vec<String> = train.iter().flat_map(|t| t.diagnostics.keys().cloned()).collect();
     names.sort();
     names.dedup();
     // The global network and the first worker: enough to see a myopic critic.
@@ -161,17 +149,18 @@ fn plot_diagnostics(train: &[serde_json::Value], out: &Path) -> Result<Vec<PathB
     if names.is_empty() {
         return Ok(Vec::new());
     }
-    let series = |name: &str, key: &str| -> Vec<(f64, f64)> {
-        train.iter().filter_map(|t| Some((step_of(t), t["diagnostics"][name][key].as_f64()?))).collect()
+    let series = |name: &str, field: fn(&Diagnostics) -> f64| -> Vec<(f64, f64)> {
+        let points = train.iter().filter_map(|t| Some((t.step() as f64, field(t.diagnostics.get(name)?))));
+        points.filter(|(_, v)| !v.is_nan()).collect()
     };
     let mut q = Vec::new();
     let mut sat = Vec::new();
     for n in &names {
-        q.push((format!("{n}: Q(s, a)"), series(n, "q")));
-        q.push((format!("{n}: discounted return"), series(n, "mc_return")));
-        sat.push((format!("{n}: share of |a| > 0.99"), series(n, "saturated")));
-        // Older runs have no "dead" field: the series is then empty and left out.
-        let dead = series(n, "dead");
+        q.push((format!("{n}: Q(s, a)"), series(n, |d| d.q)));
+        q.push((format!("{n}: discounted return"), series(n, |d| d.mc_return)));
+        sat.push((format!("{n}: share of |a| > 0.99"), series(n, |d| d.saturated)));
+        // Older runs did not measure it: the series is then empty and left out.
+        let dead = series(n, |d| d.dead);
         if !dead.is_empty() {
             sat.push((format!("{n}: share with no gradient (|u| > {})", adrl_learner::training::DEAD_TANH), dead));
         }
@@ -195,20 +184,19 @@ struct EvalPoint {
 type EvalCurve = Vec<EvalPoint>;
 
 fn eval_curve(run: &Path) -> Result<EvalCurve> {
-    let lines = read_jsonl(&run.join("metrics/eval.jsonl"))
+    let lines: Vec<EvaluationLine> = read_lines(&run.join("metrics/eval.jsonl"))
         .with_context(|| format!("{}: no in-training evaluations (set eval.every_steps)", run.display()))?;
     Ok(lines
         .iter()
-        .filter_map(|e| {
-            let returns = e["returns"].as_array().map(|r| r.iter().filter_map(|x| x.as_f64()).collect());
-            Some(EvalPoint {
-                // Where the evaluation was due (runs of several seeds share those steps).
-                step: e["due_step"].as_f64().unwrap_or_else(|| step_of(e)),
-                mean: e["mean_return"].as_f64()?,
-                returns: returns.unwrap_or_default(),
-                length: e["mean_length"].as_f64().unwrap_or(f64::NAN),
-                distance: e["mean_distance"].as_f64().unwrap_or(f64::NAN),
-            })
+        .filter(|e| !e.mean_return.is_nan())
+        .map(|e| EvalPoint {
+            // Where the evaluation was due (runs of several seeds share those steps; older
+            // runs did not say).
+            step: if e.due_step > 0 { e.due_step } else { e.env_steps } as f64,
+            mean: e.mean_return,
+            returns: e.returns.clone(),
+            length: e.mean_length,
+            distance: e.mean_distance,
         })
         .collect())
 }
@@ -289,11 +277,11 @@ mod tests {
         let file = dir.join("train.jsonl");
         // A running learner's file: two whole lines and a third being appended.
         std::fs::write(&file, "{\"tick\": 1}\n{\"tick\": 2}\n{\"tick\": 3, \"ret").unwrap();
-        let lines = read_jsonl(&file).unwrap();
+        let lines: Vec<serde_json::Value> = read_lines(&file).unwrap();
         assert_eq!(lines.iter().map(|l| l["tick"].as_u64().unwrap()).collect::<Vec<_>>(), [1, 2]);
         // A broken line with lines after it is corrupt, not being written.
         std::fs::write(&file, "{\"tick\": 1}\n{\"tick\": 3, \"ret\n{\"tick\": 2}\n").unwrap();
-        let err = format!("{:#}", read_jsonl(&file).unwrap_err());
+        let err = format!("{:#}", read_lines::<serde_json::Value>(&file).unwrap_err());
         assert!(err.contains("train.jsonl line 2: not JSON"), "{err}");
         std::fs::remove_dir_all(&dir).unwrap();
     }

@@ -26,7 +26,7 @@ use anyhow::{Context, Result, bail};
 use crate::eval::{EpisodeResult, EvalResult, ReferencePolicy, mean_std};
 use crate::stats::{Seeds, fmt_difference, fmt_difference_to};
 use adrl_learner::evaluation::EvaluationLine;
-use adrl_learner::records::{ProgressLine, metrics_exist, read_lines};
+use adrl_learner::records::{EpisodeLine, ProgressLine, metrics_exist, read_lines};
 
 #[derive(clap::Args, Debug)]
 pub struct ReportArgs {
@@ -148,11 +148,8 @@ pub fn load_run(dir: &Path) -> Result<RunInfo> {
     }
     let episodes = dir.join("metrics/episodes.jsonl");
     let training = if metrics_exist(&episodes) {
-        crate::plot::read_jsonl(&episodes)?
-            .iter()
-            // Older runs logged ticks only.
-            .filter_map(|e| Some((e["env_steps"].as_f64().or(e["tick"].as_f64())?, e["return"].as_f64()?)))
-            .collect()
+        let lines: Vec<EpisodeLine> = read_lines(&episodes)?;
+        lines.iter().filter(|e| !e.ret.is_nan()).map(|e| (e.step() as f64, e.ret)).collect()
     } else {
         Vec::new()
     };
@@ -175,18 +172,7 @@ pub fn load_run(dir: &Path) -> Result<RunInfo> {
     let critics =
         if metrics_exist(&train) { last_critics(&read_lines::<ProgressLine>(&train)?) } else { BTreeMap::new() };
     let eval_lines = dir.join("metrics/eval.jsonl");
-    let evaluations = if metrics_exist(&eval_lines) {
-        crate::plot::read_jsonl(&eval_lines)?
-            .into_iter()
-            .enumerate()
-            .map(|(i, v)| {
-                serde_json::from_value(v)
-                    .with_context(|| format!("{} line {}: not an evaluation line", eval_lines.display(), i + 1))
-            })
-            .collect::<Result<_>>()?
-    } else {
-        Vec::new()
-    };
+    let evaluations = if metrics_exist(&eval_lines) { read_lines(&eval_lines)? } else { Vec::new() };
     Ok(RunInfo {
         dir: dir.to_path_buf(),
         algo: cfg.run.algo,

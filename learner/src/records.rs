@@ -155,7 +155,7 @@ pub struct EpisodeLine {
     pub stage: String,
     #[serde(default)]
     pub iteration: Option<usize>,
-    #[serde(rename = "return")]
+    #[serde(rename = "return", deserialize_with = "f64_or_nan")]
     pub ret: f64,
     /// The return of r^c (eq:r_c) for the global policy's episodes.
     #[serde(default)]
@@ -234,6 +234,13 @@ pub struct ProgressLine {
     /// the actor's saturation.
     #[serde(default)]
     pub diagnostics: BTreeMap<String, Diagnostics>,
+}
+
+impl ProgressLine {
+    /// The environment step of the line (runs older than `env_steps` logged ticks only).
+    pub fn step(&self) -> u64 {
+        if self.env_steps > 0 { self.env_steps } else { self.tick }
+    }
 }
 
 /// Every line of a JSON-lines file as `T`. A last line without its newline is being written

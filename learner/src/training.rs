@@ -525,9 +525,14 @@ pub struct Diagnostics {
     pub saturated: f64,
     #[serde(deserialize_with = "crate::records::f64_or_nan")]
     pub pre_tanh: f64,
-    /// Share of components with |u| > `DEAD_TANH`: an actor's critic cannot move them.
-    #[serde(deserialize_with = "crate::records::f64_or_nan")]
+    /// Share of components with |u| > `DEAD_TANH`: an actor's critic cannot move them
+    /// (NaN from runs older than the measure).
+    #[serde(default = "not_measured", deserialize_with = "crate::records::f64_or_nan")]
     pub dead: f64,
+}
+
+fn not_measured() -> f64 {
+    f64::NAN
 }
 
 /// The |pre-tanh| beyond which tanh'(u) is exactly 0 in f32 (libtorch: 1.2e-7 at 9.0, 0 at
