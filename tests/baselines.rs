@@ -135,7 +135,10 @@ fn an_experiment_trains_evaluates_reports_and_reuses_its_runs() {
     // nothing trains, and the report reads the same numbers.
     let archived = out.join("archive/adrl-n2-hopper-stairs-s1");
     assert!(archived.join("eval/noise0.01-irrelevant1.json").exists() && archived.join("summary.json").exists());
-    assert!(archived.join("metrics/train.jsonl").exists(), "the archive lost the progress lines");
+    // Its metrics compressed, read as they are, and named with their hashes in its manifest.
+    let progress = adrl_learner::records::read_metrics_text(&archived.join("metrics/train.jsonl"));
+    assert!(progress.is_ok_and(|t| t.lines().count() > 0), "the archive lost the progress lines");
+    assert!(archived.join("metrics/train.jsonl.zst").exists() && archived.join("manifest.json").exists());
     assert!(!archived.join("checkpoint").exists(), "the archive holds networks");
     let tables = |r: &str| r.lines().filter(|l| l.starts_with("| **")).map(str::to_string).collect::<Vec<_>>();
     for e in std::fs::read_dir(&out).unwrap().flatten() {
