@@ -360,11 +360,14 @@ pub enum LearnerParallelism {
 impl Config {
     /// The first setting (as "key = value here / there") in which `other` would train
     /// differently; None when only how the run is executed differs: the learner's threads
-    /// and how the workers' update uses them, and where the actors run (a run resumed by a
-    /// newer build, or on another machine, is the same run).
+    /// and how the workers' update uses them, where the actors run and where the run
+    /// folder is (a run resumed by a newer build, on another machine or in another
+    /// checkout, is the same run).
     pub fn learning_difference(&self, other: &Config) -> Option<String> {
         let normal = |c: &Config| {
             let mut c = c.clone();
+            // Where the run folder lives: a run archived in one checkout and read in another.
+            c.run.out_dir = PathBuf::new();
             c.net.learner_threads = 0;
             c.net.learner_parallelism = LearnerParallelism::Members;
             c.net.lockstep_update_threads = 1;
@@ -1341,6 +1344,8 @@ mod tests {
         b.net.learner_threads = 1;
         b.runtime.listen = Some("tcp/10.0.0.1:7447".into());
         b.runtime.remote_views = vec![2];
+        // An archive of the run read in another checkout.
+        b.run.out_dir = "/elsewhere/runs/ladder".into();
         assert_eq!(a.learning_difference(&b), None);
         b.ddpg.batch_size = 64;
         let d = a.learning_difference(&b).expect("a learning setting differs");
