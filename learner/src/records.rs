@@ -11,8 +11,6 @@ use std::collections::BTreeMap;
 use serde::{Deserialize, Serialize};
 
 pub use crate::evaluation::EvaluationLine;
-pub use crate::runtime::CpuShares;
-use crate::training::Diagnostics;
 
 /// serde_json writes a NaN or infinite f64 as null: read such a null back as NaN, so that a
 /// diverged critic's numbers never make its run's metrics unreadable.
@@ -139,6 +137,53 @@ impl<'de> Deserialize<'de> for LossKey {
     fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<LossKey, D::Error> {
         String::deserialize(d)?.parse().map_err(serde::de::Error::custom)
     }
+}
+
+/// What makes a myopic critic or a saturated actor visible in any run: on stored
+/// transitions of finished episodes, the critic's mean Q(s, a) of the stored action against
+/// the mean discounted return that followed, and the policy's actions on those states: the
+/// share of components at the bounds (|a| > 0.99), the share past `training::DEAD_TANH` (no gradient
+/// at all) and the mean |pre-tanh| value.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+// Archived runs before `dead` (and `pre_tanh`) existed read with those at 0.
+#[serde(default)]
+pub struct Diagnostics {
+    #[serde(deserialize_with = "f64_or_nan")]
+    pub q: f64,
+    #[serde(deserialize_with = "f64_or_nan")]
+    pub mc_return: f64,
+    #[serde(deserialize_with = "f64_or_nan")]
+    pub saturated: f64,
+    #[serde(deserialize_with = "f64_or_nan")]
+    pub pre_tanh: f64,
+    /// Share of components with |u| > `DEAD_TANH`: an actor's critic cannot move them
+    /// (NaN from runs older than the measure).
+    #[serde(default = "not_measured", deserialize_with = "f64_or_nan")]
+    pub dead: f64,
+}
+
+fn not_measured() -> f64 {
+    f64::NAN
+}
+
+/// What one window used, in CPU seconds per wall second (1.0 = one core all the time).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct CpuShares {
+    /// The cores `machine_busy` is a share of: those `/proc/stat` counts, not this thread's
+    /// affinity (a pinned tick loop would read 1 of 2).
+    pub cores: usize,
+    /// Busy share of all cores (0..=1), from every process on the machine; the
+    /// hypervisor's `steal` included (the guest could not run then either).
+    pub machine_busy: Option<f64>,
+    /// Share of all cores' time (0..=1) the hypervisor gave to other guests while this
+    /// machine had work (`/proc/stat`'s steal): on a shared VM, the part of a slow window
+    /// that is not the run's doing. Absent in lines written before it was recorded.
+    #[serde(default)]
+    pub steal: Option<f64>,
+    /// Cores' worth taken by this process.
+    pub learner: Option<f64>,
+    /// Cores' worth taken by the thread that made the marks (the tick loop).
+    pub tick_loop: Option<f64>,
 }
 
 /// One finished episode: a worker's own (workers' stage) or the global policy's (lockstep).

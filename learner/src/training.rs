@@ -273,7 +273,7 @@ impl Workers {
     }
 
     pub fn load_named(&mut self, prefix: &str, saved: &HashMap<String, Tensor>) -> anyhow::Result<()> {
-        crate::algorithms::off_policy::copy_saved(self.named_tensors(prefix), saved)?;
+        copy_saved(self.named_tensors(prefix), saved)?;
         load_optimisers(prefix, [&mut self.critic_opt, &mut self.actor_opt], saved)
     }
 }
@@ -508,31 +508,24 @@ pub(crate) fn losses_of(critic: &Tensor, actor: &Tensor) -> Vec<Losses> {
     c.into_iter().zip(a).map(|(critic, actor)| Losses { critic: critic as f64, actor: actor as f64 }).collect()
 }
 
-/// What makes a myopic critic or a saturated actor visible in any run: on stored
-/// transitions of finished episodes, the critic's mean Q(s, a) of the stored action against
-/// the mean discounted return that followed, and the policy's actions on those states: the
-/// share of components at the bounds (|a| > 0.99), the share past `DEAD_TANH` (no gradient
-/// at all) and the mean |pre-tanh| value.
-#[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize, serde::Deserialize)]
-// Archived runs before `dead` (and `pre_tanh`) existed read with those at 0.
-#[serde(default)]
-pub struct Diagnostics {
-    #[serde(deserialize_with = "crate::records::f64_or_nan")]
-    pub q: f64,
-    #[serde(deserialize_with = "crate::records::f64_or_nan")]
-    pub mc_return: f64,
-    #[serde(deserialize_with = "crate::records::f64_or_nan")]
-    pub saturated: f64,
-    #[serde(deserialize_with = "crate::records::f64_or_nan")]
-    pub pre_tanh: f64,
-    /// Share of components with |u| > `DEAD_TANH`: an actor's critic cannot move them
-    /// (NaN from runs older than the measure).
-    #[serde(default = "not_measured", deserialize_with = "crate::records::f64_or_nan")]
-    pub dead: f64,
-}
+pub use crate::records::Diagnostics;
 
-fn not_measured() -> f64 {
-    f64::NAN
+/// Copy saved tensors into named live ones (weights, targets, Adam moments); the `.steps`
+/// counters of Adam are loaded by the optimisers themselves.
+pub fn copy_saved(named: Vec<(String, Tensor)>, saved: &HashMap<String, Tensor>) -> anyhow::Result<()> {
+    tch::no_grad(|| -> anyhow::Result<()> {
+        for (n, mut t) in named {
+            if n.ends_with(".steps") {
+                continue;
+            }
+            let src = saved.get(&n).ok_or_else(|| anyhow::anyhow!("the checkpoint lacks '{n}'"))?;
+            if src.size() != t.size() {
+                anyhow::bail!("the checkpoint's '{n}' has shape {:?}, the network {:?}", src.size(), t.size());
+            }
+            t.copy_(src);
+        }
+        Ok(())
+    })
 }
 
 /// The |pre-tanh| beyond which tanh'(u) is exactly 0 in f32 (libtorch: 1.2e-7 at 9.0, 0 at
@@ -717,7 +710,7 @@ impl GlobalLearner {
     }
 
     pub fn load_named(&mut self, prefix: &str, saved: &HashMap<String, Tensor>) -> anyhow::Result<()> {
-        crate::algorithms::off_policy::copy_saved(self.named_tensors(prefix), saved)?;
+        copy_saved(self.named_tensors(prefix), saved)?;
         load_optimisers(prefix, [&mut self.critic_opt, &mut self.actor_opt], saved)
     }
 

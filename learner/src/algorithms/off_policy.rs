@@ -2,10 +2,9 @@
 //! replay bookkeeping, storing the actors' steps, drawing batches, exploration noise,
 //! and restoring saved tensors.
 
-use std::collections::{BTreeMap, HashMap};
+use std::collections::BTreeMap;
 
 use adrl_common::config::Config;
-use anyhow::{Result, bail};
 use tch::Tensor;
 
 use super::{LockstepStep, LogWindow, Replies, TrainContext};
@@ -91,23 +90,7 @@ pub fn own_batches(
     Some((GroupBatch::of_own(&batches), active, mc))
 }
 
-/// Copy saved tensors into named live ones (weights, targets, Adam moments); the `.steps`
-/// counters of Adam are loaded by the optimisers themselves.
-pub fn copy_saved(named: Vec<(String, Tensor)>, saved: &HashMap<String, Tensor>) -> Result<()> {
-    tch::no_grad(|| -> Result<()> {
-        for (n, mut t) in named {
-            if n.ends_with(".steps") {
-                continue;
-            }
-            let src = saved.get(&n).ok_or_else(|| anyhow::anyhow!("the checkpoint lacks '{n}'"))?;
-            if src.size() != t.size() {
-                bail!("the checkpoint's '{n}' has shape {:?}, the network {:?}", src.size(), t.size());
-            }
-            t.copy_(src);
-        }
-        Ok(())
-    })
-}
+pub use crate::training::copy_saved;
 
 /// Transitions sampled for each diagnostics window.
 pub const DIAGNOSTIC_BATCH: usize = 256;

@@ -20,25 +20,7 @@ pub struct CpuMark {
     thread: Option<Duration>,
 }
 
-/// What one window used, in CPU seconds per wall second (1.0 = one core all the time).
-#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
-pub struct CpuShares {
-    /// The cores `machine_busy` is a share of: those `/proc/stat` counts, not this thread's
-    /// affinity (a pinned tick loop would read 1 of 2).
-    pub cores: usize,
-    /// Busy share of all cores (0..=1), from every process on the machine; the
-    /// hypervisor's `steal` included (the guest could not run then either).
-    pub machine_busy: Option<f64>,
-    /// Share of all cores' time (0..=1) the hypervisor gave to other guests while this
-    /// machine had work (`/proc/stat`'s steal): on a shared VM, the part of a slow window
-    /// that is not the run's doing. Absent in lines written before it was recorded.
-    #[serde(default)]
-    pub steal: Option<f64>,
-    /// Cores' worth taken by this process.
-    pub learner: Option<f64>,
-    /// Cores' worth taken by the thread that made the marks (the tick loop).
-    pub tick_loop: Option<f64>,
-}
+pub use crate::records::CpuShares;
 
 impl CpuMark {
     pub fn now() -> CpuMark {
