@@ -816,16 +816,24 @@ fn train_system_case(
         cfg.ddpg.warmup = default.ddpg.batch_size;
     }
     case.apply_variant(&mut cfg);
+    let lines = train_quietly(&cfg, &id)?;
+    Ok((id, whole_stage_lines(&lines, SYSTEM_LOG_EVERY).into_iter().cloned().collect()))
+}
+
+/// Train `cfg` as run `id` under its `run.out_dir` through the real processes (`adrl
+/// train` as a child, its output silenced: the bench reads what it did), and return its
+/// progress lines.
+pub(crate) fn train_quietly(cfg: &Config, id: &str) -> Result<Vec<ProgressLine>> {
     cfg.validate().map_err(|e| anyhow::anyhow!("benchmark training {id}: {e}"))?;
+    let runs = &cfg.run.out_dir;
     std::fs::create_dir_all(runs)?;
     let file = runs.join(format!("{id}.toml"));
     std::fs::write(&file, cfg.to_toml())?;
     let mut c = std::process::Command::new(std::env::current_exe()?);
-    c.args(["train", "--config"]).arg(&file).args(["--run-id", &id]);
+    c.args(["train", "--config"]).arg(&file).args(["--run-id", id]);
     let status = c.stdout(std::process::Stdio::null()).stderr(std::process::Stdio::null()).status()?;
-    anyhow::ensure!(status.success(), "benchmark training {id} failed ({status}); see {}", runs.join(&id).display());
-    let lines: Vec<ProgressLine> = read_lines(&runs.join(&id).join("metrics/train.jsonl"))?;
-    Ok((id, whole_stage_lines(&lines, SYSTEM_LOG_EVERY).into_iter().cloned().collect()))
+    anyhow::ensure!(status.success(), "benchmark training {id} failed ({status}); see {}", runs.join(id).display());
+    read_lines(&runs.join(id).join("metrics/train.jsonl"))
 }
 
 /// The rows of one system training: ticks/s per stage (and its ratio to the limit), the

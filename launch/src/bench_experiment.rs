@@ -23,7 +23,6 @@ use adrl_common::config::{Algo, Config};
 use adrl_common::envs::{MultiViewEnv, ObsShape};
 use adrl_common::nets::NetSpec;
 use adrl_learner::algorithms::adrl::global::AttentionGlobal;
-use adrl_learner::records::{ProgressLine, read_lines};
 use adrl_learner::training::Workers;
 use anyhow::{Context, Result};
 
@@ -172,14 +171,7 @@ fn train(case: &Case, cfg: &Config, steps: u64, dir: &Path) -> Result<Trained> {
     run.ddpg.warmup = 2 * cfg.ddpg.batch_size;
     run.eval.every_steps = 0;
     run.runtime.checkpoint_every_ticks = 0;
-    run.validate().map_err(|e| anyhow::anyhow!("benchmark case {}: {e}", case.key))?;
-    let file = dir.join(format!("{}.toml", case.key));
-    std::fs::write(&file, run.to_toml())?;
-    let mut c = std::process::Command::new(std::env::current_exe()?);
-    c.args(["train", "--config"]).arg(&file).args(["--run-id", case.key]);
-    let status = c.stdout(std::process::Stdio::null()).stderr(std::process::Stdio::null()).status()?;
-    anyhow::ensure!(status.success(), "benchmark training {} failed ({status}); see {}", case.key, dir.display());
-    let lines: Vec<ProgressLine> = read_lines(&dir.join(case.key).join("metrics/train.jsonl"))?;
+    let lines = crate::bench::train_quietly(&run, case.key)?;
     let mut t = Trained::default();
     for w in lines.windows(2) {
         let (a, b) = (&w[0], &w[1]);

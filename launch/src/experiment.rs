@@ -450,6 +450,8 @@ fn train(exp: &Experiment, p: &PlannedRun, at: &Progress, stopped: &dyn Fn() -> 
     cmd.arg("train");
     adrl_learner::checkpoint::recover_interrupted_swap(&p.dir);
     let resume = p.dir.join("checkpoint/COMPLETE").exists();
+    // A new run is handed its whole config as a file, removed once the run has its own.
+    let planned = exp.out_dir.join(format!(".{}.planned.toml", p.run_id));
     println!(
         "[experiment] {}/{} {} {} ({:.0} s so far)",
         at.index + 1,
@@ -466,14 +468,12 @@ fn train(exp: &Experiment, p: &PlannedRun, at: &Progress, stopped: &dyn Fn() -> 
             std::fs::remove_dir_all(&p.dir)?;
         }
         std::fs::create_dir_all(&exp.out_dir)?;
-        let planned = exp.out_dir.join(format!(".{}.planned.toml", p.run_id));
         std::fs::write(&planned, p.config.to_toml())?;
         cmd.arg("--config").arg(&planned).args(["--run-id", &p.run_id]);
     }
     let status = cmd.status().context("cannot start adrl train");
     if !resume {
-        // The run folder has its own config.toml now; the handed file is not needed.
-        let _ = std::fs::remove_file(exp.out_dir.join(format!(".{}.planned.toml", p.run_id)));
+        let _ = std::fs::remove_file(&planned);
     }
     let status = status?;
     if stopped() {

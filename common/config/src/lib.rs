@@ -862,13 +862,10 @@ impl Config {
         if overrides.is_empty() {
             return Config::from_toml(&text, &origin);
         }
-        let mut doc: toml::Table = text
+        let doc: toml::Table = text
             .parse()
             .map_err(|e: toml::de::Error| ConfigError(format!("config {origin}: {}", e.message().trim())))?;
-        for ov in overrides {
-            apply_override(&mut doc, ov)?;
-        }
-        Config::from_toml(&toml::to_string(&doc).expect("a parsed table serialises"), &format!("{origin} with --set"))
+        overridden(doc, overrides, &format!("{origin} with --set"))
     }
 
     /// This config with `key.path=value` overrides (a user's `--set` or an experiment file's
@@ -877,11 +874,7 @@ impl Config {
         if overrides.is_empty() {
             return Ok(self.clone());
         }
-        let mut doc = toml::Table::try_from(self).expect("a config serialises to a table");
-        for ov in overrides {
-            apply_override(&mut doc, ov)?;
-        }
-        Config::from_toml(&toml::to_string(&doc).expect("a table serialises"), origin)
+        overridden(toml::Table::try_from(self).expect("a config serialises to a table"), overrides, origin)
     }
 
     pub fn to_toml(&self) -> String {
@@ -1194,6 +1187,14 @@ fn with_moved_keys_renamed(text: &str) -> Option<String> {
         }
     }
     moved.then(|| toml::to_string(&doc).expect("a parsed table serialises"))
+}
+
+/// The config of `doc` with `overrides` applied, checked as a whole.
+fn overridden(mut doc: toml::Table, overrides: &[String], origin: &str) -> Result<Config, ConfigError> {
+    for ov in overrides {
+        apply_override(&mut doc, ov)?;
+    }
+    Config::from_toml(&toml::to_string(&doc).expect("a parsed table serialises"), origin)
 }
 
 fn apply_override(doc: &mut toml::Table, ov: &str) -> Result<(), ConfigError> {
