@@ -5,7 +5,7 @@
 //! so a learner that found a constant action fails. Its best deterministic evaluation during
 //! training must beat the zero action and the best of the 8 constant corner actions over
 //! the same evaluation episodes (same reset seeds) by a clear margin. The best evaluation,
-//! not the last: DDPG's evaluations swing between consecutive ones (docs/ladder/).
+//! not the last: DDPG's evaluations swing between consecutive ones (results/ladder/).
 //!
 //! The run is not bit-reproducible (parameter broadcasts reach the actor at timing-dependent
 //! ticks), and at this length the dive traps some runs for good: measured over seeds 1-6 at

@@ -24,7 +24,7 @@ fn keypoint_views_run_both_stages_with_four_actors_and_end_cleanly() {
 /// `exploration.update_during_random = false`: no update while the actor acts at random, updates
 /// after; true: updates from `warmup` stored steps on. (Counts per tick are not asserted:
 /// the tiny settings ask for `ddpg.updates_per_tick = 0.5`, `tiny_overrides`; the "half
-/// the updates" once thought a finding was that, docs/ladder/README.md.) With `net.input_norm` the
+/// the updates" once thought a finding was that, results/ladder/README.md.) With `net.input_norm` the
 /// running statistics are in the checkpoint, learnt from the data (not the initial 0 / 1).
 #[test]
 fn updates_wait_for_the_end_of_the_random_steps_and_input_statistics_are_learnt() {

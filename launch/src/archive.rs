@@ -43,7 +43,7 @@ pub struct ArchivedFile {
 /// `adrl archive`: compact run archives written before archives were compressed.
 #[derive(clap::Args, Debug)]
 pub struct ArchiveArgs {
-    /// Archived run folders, or folders holding them (e.g. docs/ladder/runs)
+    /// Archived run folders, or folders holding them (e.g. results/ladder/runs)
     #[arg(required = true)]
     pub dirs: Vec<PathBuf>,
 }

@@ -202,7 +202,7 @@ pub enum GlobalStage {
     /// The paper's routing as this code first read it, kept for comparison: the global
     /// actor loss -Q^c(x, mu^c(x)) also moves x, the workers' actor FC layers, so mu^c can
     /// raise Q^c by moving its own input (suspected in the global policy's collapse on
-    /// keypoint views, docs/results-keypoints/).
+    /// keypoint views, results/keypoints/).
     PaperActorThroughX,
     /// The earlier routing, kept for comparison: x^(w) is the encoder's output (detached),
     /// the global losses reach the workers only through f_w into their critics' FC layers,
@@ -293,7 +293,7 @@ pub struct EnvConfig {
     /// in frame heights per second, from this step's and the previous step's noisy
     /// projections; 0 where the point was not visible in both). Motion read from a stack
     /// of positions is ~0.004 frame heights per step per m/s, below what an MLP on raw
-    /// coordinates picks up (docs/ladder/). false: positions only (the layout before).
+    /// coordinates picks up (results/ladder/). false: positions only (the layout before).
     pub keypoint_velocity: bool,
 }
 
@@ -504,7 +504,7 @@ pub struct DdpgConfig {
     /// ADRL's mu^c, FT-COMB's actor). 0 is the paper's DDPG. Why it exists: Adam divides
     /// out the shrinking gradient of a saturating tanh, so an actor whose critic favours a
     /// bound pushes |u| on; past |u| ~ 9, tanh'(u) is 0 in f32 and the actor gets no
-    /// gradient at all, stuck at the bounds (docs/results-keypoints: mean |u| of 20 to 170).
+    /// gradient at all, stuck at the bounds (results/keypoints: mean |u| of 20 to 170).
     pub pre_tanh_penalty: f64,
 }
 
