@@ -8,10 +8,10 @@ echo "[test.sh] cargo fmt --check" >&2
 cargo fmt --all -- --check
 echo "[test.sh] cargo clippy (warnings are errors)" >&2
 if [ -x target/release/adrl ]; then
-  cargo clippy --release --all-targets --quiet -- -D warnings
+  cargo clippy --release --workspace --all-targets --quiet -- -D warnings
 else
   echo "[test.sh] first build: about 7 minutes on 2 cores (most of it the libtorch bindings); cargo lists each crate" >&2
-  cargo clippy --release --all-targets -- -D warnings
+  cargo clippy --release --workspace --all-targets -- -D warnings
 fi
 echo "[test.sh] building the adrl binary the system tests start" >&2
 adrl_build -p adrl

@@ -9,7 +9,6 @@
 //! What a control asks is decided in `control` (pure); this file carries it out.
 
 mod control;
-mod link;
 mod profile;
 mod silence;
 
@@ -22,14 +21,16 @@ use adrl_common::config::Config;
 use adrl_common::envs::MultiViewEnv;
 use adrl_common::nets::{ActorPlan, NetSpec, WorkerNet};
 use adrl_common::profile::{PhaseCost, Stopwatch, thread_preemptions};
-use adrl_common::protocol::{self, Control, MAX_ACTION, PROTOCOL_VERSION, Stage, StepHeader, flags};
+use adrl_common::protocol::transport::LocalActorEnds;
+use adrl_common::protocol::{
+    self, ActorTransport, Control, MAX_ACTION, PROTOCOL_VERSION, Stage, StepHeader, Via, flags,
+};
 use anyhow::{Context, Result};
 use rand::{SeedableRng, rngs::StdRng};
 use tch::Device;
 
 use control::Order;
 pub use control::independent_seed;
-use link::Link;
 use profile::StepCosts;
 pub use profile::{ActorProfile, STEP_PHASES, WAITING};
 use silence::{LearnerSilence, Silence};
@@ -66,7 +67,7 @@ pub enum Transport {
 
 /// The actor's sending side: its link, and what it has said about a slow learner.
 struct Outbox {
-    link: Link,
+    link: Box<dyn ActorTransport>,
     id: usize,
     /// Every message's fixed fields (protocol version, actor, incarnation, action size).
     base: StepHeader,
@@ -149,9 +150,9 @@ impl Actor {
         let net = plan.network.map(|_| WorkerNet::new(&NetSpec::new(cfg, &env.shape()), 1, Device::Cpu));
         let frame_len = env.shape().obs.bytes();
         let feature_len = net.as_ref().map_or(0, |n| n.reported_dim(plan.features) as usize);
-        let link = match transport {
-            Transport::Local => Link::local(run_id, id, frame_len + 4 * feature_len)?,
-            Transport::Remote(e) => Link::Remote(*e),
+        let link: Box<dyn ActorTransport> = match transport {
+            Transport::Local => Box::new(LocalActorEnds::open(run_id, id, frame_len + 4 * feature_len)?),
+            Transport::Remote(e) => e,
         };
         let incarnation = std::process::id();
         let base = StepHeader {
@@ -300,7 +301,7 @@ pub fn run(
 ) -> Result<ActorEnd> {
     tch::set_num_threads(1);
     let mut actor = Actor::new(cfg, run_id, id, plan, transport)?;
-    let mut learner_silence = LearnerSilence::new(cfg, matches!(actor.out.link, Link::Remote(_)));
+    let mut learner_silence = LearnerSilence::new(cfg, actor.out.link.via() == Via::Remote);
     let (mut last_control, mut last_hello) = (Instant::now(), Instant::now());
     actor.marker(flags::HELLO)?;
     // An irrelevant view renders a camera turned away (Car-Track: a roadside one).

@@ -26,6 +26,9 @@ use serde::{Deserialize, Serialize};
 use crate::config::MAX_VIEWS;
 
 pub mod remote;
+pub mod transport;
+
+pub use transport::{ActorTransport, LearnerTransport, Received, Via};
 
 /// Bumped whenever a layout below changes; both sides reject other versions.
 pub const PROTOCOL_VERSION: u32 = 4;

@@ -8,8 +8,11 @@ use std::os::unix::net::{UnixListener, UnixStream};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
-use adrl_common::protocol::remote::{ActorEndpoint, Admission, Auth, LearnerEndpoint, Tls, decode};
-use adrl_common::protocol::{self, Control, ControlKind, PROTOCOL_VERSION, RunChannels, StepHeader};
+use adrl_common::protocol::remote::{ActorEndpoint, Admission, Auth, LearnerEndpoint, Tls};
+use adrl_common::protocol::transport::{LocalActorEnds, LocalLearnerEnds};
+use adrl_common::protocol::{
+    self, ActorTransport, Control, ControlKind, LearnerTransport, PROTOCOL_VERSION, Received, StepHeader,
+};
 use anyhow::{Context, Result, bail};
 
 use crate::bench::Measurement;
@@ -58,46 +61,25 @@ pub fn echo(a: EchoArgs) -> Result<()> {
             s.write_all(&msg)?;
         }
     }
-    if let Some(endpoint) = a.zenoh {
-        let (e, _) =
-            ActorEndpoint::connect(&endpoint, None, &Auth::None, &Tls::None, &a.run_id, a.id, Duration::from_secs(30))?;
-        let mut param_version = 0;
-        let t0 = Instant::now();
-        while t0.elapsed() < Duration::from_secs(120) {
-            for c in e.receive_controls(Duration::from_millis(100)) {
-                if c.kind == ControlKind::Shutdown {
-                    return Ok(());
-                }
-                if let Some((v, _)) = e.receive_params() {
-                    param_version = v;
-                }
-                e.send_step(echo_header(a.id, &c, param_version), &frame, &features)?;
-            }
+    // The protocol's own actor ends, as the actor process opens them.
+    let link: Box<dyn ActorTransport> = match a.zenoh {
+        Some(endpoint) => {
+            let connect = Duration::from_secs(30);
+            Box::new(ActorEndpoint::connect(&endpoint, None, &Auth::None, &Tls::None, &a.run_id, a.id, connect)?.0)
         }
-        return Ok(());
-    }
-    let chans = RunChannels::new(&a.run_id)?;
-    let node = chans.node(&format!("echo-{}", a.id))?;
-    let publisher = chans.steps_publisher(&node, frame.len() + 4 * features.len())?;
-    let notifier = chans.notifier(&node, "steps")?;
-    let control = chans.control_subscriber(&node)?;
-    let listener = chans.listener(&node, "control")?;
-    let params = chans.param_subscriber(&node, a.id)?;
+        None => Box::new(LocalActorEnds::open(&a.run_id, a.id, frame.len() + 4 * features.len())?),
+    };
     let mut param_version = 0;
     let t0 = Instant::now();
     while t0.elapsed() < Duration::from_secs(120) {
-        protocol::wait_event(&listener, Duration::from_millis(100))?;
-        while let Some(sample) = control.receive().map_err(|e| anyhow::anyhow!("{e:?}"))? {
-            let c = *sample.payload();
-            drop(sample);
+        for c in link.receive_controls(Duration::from_millis(100))? {
             if c.kind == ControlKind::Shutdown {
                 return Ok(());
             }
-            if let Some((v, _)) = protocol::receive_params(&params)? {
+            if let Some((v, _)) = link.receive_params()? {
                 param_version = v;
             }
-            protocol::send_step(&publisher, echo_header(a.id, &c, param_version), &frame, &features)?;
-            notifier.notify().map_err(|e| anyhow::anyhow!("{e:?}"))?;
+            link.send_step(echo_header(a.id, &c, param_version), &frame, &features)?;
         }
     }
     Ok(())
@@ -159,49 +141,64 @@ pub fn run(n: usize, frame_bytes: usize, ticks: usize, blob_floats: usize) -> Re
     Ok(out)
 }
 
+/// One bench tick's times: the round trip (us; -1 when an echo answered with a parameter
+/// version below the one asked for) and each answer's one-way step and control latency.
+struct TickTimes {
+    round_trip: f64,
+    one_way: Vec<f64>,
+    control: Vec<f64>,
+}
+
+/// Tick `tick` with `n` echoes over the learner's end `link`; None if not every echo
+/// answered within `patience`.
+fn exchange(
+    link: &mut dyn LearnerTransport,
+    n: usize,
+    tick: u64,
+    want_version: Option<u64>,
+    patience: Duration,
+) -> Result<Option<TickTimes>> {
+    let t0 = Instant::now();
+    link.send_control(&tick_control(tick))?;
+    let mut times = TickTimes { round_trip: 0.0, one_way: Vec::new(), control: Vec::new() };
+    let mut outdated = false;
+    while times.one_way.len() < n && !outdated {
+        if t0.elapsed() > patience {
+            return Ok(None);
+        }
+        link.wait(Duration::from_millis(20))?;
+        link.drain(&mut |received| {
+            if let Received::Step(h, _) = received
+                && h.tick == tick
+            {
+                // Answered before the blob arrived: the caller asks again.
+                outdated |= want_version.is_some_and(|v| h.param_version < v);
+                times.one_way.push(protocol::now_ns().saturating_sub(h.sent_at_ns) as f64 / 1e3);
+                times.control.push(h.control_latency_ns as f64 / 1e3);
+            }
+        })?;
+    }
+    times.round_trip = if outdated { -1.0 } else { t0.elapsed().as_secs_f64() * 1e6 };
+    Ok(Some(times))
+}
+
 /// The exchange and the parameter broadcast over iceoryx2 (the local actors' path).
 fn iceoryx_rows(n: usize, frame_bytes: usize, ticks: usize, blob_floats: usize) -> Result<Vec<Measurement>> {
     let run_id = format!("bench-transport-{}", std::process::id());
-    let chans = RunChannels::new(&run_id)?;
-    let node = chans.node("bench-learner")?;
-    let steps = chans.steps_subscriber(&node)?;
-    let listener = chans.listener(&node, "steps")?;
-    let control = chans.control_publisher(&node)?;
-    let notifier = chans.notifier(&node, "control")?;
-    let params: Vec<_> = (0..n).map(|w| chans.param_publisher(&node, w, blob_floats)).collect::<Result<_>>()?;
+    let actors: Vec<usize> = (0..n).collect();
+    let mut link = LocalLearnerEnds::open(&run_id, &actors, blob_floats)?;
     let extra = vec!["--run-id".to_string(), run_id.clone(), "--frame-bytes".into(), frame_bytes.to_string()];
     let mut children = spawn_echoes(n, &extra)?;
     let mut tick = 0u64;
-    let exchange = |tick: u64, want_version: Option<u64>| -> Result<(f64, Vec<f64>, Vec<f64>)> {
-        let t0 = Instant::now();
-        let c = tick_control(tick);
-        control.send_copy(c).map_err(|e| anyhow::anyhow!("{e:?}"))?;
-        notifier.notify().map_err(|e| anyhow::anyhow!("{e:?}"))?;
-        let (mut got, mut one_way, mut ctrl) = (0, Vec::new(), Vec::new());
-        while got < n {
-            if t0.elapsed() > Duration::from_secs(5) {
-                bail!("echo actors did not answer tick {tick}");
-            }
-            protocol::wait_event(&listener, Duration::from_millis(20))?;
-            while let Some(s) = steps.receive().map_err(|e| anyhow::anyhow!("{e:?}"))? {
-                let h = *s.user_header();
-                if h.tick == tick && want_version.is_none_or(|v| h.param_version >= v) {
-                    got += 1;
-                    one_way.push(protocol::now_ns().saturating_sub(h.sent_at_ns) as f64 / 1e3);
-                    ctrl.push(h.control_latency_ns as f64 / 1e3);
-                } else if h.tick == tick {
-                    // Answered before the blob arrived: ask again.
-                    return Ok((-1.0, one_way, ctrl));
-                }
-            }
-        }
-        Ok((t0.elapsed().as_secs_f64() * 1e6, one_way, ctrl))
+    let exchange = |link: &mut LocalLearnerEnds, tick: u64, want_version: Option<u64>| {
+        exchange(link, n, tick, want_version, Duration::from_secs(5))?
+            .with_context(|| format!("echo actors did not answer tick {tick}"))
     };
     // Warm-up: connections are made lazily; wait until every echo answers.
     let t0 = Instant::now();
     loop {
         tick += 1;
-        if exchange(tick, None).is_ok() {
+        if exchange(&mut link, tick, None).is_ok() {
             break;
         }
         if t0.elapsed() > Duration::from_secs(30) {
@@ -210,15 +207,15 @@ fn iceoryx_rows(n: usize, frame_bytes: usize, ticks: usize, blob_floats: usize) 
     }
     for _ in 0..50 {
         tick += 1;
-        exchange(tick, None)?;
+        exchange(&mut link, tick, None)?;
     }
     let (mut rt, mut ow, mut cl) = (Vec::new(), Vec::new(), Vec::new());
     for _ in 0..ticks {
         tick += 1;
-        let (r, o, c) = exchange(tick, None)?;
-        rt.push(r);
-        ow.extend(o);
-        cl.extend(c);
+        let t = exchange(&mut link, tick, None)?;
+        rt.push(t.round_trip);
+        ow.extend(t.one_way);
+        cl.extend(t.control);
     }
     let kb = frame_bytes as f64 / 1024.0;
     let mut out = vec![
@@ -231,12 +228,12 @@ fn iceoryx_rows(n: usize, frame_bytes: usize, ticks: usize, blob_floats: usize) 
     let mut bc = Vec::new();
     for v in 1..=20u64 {
         let t0 = Instant::now();
-        for (w, p) in params.iter().enumerate() {
-            protocol::send_params(p, w, v, &blob)?;
+        for w in 0..n {
+            link.send_params(w, w, v, &blob)?;
         }
         loop {
             tick += 1;
-            if exchange(tick, Some(v))?.0 >= 0.0 {
+            if exchange(&mut link, tick, Some(v))?.round_trip >= 0.0 {
                 break;
             }
         }
@@ -245,12 +242,11 @@ fn iceoryx_rows(n: usize, frame_bytes: usize, ticks: usize, blob_floats: usize) 
     out.push(row(&format!("iceoryx2 {:.1} MB blob to {n} actors + 1 tick", blob_floats as f64 * 4e-6), "ms", bc));
     let bye =
         Control { version: PROTOCOL_VERSION, kind: ControlKind::Shutdown, expect_mask: u32::MAX, ..Default::default() };
-    let _ = control.send_copy(bye);
-    let _ = notifier.notify();
+    let _ = link.send_control(&bye);
     for c in children.iter_mut() {
         let _ = c.wait();
     }
-    drop((steps, listener, control, notifier, params, node));
+    drop(link);
     let _ = protocol::remove_run_files(&run_id);
     Ok(out)
 }
@@ -375,24 +371,7 @@ impl ZenohExchange {
     /// below `want_version`, None if not every echo answered within `patience`.
     fn exchange(&mut self, want_version: Option<u64>, patience: Duration) -> Result<Option<f64>> {
         self.tick += 1;
-        let (t0, tick) = (Instant::now(), self.tick);
-        self.learner.send_control(&tick_control(tick))?;
-        let mut got = 0;
-        while got < self.n {
-            if t0.elapsed() > patience {
-                return Ok(None);
-            }
-            let Some(msg) = self.learner.wait(Duration::from_millis(20)) else { continue };
-            if let Some((h, _)) = decode::<StepHeader>(&msg)
-                && h.tick == tick
-            {
-                if want_version.is_some_and(|v| h.param_version < v) {
-                    return Ok(Some(-1.0));
-                }
-                got += 1;
-            }
-        }
-        Ok(Some(t0.elapsed().as_secs_f64() * 1e6))
+        Ok(exchange(&mut self.learner, self.n, self.tick, want_version, patience)?.map(|t| t.round_trip))
     }
 
     fn lose(&mut self) -> Result<()> {

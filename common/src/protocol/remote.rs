@@ -30,6 +30,7 @@ use zenoh::qos::CongestionControl;
 use zenoh::query::Queryable;
 use zenoh::sample::Sample;
 
+use super::transport::{ActorTransport, LearnerTransport, Received, Via};
 use super::{Control, PROTOCOL_VERSION, ParamHeader, StepHeader, now_ns};
 
 /// Steps the learner's subscriber buffers (all remote actors together) before zenoh's
@@ -310,6 +311,8 @@ pub struct LearnerEndpoint {
     params: Vec<(usize, Publisher<'static>)>,
     /// The newest encoded blob per actor, for the queryable late joiners ask.
     newest: Arc<Mutex<Vec<Option<Vec<u8>>>>>,
+    /// A step message taken by `wait`, handed out first by the next `drain`.
+    held: Option<Vec<u8>>,
     _config: Queryable<()>,
     _params_query: Queryable<()>,
 }
@@ -378,16 +381,53 @@ impl LearnerEndpoint {
             })
             .wait()
             .map_err(zerr("params queryable"))?;
-        Ok(LearnerEndpoint { session, steps, control, params, newest, _config: config, _params_query: params_query })
+        Ok(LearnerEndpoint {
+            session,
+            steps,
+            control,
+            params,
+            newest,
+            held: None,
+            _config: config,
+            _params_query: params_query,
+        })
     }
 
-    pub fn send_control(&self, c: &Control) -> Result<()> {
+    /// The next received step message (raw bytes: `decode` them), if one is queued.
+    fn try_receive(&self) -> Option<Vec<u8>> {
+        self.steps.try_recv().ok().flatten().map(|s| s.payload().to_bytes().into_owned())
+    }
+}
+
+impl LearnerTransport for LearnerEndpoint {
+    fn via(&self) -> Via {
+        Via::Remote
+    }
+
+    fn wait(&mut self, timeout: Duration) -> Result<bool> {
+        if self.held.is_none() {
+            self.held = self.steps.recv_timeout(timeout).ok().flatten().map(|s| s.payload().to_bytes().into_owned());
+        }
+        Ok(self.held.is_some())
+    }
+
+    fn drain(&mut self, accept: &mut dyn FnMut(Received<'_>)) -> Result<()> {
+        while let Some(msg) = self.held.take().or_else(|| self.try_receive()) {
+            match decode::<StepHeader>(&msg) {
+                Some((h, payload)) => accept(Received::Step(h, payload)),
+                None => accept(Received::Malformed(msg.len())),
+            }
+        }
+        Ok(())
+    }
+
+    fn send_control(&self, c: &Control) -> Result<()> {
         self.control.put(encode(c, &[])).wait().map_err(zerr("send control"))
     }
 
     /// Publish worker `worker`'s blob to remote actor `actor` (if it is one) and keep it as
     /// the newest for a late joiner.
-    pub fn send_params(&self, actor: usize, worker: usize, version: u64, params: &[f32]) -> Result<()> {
+    fn send_params(&self, actor: usize, worker: usize, version: u64, params: &[f32]) -> Result<()> {
         let Some((_, p)) = self.params.iter().find(|(a, _)| *a == actor) else { return Ok(()) };
         let h = ParamHeader {
             protocol_version: PROTOCOL_VERSION,
@@ -402,16 +442,6 @@ impl LearnerEndpoint {
             *slot = Some(msg.clone());
         }
         p.put(msg).wait().map_err(zerr("send params"))
-    }
-
-    /// The next received step message (raw bytes: `decode` them), if one is queued.
-    pub fn try_receive(&self) -> Option<Vec<u8>> {
-        self.steps.try_recv().ok().flatten().map(|s| s.payload().to_bytes().into_owned())
-    }
-
-    /// Wait up to `timeout` for a step message; it stays queued for `try_receive`.
-    pub fn wait(&self, timeout: Duration) -> Option<Vec<u8>> {
-        self.steps.recv_timeout(timeout).ok().flatten().map(|s| s.payload().to_bytes().into_owned())
     }
 }
 
@@ -526,14 +556,19 @@ impl ActorEndpoint {
         };
         self.send_step(h, &[], &[])
     }
+}
 
-    pub fn send_step(&self, header: StepHeader, frame: &[u8], features: &[f32]) -> Result<()> {
+impl ActorTransport for ActorEndpoint {
+    fn via(&self) -> Via {
+        Via::Remote
+    }
+
+    fn send_step(&self, header: StepHeader, frame: &[u8], features: &[f32]) -> Result<()> {
         self.steps.put(encode_step(header, frame, features)).wait().map_err(zerr("send step"))
     }
 
-    /// Controls that arrived within `timeout` (waiting for the first only); undecodable
-    /// ones are skipped.
-    pub fn receive_controls(&self, timeout: Duration) -> Vec<Control> {
+    /// Undecodable controls are skipped.
+    fn receive_controls(&self, timeout: Duration) -> Result<Vec<Control>> {
         let mut out = Vec::new();
         let mut next = self.control.recv_timeout(timeout).ok().flatten();
         while let Some(s) = next {
@@ -542,11 +577,10 @@ impl ActorEndpoint {
             }
             next = self.control.try_recv().ok().flatten();
         }
-        out
+        Ok(out)
     }
 
-    /// The newest parameter blob since the last call: (version, floats).
-    pub fn receive_params(&self) -> Option<(u64, Vec<f32>)> {
+    fn receive_params(&self) -> Result<Option<(u64, Vec<f32>)>> {
         let mut newest = self.first_params.lock().ok().and_then(|mut f| f.take());
         while let Ok(Some(s)) = self.params.try_recv() {
             if let Some((h, f)) = decode_params(&s.payload().to_bytes())
@@ -555,7 +589,7 @@ impl ActorEndpoint {
                 newest = Some((h.version, f));
             }
         }
-        newest
+        Ok(newest)
     }
 }
 
@@ -735,50 +769,24 @@ mod tests {
         std::fs::remove_dir_all(&dir).unwrap();
     }
 
+    /// What only zenoh's ends do: serve the run's config and the newest blob to an actor
+    /// that joins late (every message kind both ends carry: `transport`'s tests).
     #[test]
-    fn an_actor_and_a_learner_exchange_steps_controls_config_and_params_over_loopback() {
+    fn a_late_joiner_gets_the_config_and_the_newest_blob_over_loopback() {
         let port = 17447 + (std::process::id() % 1000) as u16;
         let ep = format!("tcp/127.0.0.1:{port}");
         let run = format!("t{}", std::process::id());
         let open = Admission { zenoh_config: None, auth: Auth::None, tls: Tls::None, insecure: false };
         let learner = LearnerEndpoint::open(&ep, &open, &run, 4, "[run]\nactors = 4\n".into(), &[2]).unwrap();
+        learner.send_params(2, 0, 4, &[0.0]).unwrap();
         learner.send_params(2, 0, 5, &[1.0, 2.0, 3.0]).unwrap();
         let (actor, config) =
             ActorEndpoint::connect(&ep, None, &Auth::None, &Tls::None, &run, 2, Duration::from_secs(10)).unwrap();
         assert!(config.contains("actors = 4"));
-        assert_eq!(actor.receive_params(), Some((5, vec![1.0, 2.0, 3.0])), "the newest blob for a late joiner");
-        // Subscriptions propagate asynchronously: retry the first control until it lands.
-        let c = Control { version: PROTOCOL_VERSION, tick: 9, ..Default::default() };
-        let mut got = Vec::new();
-        for _ in 0..50 {
-            learner.send_control(&c).unwrap();
-            got = actor.receive_controls(Duration::from_millis(100));
-            if !got.is_empty() {
-                break;
-            }
-        }
-        assert_eq!(got.first().map(|c| c.tick), Some(9));
-        let h = StepHeader { version: PROTOCOL_VERSION, actor_id: 2, tick: 9, ..Default::default() };
-        let mut received = None;
-        for _ in 0..50 {
-            actor.send_step(h, &[7; 16], &[]).unwrap();
-            if let Some(m) = learner.wait(Duration::from_millis(100)) {
-                received = Some(m);
-                break;
-            }
-        }
-        let m = received.expect("a step reached the learner");
-        let (back, payload) = decode::<StepHeader>(&m).unwrap();
-        assert_eq!((back.actor_id, back.tick, payload.len()), (2, 9, 16));
-        learner.send_params(2, 0, 6, &[4.0]).unwrap();
-        let mut newest = None;
-        for _ in 0..50 {
-            newest = actor.receive_params();
-            if newest.is_some() {
-                break;
-            }
-            std::thread::sleep(Duration::from_millis(20));
-        }
-        assert_eq!(newest, Some((6, vec![4.0])));
+        assert_eq!(
+            actor.receive_params().unwrap(),
+            Some((5, vec![1.0, 2.0, 3.0])),
+            "the newest blob for a late joiner"
+        );
     }
 }

@@ -4,11 +4,12 @@
 use std::collections::BTreeMap;
 use std::time::{Duration, Instant};
 
-use adrl_common::protocol::{self, Control, Rejected, StepHeader, flags};
+use adrl_common::protocol::{self, Control, Received, Rejected, StepHeader, Via, flags};
 use anyhow::Result;
 use serde::{Deserialize, Serialize};
 
 use super::Learner;
+use super::ports::Ports;
 use super::report::ActorStats;
 use crate::algorithms::Reply;
 
@@ -47,36 +48,6 @@ impl Slot {
     }
 }
 
-/// The learner's ends of the steps service: iceoryx2 for local actors and, with
-/// `runtime.listen`, zenoh for remote ones.
-pub struct Io<'a> {
-    pub steps: &'a protocol::StepSubscriber,
-    pub listener: &'a iceoryx2::port::listener::Listener<iceoryx2::prelude::ipc::Service>,
-    pub remote: Option<&'a protocol::remote::LearnerEndpoint>,
-    /// A remote message taken while waiting, handled with the next drain.
-    pub held: Option<Vec<u8>>,
-}
-
-impl Io<'_> {
-    /// Wait up to `wait` for a step on either transport. With remote actors the two are
-    /// polled in turns of 1 ms (a tick is tens of ms; neither offers a joint wait).
-    fn wait(&mut self, wait: Duration) -> Result<()> {
-        let Some(remote) = self.remote else {
-            protocol::wait_event(self.listener, wait)?;
-            return Ok(());
-        };
-        let t0 = Instant::now();
-        let slice = Duration::from_millis(1);
-        while self.held.is_none() && t0.elapsed() < wait {
-            if protocol::wait_event(self.listener, slice.min(wait))? {
-                return Ok(());
-            }
-            self.held = remote.try_receive();
-        }
-        Ok(())
-    }
-}
-
 /// Of the addressed actors (`addressed`), those whose episode the learner does not know
 /// and must therefore start anew. An answer that came after its tick closed (a restarted
 /// actor answering a control meant for its dead incarnation, or a late one) is dropped as
@@ -84,15 +55,6 @@ impl Io<'_> {
 /// this reset its next steps would join two episodes in the replay.
 pub fn unknown_episodes(slots: &[Slot], addressed: u32) -> u32 {
     mask_of(slots, |s| s.episode.is_none()) & addressed
-}
-
-/// Which transport a message came by.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Via {
-    /// iceoryx2: a process on this host (the supervisor's actors).
-    Local,
-    /// zenoh: a peer on the network.
-    Remote,
 }
 
 /// Whether a message of view `w` that came `via` may be used, given which transport the
@@ -147,28 +109,19 @@ impl Learner {
     /// Drain the steps services for up to `wait`; answers to `tick` go into `pending`.
     pub(super) fn poll(
         &mut self,
-        io: &mut Io,
+        ports: &mut Ports,
         wait: Duration,
         mut pending: Option<(&Control, &mut BTreeMap<usize, Reply>)>,
     ) -> Result<()> {
         if !wait.is_zero() {
-            io.wait(wait)?;
+            ports.wait(wait)?;
         }
-        while let Some(sample) = io.steps.receive().map_err(|e| anyhow::anyhow!("iceoryx2: receive: {e:?}"))? {
-            let (h, payload) = (*sample.user_header(), sample.payload());
-            self.accept(Via::Local, h, payload, pending.as_mut().map(|(c, r)| (*c, &mut **r)));
-        }
-        if let Some(remote) = io.remote {
-            while let Some(msg) = io.held.take().or_else(|| remote.try_receive()) {
-                match protocol::remote::decode::<StepHeader>(&msg) {
-                    Some((h, payload)) => {
-                        self.accept(Via::Remote, h, payload, pending.as_mut().map(|(c, r)| (*c, &mut **r)));
-                    }
-                    None => self.reject(Rejected::Malformed, &StepHeader::default(), msg.len()),
-                }
+        ports.drain(&mut |via, received| match received {
+            Received::Step(h, payload) => {
+                self.accept(via, h, payload, pending.as_mut().map(|(c, r)| (*c, &mut **r)));
             }
-        }
-        Ok(())
+            Received::Malformed(len) => self.reject(Rejected::Malformed, &StepHeader::default(), len),
+        })
     }
 
     fn reject(&mut self, why: Rejected, h: &StepHeader, len: usize) {
@@ -293,7 +246,7 @@ impl Learner {
     /// Wait for one answer per addressed actor; mask those that miss the deadline.
     pub(super) fn collect(
         &mut self,
-        io: &mut Io,
+        ports: &mut Ports,
         ctrl: &Control,
         deadline: Duration,
     ) -> Result<BTreeMap<usize, Reply>> {
@@ -314,7 +267,7 @@ impl Learner {
         };
         while expected(&replies, &self.slots) > 0 && t0.elapsed() < deadline {
             let left = deadline.saturating_sub(t0.elapsed()).min(Duration::from_millis(50));
-            self.poll(io, left, Some((ctrl, &mut replies)))?;
+            self.poll(ports, left, Some((ctrl, &mut replies)))?;
         }
         for w in 0..self.views {
             if ctrl.expect_mask & (1 << w) != 0 && !replies.contains_key(&w) {

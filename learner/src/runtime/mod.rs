@@ -34,7 +34,7 @@ use crate::algorithms::{self, Replies, TickProgress};
 use crate::checkpoint::{self, Compatibility};
 use crate::evaluation::{EpisodeResult, EvaluationLine, mean_std, play_episodes};
 pub use cpu::CpuShares;
-use liveness::{Io, Slot};
+use liveness::Slot;
 use lockstep::LockEpisode;
 use ports::Ports;
 pub use report::{ActorStats, LatencySummary, LearnerState, RejectCounts, RunCounters, Summary};
@@ -203,7 +203,7 @@ impl Learner {
     /// Run until `run.total_steps`, the method's schedule ends, or `stop` is set (Ctrl-C).
     pub fn run(&mut self, stop: Arc<AtomicBool>) -> Result<Summary> {
         let nparams = lock(&self.trainee)?.method.params_per_worker();
-        let ports = Ports::open(&self.cfg, &self.run_id, nparams)?;
+        let mut ports = Ports::open(&self.cfg, &self.run_id, nparams)?;
         let blobs = lock(&self.trainee)?.method.worker_params();
         ports.publish_params(self.counters.param_version, &blobs)?;
         self.trainer = Some(TrainingThread::spawn(self.trainee.clone(), self.device, self.cfg.net.intra_op_threads())?);
@@ -216,7 +216,7 @@ impl Learner {
             nparams,
             lock(&self.trainee)?.method.memory_note(),
         );
-        self.tick_loop(&ports, &stop)?;
+        self.tick_loop(&mut ports, &stop)?;
         // The updates due on the last ticks (at most one update's worth) still run.
         self.settle()?;
         if self.untrained_ticks > 0 {
@@ -246,22 +246,21 @@ impl Learner {
     /// Tick until the run should stop. The next tick's control goes out before training,
     /// and the training thread runs the updates while the actors step and render (the
     /// networks they act with are a tick or a few behind; DDPG is off-policy).
-    fn tick_loop(&mut self, ports: &Ports, stop: &AtomicBool) -> Result<()> {
+    fn tick_loop(&mut self, ports: &mut Ports, stop: &AtomicBool) -> Result<()> {
         let deadline = Duration::from_millis(self.cfg.runtime.actor_deadline_ms);
         let mut last_wait_note = Instant::now();
         let run_start = Instant::now();
-        let mut io = ports.io();
         let mut inflight: Option<Control> = None;
         while !self.should_stop(stop) {
             let ctrl = match inflight.take() {
                 Some(c) => c,
-                None => match self.first_control(&mut io, ports, run_start, &mut last_wait_note)? {
+                None => match self.first_control(ports, run_start, &mut last_wait_note)? {
                     Some(c) => c,
                     None => continue,
                 },
             };
             let t0 = Instant::now();
-            let replies = self.collect(&mut io, &ctrl, deadline)?;
+            let replies = self.collect(ports, &ctrl, deadline)?;
             self.window.waiting_for_actors += t0.elapsed();
             match ctrl.stage {
                 Stage::Independent | Stage::Directed => self.store_own_episodes(ctrl.stage, replies)?,
@@ -272,7 +271,7 @@ impl Learner {
             }
             self.counters.tick += 1;
             if !self.should_stop(stop) {
-                self.poll(&mut io, Duration::ZERO, None)?;
+                self.poll(ports, Duration::ZERO, None)?;
                 inflight = self.next_control()?;
                 if let Some(c) = &inflight {
                     ports.send(c);
@@ -287,14 +286,13 @@ impl Learner {
     /// actor), sent; None while the actors are still to say hello.
     fn first_control(
         &mut self,
-        io: &mut Io,
-        ports: &Ports,
+        ports: &mut Ports,
         run_start: Instant,
         last_wait_note: &mut Instant,
     ) -> Result<Option<Control>> {
-        self.poll(io, Duration::ZERO, None)?;
+        self.poll(ports, Duration::ZERO, None)?;
         if self.waiting_to_start(run_start, last_wait_note) {
-            self.poll(io, Duration::from_millis(20), None)?;
+            self.poll(ports, Duration::from_millis(20), None)?;
             return Ok(None);
         }
         let Some(c) = self.next_control()? else {
@@ -302,7 +300,7 @@ impl Learner {
                 eprintln!("learner: waiting for actors to say hello (none live)");
                 *last_wait_note = Instant::now();
             }
-            self.poll(io, Duration::from_millis(100), None)?;
+            self.poll(ports, Duration::from_millis(100), None)?;
             return Ok(None);
         };
         ports.send(&c);

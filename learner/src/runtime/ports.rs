@@ -1,69 +1,76 @@
 //! The learner's ends of the protocol: steps in; controls and parameter blobs out, over
 //! iceoryx2 to the actors on this host and over zenoh (`runtime.listen`) to the others.
 
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 use adrl_common::config::Config;
-use adrl_common::protocol::{self, Control, ControlKind, PROTOCOL_VERSION, ParamPublisher, RunChannels};
+use adrl_common::protocol::transport::LocalLearnerEnds;
+use adrl_common::protocol::{self, Control, ControlKind, LearnerTransport, PROTOCOL_VERSION, Received, Via};
 use anyhow::{Context, Result};
-use iceoryx2::port::listener::Listener;
-use iceoryx2::port::notifier::Notifier;
-use iceoryx2::prelude::{Node, ipc};
 
-use super::liveness::Io;
 use crate::algorithms;
 
 pub struct Ports {
-    steps: protocol::StepSubscriber,
-    listener: Listener<ipc::Service>,
-    control: protocol::ControlPublisher,
-    notifier: Notifier<ipc::Service>,
-    /// (actor, worker, publisher) for every actor that runs a network.
-    params: Vec<(usize, usize, ParamPublisher)>,
-    remote: Option<protocol::remote::LearnerEndpoint>,
-    // Dropped last: the ports above belong to it.
-    _node: Node<ipc::Service>,
+    /// iceoryx2 for this host's actors, then (with `runtime.listen`) zenoh for the others.
+    transports: Vec<Box<dyn LearnerTransport>>,
+    /// (actor, worker) for every actor that runs a worker network.
+    with_network: Vec<(usize, usize)>,
 }
 
 impl Ports {
     /// Open them for run `run_id`, whose workers have `nparams` parameters each.
     pub fn open(cfg: &Config, run_id: &str, nparams: usize) -> Result<Ports> {
-        let views = cfg.run.actors;
-        let chans = RunChannels::new(run_id)?;
-        let node = chans.node("learner")?;
-        let steps = chans.steps_subscriber(&node)?;
-        let listener = chans.listener(&node, "steps")?;
-        let control = chans.control_publisher(&node)?;
-        let notifier = chans.notifier(&node, "control")?;
-        // One publisher per actor that runs a worker network (none under central inference).
-        let params: Vec<(usize, usize, ParamPublisher)> = (0..views)
-            .filter_map(|a| algorithms::actor_plan(cfg, a).network.map(|w| (a, w)))
-            .map(|(a, w)| Ok((a, w, chans.param_publisher(&node, a, nparams)?)))
-            .collect::<Result<_>>()?;
-        let with_network: Vec<usize> = params.iter().map(|(a, _, _)| *a).collect();
-        let remote = match &cfg.runtime.listen {
-            Some(endpoint) => Some(open_remote(cfg, run_id, endpoint, &with_network)?),
-            None => None,
-        };
-        Ok(Ports { steps, listener, control, notifier, params, remote, _node: node })
+        // The actors that get parameter blobs (none under central inference).
+        let with_network: Vec<(usize, usize)> =
+            (0..cfg.run.actors).filter_map(|a| algorithms::actor_plan(cfg, a).network.map(|w| (a, w))).collect();
+        let actors: Vec<usize> = with_network.iter().map(|(a, _)| *a).collect();
+        let mut transports: Vec<Box<dyn LearnerTransport>> =
+            vec![Box::new(LocalLearnerEnds::open(run_id, &actors, nparams)?)];
+        if let Some(endpoint) = &cfg.runtime.listen {
+            transports.push(Box::new(open_remote(cfg, run_id, endpoint, &actors)?));
+        }
+        Ok(Ports { transports, with_network })
     }
 
-    /// Where the tick loop reads the actors' steps.
-    pub fn io(&self) -> Io<'_> {
-        Io { steps: &self.steps, listener: &self.listener, remote: self.remote.as_ref(), held: None }
+    /// Wait up to `wait` for a step on any transport. With more than one they are polled in
+    /// turns of 1 ms between them (a tick is tens of ms; they offer no joint wait).
+    pub fn wait(&mut self, wait: Duration) -> Result<()> {
+        if let [only] = self.transports.as_mut_slice() {
+            only.wait(wait)?;
+            return Ok(());
+        }
+        let t0 = Instant::now();
+        let slice = Duration::from_millis(1) / self.transports.len() as u32;
+        while t0.elapsed() < wait {
+            for t in &mut self.transports {
+                if t.wait(slice.min(wait))? {
+                    return Ok(());
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// Every step message received so far, with the transport it came by.
+    pub fn drain(&mut self, accept: &mut dyn FnMut(Via, Received<'_>)) -> Result<()> {
+        for t in &mut self.transports {
+            let via = t.via();
+            t.drain(&mut |received| accept(via, received))?;
+        }
+        Ok(())
     }
 
     /// A control to every actor, stamped with its send time.
     pub fn send(&self, c: &Control) {
         let c = Control { sent_at_ns: protocol::now_ns(), ..*c };
-        if let Err(e) = self.control.send_copy(c) {
-            eprintln!("learner: control message for tick {} not delivered to every actor: {e:?}", c.tick);
-        }
-        let _ = self.notifier.notify();
-        if let Some(r) = &self.remote
-            && let Err(e) = r.send_control(&c)
-        {
-            eprintln!("learner: control message for tick {} not sent to the remote actors: {e:#}", c.tick);
+        for t in &self.transports {
+            if let Err(e) = t.send_control(&c) {
+                let whom = match t.via() {
+                    Via::Local => "delivered to every local actor",
+                    Via::Remote => "sent to the remote actors",
+                };
+                eprintln!("learner: control message for tick {} not {whom}: {e:#}", c.tick);
+            }
         }
     }
 
@@ -77,10 +84,8 @@ impl Ports {
             ..Default::default()
         };
         for _ in 0..3 {
-            let _ = self.control.send_copy(bye);
-            let _ = self.notifier.notify();
-            if let Some(r) = &self.remote {
-                let _ = r.send_control(&bye);
+            for t in &self.transports {
+                let _ = t.send_control(&bye);
             }
             std::thread::sleep(Duration::from_millis(30));
         }
@@ -91,11 +96,10 @@ impl Ports {
         // One blob per worker network: DDPG/D3PG send the same one to every actor.
         let blob_of =
             |w: usize| blobs.iter().find(|(i, _)| *i == w).map(|(_, b)| b).context("no parameters for a worker");
-        for (a, w, p) in &self.params {
-            let blob = blob_of(*w)?;
-            protocol::send_params(p, *w, version, blob)?;
-            if let Some(r) = &self.remote {
-                r.send_params(*a, *w, version, blob)?;
+        for &(a, w) in &self.with_network {
+            let blob = blob_of(w)?;
+            for t in &self.transports {
+                t.send_params(a, w, version, blob)?;
             }
         }
         Ok(())

@@ -358,7 +358,7 @@ mod tests {
     fn copy_global(from: &AttentionGlobal, to: &AttentionGlobal) {
         tch::no_grad(|| {
             for ((_, a), (_, b)) in from.learner.named_tensors("g").iter().zip(to.learner.named_tensors("g")) {
-                let _ = b.shallow_clone().copy_(a);
+                b.shallow_clone().copy_(a);
             }
         });
     }
