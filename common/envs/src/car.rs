@@ -37,7 +37,7 @@ use std::fmt::Write;
 use rand::{RngExt, SeedableRng, rngs::StdRng};
 
 /// Tracks in the world: 0-4 train, 5 tests.
-pub use crate::config::car_tracks::{TEST_TRACK, TRACKS, TRAINING_TRACKS};
+pub use adrl_config::car_tracks::{TEST_TRACK, TRACKS, TRAINING_TRACKS};
 /// Distance between the tracks' centres along x: they never overlap.
 const TRACK_SPACING: f64 = 400.0;
 /// Texture resolution: metres per pixel of the track images.

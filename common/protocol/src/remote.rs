@@ -50,7 +50,7 @@ pub fn key(run_id: &str, what: &str) -> String {
     format!("adrl/{run_id}/{what}")
 }
 
-pub use crate::config::check_endpoint;
+pub use adrl_config::check_endpoint;
 
 /// TLS on a zenoh session (a `tls/HOST:PORT` endpoint): the learner presents a certificate,
 /// an actor checks it against the CA that signed it. It encrypts and authenticates the
@@ -70,7 +70,7 @@ pub enum Tls {
 
 impl Tls {
     /// The learner's, from `runtime.tls_certificate` and `runtime.tls_private_key`.
-    pub fn of(runtime: &crate::config::RuntimeConfig) -> Tls {
+    pub fn of(runtime: &adrl_config::RuntimeConfig) -> Tls {
         match (&runtime.tls_certificate, &runtime.tls_private_key) {
             (Some(c), Some(k)) => Tls::Listen { certificate: c.clone(), private_key: k.clone() },
             _ => Tls::None,
@@ -198,7 +198,7 @@ pub struct Admission<'a> {
 
 impl Admission<'_> {
     /// The learner's admission for `runtime` (credentials from the environment).
-    pub fn of(runtime: &crate::config::RuntimeConfig) -> Result<Admission<'_>> {
+    pub fn of(runtime: &adrl_config::RuntimeConfig) -> Result<Admission<'_>> {
         Ok(Admission {
             zenoh_config: runtime.zenoh_config.as_deref(),
             auth: Auth::learner(None)?,
@@ -298,7 +298,7 @@ fn session_config(
 pub fn decode_params(bytes: &[u8]) -> Option<(ParamHeader, Vec<f32>)> {
     let (h, payload) = decode::<ParamHeader>(bytes)?;
     (h.protocol_version == PROTOCOL_VERSION && payload.len() as u64 == 4 * h.num_floats)
-        .then(|| (h, crate::envs::bytes_f32(payload)))
+        .then(|| (h, crate::bytes_f32(payload)))
 }
 
 /// The learner's end: it listens on `runtime.listen`, receives remote actors' steps, and
@@ -602,7 +602,7 @@ impl Drop for ActorEndpoint {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::protocol::{ControlKind, Stage};
+    use crate::{ControlKind, Stage};
 
     #[test]
     fn messages_round_trip_and_garbage_is_rejected() {
@@ -625,7 +625,7 @@ mod tests {
         let (back, payload) = decode::<StepHeader>(&msg).expect("decodes");
         assert_eq!((back.actor_id, back.frame_len, back.feature_len, back.reward), (2, 3, 2, 1.5));
         assert_eq!(back.check(payload.len(), 4, 3), Ok(()));
-        let (frame, features) = crate::protocol::split_step_payload(&back, payload);
+        let (frame, features) = crate::split_step_payload(&back, payload);
         assert_eq!((frame, features), (vec![1, 2, 3], vec![0.5, -1.0]));
 
         // Truncated, oversized length, foreign bytes, an invalid enum value: all rejected.
@@ -637,9 +637,9 @@ mod tests {
         assert!(decode::<Control>(&bad).is_none());
 
         let p = ParamHeader { protocol_version: PROTOCOL_VERSION, worker: 1, version: 3, num_floats: 2 };
-        let blob = encode(&p, &[crate::protocol::bytemuck_cast(&[1.0f32, 2.0])]);
+        let blob = encode(&p, &[crate::bytemuck_cast(&[1.0f32, 2.0])]);
         assert_eq!(decode_params(&blob).map(|(h, f)| (h.version, f)), Some((3, vec![1.0, 2.0])));
-        let wrong = encode(&ParamHeader { num_floats: 3, ..p }, &[crate::protocol::bytemuck_cast(&[1.0f32, 2.0])]);
+        let wrong = encode(&ParamHeader { num_floats: 3, ..p }, &[crate::bytemuck_cast(&[1.0f32, 2.0])]);
         assert!(decode_params(&wrong).is_none(), "a blob shorter than its header says");
     }
 

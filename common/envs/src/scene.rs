@@ -5,7 +5,7 @@
 
 use std::fmt::Write;
 
-use crate::config::Task;
+use adrl_config::Task;
 
 /// An axis-aligned box of the scene: centre and half sizes.
 #[derive(Debug, Clone, Copy, PartialEq)]

@@ -9,6 +9,7 @@ pub mod car;
 pub mod driver;
 pub mod frames;
 pub mod keypoints;
+pub mod profile;
 pub mod scene;
 
 use std::hash::Hasher;
@@ -19,8 +20,8 @@ use mujoco_rs::renderer::MjRenderer;
 use rand::{RngExt, SeedableRng, rngs::StdRng};
 use rand_distr::StandardNormal;
 
-use crate::config::{Config, EnvConfig, MAX_VIEWS, Observation, Task};
 use crate::profile::{PhaseCost, Stopwatch};
+use adrl_config::{Config, EnvConfig, MAX_VIEWS, Observation, Task};
 use frames::{FrameStack, add_pixel_noise, downsample_rgb};
 pub use scene::{CAMERA_NAMES, Scene, camera_names};
 
@@ -51,15 +52,8 @@ pub struct TaskShape {
     pub obs: ObsShape,
 }
 
-/// f32 values as little-endian bytes (the wire and replay layout of vector observations).
-pub fn f32_bytes(v: &[f32]) -> Vec<u8> {
-    v.iter().flat_map(|x| x.to_le_bytes()).collect()
-}
-
-/// The inverse of `f32_bytes`.
-pub fn bytes_f32(b: &[u8]) -> Vec<f32> {
-    b.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect()
-}
+/// The wire and replay layout of vector observations: the protocol's.
+pub use adrl_protocol::{bytes_f32, f32_bytes};
 
 /// What one agent step reports: the figures the paper's tables are made of included.
 #[derive(Debug, Clone, PartialEq)]

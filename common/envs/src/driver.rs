@@ -188,7 +188,7 @@ pub fn drive(env: &mut MultiViewEnv, driver: &Driver, seed: u64, laps: f64) -> R
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::config::{Config, Observation, Task};
+    use adrl_config::{Config, Observation, Task};
 
     /// A Car-Track world on `track` that renders nothing, with room for two laps.
     pub fn car_world(track: usize) -> MultiViewEnv {

@@ -10,8 +10,8 @@ use anyhow::{Result, bail};
 use tch::nn;
 use tch::{Device, Kind, Tensor};
 
-use crate::config::Config;
-use crate::envs::{ObsShape, TaskShape};
+use adrl_config::Config;
+use adrl_envs::{ObsShape, TaskShape};
 
 /// What a network takes in: a stack of frames or of vectors.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

@@ -177,8 +177,8 @@ mod tests {
     use std::time::Instant;
 
     use super::*;
-    use crate::protocol::remote::{ActorEndpoint, Admission, Auth, LearnerEndpoint, Tls};
-    use crate::protocol::{PROTOCOL_VERSION, Stage};
+    use crate::remote::{ActorEndpoint, Admission, Auth, LearnerEndpoint, Tls};
+    use crate::{PROTOCOL_VERSION, Stage};
 
     /// Every message kind once each way between a learner's end and actor 1's, through the
     /// traits alone: what the runtime relies on from either transport. Lazily connected
@@ -213,7 +213,7 @@ mod tests {
         }
         let (h, payload) = &steps[0];
         assert_eq!((h.actor_id, h.tick, h.frame_len, h.feature_len), (1, 7, 3, 2));
-        assert_eq!(crate::protocol::split_step_payload(h, payload), (frame.to_vec(), features.to_vec()));
+        assert_eq!(crate::split_step_payload(h, payload), (frame.to_vec(), features.to_vec()));
 
         // Actor 0's blob never reaches actor 1; of its own, the newest arrives.
         learner.send_params(0, 0, 1, &[9.0; 4]).unwrap();
@@ -238,7 +238,7 @@ mod tests {
         assert_eq!((learner.via(), actor.via()), (Via::Local, Via::Local));
         exchange(&mut learner, &actor);
         drop((learner, actor));
-        let _ = crate::protocol::remove_run_files(&run_id);
+        let _ = crate::remove_run_files(&run_id);
     }
 
     #[test]

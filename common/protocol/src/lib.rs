@@ -23,7 +23,7 @@ use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use crate::config::MAX_VIEWS;
+use adrl_config::MAX_VIEWS;
 
 pub mod remote;
 pub mod transport;
@@ -430,7 +430,7 @@ pub fn now_ns() -> u64 {
 pub fn split_step_payload(header: &StepHeader, payload: &[u8]) -> (Vec<u8>, Vec<f32>) {
     let f = header.frame_len as usize;
     let frame = payload[..f].to_vec();
-    let features = crate::envs::bytes_f32(&payload[f..]);
+    let features = crate::bytes_f32(&payload[f..]);
     (frame, features)
 }
 
@@ -456,10 +456,20 @@ pub fn receive_params(subscriber: &ParamSubscriber) -> Result<Option<(u64, Vec<f
         if h.protocol_version != PROTOCOL_VERSION || sample.payload().len() != 4 * h.num_floats as usize {
             continue;
         }
-        let floats = crate::envs::bytes_f32(sample.payload());
+        let floats = crate::bytes_f32(sample.payload());
         newest = Some((h.version, floats));
     }
     Ok(newest)
+}
+
+/// f32 values as little-endian bytes (the wire and replay layout of vector observations).
+pub fn f32_bytes(v: &[f32]) -> Vec<u8> {
+    v.iter().flat_map(|x| x.to_le_bytes()).collect()
+}
+
+/// The inverse of `f32_bytes`.
+pub fn bytes_f32(b: &[u8]) -> Vec<f32> {
+    b.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect()
 }
 
 pub(crate) fn bytemuck_cast(v: &[f32]) -> &[u8] {
@@ -584,7 +594,7 @@ mod tests {
     fn a_payload_splits_into_its_frame_and_features() {
         let h = step();
         let mut payload: Vec<u8> = (0..12).collect();
-        payload.extend(crate::envs::f32_bytes(&[1.5, -2.0]));
+        payload.extend(crate::f32_bytes(&[1.5, -2.0]));
         let (frame, features) = split_step_payload(&h, &payload);
         assert_eq!(frame, (0..12).collect::<Vec<u8>>());
         assert_eq!(features, [1.5, -2.0]);

@@ -23,7 +23,7 @@ use rand::RngExt;
 use rand_distr::StandardNormal;
 
 use super::scene::Scene;
-use crate::config::Task;
+use adrl_config::Task;
 
 /// Where a keypoint is in the world.
 #[derive(Debug, Clone, Copy, PartialEq)]
