@@ -75,13 +75,14 @@ PY
   touch "$MUJOCO_DIR/.complete"
 fi
 
-# Headless rendering through Mesa's EGL (llvmpipe on CPU); fontconfig and a font for plots.
+# Headless rendering through Mesa's EGL (llvmpipe on CPU); fontconfig and a font for plots;
+# nftables for the lossy-link test between network namespaces (tests/multihost.rs).
 missing=()
-for p in libegl1 libegl-mesa0 libgl1-mesa-dri libfontconfig1-dev fonts-dejavu-core pkg-config; do
+for p in libegl1 libegl-mesa0 libgl1-mesa-dri libfontconfig1-dev fonts-dejavu-core pkg-config nftables; do
   dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || missing+=("$p")
 done
 if [ ${#missing[@]} -gt 0 ]; then
-  say "installing ${missing[*]} with apt (headless EGL rendering, plot fonts)"
+  say "installing ${missing[*]} with apt (headless EGL rendering, plot fonts, nftables)"
   SUDO=""; [ "$(id -u)" -eq 0 ] || SUDO="sudo"
   $SUDO apt-get update -qq && DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq "${missing[@]}" >/dev/null \
     || fail "apt could not install ${missing[*]}; install them by hand and rerun"

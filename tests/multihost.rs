@@ -344,6 +344,79 @@ fn a_partition_a_hung_remote_actor_and_a_learner_restart_are_survived_and_healed
     assert!(shm_left(run_id).is_empty(), "shared memory left: {:?}", shm_left(run_id));
 }
 
+/// Every packet between the hosts, either way, delayed by `delay_ms` and lost with
+/// probability `loss_percent`: netem on both ends of the veth pair where the kernel has it;
+/// where it does not (CONFIG_NET_SCH_NETEM unset, as on this project's VMs), the loss alone,
+/// as an nftables rule dropping that share of the packets each namespace receives on its
+/// end (dropped on arrival: the sender sees a loss, not a local error). Returns
+/// what it applied, or why it could apply nothing.
+fn impair_link(hosts: &Hosts, tag: &str, delay_ms: u32, loss_percent: u32) -> Result<String, String> {
+    let ends = [(&hosts.learner, format!("va-{tag}")), (&hosts.remote, format!("vb-{tag}"))];
+    let run = |args: &[&str]| -> Result<(), String> {
+        let out =
+            Command::new(args[0]).args(&args[1..]).output().map_err(|e| format!("cannot run {} ({e})", args[0]))?;
+        match out.status.success() {
+            true => Ok(()),
+            false => Err(format!("{}: {}", args.join(" "), String::from_utf8_lossy(&out.stderr).trim())),
+        }
+    };
+    let (delay, loss) = (format!("{delay_ms}ms"), format!("{loss_percent}%"));
+    let netem = ends.iter().try_for_each(|(ns, dev)| {
+        run(&["tc", "-n", ns, "qdisc", "add", "dev", dev, "root", "netem", "delay", &delay, "loss", &loss])
+    });
+    let Err(no_netem) = netem else { return Ok(format!("netem: {delay} each way, {loss} loss")) };
+    let rule = format!("numgen random mod 100 < {loss_percent} drop");
+    for (ns, dev) in &ends {
+        let nft = |cmd: &str| run(&["ip", "netns", "exec", ns, "nft", cmd]);
+        nft("add table inet adrl-impair")
+            .and_then(|_| nft("add chain inet adrl-impair in { type filter hook input priority 0; }"))
+            .and_then(|_| nft(&format!("add rule inet adrl-impair in iifname \"{dev}\" {rule}")))
+            .map_err(|e| format!("no netem ({no_netem}) and no nftables ({e})"))?;
+    }
+    Ok(format!("{loss} loss by nftables; no delay: this kernel has no netem ({no_netem})"))
+}
+
+/// A slow, lossy link between the hosts (10 ms each way, 1% of the packets lost; the loss
+/// alone where the kernel has no netem, see `impair_link`):
+/// training with two remote actors runs to the end through both stages, every step the
+/// learner received is stored once, no view is taken for dead, no episode breaks and no
+/// lockstep world diverges.
+#[test]
+fn a_delayed_lossy_link_trains_to_the_end_with_two_remote_actors() {
+    let run_id = "multihost-netem";
+    let Some(hosts) = hosts_or_skip("nl") else { return };
+    match impair_link(&hosts, "nl", 10, 1) {
+        Ok(what) => println!("the link between the hosts: {what}"),
+        Err(why) => return println!("skipped: the link cannot be impaired here ({why})"),
+    }
+    let out = scratch(run_id);
+    let creds = credentials(&out);
+    let endpoint = "tcp/10.231.7.1:7447";
+    let run = start_keypoint_run(&hosts, &out, run_id, &creds("learner"), 4, 2000);
+    let r2 = remote_actor(&hosts, endpoint, run_id, 2, &creds("actor2"));
+    let r3 = remote_actor(&hosts, endpoint, run_id, 3, &creds("actor3"));
+    let (status, text) = run.wait_exit(5 * MINUTE);
+    let status = status.unwrap_or_else(|| panic!("the run did not finish over the slow link:\n{text}"));
+    assert!(status.success(), "{text}");
+    assert!(text.contains("live 4/4"), "the remote views never joined over the slow link:\n{text}");
+    let s = summary(&out.join(run_id));
+    assert_eq!(s["finished"], true, "{s}");
+    assert!(s["lockstep_steps"].as_u64().unwrap() > 0, "no lockstep stage: {s}");
+    for w in 0..4 {
+        let a = &s["actors"][w];
+        assert!(a["received"].as_u64().unwrap() > 0, "actor {w} sent nothing: {a}");
+        assert_eq!(a["stored"], a["received"], "actor {w}: a received step was not stored once: {a}");
+        assert_eq!(a["episode_breaks"], 0, "actor {w}: {a}");
+        assert_eq!(a["deaths"], 0, "actor {w} was taken for dead on a 1%-lossy link: {a}");
+    }
+    assert_eq!(s["lockstep_divergences"], 0);
+    for (w, r) in [(2, r2), (3, r3)] {
+        let (status, log) = r.wait_exit(Duration::from_secs(30));
+        assert!(status.is_some_and(|s| s.success()), "remote actor {w} did not end with the run:\n{log}");
+    }
+    remove_and_check_nothing_left(hosts, run_id);
+}
+
 /// One fault of the chaos soak.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 enum Chaos {
