@@ -417,6 +417,103 @@ fn a_delayed_lossy_link_trains_to_the_end_with_two_remote_actors() {
     remove_and_check_nothing_left(hosts, run_id);
 }
 
+/// Ticks per second of a run (train.jsonl's windows, the first of each stage left out as
+/// start-up): (median over the workers' stage, median over the global stage).
+fn stage_tick_rates(run_dir: &std::path::Path) -> (f64, f64) {
+    let text = std::fs::read_to_string(run_dir.join("metrics/train.jsonl")).expect("train.jsonl");
+    let lines: Vec<serde_json::Value> = text.lines().filter_map(|l| serde_json::from_str(l).ok()).collect();
+    let median = |lockstep: bool| {
+        let mut v: Vec<f64> = lines
+            .iter()
+            .filter(|l| l["lockstep"] == lockstep)
+            .skip(1)
+            .filter_map(|l| l["ticks_per_s"].as_f64())
+            .collect();
+        v.sort_by(f64::total_cmp);
+        v.get(v.len() / 2).copied().unwrap_or(f64::NAN)
+    };
+    (median(false), median(true))
+}
+
+/// The remote actors' cost in training throughput: the same short keypoint run (4 views,
+/// 6,000 environment steps, both stages) with 0, 2 and 4 of its views on the other host,
+/// over a clean link and over an impaired one (`impair_link`: 1% loss, and 10 ms each way
+/// where the kernel has netem), all in one bench run. Prints a table of ticks/s per stage;
+/// `ADRL_BENCH_OUT=FILE` also writes its rows as JSON. Minutes of CPU: not in the suite;
+/// `cargo test --release -p adrl-system-tests --test multihost -- --ignored --nocapture remote_throughput`.
+#[test]
+#[ignore]
+fn remote_throughput_bench() {
+    let mut rows = Vec::new();
+    for impaired in [false, true] {
+        let tag = if impaired { "bi" } else { "bc" };
+        let Some(hosts) = hosts_or_skip(tag) else { return };
+        let link = match impaired {
+            false => "clean".to_string(),
+            true => impair_link(&hosts, tag, 10, 1).unwrap_or_else(|why| panic!("cannot impair the link: {why}")),
+        };
+        for remote in [0usize, 2, 4] {
+            let run_id = format!("multihost-bench-{tag}-{remote}");
+            let out = scratch(&run_id);
+            let creds = credentials(&out);
+            let views: Vec<usize> = (4 - remote..4).collect();
+            let mut o = tiny_overrides(&out);
+            o.extend([
+                "runtime.listen=\"tcp/10.231.7.1:7447\"".to_string(),
+                format!("runtime.remote_views={views:?}"),
+                "env.observation=\"keypoints\"".into(),
+                "net.vector_encoder=[32]".into(),
+                "adrl.iterations=2".into(),
+                "adrl.stage_ratio_first=1.0".into(),
+                "run.total_steps=6000".into(),
+                "run.log_every=50".into(),
+            ]);
+            let mut train = hosts.exec(&hosts.learner, &["train", "--actors", "4", "--run-id", &run_id]);
+            train.env(adrl_common::protocol::remote::CREDENTIALS_ENV, creds("learner"));
+            for s in &o {
+                train.args(["--set", s]);
+            }
+            let run = LiveRun::start(train);
+            run.wait_for("listening on", 0, MINUTE).unwrap_or_else(|| panic!("no listener:\n{}", run.text()));
+            let actors: Vec<LiveRun> = views
+                .iter()
+                .map(|&w| {
+                    let who = match w {
+                        2 => "actor2",
+                        3 => "actor3",
+                        _ => "probe",
+                    };
+                    remote_actor(&hosts, "tcp/10.231.7.1:7447", &run_id, w, &creds(who))
+                })
+                .collect();
+            let (status, text) = run.wait_exit(10 * MINUTE);
+            assert!(status.is_some_and(|s| s.success()), "{text}");
+            for a in actors {
+                let _ = a.wait_exit(Duration::from_secs(30));
+            }
+            let (workers, global) = stage_tick_rates(&out.join(&run_id));
+            println!(
+                "bench  remote actors {remote}/4, link {link}: {workers:.1} ticks/s (workers' stage), {global:.1} (global stage)"
+            );
+            rows.push(serde_json::json!({"link": link, "remote_actors": remote, "views": 4,
+                "ticks_per_s_workers_stage": workers, "ticks_per_s_global_stage": global}));
+        }
+    }
+    println!("| link | remote actors | ticks/s, workers' stage | ticks/s, global stage |\n|---|---:|---:|---:|");
+    for r in &rows {
+        println!(
+            "| {} | {}/4 | {:.1} | {:.1} |",
+            r["link"].as_str().unwrap(),
+            r["remote_actors"],
+            r["ticks_per_s_workers_stage"].as_f64().unwrap(),
+            r["ticks_per_s_global_stage"].as_f64().unwrap()
+        );
+    }
+    if let Ok(path) = std::env::var("ADRL_BENCH_OUT") {
+        std::fs::write(&path, serde_json::to_string_pretty(&rows).unwrap()).unwrap();
+    }
+}
+
 /// One fault of the chaos soak.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 enum Chaos {
