@@ -9,7 +9,7 @@ use std::path::{Path, PathBuf};
 
 use adrl_common::config::{Config, MAX_VIEWS, Task};
 use adrl_common::envs::{MultiViewEnv, car};
-use adrl_learner::evaluation::play_episodes;
+use adrl_learner::evaluation::{ActionComponents, play_episodes};
 pub use adrl_learner::evaluation::{EpisodeResult, mean_std};
 use adrl_learner::policy::TrainedPolicy;
 use anyhow::{Context, Result, bail};
@@ -113,6 +113,9 @@ pub struct EvalResult {
     /// saturates plays the same episode whatever the noise.
     #[serde(default)]
     pub saturated_actions: f64,
+    /// Per action component: its mean and how often it is at each bound.
+    #[serde(default)]
+    pub actions: ActionComponents,
 }
 
 pub fn result_path(run_dir: &Path, scenario: &Scenario) -> PathBuf {
@@ -222,6 +225,7 @@ pub fn evaluate_reference(
         episodes: results,
         attention: Vec::new(),
         saturated_actions: stats.saturated_actions,
+        actions: stats.per_component,
     };
     write_result(&reference_path(dir, policy, cfg.env.task, scenario), &result)?;
     Ok(result)
@@ -294,6 +298,7 @@ pub fn evaluate(
         episodes: results,
         attention: stats.attention,
         saturated_actions: stats.saturated_actions,
+        actions: stats.per_component,
     };
     write_result(&result_path(run_dir, scenario), &result)?;
     Ok(result)
@@ -343,6 +348,13 @@ pub fn run(args: EvalArgs) -> Result<()> {
         r.episodes.len(),
         100.0 * r.saturated_actions,
         path.display()
+    );
+    let pct = |v: &[f64]| v.iter().map(|x| format!("{:.0}%", 100.0 * x)).collect::<Vec<_>>().join(", ");
+    let means = r.actions.mean.iter().map(|x| format!("{x:+.2}")).collect::<Vec<_>>().join(", ");
+    println!(
+        "  actions per component: mean [{means}], at +1 [{}], at -1 [{}]",
+        pct(&r.actions.at_upper),
+        pct(&r.actions.at_lower)
     );
     Ok(())
 }

@@ -1028,6 +1028,7 @@ mod tests {
             mean_distance: 0.0,
             attention: vec![],
             saturated_actions: 0.0,
+            actions: Default::default(),
         }
     }
 

@@ -58,6 +58,44 @@ pub struct PolicyStats {
     pub attention: Vec<f64>,
     /// Fraction of action components at the bounds (|a| > 0.99).
     pub saturated_actions: f64,
+    /// Per action component, over all steps: what the policy does with each control.
+    pub per_component: ActionComponents,
+}
+
+/// Per action component over a batch of steps: which way each control is held, and how
+/// often at each bound (e.g. Car-Track's acceleration, braking, steering).
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct ActionComponents {
+    pub mean: Vec<f64>,
+    /// Share of steps with the component at +1 (> 0.99) ...
+    pub at_upper: Vec<f64>,
+    /// ... and at -1 (< -0.99).
+    pub at_lower: Vec<f64>,
+}
+
+impl ActionComponents {
+    fn add(&mut self, a: &[f32]) {
+        if self.mean.is_empty() {
+            *self = ActionComponents {
+                mean: vec![0.0; a.len()],
+                at_upper: vec![0.0; a.len()],
+                at_lower: vec![0.0; a.len()],
+            };
+        }
+        for (i, &x) in a.iter().enumerate() {
+            self.mean[i] += x as f64;
+            self.at_upper[i] += f64::from(u8::from(x > 0.99));
+            self.at_lower[i] += f64::from(u8::from(x < -0.99));
+        }
+    }
+
+    /// Sums over `steps` steps into means and shares.
+    fn averaged(mut self, steps: usize) -> ActionComponents {
+        for v in [&mut self.mean, &mut self.at_upper, &mut self.at_lower] {
+            v.iter_mut().for_each(|x| *x /= steps.max(1) as f64);
+        }
+        self
+    }
 }
 
 /// Mean and sample standard deviation (n - 1: over 3 seeds the population form would
@@ -89,6 +127,7 @@ pub fn play_episodes(
     let mut attention_sum = vec![0.0; views];
     let mut attention_n = 0usize;
     let (mut saturated, mut components) = (0usize, 0usize);
+    let (mut per_component, mut steps) = (ActionComponents::default(), 0usize);
     for e in 0..episodes {
         env.reset(seed + e as u64)?;
         let mut ret = 0.0;
@@ -102,6 +141,8 @@ pub fn play_episodes(
             }
             saturated += a.iter().filter(|x| x.abs() > 0.99).count();
             components += a.len();
+            per_component.add(&a);
+            steps += 1;
             let out = env.step(&a)?;
             ret += out.reward;
             length += 1;
@@ -121,6 +162,24 @@ pub fn play_episodes(
     let stats = PolicyStats {
         attention: attention_sum.iter().map(|s| s / attention_n.max(1) as f64).filter(|_| attention_n > 0).collect(),
         saturated_actions: saturated as f64 / components.max(1) as f64,
+        per_component: per_component.averaged(steps),
     };
     Ok((results, stats))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn action_components_are_averaged_per_component() {
+        let mut c = ActionComponents::default();
+        c.add(&[1.0, -1.0, 0.0]);
+        c.add(&[1.0, 0.0, -1.0]);
+        let c = c.averaged(2);
+        assert_eq!(c.mean, [1.0, -0.5, -0.5]);
+        assert_eq!(c.at_upper, [1.0, 0.0, 0.0]);
+        assert_eq!(c.at_lower, [0.0, 0.5, 0.5]);
+        assert_eq!(ActionComponents::default().averaged(0), ActionComponents::default());
+    }
 }
