@@ -210,6 +210,18 @@ pub enum GlobalStage {
     Encoder,
 }
 
+/// Car-Track's pedals from the actions (`env.car_pedals`); the paper (TORCS) gives the
+/// pedals in [0, 1] and no mapping from a tanh policy's [-1, 1].
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum CarPedals {
+    /// (a + 1) / 2: a zero action, and a fresh tanh policy, holds both pedals half down.
+    Shifted,
+    /// max(a, 0): a zero action presses neither pedal, as gym_torcs's DDPG kept braking out
+    /// of its first exploration.
+    Rectified,
+}
+
 /// ADRL's attention (`adrl.attention`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
@@ -289,6 +301,9 @@ pub struct EnvConfig {
     /// it: a stopped car does not live out the time limit.
     pub car_stall_after_s: f64,
     pub car_min_progress_kmh: f64,
+    /// Car-Track: how the acceleration and braking actions (each in [-1, 1]) become pedal
+    /// positions in [0, 1] (`CarPedals`).
+    pub car_pedals: CarPedals,
     /// Keypoint views: each step also carries every point's image velocity (du/dt, dv/dt
     /// in frame heights per second, from this step's and the previous step's noisy
     /// projections; 0 where the point was not visible in both). Motion read from a stack
@@ -690,6 +705,7 @@ impl Default for EnvConfig {
             car_off_track_reward: -1.0,
             car_stall_after_s: 10.0,
             car_min_progress_kmh: 5.0,
+            car_pedals: CarPedals::Shifted,
             keypoint_velocity: false,
         }
     }

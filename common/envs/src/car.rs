@@ -34,6 +34,7 @@
 
 use std::fmt::Write;
 
+use adrl_config::CarPedals;
 use rand::{RngExt, SeedableRng, rngs::StdRng};
 
 /// Tracks in the world: 0-4 train, 5 tests.
@@ -603,13 +604,31 @@ fn fixed_camera(name: &str, pos: [f64; 3], at: [f64; 3], fovy: f64) -> String {
     )
 }
 
+/// A pedal's position in [0, 1] for its action component `a` (`env.car_pedals`).
+pub fn pedal(pedals: CarPedals, a: f64) -> f64 {
+    match pedals {
+        CarPedals::Shifted => (a.clamp(-1.0, 1.0) + 1.0) / 2.0,
+        CarPedals::Rectified => a.clamp(0.0, 1.0),
+    }
+}
+
+/// The action component that holds a pedal at `p` in [0, 1]: the inverse of `pedal`.
+pub fn pedal_action(pedals: CarPedals, p: f64) -> f32 {
+    let p = p.clamp(0.0, 1.0);
+    match pedals {
+        CarPedals::Shifted => (2.0 * p - 1.0) as f32,
+        CarPedals::Rectified => p as f32,
+    }
+}
+
 /// The controls of one physics step from the car's action (acceleration, braking,
-/// steering, each in [-1, 1]) and its wheels' spin rates (fl, fr, rl, rr; rad/s):
+/// steering, each in [-1, 1]; the pedals as `pedals` maps them) and its wheels' spin rates
+/// (fl, fr, rl, rr; rad/s):
 /// [steer_fl, steer_fr, drive_rl, drive_rr, brake_fl, brake_fr, brake_rl, brake_rr].
 /// Braking opposes each wheel's spin (a smooth sign, so that a stopped car stays put).
-pub fn controls(action: &[f32], spin: [f64; 4]) -> [f64; 8] {
-    let a = |i: usize| (action[i] as f64).clamp(-1.0, 1.0);
-    let (accel, brake, steer) = ((a(0) + 1.0) / 2.0, (a(1) + 1.0) / 2.0, a(2) * MAX_STEER);
+pub fn controls(action: &[f32], spin: [f64; 4], pedals: CarPedals) -> [f64; 8] {
+    let a = |i: usize| action[i] as f64;
+    let (accel, brake, steer) = (pedal(pedals, a(0)), pedal(pedals, a(1)), a(2).clamp(-1.0, 1.0) * MAX_STEER);
     let b = |w: f64| -brake * (w / 2.0).tanh();
     [steer, steer, accel, accel, b(spin[0]), b(spin[1]), b(spin[2]), b(spin[3])]
 }

@@ -4,6 +4,8 @@
 
 use anyhow::Result;
 
+use adrl_config::CarPedals;
+
 use super::MultiViewEnv;
 use super::car::{self, MAX_STEER, Track};
 
@@ -46,15 +48,16 @@ impl Default for Driver {
 }
 
 impl Driver {
-    /// The action (acceleration, braking, steering, each in [-1, 1]) for `pose`.
-    pub fn action(&self, pose: &CarPose) -> [f32; 3] {
+    /// The action (acceleration, braking, steering, each in [-1, 1]) for `pose`, its pedals
+    /// mapped as `pedals` maps them.
+    pub fn action(&self, pose: &CarPose, pedals: CarPedals) -> [f32; 3] {
         let track = &car::all_tracks()[pose.track];
         let steer = self.steering(pose, track);
         let target = self.target_speed(pose, track);
         let err = target - pose.speed;
-        // (a + 1) / 2 is the pedal: a = -1 releases it.
-        let pedal = |x: f64| (2.0 * x.clamp(0.0, 1.0) - 1.0) as f32;
-        let (accel, brake) = if err >= 0.0 { (pedal(0.5 * err + 0.1), -1.0) } else { (-1.0, pedal(-0.4 * err)) };
+        let pedal = |x: f64| car::pedal_action(pedals, x);
+        let (accel, brake) =
+            if err >= 0.0 { (pedal(0.5 * err + 0.1), pedal(0.0)) } else { (pedal(0.0), pedal(-0.4 * err)) };
         [accel, brake, steer]
     }
 
@@ -155,7 +158,7 @@ pub fn drive(env: &mut MultiViewEnv, driver: &Driver, seed: u64, laps: f64) -> R
     let start = env.data.time();
     loop {
         let pose = env.car_pose().expect("a car");
-        let step = env.step(&driver.action(&pose))?;
+        let step = env.step(&driver.action(&pose, env.car_pedals()))?;
         out.ret += step.reward;
         out.time = step.time - start;
         out.distance = step.distance;
@@ -192,7 +195,12 @@ mod tests {
 
     /// A Car-Track world on `track` that renders nothing, with room for two laps.
     pub fn car_world(track: usize) -> MultiViewEnv {
+        car_world_with(track, CarPedals::Shifted)
+    }
+
+    fn car_world_with(track: usize, pedals: CarPedals) -> MultiViewEnv {
         let mut c = Config::default();
+        c.env.car_pedals = pedals;
         c.env.task = Task::CarTrack;
         c.env.observation = Observation::State;
         c.env.action_repeat = 1;
@@ -218,7 +226,7 @@ mod tests {
         let driver = Driver::default();
         let (mut seen, mut steps) = (0, 0);
         loop {
-            let out = env.step(&driver.action(&env.car_pose().unwrap())).unwrap();
+            let out = env.step(&driver.action(&env.car_pose().unwrap(), env.car_pedals())).unwrap();
             steps += 1;
             let v = env.keypoint_view(0);
             seen += usize::from((0..robot).any(|k| v[3 * k + 2] == 1.0));
@@ -250,5 +258,18 @@ mod tests {
         }
         let hardest_training = per_metre[..car::TRAINING_TRACKS].iter().fold(0.0f64, |m, &t| m.max(t));
         assert!(per_metre[car::TEST_TRACK] >= hardest_training, "lap time per metre: {per_metre:?}");
+    }
+
+    #[test]
+    fn the_scripted_driver_laps_with_either_pedal_mapping_and_a_zero_action_brakes_only_when_shifted() {
+        for pedals in [CarPedals::Shifted, CarPedals::Rectified] {
+            let d = drive(&mut car_world_with(0, pedals), &Driver::default(), 1, 1.0).unwrap();
+            assert!(d.laps >= 1.0 && d.ending == Ending::LapsDone, "{pedals:?}: {d:?}");
+            for p in [0.0, 0.3, 1.0] {
+                assert!((car::pedal(pedals, car::pedal_action(pedals, p) as f64) - p).abs() < 1e-6, "{pedals:?} {p}");
+            }
+        }
+        assert_eq!(car::pedal(CarPedals::Shifted, 0.0), 0.5);
+        assert_eq!(car::pedal(CarPedals::Rectified, 0.0), 0.0);
     }
 }

@@ -312,6 +312,11 @@ impl MultiViewEnv {
 
     /// Car-Track: where the car is and how fast it goes (None for the other tasks, and
     /// before the first reset).
+    /// Car-Track: how this world maps actions to pedals (`env.car_pedals`).
+    pub fn car_pedals(&self) -> adrl_config::CarPedals {
+        self.cfg.car_pedals
+    }
+
     pub fn car_pose(&self) -> Option<driver::CarPose> {
         let c = self.car.as_ref()?;
         let (p, h) = (self.torso_pos(), self.heading());
@@ -466,7 +471,7 @@ impl MultiViewEnv {
             for _ in 0..self.scene.frame_skip {
                 if car {
                     // Braking follows the wheels' spin: the controls change every physics step.
-                    let ctrl = car::controls(action, self.wheel_spins());
+                    let ctrl = car::controls(action, self.wheel_spins(), self.cfg.car_pedals);
                     self.data.ctrl_mut().copy_from_slice(&ctrl);
                 }
                 self.data.step();
