@@ -338,6 +338,16 @@ pub fn run(args: EvalArgs) -> Result<()> {
         ),
         _ => bail!("give a run folder, or --policy zero|random for a reference policy"),
     };
+    // The result's path ends the last line: scripts and tests read it there.
+    let pct = |v: &[f64]| v.iter().map(|x| format!("{:.0}%", 100.0 * x)).collect::<Vec<_>>().join(", ");
+    let means = r.actions.mean.iter().map(|x| format!("{x:+.2}")).collect::<Vec<_>>().join(", ");
+    println!(
+        "{} {}: actions per component: mean [{means}], at +1 [{}], at -1 [{}]",
+        r.algo,
+        r.scenario.name(),
+        pct(&r.actions.at_upper),
+        pct(&r.actions.at_lower)
+    );
     let (t, td) = mean_std(&r.episodes.iter().map(|e| e.time).collect::<Vec<_>>());
     let (d, dd) = mean_std(&r.episodes.iter().map(|e| e.distance).collect::<Vec<_>>());
     println!(
@@ -348,13 +358,6 @@ pub fn run(args: EvalArgs) -> Result<()> {
         r.episodes.len(),
         100.0 * r.saturated_actions,
         path.display()
-    );
-    let pct = |v: &[f64]| v.iter().map(|x| format!("{:.0}%", 100.0 * x)).collect::<Vec<_>>().join(", ");
-    let means = r.actions.mean.iter().map(|x| format!("{x:+.2}")).collect::<Vec<_>>().join(", ");
-    println!(
-        "  actions per component: mean [{means}], at +1 [{}], at -1 [{}]",
-        pct(&r.actions.at_upper),
-        pct(&r.actions.at_lower)
     );
     Ok(())
 }
