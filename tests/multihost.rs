@@ -10,6 +10,7 @@
 use std::process::Command;
 use std::time::Duration;
 
+use adrl_learner::records::{ProgressLine, read_lines};
 use adrl_system_tests::*;
 
 const MINUTE: Duration = Duration::from_secs(60);
@@ -226,9 +227,44 @@ fn remove_and_check_nothing_left(hosts: Hosts, run_id: &str) {
     assert!(shm_left(run_id).is_empty(), "shared memory left: {:?}", shm_left(run_id));
 }
 
-/// The fault runs' learner (with actors 0-1) in the learner's namespace, listening on
-/// tcp/10.231.7.1:7447 for remote views 2 and 3: keypoints, a 1.5 s deadline, a checkpoint
-/// every 200 ticks; returned once it listens.
+/// A short keypoint ADRL run's settings for the two hosts: the learner listening on
+/// tcp/10.231.7.1:7447 for `remote_views`, tiny networks, `iterations` over `total_steps`.
+fn keypoint_overrides(
+    out: &std::path::Path,
+    remote_views: &[usize],
+    iterations: usize,
+    total_steps: u64,
+) -> Vec<String> {
+    let mut o = tiny_overrides(out);
+    o.extend([
+        "runtime.listen=\"tcp/10.231.7.1:7447\"".to_string(),
+        format!("runtime.remote_views={remote_views:?}"),
+        "env.observation=\"keypoints\"".into(),
+        "net.vector_encoder=[32]".into(),
+        format!("adrl.iterations={iterations}"),
+        "adrl.stage_ratio_first=1.0".into(),
+        format!("run.total_steps={total_steps}"),
+        "run.log_every=50".into(),
+    ]);
+    o
+}
+
+/// `adrl train` with 4 views and `overrides` in the learner's namespace, admitting the
+/// credentials in `learner_credentials`; returned once it listens.
+fn launch_learner(hosts: &Hosts, run_id: &str, learner_credentials: &std::path::Path, overrides: &[String]) -> LiveRun {
+    let mut train = hosts.exec(&hosts.learner, &["train", "--actors", "4", "--run-id", run_id]);
+    train.env(adrl_common::protocol::remote::CREDENTIALS_ENV, learner_credentials);
+    for s in overrides {
+        train.args(["--set", s]);
+    }
+    let run = LiveRun::start(train);
+    run.wait_for("listening on", 0, MINUTE).unwrap_or_else(|| panic!("the learner does not listen:\n{}", run.text()));
+    run
+}
+
+/// The fault runs' learner (with actors 0-1) in the learner's namespace, listening for
+/// remote views 2 and 3: keypoints, a 1.5 s deadline, a checkpoint every 200 ticks;
+/// returned once it listens.
 fn start_keypoint_run(
     hosts: &Hosts,
     out: &std::path::Path,
@@ -237,27 +273,9 @@ fn start_keypoint_run(
     iterations: usize,
     total_steps: u64,
 ) -> LiveRun {
-    let mut o = tiny_overrides(out);
-    o.extend([
-        "runtime.listen=\"tcp/10.231.7.1:7447\"".to_string(),
-        "runtime.remote_views=[2, 3]".into(),
-        "runtime.actor_deadline_ms=1500".into(),
-        "runtime.checkpoint_every_ticks=200".into(),
-        "env.observation=\"keypoints\"".into(),
-        "net.vector_encoder=[32]".into(),
-        format!("adrl.iterations={iterations}"),
-        "adrl.stage_ratio_first=1.0".into(),
-        format!("run.total_steps={total_steps}"),
-        "run.log_every=50".into(),
-    ]);
-    let mut train = hosts.exec(&hosts.learner, &["train", "--actors", "4", "--run-id", run_id]);
-    train.env(adrl_common::protocol::remote::CREDENTIALS_ENV, learner_credentials);
-    for s in &o {
-        train.args(["--set", s]);
-    }
-    let run = LiveRun::start(train);
-    run.wait_for("listening on", 0, MINUTE).unwrap_or_else(|| panic!("the learner does not listen:\n{}", run.text()));
-    run
+    let mut o = keypoint_overrides(out, &[2, 3], iterations, total_steps);
+    o.extend(["runtime.actor_deadline_ms=1500".to_string(), "runtime.checkpoint_every_ticks=200".into()]);
+    launch_learner(hosts, run_id, learner_credentials, &o)
 }
 
 /// The pid of the learner process of `run_id` inside the namespaces (the supervisor's child).
@@ -420,15 +438,10 @@ fn a_delayed_lossy_link_trains_to_the_end_with_two_remote_actors() {
 /// Ticks per second of a run (train.jsonl's windows, the first of each stage left out as
 /// start-up): (median over the workers' stage, median over the global stage).
 fn stage_tick_rates(run_dir: &std::path::Path) -> (f64, f64) {
-    let text = std::fs::read_to_string(run_dir.join("metrics/train.jsonl")).expect("train.jsonl");
-    let lines: Vec<serde_json::Value> = text.lines().filter_map(|l| serde_json::from_str(l).ok()).collect();
+    let lines: Vec<ProgressLine> = read_lines(&run_dir.join("metrics/train.jsonl")).expect("train.jsonl");
     let median = |lockstep: bool| {
-        let mut v: Vec<f64> = lines
-            .iter()
-            .filter(|l| l["lockstep"] == lockstep)
-            .skip(1)
-            .filter_map(|l| l["ticks_per_s"].as_f64())
-            .collect();
+        let mut v: Vec<f64> =
+            lines.iter().filter(|l| l.lockstep == Some(lockstep)).skip(1).map(|l| l.ticks_per_s).collect();
         v.sort_by(f64::total_cmp);
         v.get(v.len() / 2).copied().unwrap_or(f64::NAN)
     };
@@ -457,24 +470,8 @@ fn remote_throughput_bench() {
             let out = scratch(&run_id);
             let creds = credentials(&out);
             let views: Vec<usize> = (4 - remote..4).collect();
-            let mut o = tiny_overrides(&out);
-            o.extend([
-                "runtime.listen=\"tcp/10.231.7.1:7447\"".to_string(),
-                format!("runtime.remote_views={views:?}"),
-                "env.observation=\"keypoints\"".into(),
-                "net.vector_encoder=[32]".into(),
-                "adrl.iterations=2".into(),
-                "adrl.stage_ratio_first=1.0".into(),
-                "run.total_steps=6000".into(),
-                "run.log_every=50".into(),
-            ]);
-            let mut train = hosts.exec(&hosts.learner, &["train", "--actors", "4", "--run-id", &run_id]);
-            train.env(adrl_common::protocol::remote::CREDENTIALS_ENV, creds("learner"));
-            for s in &o {
-                train.args(["--set", s]);
-            }
-            let run = LiveRun::start(train);
-            run.wait_for("listening on", 0, MINUTE).unwrap_or_else(|| panic!("no listener:\n{}", run.text()));
+            let o = keypoint_overrides(&out, &views, 2, 6000);
+            let run = launch_learner(&hosts, &run_id, &creds("learner"), &o);
             let actors: Vec<LiveRun> = views
                 .iter()
                 .map(|&w| {
