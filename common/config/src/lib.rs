@@ -208,6 +208,12 @@ pub enum GlobalStage {
     /// the global losses reach the workers only through f_w into their critics' FC layers,
     /// and the workers' own losses use r.
     Encoder,
+    /// Not the paper's, the control for a moving input: x^(w) as under `Paper`, but the
+    /// global stage trains Q^c, mu^c and g only; the workers, their targets and their
+    /// input statistics hold still until the next workers' stage, so the global network
+    /// learns on a stationary x_k (results/ladder/: mu^c and Q^c chase an input the joint
+    /// update moves at every step).
+    FrozenWorkers,
 }
 
 /// Car-Track's pedals from the actions (`env.car_pedals`); the paper (TORCS) gives the
@@ -237,7 +243,7 @@ impl GlobalStage {
     /// Whether x^(w) is the workers' actor hidden layers (the paper's routings) rather than
     /// their encoders' output.
     pub fn pools_actor_hidden(self) -> bool {
-        matches!(self, GlobalStage::Paper | GlobalStage::PaperActorThroughX)
+        matches!(self, GlobalStage::Paper | GlobalStage::PaperActorThroughX | GlobalStage::FrozenWorkers)
     }
 }
 

@@ -110,7 +110,7 @@ impl AttentionGlobal {
     fn actor_input(workers: &Workers, e: &Encoded, b: &Batch, g: &Tensor, stage: GlobalStage, x: &Tensor) -> Tensor {
         match stage {
             GlobalStage::PaperActorThroughX => Self::pool(&workers.net.layers, &e.detached, &b.live, g, stage, true).0,
-            GlobalStage::Paper | GlobalStage::Encoder => x.detach(),
+            GlobalStage::Paper | GlobalStage::Encoder | GlobalStage::FrozenWorkers => x.detach(),
         }
     }
 
@@ -130,6 +130,9 @@ impl AttentionGlobal {
     /// one (`update_member_groups`), except under `PaperActorThroughX`.
     pub fn update(&mut self, workers: &mut Workers, b: &Batch, gamma: f64, tau: f64) -> GlobalLosses {
         let stage = self.stage;
+        if stage == GlobalStage::FrozenWorkers {
+            return self.update_global_only(workers, b, gamma, tau);
+        }
         let views = workers.members();
         let worker_reward = if stage.pools_actor_hidden() { &b.reward_c } else { &b.reward };
         let gb = GroupBatch::of_views(b, worker_reward);
@@ -247,6 +250,35 @@ impl AttentionGlobal {
             actor: lga.double_value(&[]),
             workers: losses_of(&Tensor::cat(&lc, 0), &Tensor::cat(&la, 0)),
             attention: attention.into_iter().take(n).map(f64::from).collect(),
+        }
+    }
+
+    /// `update` under `FrozenWorkers`: Q^c on r^c, mu^c and g on the workers' features as
+    /// they stand; nothing of the workers moves (networks, targets, Adam moments, input
+    /// statistics), so the batch's x_k is what the actors report for the same observations.
+    fn update_global_only(&mut self, workers: &Workers, b: &Batch, gamma: f64, tau: f64) -> GlobalLosses {
+        let _threads = IntraOpThreads::set(self.learner.update_threads);
+        self.learner.critic_opt.zero_grad();
+        self.learner.actor_opt.zero_grad();
+        let (z, next) = tch::no_grad(|| {
+            let z = workers.net.features(&views_of(&b.obs));
+            let z_next = workers.target.features(&views_of(&b.next_obs));
+            (z, NextView::of(&workers.target.layers, &z_next))
+        });
+        let (x, p) = Self::pool(&workers.net.layers, &z, &b.live, &self.attention_g(), self.stage, false);
+        let lgc = self.global_critic_loss(&x, b, &next.hidden, &next.q, gamma);
+        lgc.backward();
+        self.learner.critic_opt.step();
+        let lga = self.learner.actor_loss(&x.detach());
+        lga.backward();
+        self.learner.actor_opt.step();
+        self.learner.soft_update_targets(tau);
+        let attention = adrl_common::nets::to_vec(&p.mean_dim(0, false, Kind::Float));
+        GlobalLosses {
+            critic: lgc.double_value(&[]),
+            actor: lga.double_value(&[]),
+            workers: Vec::new(),
+            attention: attention.into_iter().take(workers.members()).map(f64::from).collect(),
         }
     }
 
@@ -486,6 +518,35 @@ mod tests {
                 let diff = (&a - &b).abs().max().double_value(&[]);
                 assert!(diff < 1e-5, "{stage:?}: {name} differs by {diff} on two threads");
             }
+        }
+    }
+
+    #[test]
+    fn the_frozen_workers_routing_trains_the_global_network_and_leaves_every_worker_tensor_alone() {
+        let views = 3;
+        let mut workers = Workers::new(&spec(), views, Device::Cpu, 1e-3, 1e-3);
+        let before = copy(&workers);
+        let mut global =
+            AttentionGlobal::new(&spec(), views, 0.1, GlobalStage::FrozenWorkers, Device::Cpu, (1e-3, 1e-3));
+        let global_before: Vec<Tensor> = global.learner.named_tensors("g").into_iter().map(|(_, t)| t.copy()).collect();
+        for b in &lockstep_batches(views, 4) {
+            let losses = global.update(&mut workers, b, 0.99, 0.01);
+            assert!(losses.workers.is_empty(), "no worker loss is computed");
+            assert!(losses.critic.is_finite() && losses.actor.is_finite());
+        }
+        for ((name, a), (_, b)) in workers.named_tensors("w").into_iter().zip(before.named_tensors("w")) {
+            assert_eq!((&a - &b).abs().max().double_value(&[]), 0.0, "{name} moved in a frozen global stage");
+        }
+        let moved = global
+            .learner
+            .named_tensors("g")
+            .into_iter()
+            .zip(&global_before)
+            .filter(|((_, a), b)| (a - *b).abs().max().double_value(&[]) > 0.0)
+            .map(|((n, _), _)| n)
+            .collect::<Vec<_>>();
+        for part in ["critic", "actor", "attention"] {
+            assert!(moved.iter().any(|n| n.contains(part)), "{part} of the global network did not move: {moved:?}");
         }
     }
 

@@ -108,7 +108,7 @@ impl MethodKind for Adrl {
 /// Which layers x^(w) comes from under each routing of the global stage.
 pub fn feature_source(stage: GlobalStage) -> FeatureSource {
     match stage {
-        GlobalStage::Paper | GlobalStage::PaperActorThroughX => FeatureSource::ActorHidden,
+        GlobalStage::Paper | GlobalStage::PaperActorThroughX | GlobalStage::FrozenWorkers => FeatureSource::ActorHidden,
         GlobalStage::Encoder => FeatureSource::Encoder,
     }
 }
