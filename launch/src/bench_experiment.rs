@@ -201,14 +201,18 @@ fn update_alone(case: &Case, cfg: &Config, reps: usize) -> Result<([f64; 2], Vec
     let mut ctx = TrainContext { rng: &mut rng, device: tch::Device::Cpu, ticks: 1 };
     let replays: Vec<_> = (0..n).map(|w| synthetic_replay(cfg, shape.obs, 1, w)).collect();
     let (batch, _, _) = own_batches(&replays, d.batch_size, 1, false, &mut ctx).context("filled replays")?;
-    let mut workers =
-        Workers::new(&spec, n, tch::Device::Cpu, d.actor_lr, d.critic_lr).with_member_threads(cfg.net.member_threads());
+    let mut workers = Workers::new(&spec, n, tch::Device::Cpu, d.actor_lr, d.critic_lr)
+        .with_member_threads(cfg.net.member_threads())
+        .with_actor_beside_critic(case.algo == Algo::Ddpg && d.actor_beside_critic);
     let mut times = [0.0; 2];
     let mut rows = Vec::new();
     let mut workers_update = |w: &mut Workers| {
         w.update(&batch, cfg.returns.gamma, d.tau, None);
     };
     times[0] = threads_ab(case, 0, reps, &mut workers, &mut workers_update, &mut rows);
+    if case.algo == Algo::Ddpg {
+        beside_ab(case, reps, &mut workers, &mut workers_update, &mut rows);
+    }
     if case.algo == Algo::Adrl {
         let lockstep = synthetic_replay(cfg, shape.obs, n, 0);
         let lb = lockstep.sample(d.batch_size, None, ctx.rng, tch::Device::Cpu).context("filled replay")?;
@@ -243,22 +247,11 @@ fn threads_ab(
     rows: &mut Vec<Measurement>,
 ) -> f64 {
     let threads = workers.member_threads;
-    let mut per = |w: &mut Workers| -> f64 {
-        let k = 40;
-        for _ in 0..5 {
-            update(w);
-        }
-        let t0 = Instant::now();
-        for _ in 0..k {
-            update(w);
-        }
-        t0.elapsed().as_secs_f64() * 1e3 / k as f64
-    };
     let (mut as_run, mut on_one) = (Vec::new(), Vec::new());
     for _ in 0..reps.max(1) {
         for (t, v) in [(threads, &mut as_run), (1, &mut on_one)] {
             workers.set_member_threads(t);
-            v.push(per(workers));
+            v.push(ms_per_update(workers, update));
         }
     }
     workers.set_member_threads(threads);
@@ -270,6 +263,42 @@ fn threads_ab(
         rows.push(summarise("experiment", &format!("{what} on one thread"), "ms", on_one));
     }
     median
+}
+
+/// Milliseconds per `update` of `w`: 40 timed after 5 untimed.
+fn ms_per_update(w: &mut Workers, update: &mut dyn FnMut(&mut Workers)) -> f64 {
+    let k = 40;
+    for _ in 0..5 {
+        update(w);
+    }
+    let t0 = Instant::now();
+    for _ in 0..k {
+        update(w);
+    }
+    t0.elapsed().as_secs_f64() * 1e3 / k as f64
+}
+
+/// The A/B of `ddpg.actor_beside_critic` on a one-network update, interleaved in the same
+/// reps: rows for the actor's passes beside the critic's and after its step.
+fn beside_ab(
+    case: &Case,
+    reps: usize,
+    workers: &mut Workers,
+    update: &mut dyn FnMut(&mut Workers),
+    rows: &mut Vec<Measurement>,
+) {
+    let as_run = workers.actor_beside_critic;
+    let (mut beside, mut after) = (Vec::new(), Vec::new());
+    for _ in 0..reps.max(1) {
+        for (on, v) in [(true, &mut beside), (false, &mut after)] {
+            workers.actor_beside_critic = on;
+            v.push(ms_per_update(workers, update));
+        }
+    }
+    workers.actor_beside_critic = as_run;
+    let what = format!("{}: DDPG update alone, the actor", case.what);
+    rows.push(summarise("experiment", &format!("{what} beside the critic"), "ms", beside));
+    rows.push(summarise("experiment", &format!("{what} after the critic's step"), "ms", after));
 }
 
 /// The same update in PyTorch (`launch/peer/update.py` in the peer's venv), ms per update

@@ -33,6 +33,9 @@ pub struct Workers {
     pub member_threads: usize,
     /// `ddpg.pre_tanh_penalty`: lambda of the actors' lambda * mean(u^2) term.
     pub pre_tanh_penalty: f64,
+    /// `ddpg.actor_beside_critic`: `update` runs the actor's passes on a second thread
+    /// beside the critic's, on the critic before its step.
+    pub actor_beside_critic: bool,
 }
 
 #[derive(Debug, Clone, Copy, Default, serde::Serialize)]
@@ -143,7 +146,15 @@ impl Workers {
         target.copy_from(&net);
         let critic_opt = Adam::new(&net.critic_flat, sorted_variables(&net.critic_vs, ""), critic_lr);
         let actor_opt = Adam::new(&net.actor_flat, sorted_variables(&net.actor_vs, ""), actor_lr);
-        Workers { net, target, critic_opt, actor_opt, member_threads: 1, pre_tanh_penalty: 0.0 }
+        Workers {
+            net,
+            target,
+            critic_opt,
+            actor_opt,
+            member_threads: 1,
+            pre_tanh_penalty: 0.0,
+            actor_beside_critic: false,
+        }
     }
 
     /// Spread `update` over `threads` groups of members (CPU only; 1 or a single member:
@@ -156,6 +167,12 @@ impl Workers {
     /// The actors' losses with `ddpg.pre_tanh_penalty` = `lambda` (default 0, the paper's).
     pub fn with_pre_tanh_penalty(mut self, lambda: f64) -> Workers {
         self.pre_tanh_penalty = lambda;
+        self
+    }
+
+    /// `ddpg.actor_beside_critic` (CPU only: the two passes share the device elsewhere).
+    pub fn with_actor_beside_critic(mut self, beside: bool) -> Workers {
+        self.actor_beside_critic = beside && self.net.device() == Device::Cpu;
         self
     }
 
@@ -197,6 +214,9 @@ impl Workers {
         if self.member_threads > 1 {
             return self.update_member_groups(b, gamma, tau, weight);
         }
+        if self.actor_beside_critic {
+            return self.update_actor_beside_critic(b, gamma, tau, weight);
+        }
         let weighted = |l: &Tensor| weighted_sum(l, weight.as_ref());
         self.critic_opt.zero_grad();
         let e = self.encode(b);
@@ -230,6 +250,55 @@ impl Workers {
             on_member_threads(jobs, |(g, w)| g.update(w.as_ref(), gamma, tau, critic_step, actor_step), || ());
         let (lc, la): (Vec<Tensor>, Vec<Tensor>) = results.into_iter().unzip();
         losses_of(&Tensor::cat(&lc, 0), &Tensor::cat(&la, 0))
+    }
+
+    /// `update` with the actor's passes on a thread beside the critic's, each on one
+    /// libtorch thread: both losses on the parameters as they are before this update (the
+    /// actor loss reads the critic through leaves of its own, so neither backward touches
+    /// the other's gradients), then both Adam steps and the target update. The one
+    /// difference from `update`: the actor follows the critic of one step before.
+    fn update_actor_beside_critic(
+        &mut self,
+        b: &GroupBatch,
+        gamma: f64,
+        tau: f64,
+        weight: Option<Tensor>,
+    ) -> Vec<Losses> {
+        let n = self.members();
+        let (critic_step, actor_step) = (self.critic_opt.slices_for_next_step(), self.actor_opt.slices_for_next_step());
+        // Each thread owns its views of the batch: tensors are not shared between threads.
+        let own = |part| (part, b.members(0, n), weight.as_ref().map(Tensor::shallow_clone));
+        let parts = vec![
+            own(PassPart {
+                net: self.net.member_slice(0, n, true),
+                critic_target: Some(self.target.member_slice(0, n, false)),
+            }),
+            own(PassPart { net: self.net.member_slice(0, n, true), critic_target: None }),
+        ];
+        let penalty = self.pre_tanh_penalty;
+        let (mut done, ()) = on_member_threads(
+            parts,
+            |(part, b, weight)| {
+                let net = &part.net.layers;
+                let loss = match &part.critic_target {
+                    Some(target) => critic_losses(net, &target.layers, &b, &encode(net, &target.layers, &b), gamma),
+                    None => actor_losses_on(net, &b, &tch::no_grad(|| net.features(&b.obs)), penalty),
+                };
+                weighted_sum(&loss, weight.as_ref()).backward();
+                (part, loss.detach())
+            },
+            || (),
+        );
+        let (actor, la) = done.pop().expect("two parts");
+        let (critic, lc) = done.pop().expect("two parts");
+        // SAFETY: each slice set covers its whole store once, its gradients its own leaves';
+        // both passes are done and nothing else reads or writes the stores meanwhile.
+        unsafe {
+            step_slices(&critic.net.critic_vars, critic_step);
+            step_slices(&actor.net.actor_vars, actor_step);
+        }
+        self.soft_update(tau);
+        losses_of(&lc, &la)
     }
 
     /// Fold a batch's observations into the running input statistics (`net.input_norm`) of
@@ -310,6 +379,13 @@ pub(crate) fn on_member_threads<T: Send, R: Send, A>(
     });
     tch::set_num_threads(outer_threads);
     out
+}
+
+/// One of the two passes of `Workers::update_actor_beside_critic`: the network's slice
+/// (leaves) it trains and, for the critic's pass, the target's slice.
+struct PassPart {
+    net: MemberSlice,
+    critic_target: Option<MemberSlice>,
 }
 
 /// One Adam step of a group's variables (`MemberSlice`), each with its own gradient.
@@ -393,10 +469,15 @@ impl Drop for FrozenCritic {
 
 /// `Workers::actor_losses` on any layers.
 fn actor_losses(net: &WorkerLayers, b: &GroupBatch, e: &Encoded, pre_tanh_penalty: f64) -> Tensor {
-    let pre = net.actor.forward(&e.detached);
+    actor_losses_on(net, b, &e.detached, pre_tanh_penalty)
+}
+
+/// `actor_losses` on features `z` [N, B, F] without a gradient.
+fn actor_losses_on(net: &WorkerLayers, b: &GroupBatch, z: &Tensor, pre_tanh_penalty: f64) -> Tensor {
+    let pre = net.actor.forward(z);
     let q = {
         let _frozen = FrozenCritic::new(net.critic.variables());
-        net.q(&e.detached, &pre.tanh())
+        net.q(z, &pre.tanh())
     };
     let loss = -masked_means(&q, &b.live);
     if pre_tanh_penalty > 0.0 { loss + masked_means(&pre_tanh_term(&pre, pre_tanh_penalty), &b.live) } else { loss }
@@ -876,6 +957,50 @@ mod tests {
             for (a, b) in serial_losses.iter().zip(&losses) {
                 assert!((a.critic - b.critic).abs() < 1e-6 && (a.actor - b.actor).abs() < 1e-6, "{a:?} / {b:?}");
             }
+        }
+    }
+
+    #[test]
+    fn the_actor_beside_the_critic_computes_both_losses_on_the_parameters_before_the_step() {
+        // `ddpg.actor_beside_critic`: the same networks, targets and Adam moments after a
+        // few updates as the plain update reordered by hand (the actor's loss and backward
+        // before the critic's step), and not those of the plain update: the staleness is
+        // the one difference.
+        for members in [1, 2] {
+            let batches = lockstep_batches(members, 13);
+            let beside = Workers::new(&spec(), members, Device::Cpu, 1e-3, 1e-3).with_pre_tanh_penalty(1e-3);
+            let (mut by_hand, mut plain) = (copy(&beside), copy(&beside));
+            by_hand.pre_tanh_penalty = 1e-3;
+            plain.pre_tanh_penalty = 1e-3;
+            let mut beside = beside.with_actor_beside_critic(true);
+            for b in &batches {
+                let gb = GroupBatch::of_views(b, &b.reward);
+                let l = beside.update(&gb, 0.99, 0.01, None);
+                by_hand.critic_opt.zero_grad();
+                by_hand.actor_opt.zero_grad();
+                let e = by_hand.encode(&gb);
+                let lc = by_hand.critic_losses(&gb, &e, 0.99);
+                lc.sum(Kind::Float).backward();
+                let la = by_hand.actor_losses(&gb, &e);
+                la.sum(Kind::Float).backward();
+                by_hand.critic_opt.step();
+                by_hand.actor_opt.step();
+                by_hand.soft_update(0.01);
+                for (got, want) in l.iter().zip(losses_of(&lc, &la)) {
+                    assert!((got.critic - want.critic).abs() < 1e-6 && (got.actor - want.actor).abs() < 1e-6);
+                }
+                plain.update(&gb, 0.99, 0.01, None);
+            }
+            let max_diff = |other: &Workers| {
+                beside
+                    .named_tensors("w")
+                    .iter()
+                    .zip(other.named_tensors("w"))
+                    .map(|((_, a), (_, b))| (a - &b).abs().max().double_value(&[]))
+                    .fold(0f64, f64::max)
+            };
+            assert!(max_diff(&by_hand) < 1e-6, "{members} members: {} from the reordered update", max_diff(&by_hand));
+            assert!(max_diff(&plain) > 1e-6, "{members} members: the actor must follow the critic before its step");
         }
     }
 

@@ -527,6 +527,12 @@ pub struct DdpgConfig {
     /// bound pushes |u| on; past |u| ~ 9, tanh'(u) is 0 in f32 and the actor gets no
     /// gradient at all, stuck at the bounds (results/keypoints: mean |u| of 20 to 170).
     pub pre_tanh_penalty: f64,
+    /// DDPG's and D3PG's network: the actor's passes on a second core beside the critic's,
+    /// its loss on the critic from before this update's step (one update of staleness; the
+    /// critic's TD target is unchanged), so that an update of one network takes about the
+    /// longer of the two passes, not their sum (docs/bench.md). false: the actor loss reads
+    /// the stepped critic (Lillicrap et al.). CPU only; elsewhere the two run in order.
+    pub actor_beside_critic: bool,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -551,8 +557,8 @@ pub struct AdrlConfig {
     pub eps_scale: f64,
     pub eps_min: f64,
     pub eps_max: f64,
-    /// How the global stage trains the workers: "paper", "paper-actor-through-x" or
-    /// "encoder" (see `GlobalStage`).
+    /// How the global stage trains the workers: "paper", "paper-actor-through-x",
+    /// "encoder" or "frozen-workers" (see `GlobalStage`).
     pub global_stage: GlobalStage,
     /// The global network's warm-up: its first this many lockstep steps act uniformly at
     /// random (0: none, the paper's). `exploration.random_steps` gives the workers' replays their
@@ -746,6 +752,7 @@ impl Default for DdpgConfig {
             warmup: 1000,
             updates_per_tick: 1.0,
             pre_tanh_penalty: 0.0,
+            actor_beside_critic: false,
         }
     }
 }

@@ -38,7 +38,8 @@ impl MethodKind for Ddpg {
         Ok(Ddpg {
             cfg: ctx.cfg.clone(),
             learner: Workers::new(&ctx.spec(), 1, ctx.device, d.actor_lr, d.critic_lr)
-                .with_pre_tanh_penalty(d.pre_tanh_penalty),
+                .with_pre_tanh_penalty(d.pre_tanh_penalty)
+                .with_actor_beside_critic(d.actor_beside_critic),
             book: Bookkeeping::new((0..ctx.views()).map(|_| ctx.replay(1)).collect()),
         })
     }
