@@ -568,6 +568,11 @@ pub struct AdrlConfig {
     /// "learned" (eq:pool, the paper) or "uniform" (p = 1/N: the control that isolates
     /// the attention).
     pub attention: AttentionMode,
+    /// x_k standardised over its components (a LayerNorm without parameters) before Q^c and
+    /// mu^c read it. Not the paper's (false): x_k is a sum of the workers' unnormalised ReLU
+    /// activations, and with the workers frozen in the global stage Q^c diverged on it
+    /// (results/ladder/).
+    pub pooled_norm: bool,
 }
 
 /// PPO (Schulman et al. 2017); the paper gives no values, these are the usual MuJoCo ones.
@@ -772,6 +777,7 @@ impl Default for AdrlConfig {
             global_stage: GlobalStage::Paper,
             global_random_steps: 0,
             attention: AttentionMode::Learned,
+            pooled_norm: false,
         }
     }
 }

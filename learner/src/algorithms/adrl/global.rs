@@ -20,6 +20,8 @@ pub struct AttentionGlobal {
     /// `adrl.attention = "uniform"`: p = 1/N over the live views (g is multiplied by 0,
     /// so softmax(0 * f) is uniform and g gets no gradient).
     pub uniform_attention: bool,
+    /// `adrl.pooled_norm`: x_k standardised before Q^c and mu^c read it.
+    pub pooled_norm: bool,
 }
 
 #[derive(Debug, Clone, Default, serde::Serialize)]
@@ -45,7 +47,7 @@ impl AttentionGlobal {
         let feat =
             if stage.pools_actor_hidden() { *spec.fc.last().expect("net.fc has a layer") } else { spec.feature_dim() };
         let learner = GlobalLearner::new(spec, feat, views, attention_init, device, lrs);
-        AttentionGlobal { learner, stage, uniform_attention: false }
+        AttentionGlobal { learner, stage, uniform_attention: false, pooled_norm: false }
     }
 
     /// The global learner's own settings (its pre-tanh penalty, its update threads).
@@ -58,6 +60,22 @@ impl AttentionGlobal {
     pub fn with_uniform_attention(mut self, uniform: bool) -> AttentionGlobal {
         self.uniform_attention = uniform;
         self
+    }
+
+    /// x_k standardised over its components (`adrl.pooled_norm`).
+    pub fn with_pooled_norm(mut self, norm: bool) -> AttentionGlobal {
+        self.pooled_norm = norm;
+        self
+    }
+
+    /// x_k [B, D] as Q^c and mu^c read it: standardised per row under `pooled_norm` (as
+    /// `standardised` does on the acting path), else as pooled.
+    fn read(&self, x: Tensor) -> Tensor {
+        if self.pooled_norm {
+            x.layer_norm([x.size()[1]], None::<Tensor>, None::<Tensor>, POOLED_NORM_EPS, false)
+        } else {
+            x
+        }
     }
 
     /// g of eq:pool as the pooling uses it: zeros under uniform attention.
@@ -107,9 +125,11 @@ impl AttentionGlobal {
     /// mu^c's input in the global actor loss: x_k detached, so that the loss trains mu^c
     /// only (the paper's policy gradient with respect to theta^{mu^c}); under
     /// `PaperActorThroughX` x_k recomputed with its gradient to the workers' actor FC layers.
-    fn actor_input(workers: &Workers, e: &Encoded, b: &Batch, g: &Tensor, stage: GlobalStage, x: &Tensor) -> Tensor {
-        match stage {
-            GlobalStage::PaperActorThroughX => Self::pool(&workers.net.layers, &e.detached, &b.live, g, stage, true).0,
+    fn actor_input(&self, workers: &Workers, e: &Encoded, b: &Batch, g: &Tensor, x: &Tensor) -> Tensor {
+        match self.stage {
+            GlobalStage::PaperActorThroughX => {
+                self.read(Self::pool(&workers.net.layers, &e.detached, &b.live, g, self.stage, true).0)
+            }
             GlobalStage::Paper | GlobalStage::Encoder | GlobalStage::FrozenWorkers => x.detach(),
         }
     }
@@ -152,6 +172,7 @@ impl AttentionGlobal {
         let lc = critic_losses_to(&workers.net.layers, &gb, &e, &next.q, gamma);
         let g = self.attention_g();
         let (x, p) = Self::pool(&workers.net.layers, &e.detached, &b.live, &g, stage, true);
+        let x = self.read(x);
         let lgc = self.global_critic_loss(&x, b, next_pool_input(stage, &next, &e.z_next), &next.q, gamma);
         (lc.sum(Kind::Float) + &lgc).backward();
         workers.critic_opt.step();
@@ -159,7 +180,7 @@ impl AttentionGlobal {
 
         // Phase 2: actors. The workers' actor gradients of phase 1 stay and add up.
         let la = workers.actor_losses(&gb, &e);
-        let xa = Self::actor_input(workers, &e, b, &g, stage, &x);
+        let xa = self.actor_input(workers, &e, b, &g, &x);
         let lga = self.learner.actor_loss(&xa);
         (la.sum(Kind::Float) + &lga).backward();
         workers.actor_opt.step();
@@ -216,6 +237,7 @@ impl AttentionGlobal {
         let x_in = joined(|p| &p.x).set_requires_grad(stage.pools_actor_hidden());
         let f_in = joined(|p| &p.f).set_requires_grad(true);
         let (x, p) = Self::pool_of(&x_in, &f_in, &b.live, &self.attention_g());
+        let x = self.read(x);
         let lgc = self.global_critic_loss(&x, b, &joined(|p| p.next_pooled()), &joined(|p| &p.next.q), gamma);
         lgc.backward();
         self.learner.critic_opt.step();
@@ -266,6 +288,7 @@ impl AttentionGlobal {
             (z, NextView::of(&workers.target.layers, &z_next))
         });
         let (x, p) = Self::pool(&workers.net.layers, &z, &b.live, &self.attention_g(), self.stage, false);
+        let x = self.read(x);
         let lgc = self.global_critic_loss(&x, b, &next.hidden, &next.q, gamma);
         lgc.backward();
         self.learner.critic_opt.step();
@@ -288,7 +311,7 @@ impl AttentionGlobal {
         let (net, target) = (&self.learner.net, &self.learner.target);
         let qc = value(&net.critic, x, &b.action);
         let y: Tensor = tch::no_grad(|| {
-            let (xn, _) = Self::pool_of(xn_w, qn_w, &b.next_live, &self.as_pooled(&target.g));
+            let xn = self.read(Self::pool_of(xn_w, qn_w, &b.next_live, &self.as_pooled(&target.g)).0);
             let an = adrl_common::nets::policy(&target.actor, &xn);
             &b.reward_c + (1.0 - &b.terminated) * value(&target.critic, &xn, &an) * gamma
         });
@@ -299,7 +322,7 @@ impl AttentionGlobal {
     pub fn diagnose(&self, workers: &Workers, b: &Batch, mc: &Tensor) -> Diagnostics {
         tch::no_grad(|| {
             let z = workers.net.features(&views_of(&b.obs));
-            let x = Self::pool(&workers.net.layers, &z, &b.live, &self.attention_g(), self.stage, false).0;
+            let x = self.read(Self::pool(&workers.net.layers, &z, &b.live, &self.attention_g(), self.stage, false).0);
             self.learner.diagnose_at(&x, &b.action, mc)
         })
     }
@@ -318,8 +341,24 @@ impl AttentionGlobal {
                 }
             }
         }
+        if self.pooled_norm {
+            standardised(&mut xk);
+        }
         (self.learner.act_on(&xk), p)
     }
+}
+
+/// The eps of `adrl.pooled_norm`'s standardisation (libtorch's layer_norm default).
+const POOLED_NORM_EPS: f64 = 1e-5;
+
+/// `AttentionGlobal::read`'s standardisation on one x_k: (x - mean) / sqrt(var + eps), var
+/// the biased variance over the components, as layer_norm computes it.
+fn standardised(x: &mut [f32]) {
+    let n = x.len().max(1) as f64;
+    let mean = x.iter().map(|&v| v as f64).sum::<f64>() / n;
+    let var = x.iter().map(|&v| (v as f64 - mean).powi(2)).sum::<f64>() / n;
+    let scale = 1.0 / (var + POOLED_NORM_EPS).sqrt();
+    x.iter_mut().for_each(|v| *v = ((*v as f64 - mean) * scale) as f32);
 }
 
 /// x'^(w) for eq:pool at s' as `stage` routes it: the target workers' actor hidden layers,
@@ -522,6 +561,32 @@ mod tests {
     }
 
     #[test]
+    fn the_pooled_norm_standardises_x_k_alike_when_acting_and_when_training() {
+        let views = 3;
+        let global = AttentionGlobal::new(&spec(), views, 0.1, GlobalStage::Paper, Device::Cpu, (1e-3, 1e-3))
+            .with_pooled_norm(true);
+        let features: Vec<Vec<f32>> =
+            (0..views).map(|w| (0..16).map(|i| (i * (w + 1)) as f32 * 0.3 + w as f32).collect()).collect();
+        let (action, p) = global.act(&features, &[2.0, -1.0, 0.5], &[true, true, false]);
+        // The same x_k on the update's path: eq:pool on tensors, then `read`.
+        let x = Tensor::from_slice(&features.concat()).view([views as i64, 1, 16]);
+        let p = Tensor::from_slice(&p.iter().map(|&v| v as f32).collect::<Vec<_>>()).view([1, views as i64]);
+        let xk = global.read(crate::attention::pooled_state(&p, &x.transpose(0, 1)));
+        let (mean, var) = (xk.mean(Kind::Float).double_value(&[]), xk.var(false).double_value(&[]));
+        assert!(mean.abs() < 1e-5 && (var - 1.0).abs() < 1e-3, "x_k standardised: mean {mean}, var {var}");
+        let want = adrl_common::nets::to_vec(&policy(&global.learner.net.actor, &xk));
+        for (a, b) in action.iter().zip(&want) {
+            assert!((a - b).abs() < 1e-5, "the acting path's a^c {action:?} against the update's {want:?}");
+        }
+        let plain = AttentionGlobal::new(&spec(), views, 0.1, GlobalStage::Paper, Device::Cpu, (1e-3, 1e-3));
+        assert_eq!(
+            plain.read(xk.shallow_clone() * 3.0).sum(Kind::Float).double_value(&[]),
+            (xk * 3.0).sum(Kind::Float).double_value(&[]),
+            "off: x_k as pooled"
+        );
+    }
+
+    #[test]
     fn the_frozen_workers_routing_trains_the_global_network_and_leaves_every_worker_tensor_alone() {
         let views = 3;
         let mut workers = Workers::new(&spec(), views, Device::Cpu, 1e-3, 1e-3);
@@ -561,7 +626,7 @@ mod tests {
             let e = workers.encode(&GroupBatch::of_views(&b, &b.reward_c));
             let (x, _) =
                 AttentionGlobal::pool(&workers.net.layers, &e.detached, &b.live, &global.learner.net.g, stage, true);
-            let xa = AttentionGlobal::actor_input(&workers, &e, &b, &global.learner.net.g, stage, &x);
+            let xa = global.actor_input(&workers, &e, &b, &global.learner.net.g, &x);
             deterministic_actor_loss(&global.learner.net.critic, &global.learner.net.actor, &xa, 0.0).backward();
             let actor_fc = grad_sum(&workers.net, "actor/mu.");
             let mu_c: f64 = sorted_variables(&global.learner.net.actor_vs, "")

@@ -88,7 +88,8 @@ impl MethodKind for Adrl {
             .map_learner(|l| {
                 l.with_pre_tanh_penalty(d.pre_tanh_penalty).with_update_threads(ctx.cfg.net.lockstep_threads())
             })
-            .with_uniform_attention(cfg.adrl.attention == AttentionMode::Uniform),
+            .with_uniform_attention(cfg.adrl.attention == AttentionMode::Uniform)
+            .with_pooled_norm(cfg.adrl.pooled_norm),
             worker_replays: (0..views).map(|_| ctx.replay(1)).collect(),
             global_replay: ctx.replay(views),
             state: AdrlState {
