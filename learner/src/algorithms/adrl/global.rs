@@ -33,6 +33,20 @@ pub struct GlobalLosses {
     pub attention: Vec<f64>,
 }
 
+impl GlobalLosses {
+    /// The numbers of one joint update: Q^c's and mu^c's losses, the workers', and the
+    /// mean over the batch of p [B, N] for the first `views` views.
+    fn of(critic: &Tensor, actor: &Tensor, workers: Vec<Losses>, p: &Tensor, views: usize) -> GlobalLosses {
+        let attention = adrl_common::nets::to_vec(&p.mean_dim(0, false, Kind::Float));
+        GlobalLosses {
+            critic: critic.double_value(&[]),
+            actor: actor.double_value(&[]),
+            workers,
+            attention: attention.into_iter().take(views).map(f64::from).collect(),
+        }
+    }
+}
+
 impl AttentionGlobal {
     pub fn new(
         spec: &NetSpec,
@@ -187,13 +201,7 @@ impl AttentionGlobal {
         workers.soft_update(tau);
         self.learner.actor_opt.step();
         self.learner.soft_update_targets(tau);
-        let attention = adrl_common::nets::to_vec(&p.mean_dim(0, false, Kind::Float));
-        GlobalLosses {
-            critic: lgc.double_value(&[]),
-            actor: lga.double_value(&[]),
-            workers: losses_of(&lc, &la),
-            attention: attention.into_iter().take(views).map(f64::from).collect(),
-        }
+        GlobalLosses::of(&lgc, &lga, losses_of(&lc, &la), &p, views)
     }
 
     /// `update` with the workers spread over `workers.member_threads` groups, each on a
@@ -266,13 +274,7 @@ impl AttentionGlobal {
             },
         );
         let (lc, la): (Vec<Tensor>, Vec<Tensor>) = losses.into_iter().unzip();
-        let attention = adrl_common::nets::to_vec(&p.mean_dim(0, false, Kind::Float));
-        GlobalLosses {
-            critic: lgc.double_value(&[]),
-            actor: lga.double_value(&[]),
-            workers: losses_of(&Tensor::cat(&lc, 0), &Tensor::cat(&la, 0)),
-            attention: attention.into_iter().take(n).map(f64::from).collect(),
-        }
+        GlobalLosses::of(&lgc, &lga, losses_of(&Tensor::cat(&lc, 0), &Tensor::cat(&la, 0)), &p, n)
     }
 
     /// `update` under `FrozenWorkers`: Q^c on r^c, mu^c and g on the workers' features as
@@ -296,13 +298,7 @@ impl AttentionGlobal {
         lga.backward();
         self.learner.actor_opt.step();
         self.learner.soft_update_targets(tau);
-        let attention = adrl_common::nets::to_vec(&p.mean_dim(0, false, Kind::Float));
-        GlobalLosses {
-            critic: lgc.double_value(&[]),
-            actor: lga.double_value(&[]),
-            workers: Vec::new(),
-            attention: attention.into_iter().take(workers.members()).map(f64::from).collect(),
-        }
+        GlobalLosses::of(&lgc, &lga, Vec::new(), &p, workers.members())
     }
 
     /// Q^c's TD loss on the pooled state x of batch `b` (eq:critic with r^c, eq:r_c): the
