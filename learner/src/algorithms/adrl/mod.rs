@@ -106,12 +106,10 @@ impl MethodKind for Adrl {
     }
 }
 
-/// Which layers x^(w) comes from under each routing of the global stage.
+/// Which layers x^(w) comes from under each routing of the global stage
+/// (`GlobalStage::pools_actor_hidden`).
 pub fn feature_source(stage: GlobalStage) -> FeatureSource {
-    match stage {
-        GlobalStage::Paper | GlobalStage::PaperActorThroughX | GlobalStage::FrozenWorkers => FeatureSource::ActorHidden,
-        GlobalStage::Encoder => FeatureSource::Encoder,
-    }
+    if stage.pools_actor_hidden() { FeatureSource::ActorHidden } else { FeatureSource::Encoder }
 }
 
 impl Adrl {
