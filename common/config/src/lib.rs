@@ -226,6 +226,11 @@ pub enum CarPedals {
     /// max(a, 0): a zero action presses neither pedal, as gym_torcs's DDPG kept braking out
     /// of its first exploration.
     Rectified,
+    /// Two actions, not three: one pedal axis (a > 0 the throttle at a, a < 0 the brake at
+    /// -a) and the steering, as many TORCS DDPG agents drive. Both pedals at once, the crawl
+    /// that DDPG fell back to with either mapping above (results/car-track/), cannot be
+    /// expressed; a zero action presses neither.
+    OneAxis,
 }
 
 /// ADRL's attention (`adrl.attention`).
@@ -308,7 +313,7 @@ pub struct EnvConfig {
     pub car_stall_after_s: f64,
     pub car_min_progress_kmh: f64,
     /// Car-Track: how the acceleration and braking actions (each in [-1, 1]) become pedal
-    /// positions in [0, 1] (`CarPedals`).
+    /// positions in [0, 1] (`CarPedals`; "one-axis" makes them one action).
     pub car_pedals: CarPedals,
     /// Keypoint views: each step also carries every point's image velocity (du/dt, dv/dt
     /// in frame heights per second, from this step's and the previous step's noisy

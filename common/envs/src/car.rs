@@ -604,31 +604,58 @@ fn fixed_camera(name: &str, pos: [f64; 3], at: [f64; 3], fovy: f64) -> String {
     )
 }
 
-/// A pedal's position in [0, 1] for its action component `a` (`env.car_pedals`).
-pub fn pedal(pedals: CarPedals, a: f64) -> f64 {
+/// Car-Track's action dimensions: acceleration, braking and steering, or one pedal axis and
+/// steering (`CarPedals::OneAxis`).
+pub fn action_dim(pedals: CarPedals) -> usize {
+    if pedals == CarPedals::OneAxis { 2 } else { 3 }
+}
+
+/// A pedal's position in [0, 1] for its action component `a` (`env.car_pedals`; under
+/// `OneAxis` the throttle's is `a` and the brake's `-a`).
+fn pedal(pedals: CarPedals, a: f64) -> f64 {
     match pedals {
         CarPedals::Shifted => (a.clamp(-1.0, 1.0) + 1.0) / 2.0,
-        CarPedals::Rectified => a.clamp(0.0, 1.0),
+        CarPedals::Rectified | CarPedals::OneAxis => a.clamp(0.0, 1.0),
     }
 }
 
 /// The action component that holds a pedal at `p` in [0, 1]: the inverse of `pedal`.
-pub fn pedal_action(pedals: CarPedals, p: f64) -> f32 {
+fn pedal_action(pedals: CarPedals, p: f64) -> f32 {
     let p = p.clamp(0.0, 1.0);
     match pedals {
         CarPedals::Shifted => (2.0 * p - 1.0) as f32,
-        CarPedals::Rectified => p as f32,
+        CarPedals::Rectified | CarPedals::OneAxis => p as f32,
+    }
+}
+
+/// The throttle and the brake, each in [0, 1], from an action as `pedals` lays it out.
+pub fn pedals_of(action: &[f32], pedals: CarPedals) -> (f64, f64) {
+    let a = |i: usize| action[i] as f64;
+    match pedals {
+        CarPedals::OneAxis => (pedal(pedals, a(0)), pedal(pedals, -a(0))),
+        _ => (pedal(pedals, a(0)), pedal(pedals, a(1))),
+    }
+}
+
+/// The action that presses the throttle at `accel` and the brake at `brake` (each in
+/// [0, 1]) and steers at `steer` in [-1, 1]: the inverse of `pedals_of` and the steering.
+/// Under `OneAxis` the pedals share an axis, so the brake wins where both are pressed.
+pub fn action_of(pedals: CarPedals, accel: f64, brake: f64, steer: f32) -> Vec<f32> {
+    match pedals {
+        CarPedals::OneAxis if brake > 0.0 => vec![-pedal_action(pedals, brake), steer],
+        CarPedals::OneAxis => vec![pedal_action(pedals, accel), steer],
+        _ => vec![pedal_action(pedals, accel), pedal_action(pedals, brake), steer],
     }
 }
 
 /// The controls of one physics step from the car's action (acceleration, braking,
-/// steering, each in [-1, 1]; the pedals as `pedals` maps them) and its wheels' spin rates
-/// (fl, fr, rl, rr; rad/s):
+/// steering, each in [-1, 1], or one pedal axis and steering; the pedals as `pedals` maps
+/// them) and its wheels' spin rates (fl, fr, rl, rr; rad/s):
 /// [steer_fl, steer_fr, drive_rl, drive_rr, brake_fl, brake_fr, brake_rl, brake_rr].
 /// Braking opposes each wheel's spin (a smooth sign, so that a stopped car stays put).
 pub fn controls(action: &[f32], spin: [f64; 4], pedals: CarPedals) -> [f64; 8] {
-    let a = |i: usize| action[i] as f64;
-    let (accel, brake, steer) = (pedal(pedals, a(0)), pedal(pedals, a(1)), a(2).clamp(-1.0, 1.0) * MAX_STEER);
+    let (accel, brake) = pedals_of(action, pedals);
+    let steer = (action[action_dim(pedals) - 1] as f64).clamp(-1.0, 1.0) * MAX_STEER;
     let b = |w: f64| -brake * (w / 2.0).tanh();
     [steer, steer, accel, accel, b(spin[0]), b(spin[1]), b(spin[2]), b(spin[3])]
 }

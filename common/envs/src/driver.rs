@@ -50,15 +50,13 @@ impl Default for Driver {
 impl Driver {
     /// The action (acceleration, braking, steering, each in [-1, 1]) for `pose`, its pedals
     /// mapped as `pedals` maps them.
-    pub fn action(&self, pose: &CarPose, pedals: CarPedals) -> [f32; 3] {
+    pub fn action(&self, pose: &CarPose, pedals: CarPedals) -> Vec<f32> {
         let track = &car::all_tracks()[pose.track];
         let steer = self.steering(pose, track);
         let target = self.target_speed(pose, track);
         let err = target - pose.speed;
-        let pedal = |x: f64| car::pedal_action(pedals, x);
-        let (accel, brake) =
-            if err >= 0.0 { (pedal(0.5 * err + 0.1), pedal(0.0)) } else { (pedal(0.0), pedal(-0.4 * err)) };
-        [accel, brake, steer]
+        let (accel, brake) = if err >= 0.0 { (0.5 * err + 0.1, 0.0) } else { (0.0, -0.4 * err) };
+        car::action_of(pedals, accel.min(1.0), brake.min(1.0), steer)
     }
 
     /// Pure pursuit: the front wheels' angle that puts the car (its centre, 0.75 m ahead of
@@ -262,14 +260,23 @@ mod tests {
 
     #[test]
     fn the_scripted_driver_laps_with_either_pedal_mapping_and_a_zero_action_brakes_only_when_shifted() {
-        for pedals in [CarPedals::Shifted, CarPedals::Rectified] {
+        for pedals in [CarPedals::Shifted, CarPedals::Rectified, CarPedals::OneAxis] {
             let d = drive(&mut car_world_with(0, pedals), &Driver::default(), 1, 1.0).unwrap();
             assert!(d.laps >= 1.0 && d.ending == Ending::LapsDone, "{pedals:?}: {d:?}");
-            for p in [0.0, 0.3, 1.0] {
-                assert!((car::pedal(pedals, car::pedal_action(pedals, p) as f64) - p).abs() < 1e-6, "{pedals:?} {p}");
+            for (accel, brake) in [(0.0, 0.0), (0.3, 0.0), (1.0, 0.0), (0.0, 0.4), (0.0, 1.0)] {
+                let action = car::action_of(pedals, accel, brake, 0.5);
+                assert_eq!(action.len(), car::action_dim(pedals), "{pedals:?}");
+                let (a, b) = car::pedals_of(&action, pedals);
+                assert!((a - accel).abs() < 1e-6 && (b - brake).abs() < 1e-6, "{pedals:?} {accel} {brake}: {a} {b}");
             }
         }
-        assert_eq!(car::pedal(CarPedals::Shifted, 0.0), 0.5);
-        assert_eq!(car::pedal(CarPedals::Rectified, 0.0), 0.0);
+        assert_eq!(car::pedals_of(&[0.0; 3], CarPedals::Shifted), (0.5, 0.5));
+        assert_eq!(car::pedals_of(&[0.0; 3], CarPedals::Rectified), (0.0, 0.0));
+        // One axis: a zero action presses neither pedal, and no action presses both.
+        assert_eq!(car::pedals_of(&[0.0; 2], CarPedals::OneAxis), (0.0, 0.0));
+        for a in [-1.0, -0.3, 0.2, 1.0] {
+            let (accel, brake) = car::pedals_of(&[a, 0.0], CarPedals::OneAxis);
+            assert!(accel == 0.0 || brake == 0.0, "{a}: {accel} {brake}");
+        }
     }
 }

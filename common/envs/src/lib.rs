@@ -186,8 +186,10 @@ impl MultiViewEnv {
             MjModel::from_xml_string(&xml).map_err(rejected)?
         };
         let torso = model.body("torso").context("model has no body 'torso'")?.id;
-        // The car's three actions drive eight actuators (steering, drive, brakes).
-        let action_dim = if ecfg.task == Task::CarTrack { 3 } else { model.nu() as usize };
+        // The car's three (or, one pedal axis, two) actions drive eight actuators (steering,
+        // drive, brakes).
+        let action_dim =
+            if ecfg.task == Task::CarTrack { car::action_dim(ecfg.car_pedals) } else { model.nu() as usize };
         let mut camera_ids = Vec::new();
         // Car-Track's irrelevant views look through a roadside camera of the episode's track
         // (track 0's until the first reset).
