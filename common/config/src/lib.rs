@@ -227,9 +227,9 @@ pub enum CarPedals {
     /// of its first exploration.
     Rectified,
     /// Two actions, not three: one pedal axis (a > 0 the throttle at a, a < 0 the brake at
-    /// -a) and the steering, as many TORCS DDPG agents drive. Both pedals at once, the crawl
-    /// that DDPG fell back to with either mapping above (results/car-track/), cannot be
-    /// expressed; a zero action presses neither.
+    /// -a) and the steering, as many TORCS DDPG agents drive. Both pedals at once, how the
+    /// two-pedal policies crawled (results/car-track/), cannot be expressed; a zero action
+    /// presses neither. Measured: DDPG still falls back to a crawl, the brake held alone.
     OneAxis,
 }
 

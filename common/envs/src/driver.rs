@@ -48,8 +48,8 @@ impl Default for Driver {
 }
 
 impl Driver {
-    /// The action (acceleration, braking, steering, each in [-1, 1]) for `pose`, its pedals
-    /// mapped as `pedals` maps them.
+    /// The action (acceleration, braking, steering, each in [-1, 1]; or one pedal axis and
+    /// steering) for `pose`, its pedals mapped as `pedals` maps them.
     pub fn action(&self, pose: &CarPose, pedals: CarPedals) -> Vec<f32> {
         let track = &car::all_tracks()[pose.track];
         let steer = self.steering(pose, track);
