@@ -82,8 +82,8 @@ impl AttentionGlobal {
         self
     }
 
-    /// x_k [B, D] as Q^c and mu^c read it: standardised per row under `pooled_norm` (as
-    /// `standardised` does on the acting path), else as pooled.
+    /// x_k [B, D] as Q^c and mu^c read it, in the updates (through `pool_of`) and when
+    /// acting: standardised per row under `pooled_norm`, else as pooled.
     fn read(&self, x: Tensor) -> Tensor {
         if self.pooled_norm {
             x.layer_norm([x.size()[1]], None::<Tensor>, None::<Tensor>, POOLED_NORM_EPS, false)
@@ -106,8 +106,9 @@ impl AttentionGlobal {
     /// Q^(w)(z, a^(w)) (eq:critic) with a^(w) detached. Paper routing: x^(w) = the actors'
     /// hidden FC layers on z; encoder routing: x^(w) = z. With `grad`, x^(w) and f_w keep
     /// their gradients to the workers' FC layers; the encoders never get one here.
-    /// Returns (x_k [B, D], p [B, N]).
+    /// Returns (x_k [B, D] as Q^c and mu^c read it, p [B, N]).
     pub fn pool(
+        &self,
         net: &WorkerLayers,
         z: &Tensor,
         live: &Tensor,
@@ -117,7 +118,7 @@ impl AttentionGlobal {
     ) -> (Tensor, Tensor) {
         let (x, f) =
             if grad { Self::pool_inputs(net, z, stage) } else { tch::no_grad(|| Self::pool_inputs(net, z, stage)) };
-        Self::pool_of(&x, &f, live, g)
+        self.pool_of(&x, &f, live, g)
     }
 
     /// What eq:pool takes from the workers `net` on z [N, B, F]: x^(w) [N, B, D] and f_w
@@ -130,10 +131,11 @@ impl AttentionGlobal {
         (x, f)
     }
 
-    /// eq:pool on the workers' x^(w) [N, B, D] and f_w [N, B, 1]: (x_k [B, D], p [B, N]).
-    fn pool_of(x: &Tensor, f: &Tensor, live: &Tensor, g: &Tensor) -> (Tensor, Tensor) {
+    /// eq:pool on the workers' x^(w) [N, B, D] and f_w [N, B, 1]: (x_k [B, D] through
+    /// `read`, p [B, N]). Every pooling of the updates passes here.
+    fn pool_of(&self, x: &Tensor, f: &Tensor, live: &Tensor, g: &Tensor) -> (Tensor, Tensor) {
         let p = attention_weights(g, &f.squeeze_dim(2).transpose(0, 1), live);
-        (pooled_state(&p, &x.transpose(0, 1)), p)
+        (self.read(pooled_state(&p, &x.transpose(0, 1))), p)
     }
 
     /// mu^c's input in the global actor loss: x_k detached, so that the loss trains mu^c
@@ -142,7 +144,7 @@ impl AttentionGlobal {
     fn actor_input(&self, workers: &Workers, e: &Encoded, b: &Batch, g: &Tensor, x: &Tensor) -> Tensor {
         match self.stage {
             GlobalStage::PaperActorThroughX => {
-                self.read(Self::pool(&workers.net.layers, &e.detached, &b.live, g, self.stage, true).0)
+                self.pool(&workers.net.layers, &e.detached, &b.live, g, self.stage, true).0
             }
             GlobalStage::Paper | GlobalStage::Encoder | GlobalStage::FrozenWorkers => x.detach(),
         }
@@ -185,8 +187,7 @@ impl AttentionGlobal {
         // Phase 1: critics.
         let lc = critic_losses_to(&workers.net.layers, &gb, &e, &next.q, gamma);
         let g = self.attention_g();
-        let (x, p) = Self::pool(&workers.net.layers, &e.detached, &b.live, &g, stage, true);
-        let x = self.read(x);
+        let (x, p) = self.pool(&workers.net.layers, &e.detached, &b.live, &g, stage, true);
         let lgc = self.global_critic_loss(&x, b, next_pool_input(stage, &next, &e.z_next), &next.q, gamma);
         (lc.sum(Kind::Float) + &lgc).backward();
         workers.critic_opt.step();
@@ -244,8 +245,7 @@ impl AttentionGlobal {
         };
         let x_in = joined(|p| &p.x).set_requires_grad(stage.pools_actor_hidden());
         let f_in = joined(|p| &p.f).set_requires_grad(true);
-        let (x, p) = Self::pool_of(&x_in, &f_in, &b.live, &self.attention_g());
-        let x = self.read(x);
+        let (x, p) = self.pool_of(&x_in, &f_in, &b.live, &self.attention_g());
         let lgc = self.global_critic_loss(&x, b, &joined(|p| p.next_pooled()), &joined(|p| &p.next.q), gamma);
         lgc.backward();
         self.learner.critic_opt.step();
@@ -289,8 +289,7 @@ impl AttentionGlobal {
             let z_next = workers.target.features(&views_of(&b.next_obs));
             (z, NextView::of(&workers.target.layers, &z_next))
         });
-        let (x, p) = Self::pool(&workers.net.layers, &z, &b.live, &self.attention_g(), self.stage, false);
-        let x = self.read(x);
+        let (x, p) = self.pool(&workers.net.layers, &z, &b.live, &self.attention_g(), self.stage, false);
         let lgc = self.global_critic_loss(&x, b, &next.hidden, &next.q, gamma);
         lgc.backward();
         self.learner.critic_opt.step();
@@ -307,7 +306,7 @@ impl AttentionGlobal {
         let (net, target) = (&self.learner.net, &self.learner.target);
         let qc = value(&net.critic, x, &b.action);
         let y: Tensor = tch::no_grad(|| {
-            let xn = self.read(Self::pool_of(xn_w, qn_w, &b.next_live, &self.as_pooled(&target.g)).0);
+            let xn = self.pool_of(xn_w, qn_w, &b.next_live, &self.as_pooled(&target.g)).0;
             let an = adrl_common::nets::policy(&target.actor, &xn);
             &b.reward_c + (1.0 - &b.terminated) * value(&target.critic, &xn, &an) * gamma
         });
@@ -318,7 +317,7 @@ impl AttentionGlobal {
     pub fn diagnose(&self, workers: &Workers, b: &Batch, mc: &Tensor) -> Diagnostics {
         tch::no_grad(|| {
             let z = workers.net.features(&views_of(&b.obs));
-            let x = self.read(Self::pool(&workers.net.layers, &z, &b.live, &self.attention_g(), self.stage, false).0);
+            let x = self.pool(&workers.net.layers, &z, &b.live, &self.attention_g(), self.stage, false).0;
             self.learner.diagnose_at(&x, &b.action, mc)
         })
     }
@@ -338,7 +337,8 @@ impl AttentionGlobal {
             }
         }
         if self.pooled_norm {
-            standardised(&mut xk);
+            // The one standardisation the updates use (`read`), on this x_k alone.
+            xk = adrl_common::nets::to_vec(&self.read(Tensor::from_slice(&xk).view([1, dim as i64])));
         }
         (self.learner.act_on(&xk), p)
     }
@@ -346,16 +346,6 @@ impl AttentionGlobal {
 
 /// The eps of `adrl.pooled_norm`'s standardisation (libtorch's layer_norm default).
 const POOLED_NORM_EPS: f64 = 1e-5;
-
-/// `AttentionGlobal::read`'s standardisation on one x_k: (x - mean) / sqrt(var + eps), var
-/// the biased variance over the components, as layer_norm computes it.
-fn standardised(x: &mut [f32]) {
-    let n = x.len().max(1) as f64;
-    let mean = x.iter().map(|&v| v as f64).sum::<f64>() / n;
-    let var = x.iter().map(|&v| (v as f64 - mean).powi(2)).sum::<f64>() / n;
-    let scale = 1.0 / (var + POOLED_NORM_EPS).sqrt();
-    x.iter_mut().for_each(|v| *v = ((*v as f64 - mean) * scale) as f32);
-}
 
 /// x'^(w) for eq:pool at s' as `stage` routes it: the target workers' actor hidden layers,
 /// or their encoders' z'.
@@ -440,7 +430,7 @@ mod tests {
             let b = lockstep_replay(views).sample(8, None, &mut rng, Device::Cpu).unwrap();
             // The encoders' output as the joint update gets it: detached.
             let z = workers.net.features(&views_of(&b.obs)).detach();
-            let (x, _) = AttentionGlobal::pool(&workers.net.layers, &z, &b.live, &global.learner.net.g, stage, true);
+            let (x, _) = global.pool(&workers.net.layers, &z, &b.live, &global.learner.net.g, stage, true);
             let critic = value(&global.learner.net.critic, &x, &b.action).mean(Kind::Float);
             let actor = value(&global.learner.net.critic, &x, &policy(&global.learner.net.actor, &x)).mean(Kind::Float);
             (critic + actor).backward();
@@ -620,8 +610,7 @@ mod tests {
             let mut rng = rand::rngs::StdRng::seed_from_u64(7);
             let b = lockstep_replay(views).sample(8, None, &mut rng, Device::Cpu).unwrap();
             let e = workers.encode(&GroupBatch::of_views(&b, &b.reward_c));
-            let (x, _) =
-                AttentionGlobal::pool(&workers.net.layers, &e.detached, &b.live, &global.learner.net.g, stage, true);
+            let (x, _) = global.pool(&workers.net.layers, &e.detached, &b.live, &global.learner.net.g, stage, true);
             let xa = global.actor_input(&workers, &e, &b, &global.learner.net.g, &x);
             deterministic_actor_loss(&global.learner.net.critic, &global.learner.net.actor, &xa, 0.0).backward();
             let actor_fc = grad_sum(&workers.net, "actor/mu.");
