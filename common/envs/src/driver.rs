@@ -56,7 +56,7 @@ impl Driver {
         let target = self.target_speed(pose, track);
         let err = target - pose.speed;
         let (accel, brake) = if err >= 0.0 { (0.5 * err + 0.1, 0.0) } else { (0.0, -0.4 * err) };
-        car::action_of(pedals, accel.min(1.0), brake.min(1.0), steer)
+        car::action_of(pedals, accel, brake, steer)
     }
 
     /// Pure pursuit: the front wheels' angle that puts the car (its centre, 0.75 m ahead of
