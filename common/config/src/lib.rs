@@ -315,6 +315,12 @@ pub struct EnvConfig {
     /// Car-Track: how the acceleration and braking actions (each in [-1, 1]) become pedal
     /// positions in [0, 1] (`CarPedals`; "one-axis" makes them one action).
     pub car_pedals: CarPedals,
+    /// Car-Track, state observations: one more float, the share of `car_stall_after_s`
+    /// still to run (1 at the start, 0 once the stall rule applies). Without it the stall
+    /// rule ends episodes at a time the observation does not hold, and a critic cannot tell
+    /// a standing car that goes on from one the rule is about to end. false: the layout
+    /// of the runs before 2026-12-24 (results/car-track/).
+    pub car_observe_stall_clock: bool,
     /// Keypoint views: each step also carries every point's image velocity (du/dt, dv/dt
     /// in frame heights per second, from this step's and the previous step's noisy
     /// projections; 0 where the point was not visible in both). Motion read from a stack
@@ -728,6 +734,7 @@ impl Default for EnvConfig {
             car_stall_after_s: 10.0,
             car_min_progress_kmh: 5.0,
             car_pedals: CarPedals::Shifted,
+            car_observe_stall_clock: false,
             keypoint_velocity: false,
         }
     }

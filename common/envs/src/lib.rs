@@ -303,7 +303,17 @@ impl MultiViewEnv {
         } else if self.cfg.task == Task::CarTrack {
             v.extend([0.0; 4 + car::RANGE_FINDER_DEGREES.len()]);
         }
+        if self.cfg.task == Task::CarTrack && self.cfg.car_observe_stall_clock {
+            v.push(self.stall_clock() as f32);
+        }
         v
+    }
+
+    /// Car-Track: the share of `env.car_stall_after_s` still to run, 1 at the start of an
+    /// episode and 0 from when the stall rule applies (`env.car_observe_stall_clock`).
+    fn stall_clock(&self) -> f64 {
+        let grace = self.cfg.car_stall_after_s;
+        if grace <= 0.0 { 0.0 } else { ((grace - self.data.time()) / grace).clamp(0.0, 1.0) }
     }
 
     /// Floats of one keypoint observation: (u, v, visible) per point, then (du/dt, dv/dt)
@@ -312,13 +322,13 @@ impl MultiViewEnv {
         (if self.cfg.keypoint_velocity { 5 } else { 3 }) * self.keypoints.len()
     }
 
-    /// Car-Track: where the car is and how fast it goes (None for the other tasks, and
-    /// before the first reset).
     /// Car-Track: how this world maps actions to pedals (`env.car_pedals`).
     pub fn car_pedals(&self) -> adrl_config::CarPedals {
         self.cfg.car_pedals
     }
 
+    /// Car-Track: where the car is and how fast it goes (None for the other tasks, and
+    /// before the first reset).
     pub fn car_pose(&self) -> Option<driver::CarPose> {
         let c = self.car.as_ref()?;
         let (p, h) = (self.torso_pos(), self.heading());
@@ -869,6 +879,27 @@ mod tests {
         env.reset(1).unwrap();
         let first = env.step(&[-1.0, 1.0, 0.0]).unwrap();
         assert!(first.terminated, "standing still past a stall time of 0 s: {first:?}");
+    }
+
+    #[test]
+    fn the_stall_clock_is_one_more_state_float_running_from_one_to_zero() {
+        let mut c = cfg(Task::CarTrack);
+        c.env.observation = Observation::State;
+        c.env.max_episode_steps = 1000;
+        c.env.track = Some(2);
+        let plain = MultiViewEnv::new(&c, &[]).unwrap().state_vector().len();
+        c.env.car_observe_stall_clock = true;
+        let mut env = MultiViewEnv::new(&c, &[]).unwrap();
+        assert_eq!(env.state_vector().len(), plain + 1, "the layout before a reset");
+        env.reset(1).unwrap();
+        let clock = |env: &MultiViewEnv| *env.state_vector().last().unwrap();
+        assert_eq!(clock(&env), 1.0);
+        let (_, out) = drive(&mut env, [1.0, -1.0, 0.0], 10);
+        let expected = 1.0 - out.time / c.env.car_stall_after_s;
+        assert!((clock(&env) as f64 - expected).abs() < 1e-6, "{} after {} s", clock(&env), out.time);
+        // Full brake until the stall rule ends the episode: the clock reads 0 by then.
+        let (_, out) = drive(&mut env, [-1.0, 1.0, 0.0], 1000);
+        assert!(out.terminated && clock(&env) == 0.0, "{out:?}, clock {}", clock(&env));
     }
 
     #[test]
