@@ -36,7 +36,8 @@ pub struct EvalArgs {
     /// With --policy: config overrides, as for `adrl train`.
     #[arg(long = "set", value_name = "KEY=VALUE", requires = "policy")]
     pub overrides: Vec<String>,
-    /// With --policy: results go to <out>/reference/<policy>-<task>-<scenario>.json.
+    /// With --policy: results go to <out>/reference/<policy>-<task>-<scenario>.json, with
+    /// the `env.*` settings of --set at the end of the name (`reference_path`).
     #[arg(long, requires = "policy", default_value = "runs")]
     pub out: PathBuf,
     /// Episodes (default: the run's eval.episodes).
@@ -116,6 +117,11 @@ pub struct EvalResult {
     /// Per action component: its mean and how often it is at each bound.
     #[serde(default)]
     pub actions: ActionComponents,
+    /// Reference policies: the environment settings they played under beyond the base
+    /// config's (`env_overrides`; empty: the base settings). A zero action is a different
+    /// policy under another pedal mapping, so each setting has its own rows.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub env_overrides: Vec<String>,
 }
 
 pub fn result_path(run_dir: &Path, scenario: &Scenario) -> PathBuf {
@@ -158,9 +164,35 @@ impl ReferencePolicy {
     }
 }
 
-/// Where a reference policy's results under `scenario` go: `<dir>/reference/...`.
-pub fn reference_path(dir: &Path, policy: ReferencePolicy, task: Task, scenario: &Scenario) -> PathBuf {
-    dir.join("reference").join(format!("{}-{}-{}.json", policy.name(), task.name(), scenario.name()))
+/// The `env.*` entries of a `section.key=value` list (a method's `set`, `adrl eval --set`)
+/// as `key=value` without the section and quotes, one per key (the last wins), sorted: the
+/// environment settings a reference policy's rows are labelled and filed by.
+pub fn env_overrides(sets: &[String]) -> Vec<String> {
+    let mut by_key = std::collections::BTreeMap::new();
+    for s in sets {
+        if let Some((key, value)) = s.trim().strip_prefix("env.").and_then(|kv| kv.split_once('=')) {
+            by_key.insert(key.trim().to_string(), value.trim().trim_matches('"').to_string());
+        }
+    }
+    by_key.into_iter().map(|(k, v)| format!("{k}={v}")).collect()
+}
+
+/// Where a reference policy's results under `scenario` and `env_overrides` go:
+/// `<dir>/reference/<policy>-<task>-<scenario>[-<overrides>].json`.
+pub fn reference_path(
+    dir: &Path,
+    policy: ReferencePolicy,
+    task: Task,
+    scenario: &Scenario,
+    env_overrides: &[String],
+) -> PathBuf {
+    let mut name = format!("{}-{}-{}", policy.name(), task.name(), scenario.name());
+    if !env_overrides.is_empty() {
+        let settings = env_overrides.join("+").replace('=', "-");
+        let safe = |c: char| if c.is_ascii_alphanumeric() || "_-.+".contains(c) { c } else { '_' };
+        name = format!("{name}-{}", settings.chars().map(safe).collect::<String>());
+    }
+    dir.join("reference").join(format!("{name}.json"))
 }
 
 /// `cfg` with `scenario`'s noise, views and track: the conditions an evaluation plays in.
@@ -187,12 +219,14 @@ fn scenario_config(cfg: &Config, scenario: &Scenario) -> Result<Config> {
 /// (the same episodes, seeds and figures as a trained run's evaluation) and write its
 /// result under `dir` (`reference_path`). It looks at no camera, so nothing is rendered and
 /// observation noise cannot change its episodes: its rows are the same in every scenario.
+/// `env_overrides` names what `cfg` changes from the base settings (`env_overrides`).
 pub fn evaluate_reference(
     cfg: &Config,
     policy: ReferencePolicy,
     dir: &Path,
     scenario: &Scenario,
     episodes: Option<usize>,
+    env_overrides: &[String],
 ) -> Result<EvalResult> {
     let cfg = scenario_config(cfg, scenario)?;
     let n = episodes.unwrap_or(cfg.eval.episodes);
@@ -226,8 +260,9 @@ pub fn evaluate_reference(
         attention: Vec::new(),
         saturated_actions: stats.saturated_actions,
         actions: stats.per_component,
+        env_overrides: env_overrides.to_vec(),
     };
-    write_result(&reference_path(dir, policy, cfg.env.task, scenario), &result)?;
+    write_result(&reference_path(dir, policy, cfg.env.task, scenario, env_overrides), &result)?;
     Ok(result)
 }
 
@@ -299,6 +334,7 @@ pub fn evaluate(
         attention: stats.attention,
         saturated_actions: stats.saturated_actions,
         actions: stats.per_component,
+        env_overrides: Vec::new(),
     };
     write_result(&result_path(run_dir, scenario), &result)?;
     Ok(result)
@@ -332,10 +368,14 @@ pub fn run(args: EvalArgs) -> Result<()> {
     }
     let (r, path) = match (&trained, &args.run_dir, args.policy) {
         (Some(policy), Some(dir), _) => (evaluate(policy, dir, &scenario, args.episodes)?, result_path(dir, &scenario)),
-        (_, _, Some(p)) => (
-            evaluate_reference(&cfg, p, &args.out, &scenario, args.episodes)?,
-            reference_path(&args.out, p, cfg.env.task, &scenario),
-        ),
+        (_, _, Some(p)) => {
+            // Filed beside, not over, the base settings' rows when --set changes the task.
+            let settings = env_overrides(&args.overrides);
+            (
+                evaluate_reference(&cfg, p, &args.out, &scenario, args.episodes, &settings)?,
+                reference_path(&args.out, p, cfg.env.task, &scenario, &settings),
+            )
+        }
         _ => bail!("give a run folder, or --policy zero|random for a reference policy"),
     };
     // The result's path ends the last line: scripts and tests read it there.
@@ -360,4 +400,38 @@ pub fn run(args: EvalArgs) -> Result<()> {
         path.display()
     );
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn env_overrides_keep_the_environment_keys_one_per_key_without_quotes() {
+        let sets =
+            ["env.car_pedals=\"shifted\"", "ddpg.tau=0.01", " env.car_pedals = \"rectified\"", "env.frame_stack=2"];
+        let sets: Vec<String> = sets.iter().map(|s| s.to_string()).collect();
+        assert_eq!(env_overrides(&sets), ["car_pedals=rectified", "frame_stack=2"]);
+        assert!(env_overrides(&["returns.gamma=0.995".to_string()]).is_empty());
+    }
+
+    #[test]
+    fn a_setting_files_its_reference_rows_beside_the_base_ones() {
+        let s = Scenario {
+            env_noise_var: 0.0,
+            perturbed_view_var: 0.0,
+            perturbed_view: None,
+            irrelevant_views: 0,
+            track: None,
+        };
+        let dir = Path::new("r");
+        let base = reference_path(dir, ReferencePolicy::Zero, Task::CarTrack, &s, &[]);
+        assert_eq!(base, dir.join("reference").join(format!("zero-car-track-{}.json", s.name())));
+        let setting = ["car_pedals=one-axis".to_string(), "track=5".to_string()];
+        let other = reference_path(dir, ReferencePolicy::Zero, Task::CarTrack, &s, &setting);
+        assert_eq!(
+            other.file_name().unwrap().to_str().unwrap(),
+            format!("zero-car-track-{}-car_pedals-one-axis+track-5.json", s.name())
+        );
+    }
 }

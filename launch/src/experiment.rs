@@ -261,7 +261,8 @@ impl Experiment {
 impl Experiment {
     /// The reference policies (zero action, uniform random) on every task under every
     /// scenario of the plan, in the experiment's environment settings (its base config,
-    /// `set` and the task's `task_set`), with its evaluation episodes: read from `<archive or out_dir>/reference/`, and
+    /// `set` and the task's `task_set`) and again under each method's own `env.*` settings,
+    /// with its evaluation episodes: read from `<archive or out_dir>/reference/`, and
     /// evaluated where missing (physics only, a second or two each).
     fn reference_evaluations(&self, plan: &[PlannedRun]) -> Result<Vec<EvalResult>> {
         let dir = self.archive.as_ref().unwrap_or(&self.out_dir);
@@ -271,22 +272,35 @@ impl Experiment {
                 scenarios.push(s);
             }
         }
+        // The base settings, then each method's own environment settings (its `env.*` set).
+        let mut settings: Vec<(Vec<String>, Vec<String>)> = vec![(Vec::new(), Vec::new())];
+        for m in &self.methods {
+            let raw: Vec<String> = m.set.iter().filter(|s| s.trim().starts_with("env.")).cloned().collect();
+            let named = eval::env_overrides(&raw);
+            if !settings.iter().any(|(_, n)| *n == named) {
+                settings.push((raw, named));
+            }
+        }
         let mut out = Vec::new();
         for &task in &self.tasks {
-            let mut ov = self.set.clone();
-            ov.push(format!("env.task=\"{}\"", task.name()));
-            // The task's own settings (episode length, action repeat), as its runs have them.
-            ov.extend(self.task_set.get(&task).into_iter().flatten().cloned());
-            let cfg = Config::load(self.config.as_deref(), &ov)
-                .with_context(|| format!("experiment {}: the reference policies on {}", self.name, task.name()))?;
-            for s in &scenarios {
-                for policy in eval::ReferencePolicy::ALL {
-                    let path = eval::reference_path(dir, policy, task, s);
-                    let known = std::fs::read(&path).ok().and_then(|b| serde_json::from_slice::<EvalResult>(&b).ok());
-                    let wanted = self.eval_episodes.unwrap_or(cfg.eval.episodes);
-                    match known.filter(|r| r.episodes.len() == wanted) {
-                        Some(r) => out.push(r),
-                        None => out.push(eval::evaluate_reference(&cfg, policy, dir, s, Some(wanted))?),
+            for (raw, named) in &settings {
+                let mut ov = self.set.clone();
+                ov.push(format!("env.task=\"{}\"", task.name()));
+                // The task's own settings (episode length, action repeat), as its runs have them.
+                ov.extend(self.task_set.get(&task).into_iter().flatten().cloned());
+                ov.extend(raw.iter().cloned());
+                let cfg = Config::load(self.config.as_deref(), &ov)
+                    .with_context(|| format!("experiment {}: the reference policies on {}", self.name, task.name()))?;
+                for s in &scenarios {
+                    for policy in eval::ReferencePolicy::ALL {
+                        let path = eval::reference_path(dir, policy, task, s, named);
+                        let known =
+                            std::fs::read(&path).ok().and_then(|b| serde_json::from_slice::<EvalResult>(&b).ok());
+                        let wanted = self.eval_episodes.unwrap_or(cfg.eval.episodes);
+                        match known.filter(|r| r.episodes.len() == wanted) {
+                            Some(r) => out.push(r),
+                            None => out.push(eval::evaluate_reference(&cfg, policy, dir, s, Some(wanted), named)?),
+                        }
                     }
                 }
             }

@@ -427,27 +427,50 @@ pub fn find_references(paths: &[PathBuf]) -> Result<Vec<EvalResult>> {
     Ok(out)
 }
 
-/// The reference policies' rows of one table: per policy (zero, then random) its result on
-/// `task` under the first scenario `fits`, split into one group per episode. A reference
-/// policy is not trained, so its episodes are independent draws of one fixed policy: each
-/// is a unit of the bootstrap (a method's unit is a seed).
+/// The reference policies' rows of one table: per environment setting (the base settings
+/// first, then each method's own, `EvalResult::env_overrides`) and per policy (zero, then
+/// random) its result on `task` under the first scenario `fits`, split into one group per
+/// episode. A reference policy is not trained, so its episodes are independent draws of one
+/// fixed policy: each is a unit of the bootstrap (a method's unit is a seed). A setting's
+/// row that plays the base row's episodes (a setting the policy does not feel, e.g. the
+/// keypoints' layout) is left out.
 fn reference_rows(
     refs: &[EvalResult],
     task: Task,
     fits: impl Fn(&crate::eval::Scenario) -> bool,
 ) -> Vec<(String, Vec<EvalResult>)> {
-    ReferencePolicy::ALL
-        .iter()
-        .filter_map(|&p| {
-            let r = refs.iter().find(|r| r.algo == p.name() && r.task == task.name() && fits(&r.scenario))?;
+    let mut settings: Vec<&[String]> = vec![&[]];
+    for r in refs {
+        if !settings.contains(&r.env_overrides.as_slice()) {
+            settings.push(&r.env_overrides);
+        }
+    }
+    settings[1..].sort();
+    let find = |p: ReferencePolicy, setting: &[String]| {
+        refs.iter()
+            .find(|r| r.algo == p.name() && r.task == task.name() && r.env_overrides == setting && fits(&r.scenario))
+    };
+    let returns = |r: &EvalResult| r.episodes.iter().map(|e| e.ret).collect::<Vec<_>>();
+    let mut rows = Vec::new();
+    for setting in settings {
+        for p in ReferencePolicy::ALL {
+            let Some(r) = find(p, setting) else { continue };
+            if !setting.is_empty() && find(p, &[]).is_some_and(|base| returns(base) == returns(r)) {
+                continue;
+            }
             let split = r.episodes.iter().map(|e| EvalResult { episodes: vec![e.clone()], ..r.clone() }).collect();
-            Some((p.label().to_string(), split))
-        })
-        .collect()
+            let label = match setting {
+                [] => p.label().to_string(),
+                s => format!("{}, {}", p.label(), s.join(", ")),
+            };
+            rows.push((label, split));
+        }
+    }
+    rows
 }
 
 fn is_reference_label(label: &str) -> bool {
-    ReferencePolicy::ALL.iter().any(|p| p.label() == label)
+    ReferencePolicy::ALL.iter().any(|p| label.starts_with(p.label()))
 }
 
 /// Write report.md and the figures; returns report.md's path.
@@ -1029,6 +1052,7 @@ mod tests {
             attention: vec![],
             saturated_actions: 0.0,
             actions: Default::default(),
+            env_overrides: vec![],
         }
     }
 
@@ -1134,6 +1158,31 @@ mod tests {
         let table2 = &md[md.find("## Table 2").unwrap()..];
         assert!(table2.contains("| **zero action (reference)** | - | 0.01 | --- | - | 25.0 / 7.1 ["), "{table2}");
         assert!(table2.find("zero action").unwrap() < table2.find("| **ADRL**").unwrap(), "{table2}");
+    }
+
+    #[test]
+    fn each_environment_setting_of_the_methods_gets_its_own_reference_rows() {
+        let reference = |algo: &str, times: &[f64], setting: &[&str]| EvalResult {
+            algo: algo.into(),
+            actors: 0,
+            env_overrides: setting.iter().map(|s| s.to_string()).collect(),
+            ..result(times, times)
+        };
+        let refs = vec![
+            reference("zero", &[2.0], &[]),
+            reference("random", &[0.5], &[]),
+            // Rectified pedals: the zero action never moves; random plays the base episodes.
+            reference("zero", &[0.0], &["car_pedals=rectified"]),
+            reference("random", &[0.5], &["car_pedals=rectified"]),
+        ];
+        let rows = reference_rows(&refs, Task::HopperStairs, |_| true);
+        let labels: Vec<&str> = rows.iter().map(|(l, _)| l.as_str()).collect();
+        assert_eq!(
+            labels,
+            ["zero action (reference)", "uniform random (reference)", "zero action (reference), car_pedals=rectified"]
+        );
+        assert_eq!(rows[2].1[0].episodes[0].ret, 0.0);
+        assert!(labels.iter().all(|l| is_reference_label(l)));
     }
 
     #[test]
