@@ -584,6 +584,12 @@ pub struct AdrlConfig {
     /// activations, and with the workers frozen in the global stage Q^c diverged on it
     /// (results/ladder/).
     pub pooled_norm: bool,
+    /// Not the paper's (false: the global network trains in its own stage only): every
+    /// update of the workers' stage is followed by one of Q^c, mu^c and g alone on a batch
+    /// of the global replay (the workers held, as under `GlobalStage::FrozenWorkers`), so the
+    /// global network gets about as many updates as a baseline's network. Measured without
+    /// it: ADRL's global network trains on ~45k of a 100k budget (results/ladder/).
+    pub global_trains_in_workers_stage: bool,
 }
 
 /// PPO (Schulman et al. 2017); the paper gives no values, these are the usual MuJoCo ones.
@@ -790,6 +796,7 @@ impl Default for AdrlConfig {
             global_random_steps: 0,
             attention: AttentionMode::Learned,
             pooled_norm: false,
+            global_trains_in_workers_stage: false,
         }
     }
 }

@@ -280,7 +280,8 @@ impl AttentionGlobal {
     /// `update` under `FrozenWorkers`: Q^c on r^c, mu^c and g on the workers' features as
     /// they stand; nothing of the workers moves (networks, targets, Adam moments, input
     /// statistics), so the batch's x_k is what the actors report for the same observations.
-    fn update_global_only(&mut self, workers: &Workers, b: &Batch, gamma: f64, tau: f64) -> GlobalLosses {
+    /// Also the workers' stage's global update (`adrl.global_trains_in_workers_stage`).
+    pub fn update_global_only(&mut self, workers: &Workers, b: &Batch, gamma: f64, tau: f64) -> GlobalLosses {
         let _threads = IntraOpThreads::set(self.learner.update_threads);
         self.learner.critic_opt.zero_grad();
         self.learner.actor_opt.zero_grad();

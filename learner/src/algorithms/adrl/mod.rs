@@ -131,20 +131,17 @@ impl Adrl {
     }
 
     /// One update per due tick: the joint update in the global stage, else each worker on
-    /// its own view.
+    /// its own view (and, with `adrl.global_trains_in_workers_stage`, the global network
+    /// alone after it).
     fn update(&mut self, ctx: &mut TrainContext) -> bool {
         let d = &self.cfg.ddpg;
+        let global_warm = self.global_replay.len() >= d.warmup;
         if self.state.position.lockstep
-            && self.global_replay.len() >= d.warmup
+            && global_warm
             && let Some(batch) = self.global_replay.sample(d.batch_size, None, ctx.rng, ctx.device)
         {
             let l = self.global.update(&mut self.workers, &batch, self.cfg.returns.gamma, d.tau);
-            self.losses.insert(LossKey::global(LossTerm::Critic), l.critic);
-            self.losses.insert(LossKey::global(LossTerm::Actor), l.actor);
-            for (w, wl) in l.workers.iter().enumerate() {
-                self.losses.insert(LossKey::worker(w, LossTerm::Critic), wl.critic);
-                self.losses.insert(LossKey::worker(w, LossTerm::Actor), wl.actor);
-            }
+            self.record_global(&l);
             return true;
         }
         // Every worker on a batch of its own replay, all in one update.
@@ -156,7 +153,23 @@ impl Adrl {
             self.losses.insert(LossKey::worker(w, LossTerm::Critic), l.critic);
             self.losses.insert(LossKey::worker(w, LossTerm::Actor), l.actor);
         }
+        if self.cfg.adrl.global_trains_in_workers_stage
+            && global_warm
+            && let Some(batch) = self.global_replay.sample(d.batch_size, None, ctx.rng, ctx.device)
+        {
+            let l = self.global.update_global_only(&self.workers, &batch, self.cfg.returns.gamma, d.tau);
+            self.record_global(&l);
+        }
         true
+    }
+
+    fn record_global(&mut self, l: &global::GlobalLosses) {
+        self.losses.insert(LossKey::global(LossTerm::Critic), l.critic);
+        self.losses.insert(LossKey::global(LossTerm::Actor), l.actor);
+        for (w, wl) in l.workers.iter().enumerate() {
+            self.losses.insert(LossKey::worker(w, LossTerm::Critic), wl.critic);
+            self.losses.insert(LossKey::worker(w, LossTerm::Actor), wl.actor);
+        }
     }
 }
 
@@ -378,5 +391,57 @@ impl Reporting for Adrl {
             self.worker_replays[0].bytes_per_arrival(),
             self.global_replay.bytes_per_arrival()
         )
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::replay::Arrival;
+    use adrl_common::config::Algo;
+    use adrl_common::envs::{ObsShape, TaskShape};
+    use rand::SeedableRng;
+    use tch::Device;
+
+    fn fill(replay: &mut Replay, views: usize, rng: &mut StdRng) {
+        for k in 0..20 {
+            let frames: Vec<u8> = (0..views * 12 * 12 * 3).map(|_| rand::RngExt::random::<u8>(rng)).collect();
+            let flags = if k % 10 == 0 { adrl_common::protocol::flags::FIRST } else { 0 };
+            let arrival =
+                Arrival { frames: &frames, live_mask: 0b11, flags, action: &[0.3, -0.2], reward: 1.0, reward_c: 0.9 };
+            replay.push(arrival);
+        }
+    }
+
+    /// Two views of 12-pixel frames, every replay warm, in the workers' stage.
+    fn warm_adrl(global_trains: bool) -> Adrl {
+        let mut cfg = Config::default();
+        (cfg.run.algo, cfg.run.actors, cfg.env.frame_stack) = (Algo::Adrl, 2, 1);
+        (cfg.ddpg.batch_size, cfg.ddpg.warmup, cfg.ddpg.replay_capacity) = (8, 8, 64);
+        cfg.adrl.global_trains_in_workers_stage = global_trains;
+        let task = TaskShape { action_dim: 2, obs: ObsShape::Pixels { side: 12 } };
+        let mut adrl = Adrl::build(&BuildContext { cfg: &cfg, task, device: Device::Cpu }).unwrap();
+        let mut rng = StdRng::seed_from_u64(3);
+        fill(&mut adrl.global_replay, 2, &mut rng);
+        for r in &mut adrl.worker_replays {
+            fill(r, 1, &mut rng);
+        }
+        assert!(!adrl.state.position.lockstep, "ADRL starts with the workers' stage");
+        adrl
+    }
+
+    fn global_moved(global_trains: bool) -> bool {
+        let mut adrl = warm_adrl(global_trains);
+        let before: Vec<Tensor> = adrl.global.learner.named_tensors("g").into_iter().map(|(_, t)| t.copy()).collect();
+        let mut rng = StdRng::seed_from_u64(5);
+        assert!(adrl.update(&mut TrainContext { rng: &mut rng, device: Device::Cpu, ticks: 1 }));
+        let after = adrl.global.learner.named_tensors("g");
+        before.iter().zip(&after).any(|(b, (_, a))| (b - a).abs().max().double_value(&[]) > 0.0)
+    }
+
+    #[test]
+    fn the_global_network_trains_in_the_workers_stage_only_when_asked() {
+        assert!(!global_moved(false), "the paper's workers' stage moved the global network");
+        assert!(global_moved(true), "adrl.global_trains_in_workers_stage left the global network alone");
     }
 }
