@@ -431,9 +431,9 @@ pub fn find_references(paths: &[PathBuf]) -> Result<Vec<EvalResult>> {
 /// first, then each method's own, `EvalResult::env_overrides`) and per policy (zero, then
 /// random) its result on `task` under the first scenario `fits`, split into one group per
 /// episode. A reference policy is not trained, so its episodes are independent draws of one
-/// fixed policy: each is a unit of the bootstrap (a method's unit is a seed). A setting's
-/// row that plays the base row's episodes (a setting the policy does not feel, e.g. the
-/// keypoints' layout) is left out.
+/// fixed policy: each is a unit of the bootstrap (a method's unit is a seed). A row that
+/// plays the episodes of a row with some of its settings (a setting the policy does not
+/// feel, e.g. the keypoints' layout) is left out.
 fn reference_rows(
     refs: &[EvalResult],
     task: Task,
@@ -445,19 +445,23 @@ fn reference_rows(
             settings.push(&r.env_overrides);
         }
     }
-    settings[1..].sort();
+    // Fewer settings first, so a row that plays another's episodes keeps the shorter label.
+    settings[1..].sort_by(|a, b| (a.len(), a).cmp(&(b.len(), b)));
     let find = |p: ReferencePolicy, setting: &[String]| {
         refs.iter()
             .find(|r| r.algo == p.name() && r.task == task.name() && r.env_overrides == setting && fits(&r.scenario))
     };
     let returns = |r: &EvalResult| r.episodes.iter().map(|e| e.ret).collect::<Vec<_>>();
     let mut rows = Vec::new();
+    let mut played: Vec<(ReferencePolicy, &[String], Vec<f64>)> = Vec::new();
     for setting in settings {
         for p in ReferencePolicy::ALL {
             let Some(r) = find(p, setting) else { continue };
-            if !setting.is_empty() && find(p, &[]).is_some_and(|base| returns(base) == returns(r)) {
+            let within = |fewer: &[String]| fewer.iter().all(|s| setting.contains(s));
+            if played.iter().any(|(q, fewer, ret)| *q == p && within(fewer) && *ret == returns(r)) {
                 continue;
             }
+            played.push((p, setting, returns(r)));
             let split = r.episodes.iter().map(|e| EvalResult { episodes: vec![e.clone()], ..r.clone() }).collect();
             let label = match setting {
                 [] => p.label().to_string(),
@@ -1174,14 +1178,23 @@ mod tests {
             // Rectified pedals: the zero action never moves; random plays the base episodes.
             reference("zero", &[0.0], &["car_pedals=rectified"]),
             reference("random", &[0.5], &["car_pedals=rectified"]),
+            // One more setting the zero action does not feel: the shorter label stays.
+            reference("zero", &[0.0], &["car_observe_stall_clock=true", "car_pedals=rectified"]),
+            // Another mapping whose zero action also stands: its own row, the same episodes.
+            reference("zero", &[0.0], &["car_pedals=one-axis"]),
         ];
         let rows = reference_rows(&refs, Task::HopperStairs, |_| true);
         let labels: Vec<&str> = rows.iter().map(|(l, _)| l.as_str()).collect();
         assert_eq!(
             labels,
-            ["zero action (reference)", "uniform random (reference)", "zero action (reference), car_pedals=rectified"]
+            [
+                "zero action (reference)",
+                "uniform random (reference)",
+                "zero action (reference), car_pedals=one-axis",
+                "zero action (reference), car_pedals=rectified"
+            ]
         );
-        assert_eq!(rows[2].1[0].episodes[0].ret, 0.0);
+        assert_eq!(rows[3].1[0].episodes[0].ret, 0.0);
         assert!(labels.iter().all(|l| is_reference_label(l)));
     }
 

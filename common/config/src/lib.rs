@@ -319,7 +319,8 @@ pub struct EnvConfig {
     /// still to run (1 at the start, 0 once the stall rule applies). Without it the stall
     /// rule ends episodes at a time the observation does not hold, and a critic cannot tell
     /// a standing car that goes on from one the rule is about to end. false: the layout
-    /// of the runs before 2026-12-24 (results/car-track/).
+    /// of the runs before 2026-12-24. Measured (results/car-track/): it did not remove the
+    /// fall back to a standing car, and lowered the late return on three of three seeds.
     pub car_observe_stall_clock: bool,
     /// Keypoint views: each step also carries every point's image velocity (du/dt, dv/dt
     /// in frame heights per second, from this step's and the previous step's noisy
