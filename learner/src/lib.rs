@@ -13,5 +13,6 @@ pub mod records;
 pub mod replay;
 pub mod runtime;
 pub mod schedule;
+pub mod td3;
 pub mod tensorboard;
 pub mod training;

@@ -20,6 +20,7 @@ use adrl_common::nets::{
 use tch::{Device, Kind, Tensor, nn};
 
 use crate::replay::Batch;
+use crate::td3::{Td3Settings, TwinCritic};
 
 /// N workers' networks, target networks and optimisers (N = 1 for DDPG and D3PG).
 pub struct Workers {
@@ -36,6 +37,8 @@ pub struct Workers {
     /// `ddpg.actor_beside_critic`: `update` runs the actor's passes on a second thread
     /// beside the critic's, on the critic before its step.
     pub actor_beside_critic: bool,
+    /// `ddpg.td3`: the second critic and TD3's update (`crate::td3`).
+    pub td3: Option<TwinCritic>,
 }
 
 #[derive(Debug, Clone, Copy, Default, serde::Serialize)]
@@ -154,7 +157,16 @@ impl Workers {
             member_threads: 1,
             pre_tanh_penalty: 0.0,
             actor_beside_critic: false,
+            td3: None,
         }
+    }
+
+    /// TD3's update instead of DDPG's (`ddpg.td3`; None: DDPG). It runs on the calling
+    /// thread: `update` then spreads nothing over member threads.
+    pub fn with_td3(mut self, settings: Option<Td3Settings>, critic_lr: f64) -> Workers {
+        let (spec, n, device) = (&self.net.spec, self.members(), self.net.device());
+        self.td3 = settings.map(|s| TwinCritic::new(spec, n, device, critic_lr, s));
+        self
     }
 
     /// Spread `update` over `threads` groups of members (CPU only; 1 or a single member:
@@ -211,6 +223,9 @@ impl Workers {
                 .to_device(self.net.device())
         });
         self.observe_inputs(&b.obs, weight.as_ref());
+        if self.td3.is_some() {
+            return self.update_td3(b, gamma, tau, weight);
+        }
         if self.member_threads > 1 {
             return self.update_member_groups(b, gamma, tau, weight);
         }
@@ -301,6 +316,39 @@ impl Workers {
         losses_of(&lc, &la)
     }
 
+    /// `update` under TD3 (`crate::td3`): both critics on the clipped double-Q target at a
+    /// smoothed target action; the actor and every target only when `TwinCritic::actor_due`
+    /// (between those, the actor loss reported is the last one taken; 0 before the first).
+    fn update_td3(&mut self, b: &GroupBatch, gamma: f64, tau: f64, weight: Option<Tensor>) -> Vec<Losses> {
+        let weighted = |l: &Tensor| weighted_sum(l, weight.as_ref());
+        let twin = self.td3.as_mut().expect("update_td3 runs with TD3 on");
+        self.critic_opt.zero_grad();
+        twin.zero_grad();
+        let e = encode(&self.net.layers, &self.target.layers, b);
+        let y = tch::no_grad(|| {
+            let a_next = twin.smoothed(&self.target.layers.act(&e.z_next));
+            let q_next = self.target.layers.q(&e.z_next, &a_next).minimum(&twin.target_q(&e.z_next, &a_next));
+            &b.reward + (1.0 - &b.terminated) * q_next * gamma
+        });
+        let td = |q: Tensor| masked_means(&(q - &y).square(), &b.both_live);
+        let lc = td(self.net.layers.q(&e.z, &b.action));
+        let lc2 = td(twin.q(&e.detached, &b.action));
+        weighted(&(&lc + &lc2)).backward();
+        self.critic_opt.step();
+        twin.step();
+        if twin.actor_due() {
+            twin.soft_update(tau);
+            self.actor_opt.zero_grad();
+            let la = actor_losses(&self.net.layers, b, &e, self.pre_tanh_penalty);
+            weighted(&la).backward();
+            self.actor_opt.step();
+            twin.last_actor_losses = la.detach();
+            self.soft_update(tau);
+        }
+        let twin = self.td3.as_ref().expect("TD3 on");
+        losses_of(&lc, &twin.last_actor_losses)
+    }
+
     /// Fold a batch's observations into the running input statistics (`net.input_norm`) of
     /// the networks and their targets alike: the target applies the same standardisation
     /// as the network it follows (and the soft update then leaves the statistics as they are).
@@ -331,19 +379,32 @@ impl Workers {
         self.net.member_params(m)
     }
 
-    /// Networks, targets and both Adam states under `prefix` (checkpoints).
+    /// Networks, targets and both Adam states under `prefix` (checkpoints), and TD3's
+    /// second critic under `<prefix>.td3`.
     pub fn named_tensors(&self, prefix: &str) -> Vec<(String, Tensor)> {
-        checkpoint_names(
+        let mut out = checkpoint_names(
             prefix,
             self.net.named_variables(),
             self.target.named_variables(),
             [&self.critic_opt, &self.actor_opt],
-        )
+        );
+        out.extend(self.td3.iter().flat_map(|t| t.named_tensors(&format!("{prefix}.td3"))));
+        out
     }
 
     pub fn load_named(&mut self, prefix: &str, saved: &HashMap<String, Tensor>) -> anyhow::Result<()> {
-        copy_saved(self.named_tensors(prefix), saved)?;
-        load_optimisers(prefix, [&mut self.critic_opt, &mut self.actor_opt], saved)
+        let own = checkpoint_names(
+            prefix,
+            self.net.named_variables(),
+            self.target.named_variables(),
+            [&self.critic_opt, &self.actor_opt],
+        );
+        copy_saved(own, saved)?;
+        load_optimisers(prefix, [&mut self.critic_opt, &mut self.actor_opt], saved)?;
+        match &mut self.td3 {
+            Some(t) => t.load_named(&format!("{prefix}.td3"), saved),
+            None => Ok(()),
+        }
     }
 }
 

@@ -545,6 +545,19 @@ pub struct DdpgConfig {
     /// longer of the two passes, not their sum (docs/bench.md). false: the actor loss reads
     /// the stepped critic (Lillicrap et al.). CPU only; elsewhere the two run in order.
     pub actor_beside_critic: bool,
+    /// DDPG's and D3PG's network: TD3's three changes (Fujimoto et al. 2018) instead of
+    /// Lillicrap et al.'s update: a second critic, the TD target on the smaller of the two
+    /// target critics at a smoothed target action, and the actor and every target updated
+    /// once per `td3_policy_delay` critic updates. false: DDPG (the paper's baselines).
+    /// Why it exists: DDPG from state on Car-Track falls back to a standing car with its
+    /// critic 2-5x over the return (results/car-track/).
+    pub td3: bool,
+    /// TD3's target action: mu'(s') + clip(N(0, td3_target_noise^2), +-td3_noise_clip),
+    /// clipped to [-1, 1] (TD3: 0.2 and 0.5) ...
+    pub td3_target_noise: f64,
+    pub td3_noise_clip: f64,
+    /// ... and its critic updates per actor update (TD3: 2).
+    pub td3_policy_delay: u64,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -777,6 +790,10 @@ impl Default for DdpgConfig {
             updates_per_tick: 1.0,
             pre_tanh_penalty: 0.0,
             actor_beside_critic: false,
+            td3: false,
+            td3_target_noise: 0.2,
+            td3_noise_clip: 0.5,
+            td3_policy_delay: 2,
         }
     }
 }
@@ -984,6 +1001,9 @@ impl Config {
         v.at_least("ddpg.batch_size", d.batch_size, 1);
         v.non_negative("ddpg.updates_per_tick", d.updates_per_tick);
         v.non_negative("ddpg.pre_tanh_penalty", d.pre_tanh_penalty);
+        v.non_negative("ddpg.td3_target_noise", d.td3_target_noise);
+        v.non_negative("ddpg.td3_noise_clip", d.td3_noise_clip);
+        v.at_least("ddpg.td3_policy_delay", d.td3_policy_delay, 1);
         v.at_least("adrl.iterations", a.iterations, 1);
         v.positive("adrl.stage_ratio_first", a.stage_ratio_first);
         v.positive("adrl.stage_ratio_last", a.stage_ratio_last);
@@ -1060,7 +1080,7 @@ impl Config {
     /// The first rule of the networks and the methods a config breaks.
     fn method_error(&self) -> Option<String> {
         let (r, e, n, d, a, p) = (&self.run, &self.env, &self.net, &self.ddpg, &self.adrl, &self.ppo);
-        let checks: [(bool, String); 9] = [
+        let checks: [(bool, String); 11] = [
             (
                 !n.input_norm || e.observation != Observation::Pixels,
                 "net.input_norm is for vector views (keypoints, state); pixels are already in [0, 1]".into(),
@@ -1100,6 +1120,14 @@ impl Config {
                 ),
             ),
             (p.gae_lambda <= 1.0, format!("ppo.gae_lambda = {} must be in [0, 1]", p.gae_lambda)),
+            (
+                !d.td3 || matches!(r.algo, Algo::Ddpg | Algo::D3pg),
+                format!("ddpg.td3 is for run.algo = \"ddpg\" or \"d3pg\", not \"{}\"", r.algo.name()),
+            ),
+            (
+                !(d.td3 && d.actor_beside_critic),
+                "ddpg.td3 and ddpg.actor_beside_critic cannot be combined: set one of them to false".into(),
+            ),
         ];
         first_failed(checks)
     }
@@ -1425,6 +1453,19 @@ mod tests {
     }
 
     #[test]
+    fn td3_is_for_the_one_network_methods_and_not_beside_the_actor_split() {
+        let load = |sets: &[&str]| Config::load(None, &sets.iter().map(|s| s.to_string()).collect::<Vec<_>>());
+        assert!(load(&["run.algo=\"ddpg\"", "run.actors=1", "ddpg.td3=true"]).is_ok());
+        for (sets, needle) in [
+            (vec!["run.algo=\"adrl\"", "ddpg.td3=true"], "not \"adrl\""),
+            (vec!["run.algo=\"d3pg\"", "ddpg.td3=true", "ddpg.actor_beside_critic=true"], "cannot be combined"),
+        ] {
+            let err = load(&sets).unwrap_err().to_string();
+            assert!(err.contains(needle) && err.lines().count() == 1, "{sets:?}: {err}");
+        }
+    }
+
+    #[test]
     fn zero_negative_and_non_finite_sizes_rates_and_deadlines_are_refused_by_key() {
         for (set, key) in [
             ("runtime.actor_deadline_ms=0", "runtime.actor_deadline_ms"),
@@ -1448,6 +1489,8 @@ mod tests {
             ("env.track=6", "env.track"),
             ("env.car_stall_after_s=-1.0", "env.car_stall_after_s"),
             ("eval.track=9", "eval.track"),
+            ("ddpg.td3_policy_delay=0", "ddpg.td3_policy_delay"),
+            ("ddpg.td3_target_noise=-0.1", "ddpg.td3_target_noise"),
         ] {
             let err = Config::load(None, &[set.to_string()]).unwrap_err().to_string();
             assert!(err.contains(key) && err.lines().count() == 1, "{set}: {err}");

@@ -39,7 +39,8 @@ impl MethodKind for Ddpg {
             cfg: ctx.cfg.clone(),
             learner: Workers::new(&ctx.spec(), 1, ctx.device, d.actor_lr, d.critic_lr)
                 .with_pre_tanh_penalty(d.pre_tanh_penalty)
-                .with_actor_beside_critic(d.actor_beside_critic),
+                .with_actor_beside_critic(d.actor_beside_critic)
+                .with_td3(crate::td3::Td3Settings::of(d), d.critic_lr),
             book: Bookkeeping::new((0..ctx.views()).map(|_| ctx.replay(1)).collect()),
         })
     }
