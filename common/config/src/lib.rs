@@ -550,7 +550,8 @@ pub struct DdpgConfig {
     /// target critics at a smoothed target action, and the actor and every target updated
     /// once per `td3_policy_delay` critic updates. false: DDPG (the paper's baselines).
     /// Why it exists: DDPG from state on Car-Track falls back to a standing car with its
-    /// critic 2-5x over the return (results/car-track/).
+    /// critic 2-5x over the return; with TD3 no late evaluation stood and Q met the return
+    /// (0.98-1.26x) on three seeds (results/car-track/).
     pub td3: bool,
     /// TD3's target action: mu'(s') + clip(N(0, td3_target_noise^2), +-td3_noise_clip),
     /// clipped to [-1, 1] (TD3: 0.2 and 0.5) ...
