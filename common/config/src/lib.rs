@@ -602,8 +602,9 @@ pub struct AdrlConfig {
     /// Not the paper's (false: the global network trains in its own stage only): every
     /// update of the workers' stage is followed by one of Q^c, mu^c and g alone on a batch
     /// of the global replay (the workers held, as under `GlobalStage::FrozenWorkers`), so the
-    /// global network gets about as many updates as a baseline's network. Measured without
-    /// it: ADRL's global network trains on ~45k of a 100k budget (results/ladder/).
+    /// global network gets more of the run's updates (~55k of 100k steps under ratio1,
+    /// against ~41k). Measured (results/ladder/, seeds 1-2): late means 545.9 and 487.4
+    /// against 405.1 and 310.5 without it.
     pub global_trains_in_workers_stage: bool,
 }
 
