@@ -103,16 +103,20 @@ impl TwinCritic {
 
     /// Q2, its target and its Adam state under `prefix` (checkpoints).
     pub fn named_tensors(&self, prefix: &str) -> Vec<(String, Tensor)> {
-        let mut out = sorted_variables(&self.vs, &format!("{prefix}.net."));
-        out.extend(sorted_variables(&self.target_vs, &format!("{prefix}.target.")));
+        let mut out = self.named_variables(prefix);
         out.extend(self.opt.state(&format!("{prefix}.opt")));
         out
     }
 
+    /// Q2's and its target's variables under `prefix`.
+    fn named_variables(&self, prefix: &str) -> Vec<(String, Tensor)> {
+        let mut out = sorted_variables(&self.vs, &format!("{prefix}.net."));
+        out.extend(sorted_variables(&self.target_vs, &format!("{prefix}.target.")));
+        out
+    }
+
     pub fn load_named(&mut self, prefix: &str, saved: &HashMap<String, Tensor>) -> anyhow::Result<()> {
-        let mut named = sorted_variables(&self.vs, &format!("{prefix}.net."));
-        named.extend(sorted_variables(&self.target_vs, &format!("{prefix}.target.")));
-        crate::training::copy_saved(named, saved)?;
+        crate::training::copy_saved(self.named_variables(prefix), saved)?;
         self.opt.load_state(&format!("{prefix}.opt"), saved)
     }
 }

@@ -382,24 +382,23 @@ impl Workers {
     /// Networks, targets and both Adam states under `prefix` (checkpoints), and TD3's
     /// second critic under `<prefix>.td3`.
     pub fn named_tensors(&self, prefix: &str) -> Vec<(String, Tensor)> {
-        let mut out = checkpoint_names(
-            prefix,
-            self.net.named_variables(),
-            self.target.named_variables(),
-            [&self.critic_opt, &self.actor_opt],
-        );
+        let mut out = self.own_named_tensors(prefix);
         out.extend(self.td3.iter().flat_map(|t| t.named_tensors(&format!("{prefix}.td3"))));
         out
     }
 
-    pub fn load_named(&mut self, prefix: &str, saved: &HashMap<String, Tensor>) -> anyhow::Result<()> {
-        let own = checkpoint_names(
+    /// `named_tensors` without TD3's second critic.
+    fn own_named_tensors(&self, prefix: &str) -> Vec<(String, Tensor)> {
+        checkpoint_names(
             prefix,
             self.net.named_variables(),
             self.target.named_variables(),
             [&self.critic_opt, &self.actor_opt],
-        );
-        copy_saved(own, saved)?;
+        )
+    }
+
+    pub fn load_named(&mut self, prefix: &str, saved: &HashMap<String, Tensor>) -> anyhow::Result<()> {
+        copy_saved(self.own_named_tensors(prefix), saved)?;
         load_optimisers(prefix, [&mut self.critic_opt, &mut self.actor_opt], saved)?;
         match &mut self.td3 {
             Some(t) => t.load_named(&format!("{prefix}.td3"), saved),
