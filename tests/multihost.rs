@@ -15,6 +15,9 @@ use adrl_system_tests::*;
 
 const MINUTE: Duration = Duration::from_secs(60);
 
+/// The learner's endpoint as the remote host reaches it over the veth pair.
+const LEARNER_ENDPOINT: &str = "tcp/10.231.7.1:7447";
+
 /// Two namespaces and the veth pair between them; removed on drop (also on a failed assert).
 struct Hosts {
     learner: String,
@@ -120,7 +123,7 @@ fn remote_actors_in_another_namespace_train_with_local_ones_and_one_killed_rejoi
     let run_id = "multihost";
     let Some(hosts) = hosts_or_skip("mh") else { return };
     let out = scratch(run_id);
-    let endpoint = "tcp/10.231.7.1:7447";
+    let endpoint = LEARNER_ENDPOINT;
     let mut o = tiny_overrides(&out);
     o.extend(
         [
@@ -141,7 +144,7 @@ fn remote_actors_in_another_namespace_train_with_local_ones_and_one_killed_rejoi
         train.args(["--set", s]);
     }
     let run = LiveRun::start(train);
-    run.wait_for("listening on tcp/10.231.7.1:7447", 0, MINUTE)
+    run.wait_for(&format!("listening on {LEARNER_ENDPOINT}"), 0, MINUTE)
         .unwrap_or_else(|| panic!("the learner does not listen:\n{}", run.text()));
     // Authenticated: an actor with a wrong password is not admitted at all.
     let mut wrong = hosts.exec(
@@ -228,7 +231,7 @@ fn remove_and_check_nothing_left(hosts: Hosts, run_id: &str) {
 }
 
 /// A short keypoint ADRL run's settings for the two hosts: the learner listening on
-/// tcp/10.231.7.1:7447 for `remote_views`, tiny networks, `iterations` over `total_steps`.
+/// `LEARNER_ENDPOINT` for `remote_views`, tiny networks, `iterations` over `total_steps`.
 fn keypoint_overrides(
     out: &std::path::Path,
     remote_views: &[usize],
@@ -237,7 +240,7 @@ fn keypoint_overrides(
 ) -> Vec<String> {
     let mut o = tiny_overrides(out);
     o.extend([
-        "runtime.listen=\"tcp/10.231.7.1:7447\"".to_string(),
+        format!("runtime.listen=\"{LEARNER_ENDPOINT}\""),
         format!("runtime.remote_views={remote_views:?}"),
         "env.observation=\"keypoints\"".into(),
         "net.vector_encoder=[32]".into(),
@@ -296,7 +299,7 @@ fn a_partition_a_hung_remote_actor_and_a_learner_restart_are_survived_and_healed
     let Some(hosts) = hosts_or_skip("mf") else { return };
     let out = scratch(run_id);
     let creds = credentials(&out);
-    let endpoint = "tcp/10.231.7.1:7447";
+    let endpoint = LEARNER_ENDPOINT;
     let run = start_keypoint_run(&hosts, &out, run_id, &creds("learner"), 12, 12000);
     let r2 = remote_actor(&hosts, endpoint, run_id, 2, &creds("actor2"));
     let r3 = remote_actor(&hosts, endpoint, run_id, 3, &creds("actor3"));
@@ -362,13 +365,32 @@ fn a_partition_a_hung_remote_actor_and_a_learner_restart_are_survived_and_healed
     assert!(shm_left(run_id).is_empty(), "shared memory left: {:?}", shm_left(run_id));
 }
 
+/// An impaired link between the hosts: what was applied, the endpoint the remote actors
+/// connect to (the relay's, where the delay is the relay's), and the relay, stopped on drop.
+struct ImpairedLink {
+    what: String,
+    endpoint: String,
+    relay: Option<std::process::Child>,
+}
+
+impl Drop for ImpairedLink {
+    fn drop(&mut self) {
+        if let Some(mut r) = self.relay.take() {
+            let _ = r.kill();
+            let _ = r.wait();
+        }
+    }
+}
+
 /// Every packet between the hosts, either way, delayed by `delay_ms` and lost with
-/// probability `loss_percent`: netem on both ends of the veth pair where the kernel has it;
-/// where it does not (CONFIG_NET_SCH_NETEM unset, as on this project's VMs), the loss alone,
-/// as an nftables rule dropping that share of the packets each namespace receives on its
-/// end (dropped on arrival: the sender sees a loss, not a local error). Returns
-/// what it applied, or why it could apply nothing.
-fn impair_link(hosts: &Hosts, tag: &str, delay_ms: u32, loss_percent: u32) -> Result<String, String> {
+/// probability `loss_percent`: netem on both ends of the veth pair where the kernel has it.
+/// Where it does not (CONFIG_NET_SCH_NETEM unset, as on this project's VMs): the loss as an
+/// nftables rule dropping that share of the packets each namespace receives on its end
+/// (dropped on arrival: the sender sees a loss, not a local error), and the delay by
+/// `adrl-delay-relay` in the remote namespace, between the remote actors and the veth
+/// pair (it delays the bytes each way, not the packets: see delay_relay.rs). Returns what
+/// it applied, or why it could apply nothing.
+fn impair_link(hosts: &Hosts, tag: &str, delay_ms: u32, loss_percent: u32) -> Result<ImpairedLink, String> {
     let ends = [(&hosts.learner, format!("va-{tag}")), (&hosts.remote, format!("vb-{tag}"))];
     let run = |args: &[&str]| -> Result<(), String> {
         let out =
@@ -382,20 +404,39 @@ fn impair_link(hosts: &Hosts, tag: &str, delay_ms: u32, loss_percent: u32) -> Re
     let netem = ends.iter().try_for_each(|(ns, dev)| {
         run(&["tc", "-n", ns, "qdisc", "add", "dev", dev, "root", "netem", "delay", &delay, "loss", &loss])
     });
-    let Err(no_netem) = netem else { return Ok(format!("netem: {delay} each way, {loss} loss")) };
-    let rule = format!("numgen random mod 100 < {loss_percent} drop");
-    for (ns, dev) in &ends {
-        let nft = |cmd: &str| run(&["ip", "netns", "exec", ns, "nft", cmd]);
-        nft("add table inet adrl-impair")
-            .and_then(|_| nft("add chain inet adrl-impair in { type filter hook input priority 0; }"))
-            .and_then(|_| nft(&format!("add rule inet adrl-impair in iifname \"{dev}\" {rule}")))
-            .map_err(|e| format!("no netem ({no_netem}) and no nftables ({e})"))?;
+    let Err(no_netem) = netem else {
+        let what = format!("netem: {delay} each way, {loss} loss");
+        return Ok(ImpairedLink { what, endpoint: LEARNER_ENDPOINT.into(), relay: None });
+    };
+    let mut what = vec![format!("no netem in this kernel ({no_netem})")];
+    if loss_percent > 0 {
+        let rule = format!("numgen random mod 100 < {loss_percent} drop");
+        for (ns, dev) in &ends {
+            let nft = |cmd: &str| run(&["ip", "netns", "exec", ns, "nft", cmd]);
+            nft("add table inet adrl-impair")
+                .and_then(|_| nft("add chain inet adrl-impair in { type filter hook input priority 0; }"))
+                .and_then(|_| nft(&format!("add rule inet adrl-impair in iifname \"{dev}\" {rule}")))
+                .map_err(|e| format!("no netem ({no_netem}) and no nftables ({e})"))?;
+        }
+        what.push(format!("{loss} loss each way by nftables"));
     }
-    Ok(format!("{loss} loss by nftables; no delay: this kernel has no netem ({no_netem})"))
+    let mut link = ImpairedLink { what: String::new(), endpoint: LEARNER_ENDPOINT.into(), relay: None };
+    if delay_ms > 0 {
+        let relay = Command::new("ip")
+            .args(["netns", "exec", &hosts.remote, env!("CARGO_BIN_EXE_adrl-delay-relay")])
+            .args(["127.0.0.1:17447", LEARNER_ENDPOINT.trim_start_matches("tcp/"), &delay_ms.to_string()])
+            .spawn()
+            .map_err(|e| format!("no netem ({no_netem}) and the delay relay does not start ({e})"))?;
+        link.relay = Some(relay);
+        link.endpoint = "tcp/127.0.0.1:17447".into();
+        what.push(format!("{delay} each way by adrl-delay-relay"));
+    }
+    link.what = what.join("; ");
+    Ok(link)
 }
 
-/// A slow, lossy link between the hosts (10 ms each way, 1% of the packets lost; the loss
-/// alone where the kernel has no netem, see `impair_link`):
+/// A slow, lossy link between the hosts (10 ms each way, 1% of the packets lost; by netem,
+/// or by nftables and the delay relay where the kernel has no netem, see `impair_link`):
 /// training with two remote actors runs to the end through both stages, every step the
 /// learner received is stored once, no view is taken for dead, no episode breaks and no
 /// lockstep world diverges.
@@ -403,13 +444,14 @@ fn impair_link(hosts: &Hosts, tag: &str, delay_ms: u32, loss_percent: u32) -> Re
 fn a_delayed_lossy_link_trains_to_the_end_with_two_remote_actors() {
     let run_id = "multihost-netem";
     let Some(hosts) = hosts_or_skip("nl") else { return };
-    match impair_link(&hosts, "nl", 10, 1) {
-        Ok(what) => println!("the link between the hosts: {what}"),
+    let link = match impair_link(&hosts, "nl", 10, 1) {
+        Ok(link) => link,
         Err(why) => return println!("skipped: the link cannot be impaired here ({why})"),
-    }
+    };
+    println!("the link between the hosts: {}", link.what);
     let out = scratch(run_id);
     let creds = credentials(&out);
-    let endpoint = "tcp/10.231.7.1:7447";
+    let endpoint = link.endpoint.as_str();
     let run = start_keypoint_run(&hosts, &out, run_id, &creds("learner"), 4, 2000);
     let r2 = remote_actor(&hosts, endpoint, run_id, 2, &creds("actor2"));
     let r3 = remote_actor(&hosts, endpoint, run_id, 3, &creds("actor3"));
@@ -432,6 +474,7 @@ fn a_delayed_lossy_link_trains_to_the_end_with_two_remote_actors() {
         let (status, log) = r.wait_exit(Duration::from_secs(30));
         assert!(status.is_some_and(|s| s.success()), "remote actor {w} did not end with the run:\n{log}");
     }
+    drop(link);
     remove_and_check_nothing_left(hosts, run_id);
 }
 
@@ -450,21 +493,29 @@ fn stage_tick_rates(run_dir: &std::path::Path) -> (f64, f64) {
 
 /// The remote actors' cost in training throughput: the same short keypoint run (4 views,
 /// 6,000 environment steps, both stages) with 0, 2 and 4 of its views on the other host,
-/// over a clean link and over an impaired one (`impair_link`: 1% loss, and 10 ms each way
-/// where the kernel has netem), all in one bench run. Prints a table of ticks/s per stage;
-/// `ADRL_BENCH_OUT=FILE` also writes its rows as JSON. Minutes of CPU: not in the suite;
+/// over a clean link, links delayed 2 ms and 10 ms each way, and one losing 1% of the
+/// packets (`impair_link`), all in one bench run. Prints a table of ticks/s per stage;
+/// `ADRL_BENCH_OUT=FILE` also writes its rows as JSON (a relative FILE is the workspace
+/// root's). Minutes of CPU: not in the suite;
 /// `cargo test --release -p adrl-system-tests --test multihost -- --ignored --nocapture remote_throughput`.
 #[test]
 #[ignore]
 fn remote_throughput_bench() {
     let mut rows = Vec::new();
-    for impaired in [false, true] {
-        let tag = if impaired { "bi" } else { "bc" };
+    for (tag, delay_ms, loss_percent) in [("bc", 0, 0), ("b2", 2, 0), ("bt", 10, 0), ("bl", 0, 1)] {
         let Some(hosts) = hosts_or_skip(tag) else { return };
-        let link = match impaired {
-            false => "clean".to_string(),
-            true => impair_link(&hosts, tag, 10, 1).unwrap_or_else(|why| panic!("cannot impair the link: {why}")),
+        let link = match (delay_ms, loss_percent) {
+            (0, 0) => ImpairedLink { what: "clean".into(), endpoint: LEARNER_ENDPOINT.into(), relay: None },
+            _ => impair_link(&hosts, tag, delay_ms, loss_percent)
+                .unwrap_or_else(|why| panic!("cannot impair the link: {why}")),
         };
+        let label = match (delay_ms, loss_percent) {
+            (0, 0) => "clean".to_string(),
+            (d, 0) => format!("{d} ms each way"),
+            (0, l) => format!("{l}% loss"),
+            (d, l) => format!("{d} ms each way, {l}% loss"),
+        };
+        println!("bench  link {label}: {}", link.what);
         for remote in [0usize, 2, 4] {
             let run_id = format!("multihost-bench-{tag}-{remote}");
             let out = scratch(&run_id);
@@ -480,7 +531,7 @@ fn remote_throughput_bench() {
                         3 => "actor3",
                         _ => "probe",
                     };
-                    remote_actor(&hosts, "tcp/10.231.7.1:7447", &run_id, w, &creds(who))
+                    remote_actor(&hosts, &link.endpoint, &run_id, w, &creds(who))
                 })
                 .collect();
             let (status, text) = run.wait_exit(10 * MINUTE);
@@ -490,10 +541,10 @@ fn remote_throughput_bench() {
             }
             let (workers, global) = stage_tick_rates(&out.join(&run_id));
             println!(
-                "bench  remote actors {remote}/4, link {link}: {workers:.1} ticks/s (workers' stage), {global:.1} (global stage)"
+                "bench  remote actors {remote}/4, link {label}: {workers:.1} ticks/s (workers' stage), {global:.1} (global stage)"
             );
-            rows.push(serde_json::json!({"link": link, "remote_actors": remote, "views": 4,
-                "ticks_per_s_workers_stage": workers, "ticks_per_s_global_stage": global}));
+            rows.push(serde_json::json!({"link": label, "impairment": link.what, "remote_actors": remote,
+                "views": 4, "ticks_per_s_workers_stage": workers, "ticks_per_s_global_stage": global}));
         }
     }
     println!("| link | remote actors | ticks/s, workers' stage | ticks/s, global stage |\n|---|---:|---:|---:|");
@@ -507,7 +558,12 @@ fn remote_throughput_bench() {
         );
     }
     if let Ok(path) = std::env::var("ADRL_BENCH_OUT") {
-        std::fs::write(&path, serde_json::to_string_pretty(&rows).unwrap()).unwrap();
+        // cargo runs a test in its package's folder; a relative path is the workspace's.
+        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("..").join(path);
+        let json = serde_json::to_string_pretty(&rows).unwrap();
+        if let Err(e) = std::fs::write(&path, &json) {
+            panic!("cannot write ADRL_BENCH_OUT={} ({e}); the rows:\n{json}", path.display());
+        }
     }
 }
 
@@ -554,7 +610,7 @@ fn chaos_soak_across_hosts() {
     let Some(hosts) = hosts_or_skip("cs") else { return };
     let out = scratch(run_id);
     let creds = credentials(&out);
-    let endpoint = "tcp/10.231.7.1:7447";
+    let endpoint = LEARNER_ENDPOINT;
     let run = start_keypoint_run(&hosts, &out, run_id, &creds("learner"), 10000, 100000000);
     let start_remote = |w: usize| remote_actor(&hosts, endpoint, run_id, w, &creds(&format!("actor{w}")));
     let mut remote = vec![(2, start_remote(2)), (3, start_remote(3))];
