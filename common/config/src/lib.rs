@@ -603,9 +603,15 @@ pub struct AdrlConfig {
     /// update of the workers' stage is followed by one of Q^c, mu^c and g alone on a batch
     /// of the global replay (the workers held, as under `GlobalStage::FrozenWorkers`), so the
     /// global network gets more of the run's updates (~55k of 100k steps under ratio1,
-    /// against ~41k). Measured (results/ladder/, seeds 1-2): late means 545.9 and 487.4
-    /// against 405.1 and 310.5 without it.
+    /// against ~41k). Measured (results/ladder/, 3 seeds): late mean 536.8 against 414.7
+    /// without it.
     pub global_trains_in_workers_stage: bool,
+    /// Updates of the global network per due tick (paper: 1). Above 1, the tick's update
+    /// (the joint one in the global stage; with `global_trains_in_workers_stage`, the
+    /// global-only one in the workers' stage) is followed by more of Q^c, mu^c and g alone,
+    /// each on a fresh batch of the global replay, the workers held. Not the paper's: the
+    /// ladder's A/Bs point at the global network's share of the updates.
+    pub global_updates_per_tick: usize,
 }
 
 /// PPO (Schulman et al. 2017); the paper gives no values, these are the usual MuJoCo ones.
@@ -817,6 +823,7 @@ impl Default for AdrlConfig {
             attention: AttentionMode::Learned,
             pooled_norm: false,
             global_trains_in_workers_stage: false,
+            global_updates_per_tick: 1,
         }
     }
 }
@@ -1012,6 +1019,7 @@ impl Config {
         v.non_negative("adrl.deviation_weight", a.deviation_weight);
         v.finite("adrl.attention_init", a.attention_init);
         v.at_least("adrl.eps_window", a.eps_window, 1);
+        v.at_least("adrl.global_updates_per_tick", a.global_updates_per_tick, 1);
         v.non_negative("adrl.eps_scale", a.eps_scale);
         v.non_negative("adrl.eps_min", a.eps_min);
         v.non_negative("adrl.eps_max", a.eps_max);

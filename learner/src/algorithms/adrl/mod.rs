@@ -132,16 +132,19 @@ impl Adrl {
 
     /// One update per due tick: the joint update in the global stage, else each worker on
     /// its own view (and, with `adrl.global_trains_in_workers_stage`, the global network
-    /// alone after it).
+    /// alone after it); then `adrl.global_updates_per_tick - 1` more of the global network
+    /// alone, where it trained.
     fn update(&mut self, ctx: &mut TrainContext) -> bool {
         let d = &self.cfg.ddpg;
         let global_warm = self.global_replay.len() >= d.warmup;
+        let extra_global = self.cfg.adrl.global_updates_per_tick - 1;
         if self.state.position.lockstep
             && global_warm
             && let Some(batch) = self.global_replay.sample(d.batch_size, None, ctx.rng, ctx.device)
         {
             let l = self.global.update(&mut self.workers, &batch, self.cfg.returns.gamma, d.tau);
             self.record_global(&l);
+            self.update_global_only(extra_global, ctx);
             return true;
         }
         // Every worker on a batch of its own replay, all in one update.
@@ -153,14 +156,20 @@ impl Adrl {
             self.losses.insert(LossKey::worker(w, LossTerm::Critic), l.critic);
             self.losses.insert(LossKey::worker(w, LossTerm::Actor), l.actor);
         }
-        if self.cfg.adrl.global_trains_in_workers_stage
-            && global_warm
-            && let Some(batch) = self.global_replay.sample(d.batch_size, None, ctx.rng, ctx.device)
-        {
-            let l = self.global.update_global_only(&self.workers, &batch, self.cfg.returns.gamma, d.tau);
-            self.record_global(&l);
+        if self.cfg.adrl.global_trains_in_workers_stage && global_warm {
+            self.update_global_only(1 + extra_global, ctx);
         }
         true
+    }
+
+    /// `n` updates of Q^c, mu^c and g alone, each on a fresh batch of the global replay.
+    fn update_global_only(&mut self, n: usize, ctx: &mut TrainContext) {
+        let (batch_size, gamma, tau) = (self.cfg.ddpg.batch_size, self.cfg.returns.gamma, self.cfg.ddpg.tau);
+        for _ in 0..n {
+            let Some(batch) = self.global_replay.sample(batch_size, None, ctx.rng, ctx.device) else { return };
+            let l = self.global.update_global_only(&self.workers, &batch, gamma, tau);
+            self.record_global(&l);
+        }
     }
 
     fn record_global(&mut self, l: &global::GlobalLosses) {
@@ -414,11 +423,12 @@ mod tests {
     }
 
     /// Two views of 12-pixel frames, every replay warm, in the workers' stage.
-    fn warm_adrl(global_trains: bool) -> Adrl {
+    fn warm_adrl(global_trains: bool, global_updates_per_tick: usize) -> Adrl {
         let mut cfg = Config::default();
         (cfg.run.algo, cfg.run.actors, cfg.env.frame_stack) = (Algo::Adrl, 2, 1);
         (cfg.ddpg.batch_size, cfg.ddpg.warmup, cfg.ddpg.replay_capacity) = (8, 8, 64);
         cfg.adrl.global_trains_in_workers_stage = global_trains;
+        cfg.adrl.global_updates_per_tick = global_updates_per_tick;
         let task = TaskShape { action_dim: 2, obs: ObsShape::Pixels { side: 12 } };
         let mut adrl = Adrl::build(&BuildContext { cfg: &cfg, task, device: Device::Cpu }).unwrap();
         let mut rng = StdRng::seed_from_u64(3);
@@ -430,18 +440,26 @@ mod tests {
         adrl
     }
 
-    fn global_moved(global_trains: bool) -> bool {
-        let mut adrl = warm_adrl(global_trains);
-        let before: Vec<Tensor> = adrl.global.learner.named_tensors("g").into_iter().map(|(_, t)| t.copy()).collect();
+    /// Adam steps of Q^c after one due tick.
+    fn global_critic_steps(global_trains: bool, per_tick: usize, lockstep: bool) -> i64 {
+        let mut adrl = warm_adrl(global_trains, per_tick);
+        adrl.state.position.lockstep = lockstep;
         let mut rng = StdRng::seed_from_u64(5);
         assert!(adrl.update(&mut TrainContext { rng: &mut rng, device: Device::Cpu, ticks: 1 }));
-        let after = adrl.global.learner.named_tensors("g");
-        before.iter().zip(&after).any(|(b, (_, a))| (b - a).abs().max().double_value(&[]) > 0.0)
+        adrl.global.learner.critic_opt.steps
     }
 
     #[test]
     fn the_global_network_trains_in_the_workers_stage_only_when_asked() {
-        assert!(!global_moved(false), "the paper's workers' stage moved the global network");
-        assert!(global_moved(true), "adrl.global_trains_in_workers_stage left the global network alone");
+        assert_eq!(global_critic_steps(false, 1, false), 0, "the paper's workers' stage moved the global network");
+        assert_eq!(global_critic_steps(true, 1, false), 1, "adrl.global_trains_in_workers_stage left it alone");
+    }
+
+    #[test]
+    fn the_global_network_takes_as_many_updates_per_tick_as_asked() {
+        assert_eq!(global_critic_steps(false, 1, true), 1, "the paper's global stage: one joint update");
+        assert_eq!(global_critic_steps(false, 3, true), 3, "the joint update and two of the global network");
+        assert_eq!(global_critic_steps(true, 2, false), 2, "two global-only updates in the workers' stage");
+        assert_eq!(global_critic_steps(false, 3, false), 0, "the paper's workers' stage trains no global network");
     }
 }
