@@ -373,6 +373,13 @@ struct ImpairedLink {
     relay: Option<std::process::Child>,
 }
 
+impl ImpairedLink {
+    /// A link the remote actors cross straight to the learner, no relay.
+    fn direct(what: String) -> ImpairedLink {
+        ImpairedLink { what, endpoint: LEARNER_ENDPOINT.into(), relay: None }
+    }
+}
+
 impl Drop for ImpairedLink {
     fn drop(&mut self) {
         if let Some(mut r) = self.relay.take() {
@@ -405,8 +412,7 @@ fn impair_link(hosts: &Hosts, tag: &str, delay_ms: u32, loss_percent: u32) -> Re
         run(&["tc", "-n", ns, "qdisc", "add", "dev", dev, "root", "netem", "delay", &delay, "loss", &loss])
     });
     let Err(no_netem) = netem else {
-        let what = format!("netem: {delay} each way, {loss} loss");
-        return Ok(ImpairedLink { what, endpoint: LEARNER_ENDPOINT.into(), relay: None });
+        return Ok(ImpairedLink::direct(format!("netem: {delay} each way, {loss} loss")));
     };
     let mut what = vec![format!("no netem in this kernel ({no_netem})")];
     if loss_percent > 0 {
@@ -420,19 +426,18 @@ fn impair_link(hosts: &Hosts, tag: &str, delay_ms: u32, loss_percent: u32) -> Re
         }
         what.push(format!("{loss} loss each way by nftables"));
     }
-    let mut link = ImpairedLink { what: String::new(), endpoint: LEARNER_ENDPOINT.into(), relay: None };
-    if delay_ms > 0 {
-        let relay = Command::new("ip")
-            .args(["netns", "exec", &hosts.remote, env!("CARGO_BIN_EXE_adrl-delay-relay")])
-            .args(["127.0.0.1:17447", LEARNER_ENDPOINT.trim_start_matches("tcp/"), &delay_ms.to_string()])
-            .spawn()
-            .map_err(|e| format!("no netem ({no_netem}) and the delay relay does not start ({e})"))?;
-        link.relay = Some(relay);
-        link.endpoint = "tcp/127.0.0.1:17447".into();
-        what.push(format!("{delay} each way by adrl-delay-relay"));
+    if delay_ms == 0 {
+        return Ok(ImpairedLink::direct(what.join("; ")));
     }
-    link.what = what.join("; ");
-    Ok(link)
+    // The relay listens on the remote host's loopback, where its actors connect.
+    const RELAY: &str = "127.0.0.1:17447";
+    let relay = Command::new("ip")
+        .args(["netns", "exec", &hosts.remote, env!("CARGO_BIN_EXE_adrl-delay-relay")])
+        .args([RELAY, LEARNER_ENDPOINT.trim_start_matches("tcp/"), &delay_ms.to_string()])
+        .spawn()
+        .map_err(|e| format!("no netem ({no_netem}) and the delay relay does not start ({e})"))?;
+    what.push(format!("{delay} each way by adrl-delay-relay"));
+    Ok(ImpairedLink { what: what.join("; "), endpoint: format!("tcp/{RELAY}"), relay: Some(relay) })
 }
 
 /// A slow, lossy link between the hosts (10 ms each way, 1% of the packets lost; by netem,
@@ -505,7 +510,7 @@ fn remote_throughput_bench() {
     for (tag, delay_ms, loss_percent) in [("bc", 0, 0), ("b2", 2, 0), ("bt", 10, 0), ("bl", 0, 1)] {
         let Some(hosts) = hosts_or_skip(tag) else { return };
         let link = match (delay_ms, loss_percent) {
-            (0, 0) => ImpairedLink { what: "clean".into(), endpoint: LEARNER_ENDPOINT.into(), relay: None },
+            (0, 0) => ImpairedLink::direct("clean".into()),
             _ => impair_link(&hosts, tag, delay_ms, loss_percent)
                 .unwrap_or_else(|why| panic!("cannot impair the link: {why}")),
         };
