@@ -108,6 +108,8 @@ fn a_corrupt_or_truncated_or_incompatible_checkpoint_is_refused_and_kept() {
     let config_before = std::fs::read(run.join("config.toml")).unwrap();
     let dir = run.to_str().unwrap();
     fails_with(&["eval", dir, "--track", "2", "--episodes", "1"], "only car-track has tracks");
+    // 40 steps: no in-training evaluation, so no best policy to evaluate.
+    fails_with(&["eval", dir, "--best"], "has no best policy");
     fails_with(&["train", "--resume", dir, "--set", "net.fc=[16]"], "incompatible config");
     assert_eq!(std::fs::read(run.join("config.toml")).unwrap(), config_before, "config.toml was overwritten");
     std::fs::write(&tensors, &original[..original.len() / 2]).unwrap();

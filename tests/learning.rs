@@ -114,8 +114,29 @@ fn train_and_read_evaluations(seed: u64) -> Vec<(u64, f64)> {
     .into();
     assert!(run_to_end(train_command(1, run_id, &ov)).status.success());
     let text = std::fs::read_to_string(out.join(run_id).join("metrics/eval.jsonl")).unwrap();
-    text.lines()
+    let evals: Vec<(u64, f64)> = text
+        .lines()
         .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap())
         .map(|e| (e["env_steps"].as_u64().unwrap(), e["mean_return"].as_f64().unwrap()))
-        .collect()
+        .collect();
+    the_best_evaluations_policy_was_kept(&out.join(run_id), &evals);
+    evals
+}
+
+/// `best/` holds the policy of the first evaluation with the highest return, and `adrl eval
+/// --best` plays it on other seeds into `eval-best/`.
+fn the_best_evaluations_policy_was_kept(run: &std::path::Path, evals: &[(u64, f64)]) {
+    let first_best = evals.iter().fold(evals[0], |b, &e| if e.1 > b.1 { e } else { b });
+    let best: serde_json::Value = serde_json::from_slice(&std::fs::read(run.join("best/state.json")).unwrap()).unwrap();
+    assert_eq!((best["env_steps"].as_u64().unwrap(), best["mean_return"].as_f64().unwrap()), first_best);
+    let o = std::process::Command::new(adrl_bin())
+        .arg("eval")
+        .arg(run)
+        .args(["--best", "--seed", "1000", "--episodes", "2"])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "eval --best failed: {}", String::from_utf8_lossy(&o.stderr));
+    let r: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(run.join("eval-best/noise0-seed1000.json")).unwrap()).unwrap();
+    assert_eq!(r["episodes"].as_array().unwrap().len(), 2);
 }

@@ -16,6 +16,9 @@ use sha2::{Digest, Sha256};
 const FILES: [&str; 5] =
     ["config.toml", "summary.json", "metrics/episodes.jsonl", "metrics/eval.jsonl", "metrics/train.jsonl"];
 
+/// The folders of evaluation results (`eval::result_path_of`): every file in them is kept.
+const EVAL_FOLDERS: [&str; 2] = ["eval", "eval-best"];
+
 /// The version of the archive layout `manifest.json` describes.
 const FORMAT: u32 = 1;
 
@@ -82,10 +85,13 @@ pub fn store(run: &Path, to: &Path) -> Result<()> {
             std::fs::copy(run.join(f), tmp.join(f)).with_context(|| format!("archiving {}", run.join(f).display()))?;
         }
     }
-    for e in std::fs::read_dir(run.join("eval")).into_iter().flatten().flatten() {
-        let path = e.path();
-        if path.extension().is_some_and(|x| x == "json") {
-            std::fs::copy(&path, tmp.join("eval").join(e.file_name()))?;
+    for folder in EVAL_FOLDERS {
+        for e in std::fs::read_dir(run.join(folder)).into_iter().flatten().flatten() {
+            let path = e.path();
+            if path.extension().is_some_and(|x| x == "json") {
+                std::fs::create_dir_all(tmp.join(folder))?;
+                std::fs::copy(&path, tmp.join(folder).join(e.file_name()))?;
+            }
         }
     }
     if to.exists() {
@@ -99,12 +105,18 @@ pub fn store(run: &Path, to: &Path) -> Result<()> {
 
 /// Copy into `tmp` each file of the archive `to` (plain or compressed) that `tmp` lacks.
 fn keep_what_only_the_archive_has(to: &Path, tmp: &Path) -> Result<()> {
-    let archived_evals = std::fs::read_dir(to.join("eval")).into_iter().flatten().flatten();
-    let kept = FILES.iter().map(PathBuf::from).chain(archived_evals.map(|e| Path::new("eval").join(e.file_name())));
+    let archived_evals = EVAL_FOLDERS.iter().flat_map(|folder| {
+        let files = std::fs::read_dir(to.join(folder)).into_iter().flatten().flatten();
+        files.map(move |e| Path::new(folder).join(e.file_name()))
+    });
+    let kept = FILES.iter().map(PathBuf::from).chain(archived_evals);
     for f in kept {
         let (plain, zst) = (tmp.join(&f), compressed_name(&tmp.join(&f)));
         if plain.exists() || zst.exists() {
             continue;
+        }
+        if let Some(folder) = plain.parent() {
+            std::fs::create_dir_all(folder)?;
         }
         for (from, into) in [(to.join(&f), plain), (compressed_name(&to.join(&f)), zst)] {
             if from.is_file() {
@@ -139,7 +151,7 @@ pub fn compact(dir: &Path) -> Result<()> {
 /// Every file of an archived run but the manifest, sorted, with its size and sha256.
 fn listed(dir: &Path) -> Result<Vec<ArchivedFile>> {
     let mut files = Vec::new();
-    for sub in ["", "metrics", "eval"] {
+    for sub in ["", "metrics"].into_iter().chain(EVAL_FOLDERS) {
         for e in std::fs::read_dir(dir.join(sub)).into_iter().flatten().flatten() {
             let path = e.path();
             if !path.is_file() || e.file_name() == "manifest.json" {
@@ -183,6 +195,7 @@ mod tests {
             write(run.join(f), "first\n");
         }
         write(run.join("eval/noise0.01.json"), "first");
+        write(run.join("eval-best/noise0.01-seed1000.json"), "best");
         store(&run, &to).unwrap();
         let lines = |f: &str| adrl_learner::records::read_metrics_text(&to.join(f)).unwrap();
         assert_eq!(lines("metrics/train.jsonl"), "first\n");
@@ -191,6 +204,7 @@ mod tests {
         // The run folder of an older build: no train.jsonl, one evaluation fewer, new summary.
         std::fs::remove_file(run.join("metrics/train.jsonl")).unwrap();
         std::fs::remove_file(run.join("eval/noise0.01.json")).unwrap();
+        std::fs::remove_dir_all(run.join("eval-best")).unwrap();
         write(run.join("summary.json"), "second");
         write(run.join("eval/noise0.05.json"), "second");
         store(&run, &to).unwrap();
@@ -199,6 +213,9 @@ mod tests {
         assert_eq!(lines("metrics/train.jsonl"), "first\n", "a file only the archive has is kept");
         assert_eq!(read("eval/noise0.01.json"), "first");
         assert_eq!(read("eval/noise0.05.json"), "second");
+        assert_eq!(read("eval-best/noise0.01-seed1000.json"), "best", "the best policy's results are kept too");
+        let m: Manifest = serde_json::from_slice(&std::fs::read(to.join("manifest.json")).unwrap()).unwrap();
+        assert!(m.files.iter().any(|f| f.path == "eval-best/noise0.01-seed1000.json"), "listed in the manifest");
         assert!(!to.with_file_name("r-noise0.01.tmp").exists());
         std::fs::remove_dir_all(&root).unwrap();
     }

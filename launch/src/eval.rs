@@ -9,6 +9,7 @@ use std::path::{Path, PathBuf};
 
 use adrl_common::config::{Config, MAX_VIEWS, Task};
 use adrl_common::envs::{MultiViewEnv, car};
+use adrl_learner::checkpoint::{self, Snapshot};
 use adrl_learner::evaluation::{ActionComponents, play_episodes};
 pub use adrl_learner::evaluation::{EpisodeResult, mean_std};
 use adrl_learner::policy::TrainedPolicy;
@@ -58,6 +59,15 @@ pub struct EvalArgs {
     /// Car-Track: the track to drive (default: the run's eval.track, the test track 5).
     #[arg(long)]
     pub track: Option<usize>,
+    /// The policy of the run's best in-training evaluation (`best/`) instead of the final
+    /// one; results in `eval-best/`. Chosen on the in-training episodes' seeds: give
+    /// --seed for episodes it was not chosen on.
+    #[arg(long, requires = "run_dir")]
+    pub best: bool,
+    /// The first episode's reset seed (default: the run's eval.seed, the in-training
+    /// evaluations' own).
+    #[arg(long)]
+    pub seed: Option<u64>,
 }
 
 /// The conditions of one evaluation.
@@ -74,6 +84,9 @@ pub struct Scenario {
     /// Car-Track: a track other than the run's evaluation track.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub track: Option<usize>,
+    /// Episodes reset from this seed on, not the run's eval.seed.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub episode_seed: Option<u64>,
 }
 
 impl Scenario {
@@ -91,6 +104,9 @@ impl Scenario {
         }
         if let Some(t) = self.track {
             n += &format!("-track{t}");
+        }
+        if let Some(seed) = self.episode_seed {
+            n += &format!("-seed{seed}");
         }
         n
     }
@@ -124,8 +140,28 @@ pub struct EvalResult {
     pub env_overrides: Vec<String>,
 }
 
+/// How far past eval.seed the episodes that judge a best policy start: it was chosen on
+/// the in-training evaluations' episodes (eval.seed, eval.seed + 1, ...), so it is played
+/// on others (`unseen_episodes`), and its number carries no selection bias.
+const UNSEEN_SEED_OFFSET: u64 = 1_000_000;
+
+/// `scenario` on episodes no in-training evaluation of `cfg`'s run played.
+pub fn unseen_episodes(scenario: &Scenario, cfg: &Config) -> Scenario {
+    Scenario { episode_seed: Some(cfg.eval.seed + UNSEEN_SEED_OFFSET), ..scenario.clone() }
+}
+
 pub fn result_path(run_dir: &Path, scenario: &Scenario) -> PathBuf {
-    run_dir.join("eval").join(format!("{}.json", scenario.name()))
+    result_path_of(run_dir, Snapshot::Latest, scenario)
+}
+
+/// The final policy's results go to `eval/` (what reports read), the best one's to
+/// `eval-best/`.
+pub fn result_path_of(run_dir: &Path, snapshot: Snapshot, scenario: &Scenario) -> PathBuf {
+    let folder = match snapshot {
+        Snapshot::Latest => "eval",
+        Snapshot::Best => "eval-best",
+    };
+    run_dir.join(folder).join(format!("{}.json", scenario.name()))
 }
 
 /// A policy that needs no training, evaluated with the paper's protocol beside the methods:
@@ -210,6 +246,9 @@ fn scenario_config(cfg: &Config, scenario: &Scenario) -> Result<Config> {
             bail!("--track {t}: car-track has tracks 0..{} (5 is the test track)", car::TRACKS);
         }
         cfg.eval.track = Some(t);
+    }
+    if let Some(seed) = scenario.episode_seed {
+        cfg.eval.seed = seed;
     }
     cfg.env = cfg.eval.env(&cfg.env);
     Ok(cfg)
@@ -301,8 +340,9 @@ pub fn evaluate(
     let n = episodes.unwrap_or(cfg.eval.episodes);
     let mut env = MultiViewEnv::new(&cfg, &cameras).context("building the evaluation environment")?;
     let name = run_dir.file_name().and_then(|s| s.to_str()).unwrap_or("run").to_string();
+    let which = if policy.snapshot == Snapshot::Best { " (its best in-training policy)" } else { "" };
     eprintln!(
-        "eval {name}: {} on {}, {n} episodes, scenario {}",
+        "eval {name}: {}{which} on {}, {n} episodes, scenario {}",
         cfg.run.algo.label(),
         cfg.env.task.name(),
         scenario.name()
@@ -336,12 +376,22 @@ pub fn evaluate(
         actions: stats.per_component,
         env_overrides: Vec::new(),
     };
-    write_result(&result_path(run_dir, scenario), &result)?;
+    write_result(&result_path_of(run_dir, policy.snapshot, scenario), &result)?;
     Ok(result)
 }
 
 pub fn run(args: EvalArgs) -> Result<()> {
     let trained = match (&args.run_dir, args.policy) {
+        (Some(dir), None) if args.best => {
+            let best = checkpoint::best_so_far(dir).with_context(|| {
+                format!("{} has no best policy (best/); evaluate its final one without --best", dir.display())
+            })?;
+            eprintln!(
+                "eval: the best in-training evaluation's policy, at step {} (return {:.1}, {:.1} m over {} episodes)",
+                best.env_steps, best.mean_return, best.mean_distance, best.episodes
+            );
+            Some(TrainedPolicy::load_snapshot(dir, Snapshot::Best)?)
+        }
         (Some(dir), None) => Some(TrainedPolicy::load(dir)?),
         _ => None,
     };
@@ -362,12 +412,15 @@ pub fn run(args: EvalArgs) -> Result<()> {
         perturbed_view: args.perturbed_view,
         irrelevant_views: args.irrelevant_views,
         track: args.track,
+        episode_seed: args.seed,
     };
     if scenario.env_noise_var < 0.0 || scenario.perturbed_view_var < 0.0 {
         bail!("--env-noise and --perturbed-var are variances: use values >= 0");
     }
     let (r, path) = match (&trained, &args.run_dir, args.policy) {
-        (Some(policy), Some(dir), _) => (evaluate(policy, dir, &scenario, args.episodes)?, result_path(dir, &scenario)),
+        (Some(policy), Some(dir), _) => {
+            (evaluate(policy, dir, &scenario, args.episodes)?, result_path_of(dir, policy.snapshot, &scenario))
+        }
         (_, _, Some(p)) => {
             // Filed beside, not over, the base settings' rows when --set changes the task.
             let settings = env_overrides(&args.overrides);
@@ -423,6 +476,7 @@ mod tests {
             perturbed_view: None,
             irrelevant_views: 0,
             track: None,
+            episode_seed: None,
         };
         let dir = Path::new("r");
         let base = reference_path(dir, ReferencePolicy::Zero, Task::CarTrack, &s, &[]);

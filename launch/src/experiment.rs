@@ -242,6 +242,7 @@ impl Experiment {
             perturbed_view: s.perturbed_view,
             irrelevant_views: s.irrelevant_views,
             track: None,
+            episode_seed: None,
         };
         let (run_id, scenarios) = match variant {
             Some(s) if !applies(&s) => return Ok(None),
@@ -451,10 +452,34 @@ fn run_one(exp: &Experiment, p: &PlannedRun, at: &Progress, stopped: &dyn Fn() -
             eval::evaluate(&policy, &p.dir, s, exp.eval_episodes)?;
         }
     }
+    evaluate_the_best_policy(exp, p)?;
     if let Some(a) = &archived {
         archive::store(&p.dir, a)?;
     }
     Ok(p.dir.clone())
+}
+
+/// The run's best in-training policy (`best/`, if its build kept one) under each of its
+/// scenarios, on unseen episodes, into `eval-best/`: beside the paper's final policy, what
+/// the run could do at its best (reports read `eval/` only).
+fn evaluate_the_best_policy(exp: &Experiment, p: &PlannedRun) -> Result<()> {
+    if adrl_learner::checkpoint::best_so_far(&p.dir).is_none() {
+        return Ok(());
+    }
+    let best = adrl_learner::checkpoint::Snapshot::Best;
+    let missing: Vec<Scenario> = p
+        .scenarios
+        .iter()
+        .map(|s| eval::unseen_episodes(s, &p.config))
+        .filter(|s| !eval::result_path_of(&p.dir, best, s).exists())
+        .collect();
+    if !missing.is_empty() {
+        let policy = adrl_learner::policy::TrainedPolicy::load_snapshot(&p.dir, best)?;
+        for s in &missing {
+            eval::evaluate(&policy, &p.dir, s, exp.eval_episodes)?;
+        }
+    }
+    Ok(())
 }
 
 /// Train run `p` to its end, or resume it from its checkpoint (`adrl train` as a child).

@@ -165,6 +165,7 @@ pub fn load_run(dir: &Path) -> Result<RunInfo> {
         perturbed_view: e.perturbed_view,
         irrelevant_views: e.irrelevant_views,
         track: None,
+        episode_seed: None,
     };
     let trained_under =
         (e.env_noise_var > 0.0 || e.perturbed_view_var > 0.0 || e.irrelevant_views > 0).then_some(trained);
@@ -1038,6 +1039,7 @@ mod tests {
                 perturbed_view: None,
                 irrelevant_views: 0,
                 track: None,
+                episode_seed: None,
             },
             episodes: times
                 .iter()
@@ -1209,6 +1211,7 @@ mod tests {
             mean_return: ret,
             std_return: 0.0,
             returns: vec![],
+            distances: vec![],
             mean_length: 0.0,
             mean_time: 0.0,
             mean_distance: 0.0,

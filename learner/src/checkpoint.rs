@@ -54,17 +54,69 @@ impl Compatibility {
     }
 }
 
+/// A folder of saved networks in a run folder.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Snapshot {
+    /// `checkpoint/`: the whole learner at its last checkpoint (resume; the final policy).
+    Latest,
+    /// `best/`: the policy of the best in-training evaluation so far ([`BestPolicy`]), for
+    /// `adrl eval --best`: a DDPG-family policy swings by hundreds between evaluations, so
+    /// the final one may have lost what an earlier one could do. No replay.
+    Best,
+}
+
+impl Snapshot {
+    pub fn name(self) -> &'static str {
+        match self {
+            Snapshot::Latest => "checkpoint",
+            Snapshot::Best => "best",
+        }
+    }
+
+    pub fn dir(self, run_dir: &Path) -> PathBuf {
+        run_dir.join(self.name())
+    }
+
+    /// Where a save writes before it renames, and where the one it replaces waits.
+    fn tmp_and_old(self, run_dir: &Path) -> (PathBuf, PathBuf) {
+        (run_dir.join(format!("{}.tmp", self.name())), run_dir.join(format!("{}.old", self.name())))
+    }
+}
+
+/// `best/state.json`: the in-training evaluation the saved policy scored.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct BestPolicy {
+    pub env_steps: u64,
+    pub episodes: usize,
+    pub mean_return: f64,
+    pub mean_distance: f64,
+}
+
+/// The best in-training evaluation saved so far, if a complete `best/` holds one.
+pub fn best_so_far(run_dir: &Path) -> Option<BestPolicy> {
+    recover_swap(Snapshot::Best, run_dir);
+    let dir = Snapshot::Best.dir(run_dir);
+    if !dir.join("COMPLETE").exists() {
+        return None;
+    }
+    serde_json::from_slice(&std::fs::read(dir.join("state.json")).ok()?).ok()
+}
+
 /// Check, before any process starts, that `run_dir` holds a complete checkpoint that this
 /// config can load: marker, compatibility, state and a readable tensor file.
 pub fn validate(run_dir: &Path, compat: &Compatibility) -> Result<()> {
-    validate_meta(run_dir, compat)?;
+    validate_meta(Snapshot::Latest, run_dir, compat)?;
     load_tensors(run_dir).map(|_| ())
 }
 
 const FIX: &str = "delete the run folder's checkpoint/ to start over, or resume another run";
 
 pub fn load_tensors(run_dir: &Path) -> Result<HashMap<String, Tensor>> {
-    let dir = checkpoint_dir(run_dir);
+    load_tensors_of(Snapshot::Latest, run_dir)
+}
+
+fn load_tensors_of(snapshot: Snapshot, run_dir: &Path) -> Result<HashMap<String, Tensor>> {
+    let dir = snapshot.dir(run_dir);
     let t = Tensor::load_multi(dir.join("tensors.ot")).map_err(|e| {
         let first = e.to_string().lines().next().unwrap_or("").to_string();
         anyhow::anyhow!("checkpoint {} is corrupt (tensors.ot: {first}); {FIX}", dir.display())
@@ -72,12 +124,20 @@ pub fn load_tensors(run_dir: &Path) -> Result<HashMap<String, Tensor>> {
     Ok(t.into_iter().collect())
 }
 
-fn validate_meta(run_dir: &Path, compat: &Compatibility) -> Result<()> {
-    recover_interrupted_swap(run_dir);
-    let dir = checkpoint_dir(run_dir);
+fn validate_meta(snapshot: Snapshot, run_dir: &Path, compat: &Compatibility) -> Result<()> {
+    recover_swap(snapshot, run_dir);
+    let dir = snapshot.dir(run_dir);
     let fix = FIX;
     if !dir.join("COMPLETE").exists() {
-        bail!("no complete checkpoint in {} (nothing to resume); start without --resume", dir.display());
+        match snapshot {
+            Snapshot::Latest => {
+                bail!("no complete checkpoint in {} (nothing to resume); start without --resume", dir.display())
+            }
+            Snapshot::Best => bail!(
+                "no best policy in {} (it is saved at the in-training evaluations, eval.every_steps); evaluate the final one without --best",
+                dir.display()
+            ),
+        }
     }
     let saved: Compatibility = serde_json::from_slice(&std::fs::read(dir.join("compat.json"))?)
         .map_err(|e| anyhow::anyhow!("checkpoint {} is corrupt (compat.json: {e}); {fix}", dir.display()))?;
@@ -93,16 +153,19 @@ fn validate_meta(run_dir: &Path, compat: &Compatibility) -> Result<()> {
 }
 
 pub fn checkpoint_dir(run_dir: &Path) -> PathBuf {
-    run_dir.join("checkpoint")
+    Snapshot::Latest.dir(run_dir)
 }
 
 /// Finish a swap that a kill interrupted: `save` renames `checkpoint` to `checkpoint.old`
 /// before it renames the new one into place, so between the two only the old one exists.
 /// Called before anything looks for a checkpoint.
 pub fn recover_interrupted_swap(run_dir: &Path) {
-    let (dir, old) = (checkpoint_dir(run_dir), run_dir.join("checkpoint.old"));
+    recover_swap(Snapshot::Latest, run_dir);
+}
+
+fn recover_swap(snapshot: Snapshot, run_dir: &Path) {
+    let (dir, (tmp, old)) = (snapshot.dir(run_dir), snapshot.tmp_and_old(run_dir));
     if !dir.exists() && old.join("COMPLETE").exists() {
-        let tmp = run_dir.join("checkpoint.tmp");
         // The new one, if it was complete, is the newer; else the old one.
         let newest = if tmp.join("COMPLETE").exists() { tmp } else { old };
         let _ = std::fs::rename(newest, &dir);
@@ -118,9 +181,24 @@ pub fn save<S: Serialize>(
     method: &dyn Method,
     with_replays: bool,
 ) -> Result<()> {
-    recover_interrupted_swap(run_dir);
-    let dir = checkpoint_dir(run_dir);
-    let tmp = run_dir.join("checkpoint.tmp");
+    save_snapshot(Snapshot::Latest, run_dir, compat, state, method, with_replays)
+}
+
+/// Save the method as `run_dir/best`, the policy that scored `best` (no replay).
+pub fn save_best(run_dir: &Path, compat: &Compatibility, best: &BestPolicy, method: &dyn Method) -> Result<()> {
+    save_snapshot(Snapshot::Best, run_dir, compat, best, method, false)
+}
+
+fn save_snapshot<S: Serialize>(
+    snapshot: Snapshot,
+    run_dir: &Path,
+    compat: &Compatibility,
+    state: &S,
+    method: &dyn Method,
+    with_replays: bool,
+) -> Result<()> {
+    recover_swap(snapshot, run_dir);
+    let (dir, (tmp, old)) = (snapshot.dir(run_dir), snapshot.tmp_and_old(run_dir));
     let _ = std::fs::remove_dir_all(&tmp);
     std::fs::create_dir_all(&tmp).with_context(|| format!("cannot create {}", tmp.display()))?;
     let named = method.checkpoint_tensors();
@@ -136,7 +214,6 @@ pub fn save<S: Serialize>(
     }
     // Marker written last: a folder without it is not a checkpoint.
     std::fs::write(tmp.join("COMPLETE"), b"ok")?;
-    let old = run_dir.join("checkpoint.old");
     let _ = std::fs::remove_dir_all(&old);
     if dir.exists() {
         std::fs::rename(&dir, &old)?;
@@ -154,12 +231,23 @@ pub fn load<S: for<'de> Deserialize<'de>>(
     method: &mut dyn Method,
     with_replays: bool,
 ) -> Result<S> {
-    validate_meta(run_dir, compat)?;
-    let dir = checkpoint_dir(run_dir);
+    load_snapshot(Snapshot::Latest, run_dir, compat, method, with_replays)
+}
+
+/// [`load`] from either snapshot (`best/` has no replay).
+pub fn load_snapshot<S: for<'de> Deserialize<'de>>(
+    snapshot: Snapshot,
+    run_dir: &Path,
+    compat: &Compatibility,
+    method: &mut dyn Method,
+    with_replays: bool,
+) -> Result<S> {
+    validate_meta(snapshot, run_dir, compat)?;
+    let dir = snapshot.dir(run_dir);
     let fix = FIX;
     let state: S = serde_json::from_slice(&std::fs::read(dir.join("state.json"))?)
         .map_err(|e| anyhow::anyhow!("checkpoint {} is corrupt (state.json: {e}); {fix}", dir.display()))?;
-    let tensors = load_tensors(run_dir)?;
+    let tensors = load_tensors_of(snapshot, run_dir)?;
     method
         .load_checkpoint_tensors(&tensors)
         .map_err(|e| anyhow::anyhow!("checkpoint {}: {e:#}; {fix}", dir.display()))?;
@@ -186,24 +274,30 @@ mod tests {
             .collect()
     }
 
+    /// `algo` on 16-pixel frames with tiny networks (3 views; DDPG 1), three actions.
+    fn tiny(algo: Algo) -> Config {
+        let mut cfg = Config::default();
+        cfg.run.algo = algo;
+        cfg.run.actors = if algo == Algo::Ddpg { 1 } else { 3 };
+        cfg.env.frame_size = 16;
+        cfg.net.conv_strides = vec![2, 2];
+        cfg.net.conv_filters = 4;
+        cfg.net.bottleneck = 8;
+        cfg.net.fc = vec![8];
+        cfg.ddpg.replay_capacity = 64;
+        cfg
+    }
+
+    fn build(cfg: &Config) -> Box<dyn Method> {
+        let obs = adrl_common::envs::ObsShape::Pixels { side: cfg.env.frame_size };
+        crate::algorithms::build(cfg, adrl_common::envs::TaskShape { action_dim: 3, obs }, tch::Device::Cpu).unwrap()
+    }
+
     #[test]
     fn every_algorithms_networks_and_optimisers_survive_a_checkpoint() {
         for algo in Algo::ALL {
-            let mut cfg = Config::default();
-            cfg.run.algo = algo;
-            cfg.run.actors = if algo == Algo::Ddpg { 1 } else { 3 };
-            cfg.env.frame_size = 16;
-            cfg.net.conv_strides = vec![2, 2];
-            cfg.net.conv_filters = 4;
-            cfg.net.bottleneck = 8;
-            cfg.net.fc = vec![8];
-            cfg.ddpg.replay_capacity = 64;
+            let cfg = tiny(algo);
             let compat = Compatibility::of(&cfg, 3);
-            let task = adrl_common::envs::TaskShape {
-                action_dim: 3,
-                obs: adrl_common::envs::ObsShape::Pixels { side: cfg.env.frame_size },
-            };
-            let build = |c: &Config| crate::algorithms::build(c, task, tch::Device::Cpu).unwrap();
             let saved = build(&cfg);
             // Non-zero Adam moments, so that loading them is seen (the named tensors share
             // storage with the optimisers' buffers).
@@ -242,5 +336,34 @@ mod tests {
             assert_eq!(state["tick"], 7, "{algo:?}: the interrupted swap lost the checkpoint");
             let _ = std::fs::remove_dir_all(&dir);
         }
+    }
+
+    #[test]
+    fn the_best_policy_is_saved_beside_the_checkpoint_and_loads_alone() {
+        let cfg = tiny(Algo::Ddpg);
+        let compat = Compatibility::of(&cfg, 3);
+        let dir = std::env::temp_dir().join(format!("adrl-best-test-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).unwrap();
+        assert_eq!(best_so_far(&dir), None);
+        let err = load_snapshot::<BestPolicy>(Snapshot::Best, &dir, &compat, build(&cfg).as_mut(), false);
+        assert!(err.is_err_and(|e| e.to_string().contains("no best policy")));
+        let (best_net, last_net) = (build(&cfg), build(&cfg));
+        let best = BestPolicy { env_steps: 5000, episodes: 10, mean_return: 42.0, mean_distance: 3.0 };
+        save_best(&dir, &compat, &best, best_net.as_ref()).unwrap();
+        save(&dir, &compat, &serde_json::json!({"tick": 9}), last_net.as_ref(), false).unwrap();
+        assert_eq!(best_so_far(&dir), Some(best.clone()));
+        // Each snapshot loads its own networks.
+        let mut loaded = build(&cfg);
+        let state: BestPolicy = load_snapshot(Snapshot::Best, &dir, &compat, loaded.as_mut(), false).unwrap();
+        assert_eq!(state, best);
+        assert_eq!(all_params(loaded.as_ref()), all_params(best_net.as_ref()));
+        assert_ne!(all_params(loaded.as_ref()), all_params(last_net.as_ref()));
+        // A better one replaces it; a kill between the renames leaves best.old, found again.
+        let better = BestPolicy { mean_return: 50.0, ..best };
+        save_best(&dir, &compat, &better, last_net.as_ref()).unwrap();
+        std::fs::rename(Snapshot::Best.dir(&dir), dir.join("best.old")).unwrap();
+        assert_eq!(best_so_far(&dir), Some(better));
+        let _ = std::fs::remove_dir_all(&dir);
     }
 }

@@ -37,6 +37,9 @@ pub struct EvaluationLine {
     pub std_return: f64,
     #[serde(default)]
     pub returns: Vec<f64>,
+    /// Each episode's distance (m; Car-Track: along the track, laps = distance / length).
+    #[serde(default)]
+    pub distances: Vec<f64>,
     pub mean_length: f64,
     pub mean_time: f64,
     pub mean_distance: f64,

@@ -31,7 +31,7 @@ use rand::{SeedableRng, rngs::StdRng};
 use tch::Device;
 
 use crate::algorithms::{self, Replies, TickProgress};
-use crate::checkpoint::{self, Compatibility};
+use crate::checkpoint::{self, BestPolicy, Compatibility};
 use crate::evaluation::{EpisodeResult, EvaluationLine, mean_std, play_episodes};
 pub use cpu::CpuShares;
 use liveness::Slot;
@@ -638,11 +638,13 @@ impl Learner {
         let wall_seconds = t0.elapsed().as_secs_f64();
         let col = |f: fn(&EpisodeResult) -> f64| mean_std(&episodes.iter().map(f).collect::<Vec<_>>());
         let (ret, ret_sd) = col(|e| e.ret);
+        let is_best = self.keep_if_best(method, &episodes)?;
         eprintln!(
-            "learner: evaluation at step {}: return {ret:.1} +- {ret_sd:.1} over {n} episodes (length {:.0}, {:.0}% of actions at the bounds; {wall_seconds:.1} s)",
+            "learner: evaluation at step {}: return {ret:.1} +- {ret_sd:.1} over {n} episodes (length {:.0}, {:.0}% of actions at the bounds; {wall_seconds:.1} s){}",
             self.counters.env_steps,
             col(|e| e.length as f64).0,
-            100.0 * stats.saturated_actions
+            100.0 * stats.saturated_actions,
+            if is_best { "; the best so far, kept in best/" } else { "" }
         );
         let line = EvaluationLine {
             env_steps: self.counters.env_steps,
@@ -653,6 +655,7 @@ impl Learner {
             mean_return: ret,
             std_return: ret_sd,
             returns: episodes.iter().map(|e| e.ret).collect(),
+            distances: episodes.iter().map(|e| e.distance).collect(),
             mean_length: col(|e| e.length as f64).0,
             mean_time: col(|e| e.time).0,
             mean_distance: col(|e| e.distance).0,
@@ -667,6 +670,23 @@ impl Learner {
         self.tensorboard.scalar("eval/mean_length", step, col(|e| e.length as f64).0)?;
         self.tensorboard.flush()?;
         Ok(())
+    }
+
+    /// Save `method` as `best/` if its evaluation `episodes` scored higher than any before.
+    fn keep_if_best(&self, method: &dyn algorithms::Method, episodes: &[EpisodeResult]) -> Result<bool> {
+        let mean = |f: fn(&EpisodeResult) -> f64| mean_std(&episodes.iter().map(f).collect::<Vec<_>>()).0;
+        let mean_return = mean(|e| e.ret);
+        if checkpoint::best_so_far(&self.run_dir).is_some_and(|b| mean_return <= b.mean_return) {
+            return Ok(false);
+        }
+        let best = BestPolicy {
+            env_steps: self.counters.env_steps,
+            episodes: episodes.len(),
+            mean_return,
+            mean_distance: mean(|e| e.distance),
+        };
+        checkpoint::save_best(&self.run_dir, &self.compat, &best, method)?;
+        Ok(true)
     }
 
     fn checkpoint(&mut self, finished: bool) -> Result<()> {
