@@ -202,11 +202,17 @@ impl ReferencePolicy {
 
 /// The `env.*` entries of a `section.key=value` list (a method's `set`, `adrl eval --set`)
 /// as `key=value` without the section and quotes, one per key (the last wins), sorted: the
-/// environment settings a reference policy's rows are labelled and filed by.
+/// environment settings a reference policy's rows are labelled and filed by. The task and
+/// the observation noise and views are left out: the file name has the task, the scenario
+/// sets the rest, and a reference policy looks at no camera.
 pub fn env_overrides(sets: &[String]) -> Vec<String> {
+    let named_elsewhere = ["task", "env_noise_var", "perturbed_view_var", "perturbed_view", "irrelevant_views"];
+    let scenario_key = |k: &str| named_elsewhere.contains(&k);
     let mut by_key = std::collections::BTreeMap::new();
     for s in sets {
-        if let Some((key, value)) = s.trim().strip_prefix("env.").and_then(|kv| kv.split_once('=')) {
+        if let Some((key, value)) = s.trim().strip_prefix("env.").and_then(|kv| kv.split_once('='))
+            && !scenario_key(key.trim())
+        {
             by_key.insert(key.trim().to_string(), value.trim().trim_matches('"').to_string());
         }
     }
@@ -466,6 +472,9 @@ mod tests {
         let sets: Vec<String> = sets.iter().map(|s| s.to_string()).collect();
         assert_eq!(env_overrides(&sets), ["car_pedals=rectified", "frame_stack=2"]);
         assert!(env_overrides(&["returns.gamma=0.995".to_string()]).is_empty());
+        // The task and the scenario's noise are named elsewhere.
+        let named_elsewhere = ["env.task=\"car-track\"", "env.env_noise_var=0.0", "env.action_repeat=2"];
+        assert_eq!(env_overrides(&named_elsewhere.map(String::from)), ["action_repeat=2"]);
     }
 
     #[test]

@@ -274,22 +274,25 @@ impl Experiment {
             }
         }
         // The base settings, then each method's own environment settings (its `env.*` set).
-        let mut settings: Vec<(Vec<String>, Vec<String>)> = vec![(Vec::new(), Vec::new())];
+        let mut settings: Vec<Vec<String>> = vec![Vec::new()];
         for m in &self.methods {
             let raw: Vec<String> = m.set.iter().filter(|s| s.trim().starts_with("env.")).cloned().collect();
-            let named = eval::env_overrides(&raw);
-            if !settings.iter().any(|(_, n)| *n == named) {
-                settings.push((raw, named));
+            if !settings.iter().any(|r| eval::env_overrides(r) == eval::env_overrides(&raw)) {
+                settings.push(raw);
             }
         }
         let mut out = Vec::new();
         for &task in &self.tasks {
-            for (raw, named) in &settings {
+            for raw in &settings {
                 let mut ov = self.set.clone();
                 ov.push(format!("env.task=\"{}\"", task.name()));
                 // The task's own settings (episode length, action repeat), as its runs have them.
                 ov.extend(self.task_set.get(&task).into_iter().flatten().cloned());
                 ov.extend(raw.iter().cloned());
+                // Filed and labelled by every env.* setting it plays under, the file's and the
+                // task's too: experiments that share an archive share its reference files, and
+                // one whose file sets the pedals must not read another's rows.
+                let named = &eval::env_overrides(&ov[..]);
                 let cfg = Config::load(self.config.as_deref(), &ov)
                     .with_context(|| format!("experiment {}: the reference policies on {}", self.name, task.name()))?;
                 for s in &scenarios {
@@ -590,6 +593,33 @@ mod tests {
         std::fs::write(&file, format!("{head}{}", control.replace("eps0.1\"\nset", "Eps 0.1\"\nset"))).unwrap();
         let err = format!("{:#}", Experiment::load(&file).unwrap().plan().unwrap_err());
         assert!(err.contains("run.variant = 'Eps 0.1'"), "{err}");
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn experiments_sharing_an_archive_do_not_read_each_others_reference_rows() {
+        let dir = std::env::temp_dir().join(format!("adrl-reference-test-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).unwrap();
+        let zero_return = |file_set: &str| {
+            let file = dir.join("e.toml");
+            let body = format!(
+                "name = \"r\"\nout_dir = \"runs-r\"\ntasks = [\"car-track\"]\nseeds = [1]\neval_episodes = 1\n\
+                 set = [{file_set}]\n[[scenarios]]\nenv_noise_var = 0.0\n[[methods]]\nalgo = \"ddpg\"\n"
+            );
+            std::fs::write(&file, body).unwrap();
+            let e = Experiment::load(&file).unwrap();
+            let refs = e.reference_evaluations(&e.plan().unwrap()).unwrap();
+            let zero = refs.iter().find(|r| r.algo == "zero").unwrap();
+            (zero.mean_return, zero.env_overrides.clone())
+        };
+        // The shifted pedals (the default) hold both pedals half down at a zero action, and
+        // the car rolls; rectified ones press neither, and it stands. Same folder, same task.
+        let (shifted, named) = zero_return("\"env.max_episode_steps=300\"");
+        assert_eq!(named, ["max_episode_steps=300"]);
+        let (rectified, named) = zero_return("\"env.max_episode_steps=300\", \"env.car_pedals=\\\"rectified\\\"\"");
+        assert_eq!(named, ["car_pedals=rectified", "max_episode_steps=300"]);
+        assert!(shifted > 1.0 && rectified.abs() < 0.1, "shifted {shifted}, rectified {rectified}");
         std::fs::remove_dir_all(&dir).unwrap();
     }
 
