@@ -207,11 +207,10 @@ impl ReferencePolicy {
 /// sets the rest, and a reference policy looks at no camera.
 pub fn env_overrides(sets: &[String]) -> Vec<String> {
     let named_elsewhere = ["task", "env_noise_var", "perturbed_view_var", "perturbed_view", "irrelevant_views"];
-    let scenario_key = |k: &str| named_elsewhere.contains(&k);
     let mut by_key = std::collections::BTreeMap::new();
     for s in sets {
         if let Some((key, value)) = s.trim().strip_prefix("env.").and_then(|kv| kv.split_once('='))
-            && !scenario_key(key.trim())
+            && !named_elsewhere.contains(&key.trim())
         {
             by_key.insert(key.trim().to_string(), value.trim().trim_matches('"').to_string());
         }
