@@ -133,6 +133,9 @@ pub struct EvalResult {
     /// Per action component: its mean and how often it is at each bound.
     #[serde(default)]
     pub actions: ActionComponents,
+    /// A best in-training policy's result (`eval-best/`): the evaluation it was chosen at.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub chosen_at: Option<checkpoint::BestPolicy>,
     /// Reference policies: the environment settings they played under beyond the base
     /// config's (`env_overrides`; empty: the base settings). A zero action is a different
     /// policy under another pedal mapping, so each setting has its own rows.
@@ -304,6 +307,7 @@ pub fn evaluate_reference(
         attention: Vec::new(),
         saturated_actions: stats.saturated_actions,
         actions: stats.per_component,
+        chosen_at: None,
         env_overrides: env_overrides.to_vec(),
     };
     write_result(&reference_path(dir, policy, cfg.env.task, scenario, env_overrides), &result)?;
@@ -379,6 +383,7 @@ pub fn evaluate(
         attention: stats.attention,
         saturated_actions: stats.saturated_actions,
         actions: stats.per_component,
+        chosen_at: (policy.snapshot == Snapshot::Best).then(|| checkpoint::best_so_far(run_dir)).flatten(),
         env_overrides: Vec::new(),
     };
     write_result(&result_path_of(run_dir, policy.snapshot, scenario), &result)?;

@@ -65,6 +65,8 @@ pub struct RunInfo {
     pub variant: String,
     /// The in-training evaluations (`metrics/eval.jsonl`; empty without `eval.every_steps`).
     pub evaluations: Vec<EvaluationLine>,
+    /// The best in-training policy's evaluations (`eval-best/`; empty if its build kept none).
+    pub best_evals: Vec<EvalResult>,
     /// The run's budget, `run.total_steps`.
     pub total_steps: u64,
 }
@@ -130,10 +132,10 @@ pub fn find_runs(paths: &[PathBuf]) -> Result<Vec<PathBuf>> {
     Ok(out)
 }
 
-pub fn load_run(dir: &Path) -> Result<RunInfo> {
-    let cfg = Config::load(Some(&dir.join("config.toml")), &[])?;
-    let mut evals = Vec::new();
-    if let Ok(entries) = std::fs::read_dir(dir.join("eval")) {
+/// The evaluation results in `folder` (none if it is missing), by file name.
+fn read_results(folder: &Path) -> Result<Vec<EvalResult>> {
+    let mut results = Vec::new();
+    if let Ok(entries) = std::fs::read_dir(folder) {
         let mut files: Vec<PathBuf> = entries
             .filter_map(|e| e.ok().map(|e| e.path()))
             .filter(|p| p.extension().is_some_and(|x| x == "json"))
@@ -143,9 +145,15 @@ pub fn load_run(dir: &Path) -> Result<RunInfo> {
             let r: EvalResult = serde_json::from_slice(&std::fs::read(&f)?).with_context(|| {
                 format!("{} is not an evaluation result; delete it and rerun adrl eval", f.display())
             })?;
-            evals.push(r);
+            results.push(r);
         }
     }
+    Ok(results)
+}
+
+pub fn load_run(dir: &Path) -> Result<RunInfo> {
+    let cfg = Config::load(Some(&dir.join("config.toml")), &[])?;
+    let evals = read_results(&dir.join("eval"))?;
     let episodes = dir.join("metrics/episodes.jsonl");
     let training = if metrics_exist(&episodes) {
         let lines: Vec<EpisodeLine> = read_lines(&episodes)?;
@@ -188,6 +196,7 @@ pub fn load_run(dir: &Path) -> Result<RunInfo> {
         critics,
         variant: cfg.run.variant.clone(),
         evaluations,
+        best_evals: read_results(&dir.join("eval-best"))?,
         total_steps: cfg.run.total_steps,
     })
 }
@@ -428,6 +437,48 @@ pub fn find_references(paths: &[PathBuf]) -> Result<Vec<EvalResult>> {
     Ok(out)
 }
 
+/// Each run's best in-training policy on unseen episodes (`eval-best/`), beside the
+/// evaluation it was chosen at; empty if no run has one.
+fn best_policy_table(runs: &[RunInfo]) -> String {
+    let mut t = String::new();
+    for r in runs {
+        for e in &r.best_evals {
+            let col = |f: fn(&EpisodeResult) -> f64| mean_std(&e.episodes.iter().map(f).collect::<Vec<_>>());
+            let farthest = e.episodes.iter().map(|x| x.distance).fold(f64::NAN, f64::max);
+            let chosen = e.chosen_at.as_ref().map_or("-".to_string(), |c| {
+                format!(
+                    "{} steps: {:.1}, {:.1} m ({} episodes)",
+                    c.env_steps, c.mean_return, c.mean_distance, c.episodes
+                )
+            });
+            let (ret, dist, time) = (col(|x| x.ret), col(|x| x.distance), col(|x| x.time));
+            let _ = writeln!(
+                t,
+                "| {} | {} | {chosen} | {:.1} / {:.1} | {:.1} / {:.1} (at most {farthest:.1}) | {:.1} / {:.1} | {} |",
+                r.dir.file_name().map_or(String::new(), |n| n.to_string_lossy().into_owned()),
+                e.scenario.name(),
+                ret.0,
+                ret.1,
+                dist.0,
+                dist.1,
+                time.0,
+                time.1,
+                e.episodes.len()
+            );
+        }
+    }
+    if t.is_empty() {
+        return t;
+    }
+    format!(
+        "## The best in-training policy, on unseen episodes\n\nEach run keeps the policy of its best in-training \
+         evaluation (`best/`) and plays it on episodes it was not chosen on (`eval-best/`): what the run could do \
+         at its best, without the selection's bias; not the paper's protocol (the final policy, Table 1). Mean / \
+         std over episodes.\n\n| run | scenario | chosen at (in-training return, distance) | return | distance (m) | \
+         time (s) | episodes |\n|---|---|---|---|---|---|---|\n{t}\n"
+    )
+}
+
 /// The reference policies' rows of one table: per environment setting (the base settings
 /// first, then each method's own, `EvalResult::env_overrides`) and per policy (zero, then
 /// random) its result on `task` under the first scenario `fits`, split into one group per
@@ -497,7 +548,8 @@ pub fn write_report(runs: &[RunInfo], references: &[EvalResult], out: &Path, tab
     )?;
     md += &table1_section(&trained_clean, references, &tasks, table1_scenario)?;
     writeln!(md, "{}", budget_table(runs))?;
-    let curves = in_training_table(runs, references, table1_scenario);
+    let best = best_policy_table(runs);
+    let curves = in_training_table(runs, references, table1_scenario) + &best;
     if !curves.is_empty() {
         writeln!(md, "{curves}")?;
     }
@@ -1058,6 +1110,7 @@ mod tests {
             attention: vec![],
             saturated_actions: 0.0,
             actions: Default::default(),
+            chosen_at: None,
             env_overrides: vec![],
         }
     }
@@ -1103,8 +1156,26 @@ mod tests {
             critics: BTreeMap::from([("global".into(), (20.0, 10.0)), ("worker2".into(), (60.0, 10.0))]),
             variant: String::new(),
             evaluations: Vec::new(),
+            best_evals: Vec::new(),
             total_steps: 100,
         }
+    }
+
+    #[test]
+    fn a_runs_best_policy_gets_a_row_with_the_evaluation_it_was_chosen_at() {
+        let mut r = run_info("ddpg-n1-car-track-s2", None, result(&[4.0], &[2.0]));
+        assert_eq!(best_policy_table(std::slice::from_ref(&r)), "", "no best policy, no section");
+        let mut best = result(&[30.0, 50.0], &[10.0, 20.0]);
+        best.chosen_at = Some(adrl_learner::checkpoint::BestPolicy {
+            env_steps: 40000,
+            episodes: 10,
+            mean_return: 436.1,
+            mean_distance: 231.1,
+        });
+        r.best_evals.push(best);
+        let table = best_policy_table(&[r]);
+        assert!(table.contains("| ddpg-n1-car-track-s2 |") && table.contains("40000 steps: 436.1, 231.1 m"), "{table}");
+        assert!(table.contains("| 400.0 / 141.4 | 15.0 / 7.1 (at most 20.0) |"), "the episodes' mean / std: {table}");
     }
 
     #[test]
@@ -1171,6 +1242,7 @@ mod tests {
         let reference = |algo: &str, times: &[f64], setting: &[&str]| EvalResult {
             algo: algo.into(),
             actors: 0,
+            chosen_at: None,
             env_overrides: setting.iter().map(|s| s.to_string()).collect(),
             ..result(times, times)
         };
