@@ -322,7 +322,7 @@ fn write_result(path: &Path, result: &EvalResult) -> Result<()> {
     std::fs::rename(&tmp, path).with_context(|| format!("cannot write {}", path.display()))
 }
 
-/// Evaluate a run's policy (`TrainedPolicy::load(run_dir)`, loaded once for any number of
+/// Evaluate a run's policy (`TrainedPolicy::load`, loaded once for any number of
 /// scenarios) under `scenario` and write its result file.
 pub fn evaluate(
     policy: &TrainedPolicy,
@@ -400,9 +400,9 @@ pub fn run(args: EvalArgs) -> Result<()> {
                 "eval: the best in-training evaluation's policy, at step {} (return {:.1}, {:.1} m over {} episodes)",
                 best.env_steps, best.mean_return, best.mean_distance, best.episodes
             );
-            Some(TrainedPolicy::load_snapshot(dir, Snapshot::Best)?)
+            Some(TrainedPolicy::load(dir, Snapshot::Best)?)
         }
-        (Some(dir), None) => Some(TrainedPolicy::load(dir)?),
+        (Some(dir), None) => Some(TrainedPolicy::load(dir, Snapshot::Latest)?),
         _ => None,
     };
     let cfg = match &trained {

@@ -8,6 +8,7 @@
 use std::path::{Path, PathBuf};
 
 use adrl_common::config::{Algo, Config, Task};
+use adrl_learner::checkpoint::Snapshot;
 use anyhow::{Context, Result, bail};
 use serde::Deserialize;
 
@@ -447,40 +448,35 @@ fn run_one(exp: &Experiment, p: &PlannedRun, at: &Progress, stopped: &dyn Fn() -
     if !finished(&p.dir) {
         train(exp, p, at, stopped)?;
     }
-    // The trained networks are loaded once for all of the run's missing evaluations.
-    let missing = missing_evaluations(&p.dir, p);
-    if !missing.is_empty() {
-        let policy = adrl_learner::policy::TrainedPolicy::load(&p.dir)?;
-        for s in missing {
-            eval::evaluate(&policy, &p.dir, s, exp.eval_episodes)?;
-        }
+    evaluate_where_missing(exp, p, Snapshot::Latest, p.scenarios.clone())?;
+    // The best in-training policy too (if the run's build kept one), on unseen episodes:
+    // beside the paper's final policy, what the run could do at its best.
+    if adrl_learner::checkpoint::best_so_far(&p.dir).is_some() {
+        let unseen = p.scenarios.iter().map(|s| eval::unseen_episodes(s, &p.config)).collect();
+        evaluate_where_missing(exp, p, Snapshot::Best, unseen)?;
     }
-    evaluate_the_best_policy(exp, p)?;
     if let Some(a) = &archived {
         archive::store(&p.dir, a)?;
     }
     Ok(p.dir.clone())
 }
 
-/// The run's best in-training policy (`best/`, if its build kept one) under each of its
-/// scenarios, on unseen episodes, into `eval-best/`: beside the paper's final policy, what
-/// the run could do at its best (reports read `eval/` only).
-fn evaluate_the_best_policy(exp: &Experiment, p: &PlannedRun) -> Result<()> {
-    if adrl_learner::checkpoint::best_so_far(&p.dir).is_none() {
+/// Evaluate `snapshot` of run `p` under each of `scenarios` that has no result yet, its
+/// networks loaded once for all of them.
+fn evaluate_where_missing(
+    exp: &Experiment,
+    p: &PlannedRun,
+    snapshot: Snapshot,
+    scenarios: Vec<Scenario>,
+) -> Result<()> {
+    let missing: Vec<Scenario> =
+        scenarios.into_iter().filter(|s| !eval::result_path_of(&p.dir, snapshot, s).exists()).collect();
+    if missing.is_empty() {
         return Ok(());
     }
-    let best = adrl_learner::checkpoint::Snapshot::Best;
-    let missing: Vec<Scenario> = p
-        .scenarios
-        .iter()
-        .map(|s| eval::unseen_episodes(s, &p.config))
-        .filter(|s| !eval::result_path_of(&p.dir, best, s).exists())
-        .collect();
-    if !missing.is_empty() {
-        let policy = adrl_learner::policy::TrainedPolicy::load_snapshot(&p.dir, best)?;
-        for s in &missing {
-            eval::evaluate(&policy, &p.dir, s, exp.eval_episodes)?;
-        }
+    let policy = adrl_learner::policy::TrainedPolicy::load(&p.dir, snapshot)?;
+    for s in &missing {
+        eval::evaluate(&policy, &p.dir, s, exp.eval_episodes)?;
     }
     Ok(())
 }

@@ -172,24 +172,9 @@ fn recover_swap(snapshot: Snapshot, run_dir: &Path) {
     }
 }
 
-/// Save atomically under `run_dir/checkpoint`: the method's tensors, the state, and with
-/// `with_replays` its replay memories.
+/// Save the method's tensors and `state` atomically under `run_dir/<snapshot>`, with
+/// `with_replays` its replay memories too.
 pub fn save<S: Serialize>(
-    run_dir: &Path,
-    compat: &Compatibility,
-    state: &S,
-    method: &dyn Method,
-    with_replays: bool,
-) -> Result<()> {
-    save_snapshot(Snapshot::Latest, run_dir, compat, state, method, with_replays)
-}
-
-/// Save the method as `run_dir/best`, the policy that scored `best` (no replay).
-pub fn save_best(run_dir: &Path, compat: &Compatibility, best: &BestPolicy, method: &dyn Method) -> Result<()> {
-    save_snapshot(Snapshot::Best, run_dir, compat, best, method, false)
-}
-
-fn save_snapshot<S: Serialize>(
     snapshot: Snapshot,
     run_dir: &Path,
     compat: &Compatibility,
@@ -223,19 +208,15 @@ fn save_snapshot<S: Serialize>(
     Ok(())
 }
 
-/// Load into the given (freshly built) method and return the saved state; every error
-/// says what to do. The replay memories, if saved, come back with `with_replays`.
-pub fn load<S: for<'de> Deserialize<'de>>(
-    run_dir: &Path,
-    compat: &Compatibility,
-    method: &mut dyn Method,
-    with_replays: bool,
-) -> Result<S> {
-    load_snapshot(Snapshot::Latest, run_dir, compat, method, with_replays)
+/// Save the method as `run_dir/best`, the policy that scored `best` (no replay).
+pub fn save_best(run_dir: &Path, compat: &Compatibility, best: &BestPolicy, method: &dyn Method) -> Result<()> {
+    save(Snapshot::Best, run_dir, compat, best, method, false)
 }
 
-/// [`load`] from either snapshot (`best/` has no replay).
-pub fn load_snapshot<S: for<'de> Deserialize<'de>>(
+/// Load `run_dir/<snapshot>` into the given (freshly built) method and return the saved
+/// state; every error says what to do. The replay memories, if saved, come back with
+/// `with_replays` (`best/` has none).
+pub fn load<S: for<'de> Deserialize<'de>>(
     snapshot: Snapshot,
     run_dir: &Path,
     compat: &Compatibility,
@@ -311,11 +292,11 @@ mod tests {
             let dir = std::env::temp_dir().join(format!("adrl-ckpt-test-{}-{}", algo.name(), std::process::id()));
             let _ = std::fs::remove_dir_all(&dir);
             std::fs::create_dir_all(&dir).unwrap();
-            save(&dir, &compat, &serde_json::json!({"tick": 7}), saved.as_ref(), true).unwrap();
+            save(Snapshot::Latest, &dir, &compat, &serde_json::json!({"tick": 7}), saved.as_ref(), true).unwrap();
             // Fresh networks start from other random weights; loading must make them equal.
             let mut loaded = build(&cfg);
             assert_ne!(all_params(saved.as_ref()), all_params(loaded.as_ref()), "{algo:?}");
-            let state: serde_json::Value = load(&dir, &compat, loaded.as_mut(), true).unwrap();
+            let state: serde_json::Value = load(Snapshot::Latest, &dir, &compat, loaded.as_mut(), true).unwrap();
             assert_eq!(state["tick"], 7);
             assert_eq!(
                 all_params(saved.as_ref()),
@@ -327,12 +308,18 @@ mod tests {
             let mut other = cfg.clone();
             other.run.algo = if algo == Algo::Adrl { Algo::FtComb } else { Algo::Adrl };
             other.run.actors = 3;
-            let err = load::<serde_json::Value>(&dir, &Compatibility::of(&other, 3), build(&other).as_mut(), false);
+            let err = load::<serde_json::Value>(
+                Snapshot::Latest,
+                &dir,
+                &Compatibility::of(&other, 3),
+                build(&other).as_mut(),
+                false,
+            );
             assert!(err.is_err_and(|e| e.to_string().contains("incompatible config")), "{algo:?}");
             // A kill between the two renames of a save leaves only checkpoint.old: it is
             // found again, not reported as missing.
             std::fs::rename(checkpoint_dir(&dir), dir.join("checkpoint.old")).unwrap();
-            let state: serde_json::Value = load(&dir, &compat, build(&cfg).as_mut(), true).unwrap();
+            let state: serde_json::Value = load(Snapshot::Latest, &dir, &compat, build(&cfg).as_mut(), true).unwrap();
             assert_eq!(state["tick"], 7, "{algo:?}: the interrupted swap lost the checkpoint");
             let _ = std::fs::remove_dir_all(&dir);
         }
@@ -346,16 +333,16 @@ mod tests {
         let _ = std::fs::remove_dir_all(&dir);
         std::fs::create_dir_all(&dir).unwrap();
         assert_eq!(best_so_far(&dir), None);
-        let err = load_snapshot::<BestPolicy>(Snapshot::Best, &dir, &compat, build(&cfg).as_mut(), false);
+        let err = load::<BestPolicy>(Snapshot::Best, &dir, &compat, build(&cfg).as_mut(), false);
         assert!(err.is_err_and(|e| e.to_string().contains("no best policy")));
         let (best_net, last_net) = (build(&cfg), build(&cfg));
         let best = BestPolicy { env_steps: 5000, episodes: 10, mean_return: 42.0, mean_distance: 3.0 };
         save_best(&dir, &compat, &best, best_net.as_ref()).unwrap();
-        save(&dir, &compat, &serde_json::json!({"tick": 9}), last_net.as_ref(), false).unwrap();
+        save(Snapshot::Latest, &dir, &compat, &serde_json::json!({"tick": 9}), last_net.as_ref(), false).unwrap();
         assert_eq!(best_so_far(&dir), Some(best.clone()));
         // Each snapshot loads its own networks.
         let mut loaded = build(&cfg);
-        let state: BestPolicy = load_snapshot(Snapshot::Best, &dir, &compat, loaded.as_mut(), false).unwrap();
+        let state: BestPolicy = load(Snapshot::Best, &dir, &compat, loaded.as_mut(), false).unwrap();
         assert_eq!(state, best);
         assert_eq!(all_params(loaded.as_ref()), all_params(best_net.as_ref()));
         assert_ne!(all_params(loaded.as_ref()), all_params(last_net.as_ref()));

@@ -20,13 +20,8 @@ pub struct TrainedPolicy {
 }
 
 impl TrainedPolicy {
-    /// Load `run_dir/config.toml` and the run's checkpoint.
-    pub fn load(run_dir: &Path) -> Result<TrainedPolicy> {
-        TrainedPolicy::load_snapshot(run_dir, Snapshot::Latest)
-    }
-
     /// Load `run_dir/config.toml` and the networks of `snapshot` (the final or best policy).
-    pub fn load_snapshot(run_dir: &Path, snapshot: Snapshot) -> Result<TrainedPolicy> {
+    pub fn load(run_dir: &Path, snapshot: Snapshot) -> Result<TrainedPolicy> {
         let cfg_path = run_dir.join("config.toml");
         if !cfg_path.exists() {
             anyhow::bail!(
@@ -42,7 +37,7 @@ impl TrainedPolicy {
         build_cfg.ddpg.replay_capacity = build_cfg.ddpg.batch_size.max(2);
         let mut method = algorithms::build(&build_cfg, task, Device::Cpu)?;
         let compat = Compatibility::of(&cfg, task.action_dim);
-        checkpoint::load_snapshot::<serde_json::Value>(snapshot, run_dir, &compat, method.as_mut(), false)
+        checkpoint::load::<serde_json::Value>(snapshot, run_dir, &compat, method.as_mut(), false)
             .with_context(|| format!("loading the trained networks of {}", run_dir.display()))?;
         Ok(TrainedPolicy { cfg, snapshot, method })
     }

@@ -31,7 +31,7 @@ use rand::{SeedableRng, rngs::StdRng};
 use tch::Device;
 
 use crate::algorithms::{self, Replies, TickProgress};
-use crate::checkpoint::{self, BestPolicy, Compatibility};
+use crate::checkpoint::{self, BestPolicy, Compatibility, Snapshot};
 use crate::evaluation::{EpisodeResult, EvaluationLine, mean_std, play_episodes};
 pub use cpu::CpuShares;
 use liveness::Slot;
@@ -122,7 +122,7 @@ impl Learner {
         let compat = Compatibility::of(cfg, action_dim);
         let mut counters = RunCounters::new(views);
         if resume {
-            let state: LearnerState = checkpoint::load(run_dir, &compat, method.as_mut(), true)?;
+            let state: LearnerState = checkpoint::load(Snapshot::Latest, run_dir, &compat, method.as_mut(), true)?;
             counters = state.counters;
             counters.resumed_from_tick = Some(counters.tick);
             method.load_state(state.method)?;
@@ -638,7 +638,13 @@ impl Learner {
         let wall_seconds = t0.elapsed().as_secs_f64();
         let col = |f: fn(&EpisodeResult) -> f64| mean_std(&episodes.iter().map(f).collect::<Vec<_>>());
         let (ret, ret_sd) = col(|e| e.ret);
-        let is_best = self.keep_if_best(method, &episodes)?;
+        let scored = BestPolicy {
+            env_steps: self.counters.env_steps,
+            episodes: n,
+            mean_return: ret,
+            mean_distance: col(|e| e.distance).0,
+        };
+        let is_best = self.keep_if_best(method, &scored)?;
         eprintln!(
             "learner: evaluation at step {}: return {ret:.1} +- {ret_sd:.1} over {n} episodes (length {:.0}, {:.0}% of actions at the bounds; {wall_seconds:.1} s){}",
             self.counters.env_steps,
@@ -658,7 +664,7 @@ impl Learner {
             distances: episodes.iter().map(|e| e.distance).collect(),
             mean_length: col(|e| e.length as f64).0,
             mean_time: col(|e| e.time).0,
-            mean_distance: col(|e| e.distance).0,
+            mean_distance: scored.mean_distance,
             saturated_actions: stats.saturated_actions,
             attention: stats.attention,
             wall_seconds,
@@ -672,20 +678,12 @@ impl Learner {
         Ok(())
     }
 
-    /// Save `method` as `best/` if its evaluation `episodes` scored higher than any before.
-    fn keep_if_best(&self, method: &dyn algorithms::Method, episodes: &[EpisodeResult]) -> Result<bool> {
-        let mean = |f: fn(&EpisodeResult) -> f64| mean_std(&episodes.iter().map(f).collect::<Vec<_>>()).0;
-        let mean_return = mean(|e| e.ret);
-        if checkpoint::best_so_far(&self.run_dir).is_some_and(|b| mean_return <= b.mean_return) {
+    /// Save `method` as `best/` if its evaluation (`scored`) is higher than any before.
+    fn keep_if_best(&self, method: &dyn algorithms::Method, scored: &BestPolicy) -> Result<bool> {
+        if checkpoint::best_so_far(&self.run_dir).is_some_and(|b| scored.mean_return <= b.mean_return) {
             return Ok(false);
         }
-        let best = BestPolicy {
-            env_steps: self.counters.env_steps,
-            episodes: episodes.len(),
-            mean_return,
-            mean_distance: mean(|e| e.distance),
-        };
-        checkpoint::save_best(&self.run_dir, &self.compat, &best, method)?;
+        checkpoint::save_best(&self.run_dir, &self.compat, scored, method)?;
         Ok(true)
     }
 
@@ -693,7 +691,14 @@ impl Learner {
         self.settle()?;
         let t = lock(&self.trainee)?;
         let state = LearnerState { counters: self.counters.clone(), method: t.method.state() };
-        checkpoint::save(&self.run_dir, &self.compat, &state, t.method.as_ref(), self.cfg.runtime.checkpoint_replay)?;
+        checkpoint::save(
+            Snapshot::Latest,
+            &self.run_dir,
+            &self.compat,
+            &state,
+            t.method.as_ref(),
+            self.cfg.runtime.checkpoint_replay,
+        )?;
         drop(t);
         let s = self.summary(finished);
         std::fs::write(self.run_dir.join("summary.json"), serde_json::to_vec_pretty(&s)?)?;
