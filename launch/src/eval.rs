@@ -7,7 +7,7 @@
 use std::cell::RefCell;
 use std::path::{Path, PathBuf};
 
-use adrl_common::config::{Config, MAX_VIEWS, Task};
+use adrl_common::config::{Config, EnvConfig, MAX_VIEWS, Task};
 use adrl_common::envs::{MultiViewEnv, car};
 use adrl_learner::checkpoint::{self, Snapshot};
 use adrl_learner::evaluation::{ActionComponents, play_episodes};
@@ -141,6 +141,12 @@ pub struct EvalResult {
     /// policy under another pedal mapping, so each setting has its own rows.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub env_overrides: Vec<String>,
+    /// Reference policies: every environment setting they played under, the scenario's
+    /// included. The file's name holds only the `env.*` sets; an experiment that finds the
+    /// file checks it against its own settings (`check_reference_settings`), since another
+    /// experiment in the same archive may have a base config with other ones.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub played_under: Option<EnvConfig>,
 }
 
 /// How far past eval.seed the episodes that judge a best policy start: it was chosen on
@@ -239,6 +245,37 @@ pub fn reference_path(
     dir.join("reference").join(format!("{name}.json"))
 }
 
+/// The environment a reference policy plays `scenario` in under `cfg`.
+pub fn reference_settings(cfg: &Config, scenario: &Scenario) -> Result<EnvConfig> {
+    Ok(scenario_config(cfg, scenario)?.env)
+}
+
+/// A reference file found at `path` is this experiment's only if it played under `wanted`
+/// (files from before `played_under` was kept are taken as they are). Otherwise two
+/// experiments share an archive with different base settings, and one would read the
+/// other's rows: said in one line, with the settings that differ and the fix.
+pub fn check_reference_settings(found: &EvalResult, wanted: &EnvConfig, path: &Path) -> Result<()> {
+    let Some(played) = &found.played_under else { return Ok(()) };
+    if played == wanted {
+        return Ok(());
+    }
+    let (a, b) = (serde_json::to_value(played)?, serde_json::to_value(wanted)?);
+    let differ: Vec<String> = match (a.as_object(), b.as_object()) {
+        (Some(a), Some(b)) => b
+            .iter()
+            .filter(|(k, v)| a.get(*k) != Some(*v))
+            .map(|(k, v)| format!("env.{k} {} here, {} there", v, a.get(k).unwrap_or(&serde_json::Value::Null)))
+            .collect(),
+        _ => Vec::new(),
+    };
+    bail!(
+        "{} was played under other settings than this experiment's ({}): experiments that share an \
+         archive with different base configs need their own `archive`, or the difference as an env.* `set`",
+        path.display(),
+        differ.join(", ")
+    )
+}
+
 /// `cfg` with `scenario`'s noise, views and track: the conditions an evaluation plays in.
 fn scenario_config(cfg: &Config, scenario: &Scenario) -> Result<Config> {
     let mut cfg = cfg.clone();
@@ -309,6 +346,7 @@ pub fn evaluate_reference(
         actions: stats.per_component,
         chosen_at: None,
         env_overrides: env_overrides.to_vec(),
+        played_under: Some(cfg.env.clone()),
     };
     write_result(&reference_path(dir, policy, cfg.env.task, scenario, env_overrides), &result)?;
     Ok(result)
@@ -385,6 +423,7 @@ pub fn evaluate(
         actions: stats.per_component,
         chosen_at: (policy.snapshot == Snapshot::Best).then(|| checkpoint::best_so_far(run_dir)).flatten(),
         env_overrides: Vec::new(),
+        played_under: None,
     };
     write_result(&result_path_of(run_dir, policy.snapshot, scenario), &result)?;
     Ok(result)

@@ -303,7 +303,10 @@ impl Experiment {
                             std::fs::read(&path).ok().and_then(|b| serde_json::from_slice::<EvalResult>(&b).ok());
                         let wanted = self.eval_episodes.unwrap_or(cfg.eval.episodes);
                         match known.filter(|r| r.episodes.len() == wanted) {
-                            Some(r) => out.push(r),
+                            Some(r) => {
+                                eval::check_reference_settings(&r, &eval::reference_settings(&cfg, s)?, &path)?;
+                                out.push(r)
+                            }
                             None => out.push(eval::evaluate_reference(&cfg, policy, dir, s, Some(wanted), named)?),
                         }
                     }
@@ -609,13 +612,25 @@ mod tests {
             let zero = refs.iter().find(|r| r.algo == "zero").unwrap();
             (zero.mean_return, zero.env_overrides.clone())
         };
-        // The shifted pedals (the default) hold both pedals half down at a zero action, and
-        // the car rolls; rectified ones press neither, and it stands. Same folder, same task.
-        let (shifted, named) = zero_return("\"env.max_episode_steps=300\"");
-        assert_eq!(named, ["max_episode_steps=300"]);
+        // The shifted pedals hold both pedals half down at a zero action, and the car rolls;
+        // rectified ones (the default) press neither, and it stands. Same folder, same task.
+        let (shifted, named) = zero_return("\"env.max_episode_steps=300\", \"env.car_pedals=\\\"shifted\\\"\"");
+        assert_eq!(named, ["car_pedals=shifted", "max_episode_steps=300"]);
         let (rectified, named) = zero_return("\"env.max_episode_steps=300\", \"env.car_pedals=\\\"rectified\\\"\"");
         assert_eq!(named, ["car_pedals=rectified", "max_episode_steps=300"]);
         assert!(shifted > 1.0 && rectified.abs() < 0.1, "shifted {shifted}, rectified {rectified}");
+        // The same sets on another base config (its own pedals) file under the same name as
+        // the first (embedded default) experiment's: the found rows are refused in one line
+        // naming the setting, not read as this experiment's.
+        let (_, named) = zero_return("\"env.max_episode_steps=300\"");
+        assert_eq!(named, ["max_episode_steps=300"]);
+        std::fs::write(dir.join("base.toml"), "[env]\ncar_pedals = \"shifted\"\n").unwrap();
+        let file = dir.join("e.toml");
+        let body = std::fs::read_to_string(&file).unwrap();
+        std::fs::write(&file, format!("config = \"{}\"\n{body}", dir.join("base.toml").display())).unwrap();
+        let e = Experiment::load(&file).unwrap();
+        let err = format!("{:#}", e.reference_evaluations(&e.plan().unwrap()).unwrap_err());
+        assert!(err.contains("played under other settings") && err.contains("env.car_pedals"), "{err}");
         std::fs::remove_dir_all(&dir).unwrap();
     }
 

@@ -1112,6 +1112,7 @@ mod tests {
             actions: Default::default(),
             chosen_at: None,
             env_overrides: vec![],
+            played_under: None,
         }
     }
 

@@ -313,7 +313,9 @@ pub struct EnvConfig {
     pub car_stall_after_s: f64,
     pub car_min_progress_kmh: f64,
     /// Car-Track: how the acceleration and braking actions (each in [-1, 1]) become pedal
-    /// positions in [0, 1] (`CarPedals`; "one-axis" makes them one action).
+    /// positions in [0, 1] (`CarPedals`; "one-axis" makes them one action). Default
+    /// "rectified": every run that lapped the test track used it; with "shifted" every
+    /// learner from state fell back to a car braking against its throttle (results/car-track/).
     pub car_pedals: CarPedals,
     /// Car-Track, state observations: one more float, the share of `car_stall_after_s`
     /// still to run (1 at the start, 0 once the stall rule applies). Without it the stall
@@ -761,7 +763,7 @@ impl Default for EnvConfig {
             car_off_track_reward: -1.0,
             car_stall_after_s: 10.0,
             car_min_progress_kmh: 5.0,
-            car_pedals: CarPedals::Shifted,
+            car_pedals: CarPedals::Rectified,
             car_observe_stall_clock: false,
             keypoint_velocity: false,
         }

@@ -6,7 +6,7 @@
 //! - a car: a chassis on a free joint, two steerable front wheels (position servos) and two
 //!   driven rear wheels, with mass, tyre friction and torque limits that let it slide off
 //!   the road when it corners too fast; the three actions are the paper's: acceleration,
-//!   braking and steering (each in [-1, 1]; acceleration and braking use (a + 1) / 2);
+//!   braking and steering (each in [-1, 1]; pedals from actions by `env.car_pedals`, `pedals_of`);
 //! - six closed tracks generated from fixed seeds, with different lengths, curvature
 //!   profiles and widths, drawn as textures (grey road, white edge lines, a dashed centre
 //!   line) on the same flat ground: tracks 0-4 for training (one per episode, chosen from
