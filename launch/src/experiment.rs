@@ -296,15 +296,16 @@ impl Experiment {
                 let named = &eval::env_overrides(&ov[..]);
                 let cfg = Config::load(self.config.as_deref(), &ov)
                     .with_context(|| format!("experiment {}: the reference policies on {}", self.name, task.name()))?;
+                let wanted = self.eval_episodes.unwrap_or(cfg.eval.episodes);
                 for s in &scenarios {
+                    let played = eval::reference_settings(&cfg, s)?;
                     for policy in eval::ReferencePolicy::ALL {
                         let path = eval::reference_path(dir, policy, task, s, named);
                         let known =
                             std::fs::read(&path).ok().and_then(|b| serde_json::from_slice::<EvalResult>(&b).ok());
-                        let wanted = self.eval_episodes.unwrap_or(cfg.eval.episodes);
                         match known.filter(|r| r.episodes.len() == wanted) {
                             Some(r) => {
-                                eval::check_reference_settings(&r, &eval::reference_settings(&cfg, s)?, &path)?;
+                                eval::check_reference_settings(&r, &played, &path)?;
                                 out.push(r)
                             }
                             None => out.push(eval::evaluate_reference(&cfg, policy, dir, s, Some(wanted), named)?),
