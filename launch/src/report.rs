@@ -20,7 +20,7 @@ use std::collections::BTreeMap;
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
-use adrl_common::config::{Algo, Config, Task};
+use adrl_common::config::{Algo, Config, LATE_SHARE, Task};
 use anyhow::{Context, Result, bail};
 
 use crate::eval::{EpisodeResult, EvalResult, ReferencePolicy, mean_std};
@@ -304,14 +304,11 @@ fn budget_table(runs: &[RunInfo]) -> String {
     t
 }
 
-/// The share of the budget whose in-training evaluations make a run's late mean.
-pub const LATE_SHARE: f64 = 0.2;
-
 /// A run's late mean: the mean return of its in-training evaluations due in the last
 /// `LATE_SHARE` of its budget (at 100k steps every 5k: 80k to 100k, five evaluations); None
 /// without evaluations there.
 pub fn late_mean(r: &RunInfo) -> Option<f64> {
-    let from = ((1.0 - LATE_SHARE) * r.total_steps as f64).round() as u64;
+    let from = adrl_common::config::late_window_start(r.total_steps);
     let late: Vec<f64> = r.evaluations.iter().filter(|e| e.due_step >= from).map(|e| e.mean_return).collect();
     (!late.is_empty()).then(|| late.iter().sum::<f64>() / late.len() as f64)
 }

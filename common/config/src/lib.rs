@@ -662,12 +662,40 @@ pub struct EvalConfig {
     pub every_steps: u64,
     /// ... with this many episodes each time.
     pub during_training_episodes: usize,
+    /// In the late window (the last `LATE_SHARE` of `run.total_steps`, whose evaluations
+    /// make a run's late mean), evaluate every this many steps instead (0 = every_steps).
+    /// More policies in the window narrow a seed's late mean without changing what it
+    /// estimates: a DDPG-family policy's return swings by hundreds between evaluations.
+    pub late_every_steps: u64,
     /// Car-Track: the track every evaluation drives (default: the held-out test track 5,
     /// as the paper tested on a track it did not train on).
     pub track: Option<usize>,
 }
 
+/// The share of the budget whose in-training evaluations make a run's late mean (the
+/// report's "late mean": at 100k steps, the evaluations due at 80k-100k).
+pub const LATE_SHARE: f64 = 0.2;
+
+/// The first step of the late window of a run of `total_steps`.
+pub fn late_window_start(total_steps: u64) -> u64 {
+    ((1.0 - LATE_SHARE) * total_steps as f64).round() as u64
+}
+
 impl EvalConfig {
+    /// The step the in-training evaluation after `env_steps` is due at (u64::MAX: none),
+    /// on the grid of `every_steps`, and in the late window on `late_every_steps`'s.
+    pub fn next_due(&self, env_steps: u64, total_steps: u64) -> u64 {
+        let after = |k: u64| (env_steps / k + 1) * k;
+        let regular = match self.every_steps {
+            0 => return u64::MAX,
+            k => after(k),
+        };
+        match self.late_every_steps {
+            0 => regular,
+            k => regular.min(after(k).max(late_window_start(total_steps))),
+        }
+    }
+
     /// Car-Track: the track evaluations drive.
     pub fn track(&self) -> usize {
         self.track.unwrap_or(crate::car_tracks::TEST_TRACK)
@@ -868,6 +896,7 @@ impl Default for EvalConfig {
             seed: 1_000_000,
             every_steps: 0,
             during_training_episodes: 10,
+            late_every_steps: 0,
             track: None,
         }
     }
@@ -1055,7 +1084,7 @@ impl Config {
     /// The first rule of the views and the tasks a config breaks.
     fn env_error(&self) -> Option<String> {
         let (e, ev) = (&self.env, &self.eval);
-        let checks: [(bool, String); 6] = [
+        let checks: [(bool, String); 7] = [
             (
                 !e.keypoint_velocity || e.observation == Observation::Keypoints,
                 "env.keypoint_velocity is for keypoint views: set env.observation = \"keypoints\" or leave it false"
@@ -1084,6 +1113,10 @@ impl Config {
             (
                 ev.track.is_none_or(|t| t < crate::car_tracks::TRACKS),
                 format!("eval.track must be a track index 0..{} (5 is the test track)", crate::car_tracks::TRACKS),
+            ),
+            (
+                ev.late_every_steps == 0 || ev.every_steps > 0,
+                "eval.late_every_steps densifies the in-training evaluations of eval.every_steps: set eval.every_steps > 0 too (or leave eval.late_every_steps at 0)".into(),
             ),
         ];
         first_failed(checks)
@@ -1462,6 +1495,29 @@ mod tests {
             let err = load(&sets).unwrap_err().to_string();
             assert!(err.contains(needle) && err.lines().count() == 1, "{sets:?}: {err}");
         }
+    }
+
+    #[test]
+    fn late_evaluations_densify_only_the_late_window() {
+        let ev = EvalConfig { every_steps: 5000, late_every_steps: 1000, ..EvalConfig::default() };
+        let dues = |ev: &EvalConfig| {
+            let mut out = vec![ev.next_due(0, 100_000)];
+            while out.len() < 40 && *out.last().unwrap() <= 100_000 {
+                // A tick may overshoot its due step: the next one is counted from where it ran.
+                out.push(ev.next_due(out.last().unwrap() + 7, 100_000));
+            }
+            out.into_iter().filter(|&d| d <= 100_000).collect::<Vec<_>>()
+        };
+        let dense = dues(&ev);
+        let expected: Vec<u64> = (1..=16).map(|k| k * 5000).chain((81..=100).map(|k| k * 1000)).collect();
+        assert_eq!(dense, expected);
+        let regular = dues(&EvalConfig { late_every_steps: 0, ..ev.clone() });
+        assert_eq!(regular, (1..=20).map(|k| k * 5000).collect::<Vec<_>>());
+        assert_eq!(EvalConfig { every_steps: 0, ..ev.clone() }.next_due(0, 100_000), u64::MAX);
+        let load = |sets: &[&str]| Config::load(None, &sets.iter().map(|s| s.to_string()).collect::<Vec<_>>());
+        let err = load(&["eval.late_every_steps=1000"]).unwrap_err().to_string();
+        assert!(err.contains("eval.every_steps") && err.lines().count() == 1, "{err}");
+        assert!(load(&["eval.late_every_steps=1000", "eval.every_steps=5000"]).is_ok());
     }
 
     #[test]

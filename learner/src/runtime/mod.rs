@@ -152,10 +152,7 @@ impl Learner {
                 );
             }
         }
-        let next_eval = match cfg.eval.every_steps {
-            0 => u64::MAX,
-            k => (counters.env_steps / k + 1) * k,
-        };
+        let next_eval = cfg.eval.next_due(counters.env_steps, cfg.run.total_steps);
         let metrics = run_dir.join("metrics");
         std::fs::create_dir_all(&metrics)?;
         let now = Instant::now();
@@ -612,11 +609,10 @@ impl Learner {
     /// `eval.during_training_episodes` episodes of the deterministic policy, in this process,
     /// under the training views' conditions; one line in `metrics/eval.jsonl`.
     fn evaluate_policy(&mut self) -> Result<()> {
-        let every = self.cfg.eval.every_steps;
         // The step this evaluation was due at: the first tick at or past it may overshoot
         // by a few steps (independent ticks step several worlds), and seeds compare here.
         let due_step = self.next_eval;
-        self.next_eval = (self.counters.env_steps / every + 1) * every;
+        self.next_eval = self.cfg.eval.next_due(self.counters.env_steps, self.cfg.run.total_steps);
         let cameras = algorithms::distinct_cameras(&self.cfg);
         if self.eval_env.is_none() {
             // Car-Track evaluates on the held-out test track (eval.track), as the paper did.
