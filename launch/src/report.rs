@@ -308,9 +308,15 @@ fn budget_table(runs: &[RunInfo]) -> String {
 /// `LATE_SHARE` of its budget (at 100k steps every 5k: 80k to 100k, five evaluations); None
 /// without evaluations there.
 pub fn late_mean(r: &RunInfo) -> Option<f64> {
-    let from = adrl_common::config::late_window_start(r.total_steps);
-    let late: Vec<f64> = r.evaluations.iter().filter(|e| e.due_step >= from).map(|e| e.mean_return).collect();
+    let late = late_returns(r);
     (!late.is_empty()).then(|| late.iter().sum::<f64>() / late.len() as f64)
+}
+
+/// The returns of a run's in-training evaluations due in its late window (5 at 100k steps
+/// every 5k; 21 with `eval.late_every_steps = 1000`).
+fn late_returns(r: &RunInfo) -> Vec<f64> {
+    let from = adrl_common::config::late_window_start(r.total_steps);
+    r.evaluations.iter().filter(|e| e.due_step >= from).map(|e| e.mean_return).collect()
 }
 
 /// Beside the paper's protocol (many episodes of the final policy), what the in-training
@@ -340,9 +346,12 @@ fn in_training_table(runs: &[RunInfo], references: &[EvalResult], table1_scenari
             let fin = mean_std(&finals.iter().map(|e| e.mean_return).collect::<Vec<_>>());
             let sat = finals.iter().map(|e| e.saturated_actions).sum::<f64>() / finals.len() as f64;
             let steps = finals.iter().map(|e| e.due_step).max().unwrap_or(0);
+            let counts: Vec<usize> = rs.iter().map(|r| late_returns(r).len()).collect();
+            let (fewest, most) = (counts.iter().min().unwrap_or(&0), counts.iter().max().unwrap_or(&0));
+            let window = if fewest == most { format!("{most}") } else { format!("{fewest}-{most}") };
             let _ = writeln!(
                 t,
-                "| **{}** | {} | {} | {} | {} | {:.1} / {:.1} | {:.0}% | to {steps} |",
+                "| **{}** | {} | {} | {} | {} | {:.1} / {:.1} | {:.0}% | to {steps}, {window} in the late window |",
                 rs[0].label(),
                 rs[0].trained_under_name(),
                 rs.len(),
@@ -1292,12 +1301,15 @@ mod tests {
         let mut a = run_info("adrl-n4-hopper-stairs-s1", None, result(&[4.0], &[2.0]));
         a.evaluations = (1..=10).map(|k| line(10 * k, k as f64 * 100.0)).collect();
         let mut b = run_info("adrl-n4-hopper-stairs-s2", None, result(&[4.0], &[2.0]));
-        b.evaluations = (1..=10).map(|k| line(10 * k, 50.0)).collect();
+        // b evaluates every 5 steps in the late window (eval.late_every_steps).
+        let dense = (1..=8).map(|k| 10 * k).chain([85, 90, 95, 100]);
+        b.evaluations = dense.map(|s| line(s, 50.0)).collect();
         // Due at 80, 90, 100 of a 100-step budget: (800 + 900 + 1000) / 3.
         assert_eq!(late_mean(&a), Some(900.0));
+        assert_eq!((late_returns(&a).len(), late_returns(&b).len()), (3, 5));
         let table = in_training_table(&[a, b], &[], "noise0.01");
         assert!(
-            table.contains("| **ADRL** | none | 2 | 900.0, 50.0 | 475.0 / 601.0 | 525.0 / 671.8 | 25% | to 100 |"),
+            table.contains("| **ADRL** | none | 2 | 900.0, 50.0 | 475.0 / 601.0 | 525.0 / 671.8 | 25% | to 100, 3-5 in the late window |"),
             "{table}"
         );
     }
