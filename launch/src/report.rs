@@ -20,7 +20,7 @@ use std::collections::BTreeMap;
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
-use adrl_common::config::{Algo, Config, LATE_SHARE, Task};
+use adrl_common::config::{Algo, Config, LATE_SHARE, Task, late_window_start};
 use anyhow::{Context, Result, bail};
 
 use crate::eval::{EpisodeResult, EvalResult, ReferencePolicy, mean_std};
@@ -304,18 +304,17 @@ fn budget_table(runs: &[RunInfo]) -> String {
     t
 }
 
-/// A run's late mean: the mean return of its in-training evaluations due in the last
-/// `LATE_SHARE` of its budget (at 100k steps every 5k: 80k to 100k, five evaluations); None
-/// without evaluations there.
-pub fn late_mean(r: &RunInfo) -> Option<f64> {
-    let late = late_returns(r);
+/// A run's late mean from its `late_returns`: the mean return of its in-training
+/// evaluations due in the last `LATE_SHARE` of its budget (at 100k steps every 5k: 80k to
+/// 100k, five evaluations); None without evaluations there.
+fn late_mean(late: &[f64]) -> Option<f64> {
     (!late.is_empty()).then(|| late.iter().sum::<f64>() / late.len() as f64)
 }
 
 /// The returns of a run's in-training evaluations due in its late window (5 at 100k steps
 /// every 5k; 21 with `eval.late_every_steps = 1000`).
 fn late_returns(r: &RunInfo) -> Vec<f64> {
-    let from = adrl_common::config::late_window_start(r.total_steps);
+    let from = late_window_start(r.total_steps);
     r.evaluations.iter().filter(|e| e.due_step >= from).map(|e| e.mean_return).collect()
 }
 
@@ -341,12 +340,13 @@ fn in_training_table(runs: &[RunInfo], references: &[EvalResult], table1_scenari
             if rs.is_empty() {
                 continue;
             }
-            let late: Vec<f64> = rs.iter().filter_map(|r| late_mean(r)).collect();
+            let windows: Vec<Vec<f64>> = rs.iter().map(|r| late_returns(r)).collect();
+            let late: Vec<f64> = windows.iter().filter_map(|w| late_mean(w)).collect();
             let finals: Vec<&EvaluationLine> = rs.iter().filter_map(|r| r.evaluations.last()).collect();
             let fin = mean_std(&finals.iter().map(|e| e.mean_return).collect::<Vec<_>>());
             let sat = finals.iter().map(|e| e.saturated_actions).sum::<f64>() / finals.len() as f64;
             let steps = finals.iter().map(|e| e.due_step).max().unwrap_or(0);
-            let counts: Vec<usize> = rs.iter().map(|r| late_returns(r).len()).collect();
+            let counts: Vec<usize> = windows.iter().map(Vec::len).collect();
             let (fewest, most) = (counts.iter().min().unwrap_or(&0), counts.iter().max().unwrap_or(&0));
             let window = if fewest == most { format!("{most}") } else { format!("{fewest}-{most}") };
             let _ = writeln!(
@@ -1305,7 +1305,7 @@ mod tests {
         let dense = (1..=8).map(|k| 10 * k).chain([85, 90, 95, 100]);
         b.evaluations = dense.map(|s| line(s, 50.0)).collect();
         // Due at 80, 90, 100 of a 100-step budget: (800 + 900 + 1000) / 3.
-        assert_eq!(late_mean(&a), Some(900.0));
+        assert_eq!(late_mean(&late_returns(&a)), Some(900.0));
         assert_eq!((late_returns(&a).len(), late_returns(&b).len()), (3, 5));
         let table = in_training_table(&[a, b], &[], "noise0.01");
         assert!(
