@@ -285,13 +285,16 @@ impl AttentionGlobal {
         let _threads = IntraOpThreads::set(self.learner.update_threads);
         self.learner.critic_opt.zero_grad();
         self.learner.actor_opt.zero_grad();
-        let (z, next) = tch::no_grad(|| {
+        let (z, z_next, next) = tch::no_grad(|| {
             let z = workers.net.features(&views_of(&b.obs));
             let z_next = workers.target.features(&views_of(&b.next_obs));
-            (z, NextView::of(&workers.target.layers, &z_next))
+            let next = NextView::of(&workers.target.layers, &z_next);
+            (z, z_next, next)
         });
         let (x, p) = self.pool(&workers.net.layers, &z, &b.live, &self.attention_g(), self.stage, false);
-        let lgc = self.global_critic_loss(&x, b, &next.hidden, &next.q, gamma);
+        // x'^(w) as the stage pools it: the encoder routing pools z', not the actor layers.
+        let xn_w = next_pool_input(self.stage, &next, &z_next);
+        let lgc = self.global_critic_loss(&x, b, xn_w, &next.q, gamma);
         lgc.backward();
         self.learner.critic_opt.step();
         let lga = self.learner.actor_loss(&x.detach());
@@ -571,6 +574,25 @@ mod tests {
             (xk * 3.0).sum(Kind::Float).double_value(&[]),
             "off: x_k as pooled"
         );
+    }
+
+    /// `adrl.global_trains_in_workers_stage` (and `global_updates_per_tick > 1`) call the
+    /// global-only update under every routing; the encoder routing pools z (bottleneck 8
+    /// here) where the others pool the actor layers (16), so a target built from the wrong
+    /// one fails on the shapes (a run under the encoder routing stopped on it).
+    #[test]
+    fn the_global_only_update_pools_the_next_state_as_its_routing_does() {
+        let views = 2;
+        for stage in
+            [GlobalStage::Paper, GlobalStage::PaperActorThroughX, GlobalStage::Encoder, GlobalStage::FrozenWorkers]
+        {
+            let workers = Workers::new(&spec(), views, Device::Cpu, 1e-3, 1e-3);
+            let mut global = AttentionGlobal::new(&spec(), views, 0.1, stage, Device::Cpu, (1e-3, 1e-3));
+            for b in &lockstep_batches(views, 2) {
+                let l = global.update_global_only(&workers, b, 0.99, 0.01);
+                assert!(l.critic.is_finite() && l.actor.is_finite(), "{stage:?}: losses {} {}", l.critic, l.actor);
+            }
+        }
     }
 
     #[test]
