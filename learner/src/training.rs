@@ -13,6 +13,7 @@
 
 use std::collections::HashMap;
 
+use adrl_common::config::GlobalStage;
 use adrl_common::nets::{
     Adam, AdamSlices, MemberSlice, Mlp, NetSpec, WorkerLayers, WorkerNet, flatten_variables, policy, soft_update,
     sorted_variables, value,
@@ -488,20 +489,23 @@ pub(crate) fn critic_losses_to(net: &WorkerLayers, b: &GroupBatch, e: &Encoded, 
     masked_means(&(q - y).square(), &b.both_live)
 }
 
-/// What the target workers make of s' (no gradient): their actors' hidden layers h'^(w) on
-/// z', and Q'^(w)(z', mu'^(w)(z')) [N, B, 1]. The workers' TD targets and eq:pool at s'
-/// (the global critic's target) both need them: computed once per joint update.
+/// What the target workers make of s' (no gradient): x'^(w), what eq:pool takes at s' as
+/// `stage` routes it (their actors' hidden layers h'^(w) on z', or z' itself), and
+/// Q'^(w)(z', mu'^(w)(z')) [N, B, 1]. The workers' TD targets and eq:pool at s' (the global
+/// critic's target) both need them: computed once per update, the routing's choice made
+/// here so that no update can pool the other one.
 pub(crate) struct NextView {
-    pub hidden: Tensor,
+    pub pooled: Tensor,
     pub q: Tensor,
 }
 
 impl NextView {
-    pub fn of(target: &WorkerLayers, z_next: &Tensor) -> NextView {
+    pub fn of(target: &WorkerLayers, z_next: &Tensor, stage: GlobalStage) -> NextView {
         tch::no_grad(|| {
             let hidden = target.actor.hidden(z_next);
             let q = target.q(z_next, &target.actor.head(&hidden).tanh());
-            NextView { hidden, q }
+            let pooled = if stage.pools_actor_hidden() { hidden } else { z_next.shallow_clone() };
+            NextView { pooled, q }
         })
     }
 }

@@ -182,13 +182,13 @@ impl AttentionGlobal {
         self.learner.critic_opt.zero_grad();
         self.learner.actor_opt.zero_grad();
         let e = workers.encode(&gb);
-        let next = NextView::of(&workers.target.layers, &e.z_next);
+        let next = NextView::of(&workers.target.layers, &e.z_next, stage);
 
         // Phase 1: critics.
         let lc = critic_losses_to(&workers.net.layers, &gb, &e, &next.q, gamma);
         let g = self.attention_g();
         let (x, p) = self.pool(&workers.net.layers, &e.detached, &b.live, &g, stage, true);
-        let lgc = self.global_critic_loss(&x, b, next_pool_input(stage, &next, &e.z_next), &next.q, gamma);
+        let lgc = self.global_critic_loss(&x, b, &next.pooled, &next.q, gamma);
         (lc.sum(Kind::Float) + &lgc).backward();
         workers.critic_opt.step();
         self.learner.critic_opt.step();
@@ -246,7 +246,7 @@ impl AttentionGlobal {
         let x_in = joined(|p| &p.x).set_requires_grad(stage.pools_actor_hidden());
         let f_in = joined(|p| &p.f).set_requires_grad(true);
         let (x, p) = self.pool_of(&x_in, &f_in, &b.live, &self.attention_g());
-        let lgc = self.global_critic_loss(&x, b, &joined(|p| p.next_pooled()), &joined(|p| &p.next.q), gamma);
+        let lgc = self.global_critic_loss(&x, b, &joined(|p| &p.next.pooled), &joined(|p| &p.next.q), gamma);
         lgc.backward();
         self.learner.critic_opt.step();
         let grad_at = |t: &Tensor| {
@@ -285,16 +285,13 @@ impl AttentionGlobal {
         let _threads = IntraOpThreads::set(self.learner.update_threads);
         self.learner.critic_opt.zero_grad();
         self.learner.actor_opt.zero_grad();
-        let (z, z_next, next) = tch::no_grad(|| {
+        let (z, next) = tch::no_grad(|| {
             let z = workers.net.features(&views_of(&b.obs));
             let z_next = workers.target.features(&views_of(&b.next_obs));
-            let next = NextView::of(&workers.target.layers, &z_next);
-            (z, z_next, next)
+            (z, NextView::of(&workers.target.layers, &z_next, self.stage))
         });
         let (x, p) = self.pool(&workers.net.layers, &z, &b.live, &self.attention_g(), self.stage, false);
-        // x'^(w) as the stage pools it: the encoder routing pools z', not the actor layers.
-        let xn_w = next_pool_input(self.stage, &next, &z_next);
-        let lgc = self.global_critic_loss(&x, b, xn_w, &next.q, gamma);
+        let lgc = self.global_critic_loss(&x, b, &next.pooled, &next.q, gamma);
         lgc.backward();
         self.learner.critic_opt.step();
         let lga = self.learner.actor_loss(&x.detach());
@@ -351,17 +348,10 @@ impl AttentionGlobal {
 /// The eps of `adrl.pooled_norm`'s standardisation (libtorch's layer_norm default).
 const POOLED_NORM_EPS: f64 = 1e-5;
 
-/// x'^(w) for eq:pool at s' as `stage` routes it: the target workers' actor hidden layers,
-/// or their encoders' z'.
-fn next_pool_input<'a>(stage: GlobalStage, next: &'a NextView, z_next: &'a Tensor) -> &'a Tensor {
-    if stage.pools_actor_hidden() { &next.hidden } else { z_next }
-}
-
 /// A group's passes of round 1, kept for its backward in round 3.
 struct GroupPasses {
     e: Encoded,
     next: NextView,
-    stage: GlobalStage,
     /// The group's critic losses [k].
     lc: Tensor,
     /// x^(w) [k, B, D] and f_w [k, B, 1], with their gradients to the group's FC layers.
@@ -369,22 +359,15 @@ struct GroupPasses {
     f: Tensor,
 }
 
-impl GroupPasses {
-    /// What eq:pool takes from the group's targets at s'.
-    fn next_pooled(&self) -> &Tensor {
-        next_pool_input(self.stage, &self.next, &self.e.z_next)
-    }
-}
-
 /// A group of workers in `AttentionGlobal::update_member_groups`'s rounds.
 impl MemberGroup {
     fn passes(&self, gamma: f64, stage: GlobalStage) -> GroupPasses {
         let (net, target) = (&self.net.layers, &self.target.layers);
         let e = encode(net, target, &self.batch);
-        let next = NextView::of(target, &e.z_next);
+        let next = NextView::of(target, &e.z_next, stage);
         let lc = critic_losses_to(net, &self.batch, &e, &next.q, gamma);
         let (x, f) = AttentionGlobal::pool_inputs(net, &e.detached, stage);
-        GroupPasses { e, next, stage, lc, x, f }
+        GroupPasses { e, next, lc, x, f }
     }
 
     /// Round 3: the backward of the group's critic losses with Q^c's gradients `dx`, `df` at
