@@ -74,6 +74,42 @@ fn updates_wait_for_the_end_of_the_random_steps_and_input_statistics_are_learnt(
     assert!(last(&free) > last(&gated) + 50, "gated {gated:?}, free {free:?}");
 }
 
+/// An in-training evaluation longer than `runtime.learner_deadline_ms`: the actors, waiting
+/// for the next tick meanwhile, hear the learner's keep-alives and stay (before them, each
+/// exited as if the learner had died, and the supervisor restarted it).
+#[test]
+fn an_evaluation_longer_than_the_learner_deadline_keeps_every_actor() {
+    let name = "eval-keep-alive";
+    let out = scratch(name);
+    let run_id = format!("systest-{name}");
+    let mut overrides = tiny_overrides(&out);
+    overrides.extend(
+        ["runtime.learner_deadline_ms=1000", "eval.every_steps=200", "eval.during_training_episodes=24"]
+            .map(String::from),
+    );
+    let o = run_to_end(train_command(2, &run_id, &overrides));
+    // The supervisor's lines are on stdout, the actors' and the learner's on stderr.
+    let text = format!("{}{}", String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr));
+    assert!(o.status.success(), "training failed:\n{text}");
+    let run_dir = out.join(&run_id);
+    let evals = std::fs::read_to_string(run_dir.join("metrics/eval.jsonl")).unwrap();
+    let longest = evals
+        .lines()
+        .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap()["wall_seconds"].as_f64().unwrap())
+        .fold(0.0, f64::max);
+    // Otherwise the run tests nothing: more episodes would make it so.
+    assert!(longest > 2.0, "the longest evaluation took {longest:.2} s, not past the 1 s deadline twice");
+    assert!(!text.contains("no word from the learner"), "an actor took the evaluation for silence:\n{text}");
+    assert!(!text.contains("; restarting in"), "an actor was restarted mid-run:\n{text}");
+    let s = summary(&run_dir);
+    for (w, a) in s["actors"].as_array().unwrap().iter().enumerate() {
+        assert_eq!((&a["deaths"], &a["joins"]), (&0.into(), &1.into()), "actor {w} left and came back: {a}");
+        assert_eq!(a["stored"], a["received"], "actor {w}: {a}");
+        assert_eq!(a["episode_breaks"], 0, "actor {w}: {a}");
+    }
+    println!("longest evaluation {longest:.2} s against runtime.learner_deadline_ms = 1000: no actor left");
+}
+
 #[test]
 fn car_track_runs_both_stages_with_four_actors_and_ends_cleanly() {
     four_actor_run("runtime-car", &["env.task=\"car-track\""]);

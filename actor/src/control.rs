@@ -16,6 +16,8 @@ pub enum Order {
     WrongVersion(u32),
     /// Say goodbye and exit.
     Shutdown,
+    /// The learner is busy but alive: do nothing, keep the episode and the place in it.
+    Wait,
     /// Not addressed this tick: the learner counts this actor out (not joined yet, or
     /// masked); an episode it knew is forgotten.
     NotAddressed,
@@ -35,6 +37,10 @@ pub fn order(c: &Control, id: usize, has_episode: bool, episodes_started: u64) -
     }
     if c.kind == ControlKind::Shutdown {
         return Order::Shutdown;
+    }
+    // Before the mask: a keep-alive addresses nobody, and must not count anyone out.
+    if c.kind == ControlKind::KeepAlive {
+        return Order::Wait;
     }
     if c.expect_mask & (1 << id) == 0 {
         return Order::NotAddressed;
@@ -88,6 +94,17 @@ mod tests {
         assert_eq!(order(&c, 0, true, 0), Order::WrongVersion(PROTOCOL_VERSION + 1));
         // A shutdown reaches every actor, addressed or not.
         assert_eq!(order(&control(ControlKind::Shutdown, Stage::Lockstep, 0), 2, false, 0), Order::Shutdown);
+    }
+
+    #[test]
+    fn a_keep_alive_counts_nobody_out_and_starts_nothing() {
+        // It addresses no actor (mask 0), yet one with an episode keeps it and one without
+        // is not sent to a reset, in every stage.
+        for stage in [Stage::Independent, Stage::Lockstep, Stage::Directed] {
+            let c = control(ControlKind::KeepAlive, stage, 0);
+            assert_eq!(order(&c, 1, true, 3), Order::Wait);
+            assert_eq!(order(&c, 0, false, 0), Order::Wait);
+        }
     }
 
     #[test]

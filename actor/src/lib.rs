@@ -211,6 +211,8 @@ impl Actor {
                 self.marker(flags::BYE)?;
                 return Ok(Some(ActorExit::Shutdown));
             }
+            // Heard, which is all a keep-alive is for (the caller resets the silence).
+            Order::Wait => return Ok(None),
             Order::NotAddressed => {
                 if self.joined {
                     self.joined = false;

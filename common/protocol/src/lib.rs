@@ -5,7 +5,7 @@
 //! Stepping is driven by the learner, one tick at a time:
 //! 1. learner -> all actors: `Control` (Step with per-worker eps, or the global action in
 //!    lockstep, or one action per actor in the directed stage; Reset with a common seed;
-//!    Shutdown), then a `control` event;
+//!    Shutdown; KeepAlive while the learner evaluates), then a `control` event;
 //! 2. each actor -> learner: one `StepHeader` + payload [frame u8 | features f32 LE], then a
 //!    `steps` event. The reply carries the step just taken (applied action, reward, flags)
 //!    and the new state (frame, x^(w), a^(w) = mu^(w)(s), f_w = Q^(w)(s, a^(w)), eq:critic).
@@ -31,7 +31,7 @@ pub mod transport;
 pub use transport::{ActorTransport, LearnerTransport, Received, Via};
 
 /// Bumped whenever a layout below changes; both sides reject other versions.
-pub const PROTOCOL_VERSION: u32 = 4;
+pub const PROTOCOL_VERSION: u32 = 5;
 /// Largest action dimension of any task (Ant-Maze: 8).
 pub const MAX_ACTION: usize = 8;
 /// Publishers on the steps service: every actor, a restarted actor whose dead predecessor
@@ -61,6 +61,11 @@ pub enum ControlKind {
     /// Everyone resets with `seed` (lockstep) or with its own seed (independent).
     Reset = 2,
     Shutdown = 3,
+    /// The learner is alive but busy between ticks (an in-training evaluation): nobody
+    /// steps or answers, every actor keeps its episode and stays joined. Sent about once a
+    /// second, so an evaluation longer than `runtime.learner_deadline_ms` is not taken for
+    /// a dead learner.
+    KeepAlive = 4,
 }
 
 #[derive(Debug, Default, Clone, Copy, PartialEq, Eq, ZeroCopySend, Serialize, Deserialize)]

@@ -314,7 +314,7 @@ impl Learner {
             self.log_progress()?;
         }
         if self.counters.env_steps >= self.next_eval {
-            self.evaluate_policy()?;
+            self.evaluate_policy(ports)?;
         }
         let every = self.cfg.runtime.checkpoint_every_ticks;
         if every > 0 && self.counters.tick.is_multiple_of(every) {
@@ -607,8 +607,11 @@ impl Learner {
     }
 
     /// `eval.during_training_episodes` episodes of the deterministic policy, in this process,
-    /// under the training views' conditions; one line in `metrics/eval.jsonl`.
-    fn evaluate_policy(&mut self) -> Result<()> {
+    /// under the training views' conditions; one line in `metrics/eval.jsonl`. The actors,
+    /// waiting for the next tick meanwhile, get keep-alives.
+    fn evaluate_policy(&mut self, ports: &Ports) -> Result<()> {
+        let alive = ports.keep_alive(&self.cfg, self.counters.tick);
+        alive.beat();
         // The step this evaluation was due at: the first tick at or past it may overshoot
         // by a few steps (independent ticks step several worlds), and seeds compare here.
         let due_step = self.next_eval;
@@ -625,6 +628,7 @@ impl Learner {
         let method = t.method.as_ref();
         let env = self.eval_env.as_mut().expect("built");
         let policy = |obs: &[Vec<f32>]| {
+            alive.beat();
             let (a, p) = method.act_deterministic(obs);
             (a.into_iter().map(|x| x.clamp(-1.0, 1.0)).collect(), p)
         };

@@ -1,6 +1,7 @@
 //! The learner's ends of the protocol: steps in; controls and parameter blobs out, over
 //! iceoryx2 to the actors on this host and over zenoh (`runtime.listen`) to the others.
 
+use std::cell::Cell;
 use std::time::{Duration, Instant};
 
 use adrl_common::config::Config;
@@ -74,6 +75,15 @@ impl Ports {
         }
     }
 
+    /// Keep-alives for a pause between ticks (`KeepAlive::beat` sends them, paced).
+    pub fn keep_alive(&self, cfg: &Config, tick: u64) -> KeepAlive<'_> {
+        // A few within the shortest deadline an actor holds us to, and no more than 1/s.
+        let deadline =
+            Duration::from_millis(cfg.runtime.learner_deadline_ms.min(cfg.runtime.remote_learner_deadline_ms));
+        let every = (deadline / 4).min(Duration::from_secs(1));
+        KeepAlive { ports: self, tick, every, last: Cell::new(None) }
+    }
+
     /// Tell everyone to stop, a few times: a restarted actor may be connecting right now.
     pub fn say_goodbye(&self, tick: u64) {
         let bye = Control {
@@ -103,6 +113,30 @@ impl Ports {
             }
         }
         Ok(())
+    }
+}
+
+/// Paced keep-alives while the learner does something long between two ticks (an
+/// in-training evaluation): the actors, waiting for the next control, would otherwise take
+/// the silence for a dead learner after `runtime.learner_deadline_ms` and exit.
+pub struct KeepAlive<'a> {
+    ports: &'a Ports,
+    tick: u64,
+    every: Duration,
+    last: Cell<Option<Instant>>,
+}
+
+impl KeepAlive<'_> {
+    /// Send one if none went out in the last `every`; cheap enough to call every step.
+    pub fn beat(&self) {
+        if self.last.get().is_some_and(|t| t.elapsed() < self.every) {
+            return;
+        }
+        self.last.set(Some(Instant::now()));
+        // Addressed to nobody: no actor steps, answers or is counted out.
+        let c =
+            Control { version: PROTOCOL_VERSION, kind: ControlKind::KeepAlive, tick: self.tick, ..Default::default() };
+        self.ports.send(&c);
     }
 }
 
