@@ -4,6 +4,7 @@
 //! a crash mid-write never leaves a half checkpoint behind the name `checkpoint`.
 
 use std::collections::HashMap;
+use std::io::Write;
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result, bail};
@@ -181,6 +182,7 @@ pub fn save<S: Serialize>(
     state: &S,
     method: &dyn Method,
     with_replays: bool,
+    beat: &dyn Fn(),
 ) -> Result<()> {
     recover_swap(snapshot, run_dir);
     let (dir, (tmp, old)) = (snapshot.dir(run_dir), snapshot.tmp_and_old(run_dir));
@@ -193,9 +195,12 @@ pub fn save<S: Serialize>(
     std::fs::write(tmp.join("state.json"), serde_json::to_vec_pretty(state)?)?;
     if with_replays {
         let f = std::fs::File::create(tmp.join("replay.bin"))?;
-        let mut w = std::io::BufWriter::new(f);
+        let mut w = std::io::BufWriter::new(Beating { inner: f, beat });
         bincode::serde::encode_into_std_write(method.replays(), &mut w, bincode::config::standard())
             .context("writing the replay memories")?;
+        // Dropping a BufWriter would swallow the last write's error (a full disk): the
+        // marker below must not vouch for a short file.
+        w.flush().context("writing the replay memories")?;
     }
     // Marker written last: a folder without it is not a checkpoint.
     std::fs::write(tmp.join("COMPLETE"), b"ok")?;
@@ -210,7 +215,25 @@ pub fn save<S: Serialize>(
 
 /// Save the method as `run_dir/best`, the policy that scored `best` (no replay).
 pub fn save_best(run_dir: &Path, compat: &Compatibility, best: &BestPolicy, method: &dyn Method) -> Result<()> {
-    save(Snapshot::Best, run_dir, compat, best, method, false)
+    save(Snapshot::Best, run_dir, compat, best, method, false, &|| {})
+}
+
+/// A writer that calls `beat` before each write it passes on: the replay memories can take
+/// longer to write than an actor waits in silence, and `beat` sends it a keep-alive.
+struct Beating<'a, W> {
+    inner: W,
+    beat: &'a dyn Fn(),
+}
+
+impl<W: Write> Write for Beating<'_, W> {
+    fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+        (self.beat)();
+        self.inner.write(buf)
+    }
+
+    fn flush(&mut self) -> std::io::Result<()> {
+        self.inner.flush()
+    }
 }
 
 /// Load `run_dir/<snapshot>` into the given (freshly built) method and return the saved
@@ -292,7 +315,11 @@ mod tests {
             let dir = std::env::temp_dir().join(format!("adrl-ckpt-test-{}-{}", algo.name(), std::process::id()));
             let _ = std::fs::remove_dir_all(&dir);
             std::fs::create_dir_all(&dir).unwrap();
-            save(Snapshot::Latest, &dir, &compat, &serde_json::json!({"tick": 7}), saved.as_ref(), true).unwrap();
+            let beats = std::cell::Cell::new(0);
+            let beat = || beats.set(beats.get() + 1);
+            save(Snapshot::Latest, &dir, &compat, &serde_json::json!({"tick": 7}), saved.as_ref(), true, &beat)
+                .unwrap();
+            assert!(beats.get() > 0, "{algo:?}: writing the replays sent no keep-alive");
             // Fresh networks start from other random weights; loading must make them equal.
             let mut loaded = build(&cfg);
             assert_ne!(all_params(saved.as_ref()), all_params(loaded.as_ref()), "{algo:?}");
@@ -338,7 +365,8 @@ mod tests {
         let (best_net, last_net) = (build(&cfg), build(&cfg));
         let best = BestPolicy { env_steps: 5000, episodes: 10, mean_return: 42.0, mean_distance: 3.0 };
         save_best(&dir, &compat, &best, best_net.as_ref()).unwrap();
-        save(Snapshot::Latest, &dir, &compat, &serde_json::json!({"tick": 9}), last_net.as_ref(), false).unwrap();
+        save(Snapshot::Latest, &dir, &compat, &serde_json::json!({"tick": 9}), last_net.as_ref(), false, &|| {})
+            .unwrap();
         assert_eq!(best_so_far(&dir), Some(best.clone()));
         // Each snapshot loads its own networks.
         let mut loaded = build(&cfg);

@@ -226,7 +226,8 @@ impl Learner {
             self.log_progress()?;
         }
         ports.say_goodbye(self.counters.tick);
-        self.checkpoint(finished)?;
+        // Nobody is waiting for a keep-alive any more.
+        self.checkpoint(finished, &|| {})?;
         self.trainer = None;
         let summary = self.summary(finished);
         eprintln!(
@@ -318,7 +319,9 @@ impl Learner {
         }
         let every = self.cfg.runtime.checkpoint_every_ticks;
         if every > 0 && self.counters.tick.is_multiple_of(every) {
-            self.checkpoint(false)?;
+            let alive = ports.keep_alive(&self.cfg, self.counters.tick);
+            alive.beat();
+            self.checkpoint(false, &|| alive.beat())?;
         }
         Ok(())
     }
@@ -687,7 +690,8 @@ impl Learner {
         Ok(true)
     }
 
-    fn checkpoint(&mut self, finished: bool) -> Result<()> {
+    /// `beat` keeps the waiting actors from taking a long replay write for a dead learner.
+    fn checkpoint(&mut self, finished: bool, beat: &dyn Fn()) -> Result<()> {
         self.settle()?;
         let t = lock(&self.trainee)?;
         let state = LearnerState { counters: self.counters.clone(), method: t.method.state() };
@@ -698,6 +702,7 @@ impl Learner {
             &state,
             t.method.as_ref(),
             self.cfg.runtime.checkpoint_replay,
+            beat,
         )?;
         drop(t);
         let s = self.summary(finished);
