@@ -65,6 +65,11 @@ pub struct Experiment {
     /// trains clean and is evaluated under every scenario that applies to it.
     #[serde(default)]
     pub train_under_scenarios: bool,
+    /// Why this file no longer trains: it is kept beside its archive as the record of how
+    /// those runs were made, on code or settings that have changed since (`adrl report` on
+    /// the archive still reads them).
+    #[serde(default)]
+    pub superseded: Option<String>,
 }
 
 #[derive(Debug, Clone, Deserialize)]
@@ -74,8 +79,14 @@ pub struct Method {
     /// Views / actor processes (absent: the config's run.actors; DDPG: 1).
     #[serde(default)]
     pub actors: Option<usize>,
+    /// `section.key=value` overrides for this method's runs, after the preset's.
     #[serde(default)]
     pub set: Vec<String>,
+    /// Settings shared between experiment files: `configs/presets/<name>.toml`'s `set`,
+    /// applied before this method's own (one source for, e.g., the ladder's ADRL settings
+    /// that every keypoint table runs).
+    #[serde(default)]
+    pub preset: Option<String>,
     /// A name for this method's `set` (`run.variant`): an ablation or control beside the
     /// method itself, e.g. "eps0.1". It joins the run id and the report's label.
     #[serde(default)]
@@ -98,6 +109,28 @@ pub struct ScenarioSpec {
     /// ... with this many views (absent: any).
     #[serde(default)]
     pub actors: Option<usize>,
+}
+
+/// A preset file (`configs/presets/<name>.toml`): overrides that several experiment
+/// files' methods share.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct Preset {
+    set: Vec<String>,
+}
+
+impl Preset {
+    fn load(repository: &Path, name: &str, experiment: &Path) -> Result<Preset> {
+        let path = repository.join("configs/presets").join(format!("{name}.toml"));
+        let text = std::fs::read_to_string(&path).map_err(|e| {
+            anyhow::anyhow!(
+                "experiment file {}: preset \"{name}\" cannot be read ({}: {e}); name a file of configs/presets/ without .toml",
+                experiment.display(),
+                path.display()
+            )
+        })?;
+        toml::from_str(&text).map_err(|e| anyhow::anyhow!("preset {}: {}", path.display(), e.message().trim()))
+    }
 }
 
 /// One training run of the plan.
@@ -131,6 +164,12 @@ impl Experiment {
             );
         }
         let base = repository_of(path);
+        // A preset's settings come first, so the method's own `set` can change them.
+        for m in &mut e.methods {
+            if let Some(name) = &m.preset {
+                m.set = Preset::load(&base, name, path)?.set.into_iter().chain(std::mem::take(&mut m.set)).collect();
+            }
+        }
         if let Some(c) = &e.config
             && c.is_relative()
         {
@@ -344,7 +383,7 @@ fn missing_evaluations<'a>(dir: &Path, p: &'a PlannedRun) -> Vec<&'a Scenario> {
 fn same_run(dir: &Path, p: &PlannedRun, experiment: &str) -> Result<()> {
     let saved = dir.join("config.toml");
     if saved.exists() {
-        let existing = Config::load(Some(&saved), &[])?;
+        let existing = Config::load_run(dir)?;
         if let Some(key) = existing.learning_difference(&p.config) {
             bail!(
                 "{} holds a run with another config than experiment {experiment} asks for ({key}); use another out_dir or archive, or delete it",
@@ -375,6 +414,13 @@ pub fn run(args: ExperimentArgs) -> Result<()> {
     if args.dry_run {
         print_plan(&exp, &plan);
         return Ok(());
+    }
+    if let Some(why) = &exp.superseded {
+        let archive = exp.archive.as_ref().map_or("its archive".to_string(), |a| a.display().to_string());
+        bail!(
+            "experiment {} is superseded ({why}); it is kept as the record of {archive}: `adrl report` reads it",
+            exp.name
+        );
     }
     // Ctrl-C reaches the training child too (same process group); it writes its final
     // checkpoint. Wait for it, then stop: the next start resumes that run.
@@ -555,6 +601,57 @@ mod tests {
             n += 1;
         }
         assert!(n >= 6, "expected the paper-scale and CPU variants of three experiments, found {n}");
+    }
+
+    #[test]
+    fn every_archived_run_an_experiment_file_plans_is_the_run_its_archive_holds() {
+        // Editing a file (its sets, a preset) must not make it ask for other runs under the
+        // ids its archive already holds: the experiment would stop on them hours in.
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/experiments");
+        let (mut checked, mut differ) = (0, Vec::new());
+        for entry in std::fs::read_dir(&dir).unwrap() {
+            let path = entry.unwrap().path();
+            if path.extension().is_none_or(|x| x != "toml") {
+                continue;
+            }
+            let e = Experiment::load(&path).unwrap();
+            let Some(archive) = e.archive.as_ref().filter(|_| e.superseded.is_none()) else { continue };
+            for p in e.plan().unwrap() {
+                let a = archive.join(&p.run_id);
+                if a.join("config.toml").exists() {
+                    if let Err(err) = same_run(&a, &p, &e.name) {
+                        differ.push(format!("{}: {err:#}", path.display()));
+                    }
+                    checked += 1;
+                }
+            }
+        }
+        assert!(differ.is_empty(), "{} of {checked} archived runs differ:\n{}", differ.len(), differ.join("\n"));
+        assert!(checked >= 20, "only {checked} archived runs found: are results/ and the files' archives in place?");
+    }
+
+    #[test]
+    fn a_preset_comes_before_the_methods_own_settings_and_a_missing_one_is_named() {
+        let repo = std::env::temp_dir().join(format!("adrl-preset-test-{}", std::process::id()));
+        std::fs::create_dir_all(repo.join("configs/presets")).unwrap();
+        std::fs::write(repo.join("Cargo.toml"), "").unwrap();
+        std::fs::write(repo.join("configs/presets/p.toml"), "set = [\"adrl.eps_max=0.1\", \"adrl.eps_min=0.02\"]\n")
+            .unwrap();
+        let file = repo.join("configs/e.toml");
+        let body = |method: &str| {
+            format!(
+                "name = \"p\"\nout_dir = \"runs-p\"\ntasks = [\"hopper-stairs\"]\nseeds = [1]\n\
+                 [[scenarios]]\nenv_noise_var = 0.0\n[[methods]]\nalgo = \"adrl\"\n{method}"
+            )
+        };
+        std::fs::write(&file, body("preset = \"p\"\nset = [\"adrl.eps_max=0.2\"]\n")).unwrap();
+        let plan = Experiment::load(&file).unwrap().plan().unwrap();
+        let a = &plan[0].config.adrl;
+        assert_eq!((a.eps_max, a.eps_min), (0.2, 0.02), "the preset's eps_min, the method's own eps_max");
+        std::fs::write(&file, body("preset = \"q\"\n")).unwrap();
+        let err = format!("{:#}", Experiment::load(&file).unwrap_err());
+        assert!(err.contains("preset \"q\" cannot be read") && err.contains("configs/presets/"), "{err}");
+        std::fs::remove_dir_all(&repo).unwrap();
     }
 
     #[test]

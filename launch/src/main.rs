@@ -117,7 +117,7 @@ enum Command {
 
 /// Config and run id of a child process, from the run folder the supervisor prepared.
 fn run_folder(run_dir: &std::path::Path) -> Result<(Config, String)> {
-    let cfg = Config::load(Some(&run_dir.join("config.toml")), &[])?;
+    let cfg = Config::load_run(run_dir)?;
     let id = run_dir.file_name().and_then(|n| n.to_str()).context("run folder has no name")?.to_string();
     Ok((cfg, id))
 }

@@ -104,7 +104,7 @@ pub fn plot_run(run: &Path, out: &Path) -> Result<Vec<PathBuf>> {
 
     let train: Vec<ProgressLine> = read_lines(&run.join("metrics/train.jsonl"))?;
     let views = train.iter().map(|t| t.attention.len()).max().unwrap_or(0);
-    let names = adrl_common::config::Config::load(Some(&run.join("config.toml")), &[])
+    let names = adrl_common::config::Config::load_run(run)
         .map_or(adrl_common::envs::CAMERA_NAMES, |c| adrl_common::envs::camera_names(c.env.task));
     let attention: Vec<(String, Vec<(f64, f64)>)> = (0..views)
         .map(|v| {

@@ -152,7 +152,7 @@ fn read_results(folder: &Path) -> Result<Vec<EvalResult>> {
 }
 
 pub fn load_run(dir: &Path) -> Result<RunInfo> {
-    let cfg = Config::load(Some(&dir.join("config.toml")), &[])?;
+    let cfg = Config::load_run(dir)?;
     let evals = read_results(&dir.join("eval"))?;
     let episodes = dir.join("metrics/episodes.jsonl");
     let training = if metrics_exist(&episodes) {

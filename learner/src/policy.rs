@@ -29,7 +29,7 @@ impl TrainedPolicy {
                 run_dir.display()
             );
         }
-        let cfg = Config::load(Some(&cfg_path), &[])?;
+        let cfg = Config::load_run(run_dir)?;
         tch::set_num_threads(1);
         let task = MultiViewEnv::new(&cfg, &[])?.shape();
         // Evaluation needs no replay: keep the allocations small.

@@ -252,6 +252,16 @@ impl GlobalStage {
     }
 }
 
+/// Keys added after run folders were written, whose default is not what those runs did:
+/// (key, the value the code behaved as before the key existed). A run's saved config
+/// without the key is read with this value ([`Config::load_run`]), so an archived run is
+/// evaluated, resumed and matched as it ran.
+pub const DEFAULTS_BEFORE_THE_KEY: [(&str, &str); 1] = [
+    // The default became "rectified" on 2026-12-24 (results/car-track/); before the key,
+    // the pedals were shifted.
+    ("env.car_pedals", "\"shifted\""),
+];
+
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct RunConfig {
@@ -413,6 +423,18 @@ impl Config {
             c.runtime.remote_views.clear();
             c.runtime.zenoh_config = None;
             c.runtime.insecure = false;
+            // Car-Track's own rules do nothing on the other tasks: a default changed since
+            // (car_pedals, 2026-12-24) must not make an archived hopper run another run.
+            if c.env.task != Task::CarTrack {
+                let d = EnvConfig::default();
+                c.env.track = d.track;
+                c.env.train_on_test_track = d.train_on_test_track;
+                c.env.car_off_track_reward = d.car_off_track_reward;
+                c.env.car_stall_after_s = d.car_stall_after_s;
+                c.env.car_min_progress_kmh = d.car_min_progress_kmh;
+                c.env.car_pedals = d.car_pedals;
+                c.env.car_observe_stall_clock = d.car_observe_stall_clock;
+            }
             c
         };
         let (a, b) = (normal(self), normal(other));
@@ -981,6 +1003,27 @@ impl Config {
         overridden(doc, overrides, &format!("{origin} with --set"))
     }
 
+    /// A run folder's own `config.toml`, keys it predates read as the run ran
+    /// ([`DEFAULTS_BEFORE_THE_KEY`]); every reader of a run's config goes through here.
+    pub fn load_run(run_dir: &Path) -> Result<Config, ConfigError> {
+        let path = run_dir.join("config.toml");
+        let text = std::fs::read_to_string(&path).map_err(|e| {
+            ConfigError(format!("cannot read {}: {e}; is {} a run folder?", path.display(), run_dir.display()))
+        })?;
+        let origin = path.display().to_string();
+        let mut doc: toml::Table = text
+            .parse()
+            .map_err(|e: toml::de::Error| ConfigError(format!("config {origin}: {}", e.message().trim())))?;
+        for (key, before) in DEFAULTS_BEFORE_THE_KEY {
+            let (section, name) = key.split_once('.').expect("section.key");
+            let value: toml::Value = format!("v = {before}").parse::<toml::Table>().expect("a TOML value")["v"].clone();
+            if let Some(t) = doc.get_mut(section).and_then(|t| t.as_table_mut()) {
+                t.entry(name).or_insert(value);
+            }
+        }
+        Config::from_toml(&toml::to_string(&doc).expect("a parsed table serialises"), &origin)
+    }
+
     /// This config with `key.path=value` overrides (a user's `--set` or an experiment file's
     /// `set` lists) applied on top, checked as a whole; `origin` names them in errors.
     pub fn with_overrides(&self, overrides: &[String], origin: &str) -> Result<Config, ConfigError> {
@@ -1480,6 +1523,38 @@ mod tests {
         b.ddpg.batch_size = 64;
         let d = a.learning_difference(&b).expect("a learning setting differs");
         assert!(d.contains("ddpg") && d.contains("batch_size"), "{d}");
+    }
+
+    #[test]
+    fn a_run_folder_written_before_a_key_is_read_as_it_ran() {
+        let dir = std::env::temp_dir().join(format!("adrl-load-run-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let mut c = Config::default();
+        c.env.task = Task::CarTrack;
+        let without_pedals: String =
+            c.to_toml().lines().filter(|l| !l.starts_with("car_pedals")).map(|l| format!("{l}\n")).collect();
+        std::fs::write(dir.join("config.toml"), &without_pedals).unwrap();
+        assert_eq!(Config::load_run(&dir).unwrap().env.car_pedals, CarPedals::Shifted, "before the key: shifted");
+        assert_eq!(Config::from_toml(&without_pedals, "x").unwrap().env.car_pedals, CarPedals::Rectified);
+        std::fs::write(dir.join("config.toml"), c.to_toml()).unwrap();
+        assert_eq!(Config::load_run(&dir).unwrap().env.car_pedals, c.env.car_pedals, "named: as named");
+        let err = Config::load_run(&dir.join("nothing")).unwrap_err().to_string();
+        assert!(err.contains("is") && err.contains("a run folder?"), "{err}");
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn car_tracks_rules_tell_runs_apart_on_car_track_alone() {
+        let mut a = Config::default();
+        a.env.task = Task::HopperStairs;
+        let mut b = a.clone();
+        b.env.car_pedals = CarPedals::Shifted;
+        b.env.car_stall_after_s += 1.0;
+        assert_eq!(a.learning_difference(&b), None, "a hopper has no pedals");
+        a.env.task = Task::CarTrack;
+        b.env.task = Task::CarTrack;
+        let d = a.learning_difference(&b).expect("a car's pedals change what it learns");
+        assert!(d.contains("car_"), "{d}");
     }
 
     #[test]

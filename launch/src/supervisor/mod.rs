@@ -52,7 +52,8 @@ pub fn prepare_run(args: &TrainArgs) -> Result<(Config, String, PathBuf)> {
                 dir.display()
             );
         }
-        let cfg = Config::load(Some(&cfg_path), &args.overrides)?;
+        let cfg =
+            Config::load_run(dir)?.with_overrides(&args.overrides, &format!("{} with --set", cfg_path.display()))?;
         let run_id = dir.file_name().and_then(|n| n.to_str()).context("run folder has no name")?.to_string();
         return Ok((cfg, run_id, dir.clone()));
     }
