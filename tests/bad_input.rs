@@ -75,6 +75,10 @@ fn eval_report_and_experiment_refuse_bad_input_in_one_line() {
     .unwrap();
     fails_with(&["experiment", file.to_str().unwrap(), "--dry-run"], "set run.actors = 1");
     fails_with(&["experiment", "/nonexistent.toml"], "cannot read experiment file");
+    // A file kept as the record of an archive it can no longer make trains nothing.
+    std::fs::write(&file, "name = \"x\"\nout_dir = \"y\"\ntasks = [\"hopper-stairs\"]\nseeds = [1]\nsuperseded = \"the noise streams changed\"\n[[methods]]\nalgo = \"ddpg\"\n[[scenarios]]\nenv_noise_var = 0.01\n").unwrap();
+    fails_with(&["experiment", file.to_str().unwrap()], "is superseded (the noise streams changed)");
+    assert!(!out.join("y").exists(), "a superseded experiment made a run folder");
 }
 
 #[test]
