@@ -581,15 +581,18 @@ fn train(exp: &Experiment, p: &PlannedRun, at: &Progress, stopped: &dyn Fn() -> 
 mod tests {
     use super::*;
 
+    /// The committed experiment files, `configs/experiments/*.toml`.
+    fn experiment_files() -> Vec<PathBuf> {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/experiments");
+        let files = std::fs::read_dir(&dir).unwrap().map(|e| e.unwrap().path());
+        files.filter(|p| p.extension().is_some_and(|x| x == "toml")).collect()
+    }
+
     #[test]
     fn every_experiment_file_parses_and_plans() {
         let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/experiments");
         let mut n = 0;
-        for entry in std::fs::read_dir(&dir).unwrap() {
-            let path = entry.unwrap().path();
-            if path.extension().is_none_or(|x| x != "toml") {
-                continue;
-            }
+        for path in experiment_files() {
             // Base configs and out_dir are the repository's, wherever this runs from.
             let e = Experiment::load(&path).unwrap_or_else(|err| panic!("{err:#}"));
             assert!(e.out_dir.is_absolute() && e.out_dir.starts_with(dir.join("../..").canonicalize().unwrap()));
@@ -607,13 +610,8 @@ mod tests {
     fn every_archived_run_an_experiment_file_plans_is_the_run_its_archive_holds() {
         // Editing a file (its sets, a preset) must not make it ask for other runs under the
         // ids its archive already holds: the experiment would stop on them hours in.
-        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/experiments");
         let (mut checked, mut differ) = (0, Vec::new());
-        for entry in std::fs::read_dir(&dir).unwrap() {
-            let path = entry.unwrap().path();
-            if path.extension().is_none_or(|x| x != "toml") {
-                continue;
-            }
+        for path in experiment_files() {
             let e = Experiment::load(&path).unwrap();
             let Some(archive) = e.archive.as_ref().filter(|_| e.superseded.is_none()) else { continue };
             for p in e.plan().unwrap() {

@@ -320,7 +320,6 @@ impl Learner {
         let every = self.cfg.runtime.checkpoint_every_ticks;
         if every > 0 && self.counters.tick.is_multiple_of(every) {
             let alive = ports.keep_alive(&self.cfg, self.counters.tick);
-            alive.beat();
             self.checkpoint(false, &|| alive.beat())?;
         }
         Ok(())
@@ -614,7 +613,6 @@ impl Learner {
     /// waiting for the next tick meanwhile, get keep-alives.
     fn evaluate_policy(&mut self, ports: &Ports) -> Result<()> {
         let alive = ports.keep_alive(&self.cfg, self.counters.tick);
-        alive.beat();
         // The step this evaluation was due at: the first tick at or past it may overshoot
         // by a few steps (independent ticks step several worlds), and seeds compare here.
         let due_step = self.next_eval;

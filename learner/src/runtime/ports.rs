@@ -75,13 +75,16 @@ impl Ports {
         }
     }
 
-    /// Keep-alives for a pause between ticks (`KeepAlive::beat` sends them, paced).
+    /// Keep-alives for a pause between ticks: the first goes out now, the others as
+    /// `KeepAlive::beat` is called, paced.
     pub fn keep_alive(&self, cfg: &Config, tick: u64) -> KeepAlive<'_> {
         // A few within the shortest deadline an actor holds us to, and no more than 1/s.
         let deadline =
             Duration::from_millis(cfg.runtime.learner_deadline_ms.min(cfg.runtime.remote_learner_deadline_ms));
         let every = (deadline / 4).min(Duration::from_secs(1));
-        KeepAlive { ports: self, tick, every, last: Cell::new(None) }
+        let alive = KeepAlive { ports: self, tick, every, last: Cell::new(None) };
+        alive.beat();
+        alive
     }
 
     /// Tell everyone to stop, a few times: a restarted actor may be connecting right now.
