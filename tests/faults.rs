@@ -152,7 +152,11 @@ fn a_hung_actor_is_masked_then_accepted_back() {
 fn a_killed_learner_is_restarted_from_its_checkpoint_and_the_actors_rejoin() {
     let run_id = "fault-kill-learner";
     let out = scratch(run_id);
-    let run = LiveRun::start(train_command(2, run_id, &overrides(&out, &["runtime.checkpoint_every_ticks=20"])));
+    let run = LiveRun::start(train_command(
+        2,
+        run_id,
+        &overrides(&out, &["runtime.checkpoint_every_ticks=20", "runtime.checkpoint_replay=true"]),
+    ));
     let (at, _) = run.wait_for("(tick 50)", 0, MINUTE).expect("progress");
     sigkill(learner_pid(&out.join(run_id)));
     let killed = std::time::Instant::now();
@@ -161,6 +165,11 @@ fn a_killed_learner_is_restarted_from_its_checkpoint_and_the_actors_rejoin() {
     let restarted = killed.elapsed().as_secs_f64();
     let (j, resumed) = run.wait_for("learner: resumed", i, MINUTE).unwrap_or_else(|| panic!("{}", run.text()));
     println!("{resumed}");
+    // The replay comes back after the ports open, with keep-alives to the waiting actors.
+    let (j, loaded) = run
+        .wait_for("replay memories loaded", j, MINUTE)
+        .unwrap_or_else(|| panic!("replay not reloaded:\n{}", run.text()));
+    println!("{loaded}");
     run.wait_for("2/2 views live", j, MINUTE).unwrap_or_else(|| panic!("actors did not rejoin:\n{}", run.text()));
     println!(
         "learner SIGKILL: restart begun after {restarted:.2} s, both actors training again after {:.2} s",

@@ -218,10 +218,11 @@ pub fn save_best(run_dir: &Path, compat: &Compatibility, best: &BestPolicy, meth
     save(Snapshot::Best, run_dir, compat, best, method, false, &|| {})
 }
 
-/// A writer that calls `beat` before each write it passes on: the replay memories can take
-/// longer to write than an actor waits in silence, and `beat` sends it a keep-alive.
-struct Beating<'a, W> {
-    inner: W,
+/// A writer (or reader) that calls `beat` before each write (read) it passes on: the
+/// replay memories can take longer to write or read than an actor waits in silence, and
+/// `beat` sends it a keep-alive.
+struct Beating<'a, T> {
+    inner: T,
     beat: &'a dyn Fn(),
 }
 
@@ -233,6 +234,13 @@ impl<W: Write> Write for Beating<'_, W> {
 
     fn flush(&mut self) -> std::io::Result<()> {
         self.inner.flush()
+    }
+}
+
+impl<R: std::io::Read> std::io::Read for Beating<'_, R> {
+    fn read(&mut self, buf: &mut [u8]) -> std::io::Result<usize> {
+        (self.beat)();
+        self.inner.read(buf)
     }
 }
 
@@ -255,14 +263,27 @@ pub fn load<S: for<'de> Deserialize<'de>>(
     method
         .load_checkpoint_tensors(&tensors)
         .map_err(|e| anyhow::anyhow!("checkpoint {}: {e:#}; {fix}", dir.display()))?;
-    if with_replays && dir.join("replay.bin").exists() {
-        let f = std::fs::File::open(dir.join("replay.bin"))?;
-        let r: Vec<Replay> =
-            bincode::serde::decode_from_std_read(&mut std::io::BufReader::new(f), bincode::config::standard())
-                .map_err(|e| anyhow::anyhow!("checkpoint {} is corrupt (replay.bin: {e}); {fix}", dir.display()))?;
-        method.restore_replays(r).map_err(|e| anyhow::anyhow!("checkpoint {}: {e:#}; {fix}", dir.display()))?;
+    if with_replays {
+        load_replays(snapshot, run_dir, method, &|| {})?;
     }
     Ok(state)
+}
+
+/// Load the replay memories saved in `run_dir/<snapshot>` (after `load`), calling `beat`
+/// as it reads: a large replay takes longer to decode than an actor waits in silence.
+/// False when the snapshot holds none (`runtime.checkpoint_replay = false`).
+pub fn load_replays(snapshot: Snapshot, run_dir: &Path, method: &mut dyn Method, beat: &dyn Fn()) -> Result<bool> {
+    let dir = snapshot.dir(run_dir);
+    if !dir.join("replay.bin").exists() {
+        return Ok(false);
+    }
+    let fix = FIX;
+    let f = std::fs::File::open(dir.join("replay.bin"))?;
+    let mut r = std::io::BufReader::new(Beating { inner: f, beat });
+    let replays: Vec<Replay> = bincode::serde::decode_from_std_read(&mut r, bincode::config::standard())
+        .map_err(|e| anyhow::anyhow!("checkpoint {} is corrupt (replay.bin: {e}); {fix}", dir.display()))?;
+    method.restore_replays(replays).map_err(|e| anyhow::anyhow!("checkpoint {}: {e:#}; {fix}", dir.display()))?;
+    Ok(true)
 }
 
 #[cfg(test)]
@@ -323,8 +344,11 @@ mod tests {
             // Fresh networks start from other random weights; loading must make them equal.
             let mut loaded = build(&cfg);
             assert_ne!(all_params(saved.as_ref()), all_params(loaded.as_ref()), "{algo:?}");
-            let state: serde_json::Value = load(Snapshot::Latest, &dir, &compat, loaded.as_mut(), true).unwrap();
+            let state: serde_json::Value = load(Snapshot::Latest, &dir, &compat, loaded.as_mut(), false).unwrap();
             assert_eq!(state["tick"], 7);
+            beats.set(0);
+            assert!(load_replays(Snapshot::Latest, &dir, loaded.as_mut(), &beat).unwrap(), "{algo:?}");
+            assert!(beats.get() > 0, "{algo:?}: reading the replays sent no keep-alive");
             assert_eq!(
                 all_params(saved.as_ref()),
                 all_params(loaded.as_ref()),

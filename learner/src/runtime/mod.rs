@@ -122,7 +122,8 @@ impl Learner {
         let compat = Compatibility::of(cfg, action_dim);
         let mut counters = RunCounters::new(views);
         if resume {
-            let state: LearnerState = checkpoint::load(Snapshot::Latest, run_dir, &compat, method.as_mut(), true)?;
+            // The replay memories come back in `run`, once the actors can be kept waiting.
+            let state: LearnerState = checkpoint::load(Snapshot::Latest, run_dir, &compat, method.as_mut(), false)?;
             counters = state.counters;
             counters.resumed_from_tick = Some(counters.tick);
             method.load_state(state.method)?;
@@ -142,15 +143,6 @@ impl Learner {
                 counters.tick,
                 counters.updates
             );
-            let replays = method.replays();
-            if !replays.is_empty() && replays.iter().all(|r| r.is_empty()) {
-                // Say it: the learning curve shows a pause here otherwise unexplained.
-                eprintln!(
-                    "learner: the checkpoint holds no replay (runtime.checkpoint_replay = false): it refills, and \
-                     updates wait until ddpg.warmup = {} steps are stored again",
-                    cfg.ddpg.warmup
-                );
-            }
         }
         let next_eval = cfg.eval.next_due(counters.env_steps, cfg.run.total_steps);
         let metrics = run_dir.join("metrics");
@@ -201,6 +193,9 @@ impl Learner {
     pub fn run(&mut self, stop: Arc<AtomicBool>) -> Result<Summary> {
         let nparams = lock(&self.trainee)?.method.params_per_worker();
         let mut ports = Ports::open(&self.cfg, &self.run_id, nparams)?;
+        if self.counters.resumed_from_tick.is_some() {
+            self.load_replays(&ports)?;
+        }
         let blobs = lock(&self.trainee)?.method.worker_params();
         ports.publish_params(self.counters.param_version, &blobs)?;
         self.trainer = Some(TrainingThread::spawn(self.trainee.clone(), self.device, self.cfg.net.intra_op_threads())?);
@@ -239,6 +234,26 @@ impl Learner {
             self.run_dir.join("summary.json").display()
         );
         Ok(summary)
+    }
+
+    /// A resumed run's replay memories, read with keep-alives going out: a large replay
+    /// takes longer to decode than an actor waits in silence (`runtime.learner_deadline_ms`).
+    fn load_replays(&mut self, ports: &Ports) -> Result<()> {
+        let alive = ports.keep_alive(&self.cfg, self.counters.tick);
+        let t0 = Instant::now();
+        let method = &mut lock(&self.trainee)?.method;
+        if checkpoint::load_replays(Snapshot::Latest, &self.run_dir, method.as_mut(), &|| alive.beat())? {
+            let steps: usize = method.replays().iter().map(|r| r.len()).sum();
+            eprintln!("learner: replay memories loaded ({steps} transitions, {:.1} s)", t0.elapsed().as_secs_f64());
+        } else if !method.replays().is_empty() {
+            // Say it: the learning curve shows a pause here otherwise unexplained.
+            eprintln!(
+                "learner: the checkpoint holds no replay (runtime.checkpoint_replay = false): it refills, and \
+                 updates wait until ddpg.warmup = {} steps are stored again",
+                self.cfg.ddpg.warmup
+            );
+        }
+        Ok(())
     }
 
     /// Tick until the run should stop. The next tick's control goes out before training,
