@@ -320,10 +320,11 @@ fn late_returns(r: &RunInfo) -> Vec<f64> {
 
 /// Beside the paper's protocol (many episodes of the final policy), what the in-training
 /// evaluations say, per method and training scenario: each seed's late mean (`late_mean`),
-/// their mean and std, the final evaluation, and how saturated its actions were. A
-/// DDPG-family policy's return swings by hundreds between consecutive evaluations, so the
-/// final policy alone is a draw; the late mean is the steadier figure. The reference
-/// policies' return under the table-1 scenario closes each task.
+/// their mean and std, ADRL's minus it with its interval, the final evaluation, and how
+/// saturated its actions were. A DDPG-family policy's return swings by hundreds between
+/// consecutive evaluations, so the final policy alone is a draw; the late mean is the
+/// steadier figure. The reference policies' return under the table-1 scenario closes each
+/// task.
 fn in_training_table(runs: &[RunInfo], references: &[EvalResult], table1_scenario: &str) -> String {
     let mut t = String::new();
     let mut tasks: Vec<Task> = runs.iter().filter(|r| !r.evaluations.is_empty()).map(|r| r.task).collect();
@@ -332,46 +333,40 @@ fn in_training_table(runs: &[RunInfo], references: &[EvalResult], table1_scenari
     for task in tasks {
         let _ = writeln!(
             t,
-            "### {}\n\n| Method | trained under | seeds | late mean per seed | late mean: mean / std | final evaluation: mean / std | actions at a bound, final | evaluation steps |\n|---|---|---|---|---|---|---|---|",
+            "### {}\n\n| Method | trained under | seeds | late mean per seed | late mean: mean / std | ADRL - method, late mean | final evaluation: mean / std | actions at a bound, final | evaluation steps |\n|---|---|---|---|---|---|---|---|---|",
             task.name()
         );
-        for rs in training_groups(runs) {
-            let rs: Vec<&RunInfo> = rs.into_iter().filter(|r| r.task == task && !r.evaluations.is_empty()).collect();
-            if rs.is_empty() {
-                continue;
-            }
-            let windows: Vec<Vec<f64>> = rs.iter().map(|r| late_returns(r)).collect();
-            let late: Vec<f64> = windows.iter().filter_map(|w| late_mean(w)).collect();
-            let finals: Vec<&EvaluationLine> = rs.iter().filter_map(|r| r.evaluations.last()).collect();
-            let fin = mean_std(&finals.iter().map(|e| e.mean_return).collect::<Vec<_>>());
-            let sat = finals.iter().map(|e| e.saturated_actions).sum::<f64>() / finals.len() as f64;
-            let steps = finals.iter().map(|e| e.due_step).max().unwrap_or(0);
-            let counts: Vec<usize> = windows.iter().map(Vec::len).collect();
-            let (fewest, most) = (counts.iter().min().unwrap_or(&0), counts.iter().max().unwrap_or(&0));
-            let window = if fewest == most { format!("{most}") } else { format!("{fewest}-{most}") };
-            let _ = writeln!(
-                t,
-                "| **{}** | {} | {} | {} | {} | {:.1} / {:.1} | {:.0}% | to {steps}, {window} in the late window |",
-                rs[0].label(),
-                rs[0].trained_under_name(),
-                rs.len(),
-                late.iter().map(|x| format!("{x:.1}")).collect::<Vec<_>>().join(", "),
-                if late.is_empty() {
-                    "-".into()
-                } else {
-                    format!("{:.1} / {:.1}", mean_std(&late).0, mean_std(&late).1)
-                },
-                fin.0,
-                fin.1,
-                100.0 * sat
-            );
+        let groups: Vec<Vec<&RunInfo>> = training_groups(runs)
+            .into_iter()
+            .map(|rs| rs.into_iter().filter(|r| r.task == task && !r.evaluations.is_empty()).collect::<Vec<_>>())
+            .filter(|rs| !rs.is_empty())
+            .collect();
+        // Each seed's late-window evaluations: the seeds are the unit of the bootstrap.
+        let windows = |rs: &[&RunInfo]| -> Seeds { rs.iter().map(|r| late_returns(r)).collect() };
+        let adrl_of = |under: &str| {
+            groups.iter().find(|g| g[0].label() == Algo::Adrl.label() && g[0].trained_under_name() == under)
+        };
+        for rs in &groups {
+            let versus = match adrl_of(&rs[0].trained_under_name()) {
+                Some(a) if a[0].label() != rs[0].label() => fmt_difference_to(&windows(a), &windows(rs), 1),
+                _ => "-".to_string(),
+            };
+            t.push_str(&in_training_row(rs, &versus));
         }
         for (label, split) in reference_rows(references, task, |s| s.name() == table1_scenario) {
             let rets: Vec<f64> = split.iter().flat_map(|r| r.episodes.iter().map(|e| e.ret)).collect();
             let (m, sd) = mean_std(&rets);
             let sat = split.first().map_or(0.0, |r| r.saturated_actions);
-            let _ =
-                writeln!(t, "| **{label}** | - | - | - | {m:.1} / {sd:.1} (episodes) | - | {:.0}% | - |", 100.0 * sat);
+            // A fixed policy's episodes are independent draws: each its own unit.
+            let versus = match adrl_of("none") {
+                Some(a) => fmt_difference_to(&windows(a), &rets.iter().map(|&x| vec![x]).collect(), 1),
+                None => "-".to_string(),
+            };
+            let _ = writeln!(
+                t,
+                "| **{label}** | - | - | - | {m:.1} / {sd:.1} (episodes) | {versus} | - | {:.0}% | - |",
+                100.0 * sat
+            );
         }
         let _ = writeln!(t);
     }
@@ -383,9 +378,41 @@ fn in_training_table(runs: &[RunInfo], references: &[EvalResult], table1_scenari
          evaluations during training (`eval.every_steps`): the late mean is the mean return of those due in the \
          last {:.0}% of its environment steps, per seed, then mean / std over seeds; the final evaluation is the \
          last of them. A DDPG-family policy's return swings by hundreds between consecutive evaluations, so the \
-         final policy alone (the paper's protocol, Table 1) is one draw of it. The reference policies' return \
-         under `{table1_scenario}` (mean / std over episodes) closes each task.\n\n{t}",
+         final policy alone (the paper's protocol, Table 1) is one draw of it. `ADRL - method` is ADRL's late \
+         mean minus the row's, trained the same way, with its 95% interval from the hierarchical bootstrap \
+         (seeds, then the evaluations in a seed's late window; `*`: significant at 5%). The reference \
+         policies' return under `{table1_scenario}` (mean / std over episodes) closes each task; against them \
+         ADRL's clean late mean meets their noisy episodes, a floor rather than a like-for-like test.\n\n{t}",
         100.0 * LATE_SHARE
+    )
+}
+
+/// One method's row of `in_training_table`, `versus` its ADRL-minus-method cell.
+fn in_training_row(rs: &[&RunInfo], versus: &str) -> String {
+    let windows: Vec<Vec<f64>> = rs.iter().map(|r| late_returns(r)).collect();
+    let late: Vec<f64> = windows.iter().filter_map(|w| late_mean(w)).collect();
+    let finals: Vec<&EvaluationLine> = rs.iter().filter_map(|r| r.evaluations.last()).collect();
+    let fin = mean_std(&finals.iter().map(|e| e.mean_return).collect::<Vec<_>>());
+    let sat = finals.iter().map(|e| e.saturated_actions).sum::<f64>() / finals.len() as f64;
+    let steps = finals.iter().map(|e| e.due_step).max().unwrap_or(0);
+    let counts: Vec<usize> = windows.iter().map(Vec::len).collect();
+    let (fewest, most) = (counts.iter().min().unwrap_or(&0), counts.iter().max().unwrap_or(&0));
+    let window = if fewest == most { format!("{most}") } else { format!("{fewest}-{most}") };
+    let late_text = if late.is_empty() {
+        "-".into()
+    } else {
+        let (m, sd) = mean_std(&late);
+        format!("{m:.1} / {sd:.1}")
+    };
+    format!(
+        "| **{}** | {} | {} | {} | {late_text} | {versus} | {:.1} / {:.1} | {:.0}% | to {steps}, {window} in the late window |\n",
+        rs[0].label(),
+        rs[0].trained_under_name(),
+        rs.len(),
+        late.iter().map(|x| format!("{x:.1}")).collect::<Vec<_>>().join(", "),
+        fin.0,
+        fin.1,
+        100.0 * sat
     )
 }
 
@@ -1307,11 +1334,18 @@ mod tests {
         // Due at 80, 90, 100 of a 100-step budget: (800 + 900 + 1000) / 3.
         assert_eq!(late_mean(&late_returns(&a)), Some(900.0));
         assert_eq!((late_returns(&a).len(), late_returns(&b).len()), (3, 5));
-        let table = in_training_table(&[a, b], &[], "noise0.01");
+        let mut c = run_info("act-avg-n4-hopper-stairs-s1", None, result(&[4.0], &[2.0]));
+        c.algo = Algo::ActAvg;
+        c.evaluations = (1..=10).map(|k| line(10 * k, 100.0)).collect();
+        let table = in_training_table(&[a, b, c], &[], "noise0.01");
         assert!(
-            table.contains("| **ADRL** | none | 2 | 900.0, 50.0 | 475.0 / 601.0 | 525.0 / 671.8 | 25% | to 100, 3-5 in the late window |"),
+            table.contains("| **ADRL** | none | 2 | 900.0, 50.0 | 475.0 / 601.0 | - | 525.0 / 671.8 | 25% | to 100, 3-5 in the late window |"),
             "{table}"
         );
+        // ADRL minus ACT-AVG over the late windows' evaluations, (2700 + 250) / 8 - 100;
+        // not tested with one seed on a side.
+        assert!(table.contains("| **ACT-AVG** | none | 1 | 100.0 | 100.0 / 0.0 | +268.8 ["), "{table}");
+        assert!(table.contains("] (1 seed) | 100.0 / 0.0 |"), "{table}");
     }
 
     #[test]
