@@ -341,14 +341,15 @@ fn in_training_table(runs: &[RunInfo], references: &[EvalResult], table1_scenari
             .map(|rs| rs.into_iter().filter(|r| r.task == task && !r.evaluations.is_empty()).collect::<Vec<_>>())
             .filter(|rs| !rs.is_empty())
             .collect();
-        // Each seed's late-window evaluations: the seeds are the unit of the bootstrap.
-        let windows = |rs: &[&RunInfo]| -> Seeds { rs.iter().map(|r| late_returns(r)).collect() };
+        // ADRL without a variant, with the most views, trained as the row was.
         let adrl_of = |under: &str| {
-            groups.iter().find(|g| g[0].label() == Algo::Adrl.label() && g[0].trained_under_name() == under)
+            groups
+                .iter()
+                .rfind(|g| g[0].algo == Algo::Adrl && g[0].variant.is_empty() && g[0].trained_under_name() == under)
         };
         for rs in &groups {
             let versus = match adrl_of(&rs[0].trained_under_name()) {
-                Some(a) if a[0].label() != rs[0].label() => fmt_difference_to(&windows(a), &windows(rs), 1),
+                Some(a) if a[0].label() != rs[0].label() => late_difference(a, rs),
                 _ => "-".to_string(),
             };
             t.push_str(&in_training_row(rs, &versus));
@@ -357,10 +358,12 @@ fn in_training_table(runs: &[RunInfo], references: &[EvalResult], table1_scenari
             let rets: Vec<f64> = split.iter().flat_map(|r| r.episodes.iter().map(|e| e.ret)).collect();
             let (m, sd) = mean_std(&rets);
             let sat = split.first().map_or(0.0, |r| r.saturated_actions);
-            // A fixed policy's episodes are independent draws: each its own unit.
-            let versus = match adrl_of("none") {
-                Some(a) => fmt_difference_to(&windows(a), &rets.iter().map(|&x| vec![x]).collect(), 1),
-                None => "-".to_string(),
+            // Against the base setting's references only, and without an interval: a clean
+            // late mean against noisy episodes of a fixed policy is a floor, not a test.
+            let adrl_late = adrl_of("none").map(|a| late_means(a)).filter(|l| !l.is_empty());
+            let versus = match adrl_late {
+                Some(l) if split.iter().all(|r| r.env_overrides.is_empty()) => format!("{:+.1}", mean_std(&l).0 - m),
+                _ => "-".to_string(),
             };
             let _ = writeln!(
                 t,
@@ -379,12 +382,30 @@ fn in_training_table(runs: &[RunInfo], references: &[EvalResult], table1_scenari
          last {:.0}% of its environment steps, per seed, then mean / std over seeds; the final evaluation is the \
          last of them. A DDPG-family policy's return swings by hundreds between consecutive evaluations, so the \
          final policy alone (the paper's protocol, Table 1) is one draw of it. `ADRL - method` is ADRL's late \
-         mean minus the row's, trained the same way, with its 95% interval from the hierarchical bootstrap \
-         (seeds, then the evaluations in a seed's late window; `*`: significant at 5%). The reference \
-         policies' return under `{table1_scenario}` (mean / std over episodes) closes each task; against them \
-         ADRL's clean late mean meets their noisy episodes, a floor rather than a like-for-like test.\n\n{t}",
+         mean minus the row's, trained the same way, with its 95% interval from a bootstrap over seeds (each \
+         seed's late mean one value; `*`: significant at 5%; `(1 seed)`: not tested; `-`: no plain ADRL \
+         row or no late evaluations to compare). The reference policies' return under `{table1_scenario}` \
+         (mean / std over episodes) closes each task; against them ADRL's clean late mean meets noisy \
+         episodes of a fixed policy, a floor rather than a test, so that cell has no interval.\n\n{t}",
         100.0 * LATE_SHARE
     )
+}
+
+/// Each seed's late mean (seeds without late evaluations left out).
+fn late_means(rs: &[&RunInfo]) -> Vec<f64> {
+    rs.iter().filter_map(|r| late_mean(&late_returns(r))).collect()
+}
+
+/// ADRL's late mean minus the method's, with a bootstrap interval over seeds: a seed's
+/// late mean is one value (its evaluations are consecutive policies of one run, not draws
+/// from the method), so the point estimate is the difference of the columns beside it.
+fn late_difference(adrl: &[&RunInfo], method: &[&RunInfo]) -> String {
+    let one_value_per_seed = |rs: &[&RunInfo]| -> Seeds { late_means(rs).into_iter().map(|m| vec![m]).collect() };
+    let (a, b) = (one_value_per_seed(adrl), one_value_per_seed(method));
+    if a.is_empty() || b.is_empty() {
+        return "-".to_string();
+    }
+    fmt_difference_to(&a, &b, 1)
 }
 
 /// One method's row of `in_training_table`, `versus` its ADRL-minus-method cell.
@@ -1342,10 +1363,18 @@ mod tests {
             table.contains("| **ADRL** | none | 2 | 900.0, 50.0 | 475.0 / 601.0 | - | 525.0 / 671.8 | 25% | to 100, 3-5 in the late window |"),
             "{table}"
         );
-        // ADRL minus ACT-AVG over the late windows' evaluations, (2700 + 250) / 8 - 100;
-        // not tested with one seed on a side.
-        assert!(table.contains("| **ACT-AVG** | none | 1 | 100.0 | 100.0 / 0.0 | +268.8 ["), "{table}");
+        // ADRL's late mean minus ACT-AVG's, 475 - 100; not tested with one seed on a side.
+        assert!(table.contains("| **ACT-AVG** | none | 1 | 100.0 | 100.0 / 0.0 | +375.0 ["), "{table}");
         assert!(table.contains("] (1 seed) | 100.0 / 0.0 |"), "{table}");
+        // An ADRL run with no evaluation in its late window has no late mean to compare.
+        let mut early = run_info("adrl-n4-hopper-stairs-s1", None, result(&[4.0], &[2.0]));
+        early.evaluations = (1..=5).map(|k| line(10 * k, 100.0)).collect();
+        let mut c = run_info("act-avg-n4-hopper-stairs-s1", None, result(&[4.0], &[2.0]));
+        c.algo = Algo::ActAvg;
+        c.evaluations = (1..=10).map(|k| line(10 * k, 100.0)).collect();
+        let table = in_training_table(&[early, c], &[], "noise0.01");
+        assert!(table.contains("| **ADRL** | none | 1 |  | - | - | 100.0 / 0.0 |"), "{table}");
+        assert!(table.contains("| **ACT-AVG** | none | 1 | 100.0 | 100.0 / 0.0 | - | 100.0 / 0.0 |"), "{table}");
     }
 
     #[test]

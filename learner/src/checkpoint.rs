@@ -244,15 +244,14 @@ impl<R: std::io::Read> std::io::Read for Beating<'_, R> {
     }
 }
 
-/// Load `run_dir/<snapshot>` into the given (freshly built) method and return the saved
-/// state; every error says what to do. The replay memories, if saved, come back with
-/// `with_replays` (`best/` has none).
+/// Load `run_dir/<snapshot>`'s networks into the given (freshly built) method and return
+/// the saved state; every error says what to do. The replay memories, if saved, come back
+/// with `load_replays` (a resumed learner reads them once its ports are open).
 pub fn load<S: for<'de> Deserialize<'de>>(
     snapshot: Snapshot,
     run_dir: &Path,
     compat: &Compatibility,
     method: &mut dyn Method,
-    with_replays: bool,
 ) -> Result<S> {
     validate_meta(snapshot, run_dir, compat)?;
     let dir = snapshot.dir(run_dir);
@@ -263,9 +262,6 @@ pub fn load<S: for<'de> Deserialize<'de>>(
     method
         .load_checkpoint_tensors(&tensors)
         .map_err(|e| anyhow::anyhow!("checkpoint {}: {e:#}; {fix}", dir.display()))?;
-    if with_replays {
-        load_replays(snapshot, run_dir, method, &|| {})?;
-    }
     Ok(state)
 }
 
@@ -344,7 +340,7 @@ mod tests {
             // Fresh networks start from other random weights; loading must make them equal.
             let mut loaded = build(&cfg);
             assert_ne!(all_params(saved.as_ref()), all_params(loaded.as_ref()), "{algo:?}");
-            let state: serde_json::Value = load(Snapshot::Latest, &dir, &compat, loaded.as_mut(), false).unwrap();
+            let state: serde_json::Value = load(Snapshot::Latest, &dir, &compat, loaded.as_mut()).unwrap();
             assert_eq!(state["tick"], 7);
             beats.set(0);
             assert!(load_replays(Snapshot::Latest, &dir, loaded.as_mut(), &beat).unwrap(), "{algo:?}");
@@ -364,14 +360,15 @@ mod tests {
                 &dir,
                 &Compatibility::of(&other, 3),
                 build(&other).as_mut(),
-                false,
             );
             assert!(err.is_err_and(|e| e.to_string().contains("incompatible config")), "{algo:?}");
             // A kill between the two renames of a save leaves only checkpoint.old: it is
             // found again, not reported as missing.
             std::fs::rename(checkpoint_dir(&dir), dir.join("checkpoint.old")).unwrap();
-            let state: serde_json::Value = load(Snapshot::Latest, &dir, &compat, build(&cfg).as_mut(), true).unwrap();
+            let mut again = build(&cfg);
+            let state: serde_json::Value = load(Snapshot::Latest, &dir, &compat, again.as_mut()).unwrap();
             assert_eq!(state["tick"], 7, "{algo:?}: the interrupted swap lost the checkpoint");
+            assert!(load_replays(Snapshot::Latest, &dir, again.as_mut(), &|| {}).unwrap(), "{algo:?}");
             let _ = std::fs::remove_dir_all(&dir);
         }
     }
@@ -384,7 +381,7 @@ mod tests {
         let _ = std::fs::remove_dir_all(&dir);
         std::fs::create_dir_all(&dir).unwrap();
         assert_eq!(best_so_far(&dir), None);
-        let err = load::<BestPolicy>(Snapshot::Best, &dir, &compat, build(&cfg).as_mut(), false);
+        let err = load::<BestPolicy>(Snapshot::Best, &dir, &compat, build(&cfg).as_mut());
         assert!(err.is_err_and(|e| e.to_string().contains("no best policy")));
         let (best_net, last_net) = (build(&cfg), build(&cfg));
         let best = BestPolicy { env_steps: 5000, episodes: 10, mean_return: 42.0, mean_distance: 3.0 };
@@ -394,7 +391,7 @@ mod tests {
         assert_eq!(best_so_far(&dir), Some(best.clone()));
         // Each snapshot loads its own networks.
         let mut loaded = build(&cfg);
-        let state: BestPolicy = load(Snapshot::Best, &dir, &compat, loaded.as_mut(), false).unwrap();
+        let state: BestPolicy = load(Snapshot::Best, &dir, &compat, loaded.as_mut()).unwrap();
         assert_eq!(state, best);
         assert_eq!(all_params(loaded.as_ref()), all_params(best_net.as_ref()));
         assert_ne!(all_params(loaded.as_ref()), all_params(last_net.as_ref()));

@@ -37,7 +37,7 @@ impl TrainedPolicy {
         build_cfg.ddpg.replay_capacity = build_cfg.ddpg.batch_size.max(2);
         let mut method = algorithms::build(&build_cfg, task, Device::Cpu)?;
         let compat = Compatibility::of(&cfg, task.action_dim);
-        checkpoint::load::<serde_json::Value>(snapshot, run_dir, &compat, method.as_mut(), false)
+        checkpoint::load::<serde_json::Value>(snapshot, run_dir, &compat, method.as_mut())
             .with_context(|| format!("loading the trained networks of {}", run_dir.display()))?;
         Ok(TrainedPolicy { cfg, snapshot, method })
     }

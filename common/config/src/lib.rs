@@ -745,8 +745,9 @@ pub struct RuntimeConfig {
     /// fast run trains its first hundreds of ticks on whichever view started first.
     pub start_wait_ms: u64,
     /// How long an actor waits for the learner before it gives up and exits: long enough
-    /// for a learner restart to load its checkpoint. While the learner evaluates or writes
-    /// the replay memories into a checkpoint it sends keep-alives, so those may take longer.
+    /// for a learner restart to load its networks. While the learner evaluates, or writes
+    /// the replay memories into a checkpoint or reads them back on resume, it sends
+    /// keep-alives, so those may take longer.
     pub learner_deadline_ms: u64,
     /// The same for an actor on another host (`adrl actor --connect`): it has no supervisor
     /// to start it again, so it waits out a learner restart or a partition longer (zenoh

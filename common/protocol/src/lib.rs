@@ -5,7 +5,8 @@
 //! Stepping is driven by the learner, one tick at a time:
 //! 1. learner -> all actors: `Control` (Step with per-worker eps, or the global action in
 //!    lockstep, or one action per actor in the directed stage; Reset with a common seed;
-//!    Shutdown; KeepAlive while the learner evaluates), then a `control` event;
+//!    Shutdown; KeepAlive while the learner evaluates, checkpoints or reads its replay
+//!    back), then a `control` event;
 //! 2. each actor -> learner: one `StepHeader` + payload [frame u8 | features f32 LE], then a
 //!    `steps` event. The reply carries the step just taken (applied action, reward, flags)
 //!    and the new state (frame, x^(w), a^(w) = mu^(w)(s), f_w = Q^(w)(s, a^(w)), eq:critic).

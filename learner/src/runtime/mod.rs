@@ -123,7 +123,7 @@ impl Learner {
         let mut counters = RunCounters::new(views);
         if resume {
             // The replay memories come back in `run`, once the actors can be kept waiting.
-            let state: LearnerState = checkpoint::load(Snapshot::Latest, run_dir, &compat, method.as_mut(), false)?;
+            let state: LearnerState = checkpoint::load(Snapshot::Latest, run_dir, &compat, method.as_mut())?;
             counters = state.counters;
             counters.resumed_from_tick = Some(counters.tick);
             method.load_state(state.method)?;
@@ -242,10 +242,13 @@ impl Learner {
         let alive = ports.keep_alive(&self.cfg, self.counters.tick);
         let t0 = Instant::now();
         let method = &mut lock(&self.trainee)?.method;
+        if method.replays().is_empty() {
+            return Ok(()); // an on-policy method keeps none
+        }
         if checkpoint::load_replays(Snapshot::Latest, &self.run_dir, method.as_mut(), &|| alive.beat())? {
             let steps: usize = method.replays().iter().map(|r| r.len()).sum();
             eprintln!("learner: replay memories loaded ({steps} transitions, {:.1} s)", t0.elapsed().as_secs_f64());
-        } else if !method.replays().is_empty() {
+        } else {
             // Say it: the learning curve shows a pause here otherwise unexplained.
             eprintln!(
                 "learner: the checkpoint holds no replay (runtime.checkpoint_replay = false): it refills, and \

@@ -75,7 +75,8 @@ impl Ports {
         }
     }
 
-    /// Keep-alives for a pause between ticks: the first goes out now, the others as
+    /// Keep-alives for a pause between ticks (or before the first, while a resumed run
+    /// reads its replay back): the first goes out now, the others as
     /// `KeepAlive::beat` is called, paced.
     pub fn keep_alive(&self, cfg: &Config, tick: u64) -> KeepAlive<'_> {
         // A few within the shortest deadline an actor holds us to, and no more than 1/s.
