@@ -28,6 +28,8 @@ use crate::stats::{Seeds, fmt_difference, fmt_difference_to};
 use adrl_learner::evaluation::EvaluationLine;
 use adrl_learner::records::{EpisodeLine, ProgressLine, metrics_exist, read_lines};
 
+mod perturbed_view;
+
 #[derive(clap::Args, Debug)]
 pub struct ReportArgs {
     /// Run folders, or folders that hold run folders (an experiment's output folder).
@@ -69,6 +71,10 @@ pub struct RunInfo {
     pub best_evals: Vec<EvalResult>,
     /// The run's budget, `run.total_steps`.
     pub total_steps: u64,
+    /// `run.seed`.
+    pub seed: u64,
+    /// ADRL's attention while it trained: eq:pool's weights and g, per progress line.
+    pub attention_trace: Vec<perturbed_view::AttentionSample>,
 }
 
 impl RunInfo {
@@ -132,21 +138,24 @@ pub fn find_runs(paths: &[PathBuf]) -> Result<Vec<PathBuf>> {
     Ok(out)
 }
 
+/// The `.json` files in `folder`, sorted by name (none if it is missing).
+fn json_files(folder: &Path) -> Vec<PathBuf> {
+    let Ok(entries) = std::fs::read_dir(folder) else { return Vec::new() };
+    let mut files: Vec<PathBuf> = entries
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.extension().is_some_and(|x| x == "json"))
+        .collect();
+    files.sort();
+    files
+}
+
 /// The evaluation results in `folder` (none if it is missing), by file name.
 fn read_results(folder: &Path) -> Result<Vec<EvalResult>> {
     let mut results = Vec::new();
-    if let Ok(entries) = std::fs::read_dir(folder) {
-        let mut files: Vec<PathBuf> = entries
-            .filter_map(|e| e.ok().map(|e| e.path()))
-            .filter(|p| p.extension().is_some_and(|x| x == "json"))
-            .collect();
-        files.sort();
-        for f in files {
-            let r: EvalResult = serde_json::from_slice(&std::fs::read(&f)?).with_context(|| {
-                format!("{} is not an evaluation result; delete it and rerun adrl eval", f.display())
-            })?;
-            results.push(r);
-        }
+    for f in json_files(folder) {
+        let r: EvalResult = serde_json::from_slice(&std::fs::read(&f)?)
+            .with_context(|| format!("{} is not an evaluation result; delete it and rerun adrl eval", f.display()))?;
+        results.push(r);
     }
     Ok(results)
 }
@@ -178,8 +187,8 @@ pub fn load_run(dir: &Path) -> Result<RunInfo> {
     let trained_under =
         (e.env_noise_var > 0.0 || e.perturbed_view_var > 0.0 || e.irrelevant_views > 0).then_some(trained);
     let train = dir.join("metrics/train.jsonl");
-    let critics =
-        if metrics_exist(&train) { last_critics(&read_lines::<ProgressLine>(&train)?) } else { BTreeMap::new() };
+    let progress: Vec<ProgressLine> = if metrics_exist(&train) { read_lines(&train)? } else { Vec::new() };
+    let critics = last_critics(&progress);
     let eval_lines = dir.join("metrics/eval.jsonl");
     let evaluations = if metrics_exist(&eval_lines) { read_lines(&eval_lines)? } else { Vec::new() };
     Ok(RunInfo {
@@ -198,6 +207,8 @@ pub fn load_run(dir: &Path) -> Result<RunInfo> {
         evaluations,
         best_evals: read_results(&dir.join("eval-best"))?,
         total_steps: cfg.run.total_steps,
+        seed: cfg.run.seed,
+        attention_trace: perturbed_view::attention_trace(&progress, cfg.run.actors),
     })
 }
 
@@ -473,13 +484,7 @@ pub fn find_references(paths: &[PathBuf]) -> Result<Vec<EvalResult>> {
     }
     let mut out = Vec::new();
     for folder in folders {
-        let Ok(entries) = std::fs::read_dir(&folder) else { continue };
-        let mut files: Vec<PathBuf> = entries
-            .filter_map(|e| e.ok().map(|e| e.path()))
-            .filter(|p| p.extension().is_some_and(|x| x == "json"))
-            .collect();
-        files.sort();
-        for f in files {
+        for f in json_files(&folder) {
             let r: EvalResult = serde_json::from_slice(&std::fs::read(&f)?).with_context(|| {
                 format!("{} is not a reference result; delete it and rerun adrl eval --policy", f.display())
             })?;
@@ -611,6 +616,7 @@ pub fn write_report(runs: &[RunInfo], references: &[EvalResult], out: &Path, tab
     md += &table2_section(runs, references, &tasks)?;
     md += &irrelevant_section(&trained_clean, references, &tasks, table1_scenario, out)?;
     md += &attention_section(runs, &tasks)?;
+    md += &perturbed_view::section(runs, &tasks);
     let critics = critics_table(runs, &tasks);
     if !critics.is_empty() {
         writeln!(
@@ -1132,7 +1138,7 @@ mod tests {
     use super::*;
     use crate::eval::Scenario;
 
-    fn result(times: &[f64], dists: &[f64]) -> EvalResult {
+    pub(super) fn result(times: &[f64], dists: &[f64]) -> EvalResult {
         EvalResult {
             run: "r".into(),
             algo: "adrl".into(),
@@ -1196,7 +1202,7 @@ mod tests {
         assert_eq!(best[0].1.time, (1.0, 0.0));
     }
 
-    fn run_info(dir: &str, trained_under: Option<Scenario>, eval: EvalResult) -> RunInfo {
+    pub(super) fn run_info(dir: &str, trained_under: Option<Scenario>, eval: EvalResult) -> RunInfo {
         RunInfo {
             dir: PathBuf::from(dir),
             algo: Algo::Adrl,
@@ -1213,6 +1219,8 @@ mod tests {
             evaluations: Vec::new(),
             best_evals: Vec::new(),
             total_steps: 100,
+            seed: 1,
+            attention_trace: Vec::new(),
         }
     }
 
