@@ -79,35 +79,44 @@ fn updates_wait_for_the_end_of_the_random_steps_and_input_statistics_are_learnt(
 /// exited as if the learner had died, and the supervisor restarted it).
 #[test]
 fn an_evaluation_longer_than_the_learner_deadline_keeps_every_actor() {
-    let name = "eval-keep-alive";
-    let out = scratch(name);
-    let run_id = format!("systest-{name}");
-    let mut overrides = tiny_overrides(&out);
-    overrides.extend(
-        ["runtime.learner_deadline_ms=1000", "eval.every_steps=200", "eval.during_training_episodes=24"]
-            .map(String::from),
-    );
-    let o = run_to_end(train_command(2, &run_id, &overrides));
-    // The supervisor's lines are on stdout, the actors' and the learner's on stderr.
-    let text = format!("{}{}", String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr));
-    assert!(o.status.success(), "training failed:\n{text}");
-    let run_dir = out.join(&run_id);
-    let evals = std::fs::read_to_string(run_dir.join("metrics/eval.jsonl")).unwrap();
-    let longest = evals
-        .lines()
-        .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap()["wall_seconds"].as_f64().unwrap())
-        .fold(0.0, f64::max);
-    // Otherwise the run tests nothing: more episodes would make it so.
-    assert!(longest > 2.0, "the longest evaluation took {longest:.2} s, not past the 1 s deadline twice");
-    assert!(!text.contains("no word from the learner"), "an actor took the evaluation for silence:\n{text}");
-    assert!(!text.contains("; restarting in"), "an actor was restarted mid-run:\n{text}");
-    let s = summary(&run_dir);
-    for (w, a) in s["actors"].as_array().unwrap().iter().enumerate() {
-        assert_eq!((&a["deaths"], &a["joins"]), (&0.into(), &1.into()), "actor {w} left and came back: {a}");
-        assert_eq!(a["stored"], a["received"], "actor {w}: {a}");
-        assert_eq!(a["episode_breaks"], 0, "actor {w}: {a}");
+    // An evaluation's length is its policy's: one that falls at once plays 24 episodes in
+    // under the 2 s this needs, so such a run is tried again with more of them.
+    for episodes in [24, 96] {
+        let name = format!("eval-keep-alive-{episodes}");
+        let out = scratch(&name);
+        let run_id = format!("systest-{name}");
+        let mut overrides = tiny_overrides(&out);
+        overrides.extend([
+            "runtime.learner_deadline_ms=1000".to_string(),
+            "eval.every_steps=200".to_string(),
+            format!("eval.during_training_episodes={episodes}"),
+        ]);
+        let o = run_to_end(train_command(2, &run_id, &overrides));
+        // The supervisor's lines are on stdout, the actors' and the learner's on stderr.
+        let text = format!("{}{}", String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr));
+        assert!(o.status.success(), "training failed:\n{text}");
+        let run_dir = out.join(&run_id);
+        let evals = std::fs::read_to_string(run_dir.join("metrics/eval.jsonl")).unwrap();
+        let longest = evals
+            .lines()
+            .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap()["wall_seconds"].as_f64().unwrap())
+            .fold(0.0, f64::max);
+        if longest <= 2.0 {
+            println!("the longest evaluation of {episodes} episodes took {longest:.2} s: not past the deadline twice");
+            continue;
+        }
+        assert!(!text.contains("no word from the learner"), "an actor took the evaluation for silence:\n{text}");
+        assert!(!text.contains("; restarting in"), "an actor was restarted mid-run:\n{text}");
+        let s = summary(&run_dir);
+        for (w, a) in s["actors"].as_array().unwrap().iter().enumerate() {
+            assert_eq!((&a["deaths"], &a["joins"]), (&0.into(), &1.into()), "actor {w} left and came back: {a}");
+            assert_eq!(a["stored"], a["received"], "actor {w}: {a}");
+            assert_eq!(a["episode_breaks"], 0, "actor {w}: {a}");
+        }
+        println!("longest evaluation {longest:.2} s against runtime.learner_deadline_ms = 1000: no actor left");
+        return;
     }
-    println!("longest evaluation {longest:.2} s against runtime.learner_deadline_ms = 1000: no actor left");
+    panic!("no evaluation took more than 2 s: the run tests nothing");
 }
 
 #[test]
@@ -311,4 +320,47 @@ fn ctrl_c_right_after_start_exits_cleanly_and_leaves_no_shared_memory() {
         assert!(shm_left(name).is_empty(), "{name}: shared memory left: {:?}", shm_left(name));
         assert!(!std::path::Path::new(&out.join(name).join("supervisor.pid")).exists(), "{name}: lock left");
     }
+}
+
+/// `runtime.deterministic`: two runs of one config and seed store the same episodes and
+/// score the same in-training evaluations, to the last bit, past the random warm-up (the
+/// networks' initialisation, the actors' noise, the parameters each tick acts with and
+/// the updates' order all repeat). Without it they part after the warm-up.
+#[test]
+fn a_deterministic_run_repeats_its_episodes_and_evaluations_exactly() {
+    let run = |name: &str| {
+        let out = scratch(name);
+        let mut ov = tiny_overrides(&out);
+        ov.extend(
+            [
+                "runtime.deterministic=true",
+                "exploration.random_steps=100",
+                "eval.every_steps=300",
+                "eval.during_training_episodes=2",
+            ]
+            .map(String::from),
+        );
+        assert!(run_to_end(train_command(4, name, &ov)).status.success(), "{name} failed");
+        let run_dir = out.join(name);
+        let read = |f: &str| std::fs::read_to_string(run_dir.join("metrics").join(f)).unwrap();
+        // Each episode's who, when, return and length; each evaluation's returns.
+        let episodes: Vec<String> = read("episodes.jsonl")
+            .lines()
+            .map(|l| {
+                let e: serde_json::Value = serde_json::from_str(l).unwrap();
+                format!("{} {} {} {}", e["who"], e["env_steps"], e["return"], e["length"])
+            })
+            .collect();
+        let evals: Vec<String> = read("eval.jsonl")
+            .lines()
+            .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap()["returns"].to_string())
+            .collect();
+        (episodes, evals)
+    };
+    let (a, b) = (run("deterministic-a"), run("deterministic-b"));
+    assert!(a.0.len() > 20 && a.1.len() >= 2, "too little to compare: {a:?}");
+    let first_diff = a.0.iter().zip(&b.0).position(|(x, y)| x != y);
+    assert_eq!(first_diff, None, "episodes part at {first_diff:?}:\n{:?}\n{:?}", a.0, b.0);
+    assert_eq!(a.0.len(), b.0.len());
+    assert_eq!(a.1, b.1, "the in-training evaluations differ");
 }

@@ -123,6 +123,11 @@ fn hello_due(joined: bool, silence: Duration, since_hello: Duration) -> bool {
     (!joined || silence > Duration::from_secs(1)) && since_hello > every
 }
 
+/// The seed of actor `id`'s exploration noise when it joins at `tick`.
+fn noise_seed(run_seed: u64, id: usize, tick: u64) -> u64 {
+    run_seed ^ (0xac70_0000 + id as u64) ^ tick.wrapping_mul(0x9e37_79b9_7f4a_7c15)
+}
+
 /// One actor: its environment, its copy of the worker's network, and where it is in its
 /// episode.
 struct Actor {
@@ -133,8 +138,12 @@ struct Actor {
     /// None under central inference: the learner picks this actor's actions.
     net: Option<WorkerNet>,
     param_version: u64,
+    /// Parameters from the learner arrived (before, the network is its own initialisation).
+    has_params: bool,
     out: Outbox,
+    /// Exploration noise, reseeded whenever the actor joins (`noise_seed`).
     noise: StdRng,
+    seed: u64,
     episode: Option<Episode>,
     episodes_started: u64,
     /// The learner addresses us (we are in its expect mask).
@@ -169,8 +178,10 @@ impl Actor {
             dim,
             net,
             param_version: 0,
+            has_params: false,
             out: Outbox { link, id, base, slow_noted: Cell::new(false) },
-            noise: StdRng::seed_from_u64(cfg.run.seed ^ (0xac70_0000 + id as u64) ^ incarnation as u64),
+            noise: StdRng::seed_from_u64(noise_seed(cfg.run.seed, id, 0)),
+            seed: cfg.run.seed,
             episode: None,
             episodes_started: 0,
             joined: false,
@@ -193,6 +204,32 @@ impl Actor {
                 .time(|| net.load_member_params(0, &blob))
                 .with_context(|| format!("actor {id}: parameters version {v}"))?;
             self.param_version = v;
+            self.has_params = true;
+        }
+        Ok(())
+    }
+
+    /// `runtime.deterministic`: wait until the parameters this tick names have arrived
+    /// (they were published just before it, on another channel). Bounded: past the bound it
+    /// acts with what it has, and says so.
+    fn wait_for_params(&mut self, c: &Control) -> Result<()> {
+        const BOUND: std::time::Duration = std::time::Duration::from_secs(2);
+        let behind = |a: &Actor| a.net.is_some() && (!a.has_params || a.param_version < c.param_version);
+        let t0 = std::time::Instant::now();
+        while c.wait_for_params != 0 && behind(self) {
+            if t0.elapsed() > BOUND {
+                eprintln!(
+                    "actor {}: tick {} names parameters version {} and {:.0} s passed without them: acting with version {} (this deterministic run no longer repeats exactly)",
+                    self.id,
+                    c.tick,
+                    c.param_version,
+                    BOUND.as_secs_f64(),
+                    self.param_version
+                );
+                break;
+            }
+            std::thread::sleep(std::time::Duration::from_micros(100));
+            self.load_params()?;
         }
         Ok(())
     }
@@ -220,10 +257,18 @@ impl Actor {
                 }
                 return Ok(None);
             }
-            Order::Reset(_) | Order::Step | Order::NoEpisode => self.joined = true,
+            Order::Reset(_) | Order::Step | Order::NoEpisode => {
+                if !self.joined {
+                    // A stream that depends on the run and when the actor joined, not on
+                    // the process: a run repeats, and a restarted actor draws anew.
+                    self.noise = StdRng::seed_from_u64(noise_seed(self.seed, id, c.tick));
+                }
+                self.joined = true
+            }
         }
         // Pick up parameters published just before this tick.
         self.load_params()?;
+        self.wait_for_params(c)?;
         let mut h = self.out.base;
         h.tick = c.tick;
         h.stage = c.stage;

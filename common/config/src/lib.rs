@@ -761,6 +761,12 @@ pub struct RuntimeConfig {
     /// update's worth of `ddpg.updates_per_tick`); false: each tick waits for the updates
     /// due before it (the update of one tick still overlaps the actors' next step).
     pub overlap_updates: bool,
+    /// Runs that repeat exactly: a fixed `run.seed` gives the same episodes, updates and
+    /// evaluations, run after run. The ticks wait for the updates due before them (as
+    /// `overlap_updates = false`), parameters go out before the tick that uses them and
+    /// the actors wait for them, at some cost in speed. An actor that misses its deadline
+    /// (masked) or restarts still changes the run.
+    pub deterministic: bool,
     /// Endpoint (`tcp/HOST:PORT`, or `tls/HOST:PORT` encrypted) the learner listens on for
     /// actors on other hosts, over zenoh; absent = no port is opened (all actors local,
     /// over iceoryx2).
@@ -937,6 +943,7 @@ impl Default for RuntimeConfig {
             checkpoint_every_ticks: 10_000,
             checkpoint_replay: false,
             overlap_updates: true,
+            deterministic: false,
             listen: None,
             tls_certificate: None,
             tls_private_key: None,

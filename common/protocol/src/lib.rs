@@ -32,7 +32,7 @@ pub mod transport;
 pub use transport::{ActorTransport, LearnerTransport, Received, Via};
 
 /// Bumped whenever a layout below changes; both sides reject other versions.
-pub const PROTOCOL_VERSION: u32 = 5;
+pub const PROTOCOL_VERSION: u32 = 6;
 /// Largest action dimension of any task (Ant-Maze: 8).
 pub const MAX_ACTION: usize = 8;
 /// Publishers on the steps service: every actor, a restarted actor whose dead predecessor
@@ -107,6 +107,11 @@ pub struct Control {
     /// Independent stage: actors (bit w) that act uniformly at random this tick instead of
     /// mu(s) + eps N(0, 1) (the `exploration.random_steps` warm-up).
     pub random_mask: u32,
+    /// `runtime.deterministic` (1): the actors act on this tick with parameters of version
+    /// `param_version`, published before it; an actor that has none or older ones waits for
+    /// them. 0: with whichever they have.
+    pub wait_for_params: u32,
+    pub param_version: u64,
     /// Wall-clock time of the send (ns since the epoch): the actors, idle while they wait
     /// for it, measure the learner -> actor latency.
     pub sent_at_ns: u64,

@@ -11,6 +11,7 @@ use std::time::Duration;
 use anyhow::{Result, anyhow};
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
+use iceoryx2::port::update_connections::UpdateConnections;
 use iceoryx2::prelude::{Node, ipc};
 
 use super::{
@@ -152,8 +153,19 @@ impl LearnerTransport for LocalLearnerEnds {
     }
 
     fn drain(&mut self, accept: &mut dyn FnMut(Received<'_>)) -> Result<()> {
+        let mut hello = false;
         while let Some(sample) = self.steps.receive().map_err(|e| anyhow!("iceoryx2: receive: {e:?}"))? {
+            hello |= sample.user_header().flags & super::flags::HELLO != 0;
             accept(Received::Step(*sample.user_header(), sample.payload()));
+        }
+        if hello {
+            // A publisher hands its history (the newest blob) to a subscriber that came
+            // after it only when it looks for new connections: without this an actor that
+            // started after the learner acts with its own initialisation until the next
+            // broadcast.
+            for (_, p) in &self.params {
+                p.update_connections().map_err(|e| anyhow!("iceoryx2: parameters to a new actor: {e:?}"))?;
+            }
         }
         Ok(())
     }

@@ -60,8 +60,11 @@ pub struct Learner {
     steady: Option<Steady>,
     /// Ticks since the last update was handed to the training thread.
     untrained_ticks: u64,
-    /// Parameter blobs of a finished update, broadcast at the end of the tick.
+    /// Parameter blobs of a finished update, broadcast at the end of the tick (before the
+    /// next control with `runtime.deterministic`).
     blobs_due: Option<Vec<(usize, Vec<f32>)>>,
+    /// The version of the parameters broadcast last.
+    published_version: u64,
     /// The method's schedule as of its last `after_tick` (read while an update runs).
     schedule_done: bool,
     position: Option<crate::schedule::SchedulePosition>,
@@ -118,6 +121,9 @@ impl Learner {
         let views = cfg.run.actors;
         let task = MultiViewEnv::new(cfg, &[])?.shape();
         let action_dim = task.action_dim;
+        // libtorch seeds its generator from the OS: without this, one seed's runs start
+        // from different networks (a resumed run loads its own).
+        tch::manual_seed((cfg.run.seed ^ 0x1ea2_17e7) as i64);
         let mut method = algorithms::build(cfg, task, device)?;
         let compat = Compatibility::of(cfg, action_dim);
         let mut counters = RunCounters::new(views);
@@ -167,6 +173,7 @@ impl Learner {
             steady: None,
             untrained_ticks: 0,
             blobs_due: None,
+            published_version: 0,
             diag_rng: StdRng::seed_from_u64(cfg.run.seed ^ 0xd1a9),
             window: ProgressWindow::new(counters.tick, counters.updates),
             counters,
@@ -196,8 +203,8 @@ impl Learner {
         if self.counters.resumed_from_tick.is_some() {
             self.load_replays(&ports)?;
         }
-        let blobs = lock(&self.trainee)?.method.worker_params();
-        ports.publish_params(self.counters.param_version, &blobs)?;
+        self.blobs_due = Some(lock(&self.trainee)?.method.worker_params());
+        self.publish_due(&ports)?;
         self.trainer = Some(TrainingThread::spawn(self.trainee.clone(), self.device, self.cfg.net.intra_op_threads())?);
         eprintln!(
             "learner: run {} | {} | {} actors on {} | {} params per worker | {}",
@@ -289,8 +296,8 @@ impl Learner {
             if !self.should_stop(stop) {
                 self.poll(ports, Duration::ZERO, None)?;
                 inflight = self.next_control()?;
-                if let Some(c) = &inflight {
-                    ports.send(c);
+                if let Some(c) = inflight.as_mut() {
+                    self.send_control(ports, c)?;
                 }
             }
             self.after_tick(ports)?;
@@ -311,7 +318,7 @@ impl Learner {
             self.poll(ports, Duration::from_millis(20), None)?;
             return Ok(None);
         }
-        let Some(c) = self.next_control()? else {
+        let Some(mut c) = self.next_control()? else {
             if last_wait_note.elapsed() > Duration::from_secs(2) {
                 eprintln!("learner: waiting for actors to say hello (none live)");
                 *last_wait_note = Instant::now();
@@ -319,15 +326,39 @@ impl Learner {
             self.poll(ports, Duration::from_millis(100), None)?;
             return Ok(None);
         };
-        ports.send(&c);
+        self.send_control(ports, &mut c)?;
         Ok(Some(c))
+    }
+
+    /// Send a tick's control. `runtime.deterministic`: the parameters due go out first and
+    /// the control names their version, so that every actor acts with them whatever the
+    /// two messages' order of arrival.
+    fn send_control(&mut self, ports: &Ports, c: &mut Control) -> Result<()> {
+        if self.cfg.runtime.deterministic {
+            self.publish_due(ports)?;
+            c.wait_for_params = 1;
+            c.param_version = self.published_version;
+        }
+        ports.send(c);
+        Ok(())
+    }
+
+    /// Broadcast the parameters of a finished update, if any.
+    fn publish_due(&mut self, ports: &Ports) -> Result<()> {
+        if let Some(blobs) = self.blobs_due.take() {
+            ports.publish_params(self.counters.param_version, &blobs)?;
+            self.published_version = self.counters.param_version;
+        }
+        Ok(())
     }
 
     /// After a tick is stored: training, parameters, progress, evaluation, checkpoint.
     fn after_tick(&mut self, ports: &Ports) -> Result<()> {
         self.train()?;
-        if let Some(blobs) = self.blobs_due.take() {
-            ports.publish_params(self.counters.param_version, &blobs)?;
+        // Deterministic runs send them with the next control: now, while the actors step,
+        // some would pick them up for this tick and some would not.
+        if !self.cfg.runtime.deterministic {
+            self.publish_due(ports)?;
         }
         if self.counters.tick.is_multiple_of(self.cfg.run.log_every) {
             self.log_progress()?;
@@ -607,7 +638,9 @@ impl Learner {
         let t = lock(&self.trainee)?;
         self.steady = match (t.method.stage(), t.method.steady_until()) {
             (Stage::Independent, Some(until))
-                if self.cfg.runtime.overlap_updates && self.counters.env_steps < until =>
+                if self.cfg.runtime.overlap_updates
+                    && !self.cfg.runtime.deterministic
+                    && self.counters.env_steps < until =>
             {
                 Some(Steady { until, eps: exploration_levels(t.method.as_ref(), self.views) })
             }
