@@ -6,7 +6,7 @@
 //!   does), and in raw seconds and metres;
 //! - Table 2: ADRL vs ACT-AVG and DDPG under noise scenarios (sigma_E^2, sigma_P^2, N_w), normalised
 //!   the same way over the table's rows;
-//! - irrelevant views: ADRL's evaluation return (with its 95% interval) with 0..3 cameras
+//! - irrelevant views: each multi-view method's evaluation return (with its 95% interval) with 0..3 cameras
 //!   turned away;
 //! - training curves: average episode return against environment steps, mean over seeds.
 //!
@@ -879,17 +879,20 @@ fn irrelevant_section(
     };
     let mut series: Vec<IrrelevantSeries> = Vec::new();
     for &task in tasks {
-        // One series per view count: N_w = 1 and N_w = 4 runs do not average together.
-        // k irrelevant views -> one group of episodes per seed.
-        let mut by_n: BTreeMap<usize, BTreeMap<usize, Vec<&Vec<EpisodeResult>>>> = BTreeMap::new();
-        for r in trained_clean.iter().filter(|r| r.task == task && r.algo == Algo::Adrl && r.variant.is_empty()) {
+        // One series per method and view count (N_w = 1 and N_w = 4 runs do not average
+        // together), in the paper's order: k irrelevant views -> one group of episodes per seed.
+        let mut by_method: BTreeMap<(usize, usize), (String, ByK<'_>)> = BTreeMap::new();
+        for r in trained_clean.iter().filter(|r| r.task == task && r.variant.is_empty()) {
             for e in r.evals.iter().filter(|e| table1_with_irrelevant(&e.scenario)) {
-                by_n.entry(r.actors).or_default().entry(e.scenario.irrelevant_views).or_default().push(&e.episodes);
+                let (_, by_k) = by_method
+                    .entry(method_key(r.algo, r.actors))
+                    .or_insert_with(|| (method_label(r.algo, r.actors), BTreeMap::new()));
+                by_k.entry(e.scenario.irrelevant_views).or_default().push(&e.episodes);
             }
         }
         let refs = reference_rows(references, task, |s| s.name() == table1_scenario);
-        for (n, by_k) in by_n.iter().filter(|(_, by_k)| by_k.len() >= 2) {
-            series.push(irrelevant_table(&mut iv, task, *n, by_k, &refs)?);
+        for (label, by_k) in by_method.values().filter(|(_, by_k)| by_k.len() >= 2) {
+            series.push(irrelevant_table(&mut iv, task, label, by_k, &refs)?);
         }
     }
     if !series.is_empty() {
@@ -897,7 +900,7 @@ fn irrelevant_section(
         let (lines, intervals): (Vec<_>, Vec<_>) = series.into_iter().map(|(n, s, i)| ((n, s), i)).unzip();
         crate::plot::line_chart_xy(
             &path,
-            "ADRL: evaluation return with irrelevant views",
+            "Evaluation return with irrelevant views",
             "irrelevant views",
             "mean return",
             &lines,
@@ -909,28 +912,33 @@ fn irrelevant_section(
         return Ok(iv);
     }
     Ok(format!(
-        "## Irrelevant views: ADRL evaluated with cameras turned away\n\nADRL trained with all its cameras, \
-         evaluated with the last k of them turned away from the robot (on Car-Track, fixed roadside cameras that see the car only as it passes): the return (mean / std over episodes, \
-         95% CI over seeds x episodes), its change against k = 0, time and distance before termination, and \
-         the paper's average reward per step.\n\n{iv}\n"
+        "## Irrelevant views: the methods evaluated with cameras turned away\n\nEach method trained with all \
+         its cameras (the paper shows ADRL alone), evaluated with the last k of them turned away from the robot \
+         (on Car-Track, fixed roadside cameras that see the car only as it passes): the return (mean / std over \
+         episodes, 95% CI over seeds x episodes), its change against k = 0 with the interval of that \
+         difference (`*`: significant at 5%), time and distance before termination, and the paper's average \
+         reward per step.\n\n{iv}\n"
     ))
 }
 
-/// The irrelevant-views table of ADRL with `n` views on `task` (k -> each seed's episodes),
-/// against the reference policies; its figure series.
+/// Irrelevant views k -> the episodes of each seed's evaluation.
+type ByK<'a> = BTreeMap<usize, Vec<&'a Vec<EpisodeResult>>>;
+
+/// The irrelevant-views table of one method (`label`) on `task`, against the reference
+/// policies; its figure series.
 fn irrelevant_table(
     iv: &mut String,
     task: Task,
-    n: usize,
-    by_k: &BTreeMap<usize, Vec<&Vec<EpisodeResult>>>,
+    label: &str,
+    by_k: &ByK<'_>,
     refs: &[(String, Vec<EvalResult>)],
 ) -> Result<IrrelevantSeries> {
-    writeln!(iv, "### {}, {}\n", task.name(), method_label(Algo::Adrl, n))?;
+    writeln!(iv, "### {}, {label}\n", task.name())?;
     writeln!(
         iv,
-        "| irrelevant views | return [95% CI] | change vs 0 | time (s) | distance (m) | reward per step | seeds |"
+        "| irrelevant views | return [95% CI] | change vs 0 | k - 0 [95% CI] | time (s) | distance (m) | reward per step | seeds |"
     )?;
-    writeln!(iv, "|---|---|---|---|---|---|---|")?;
+    writeln!(iv, "|---|---|---|---|---|---|---|---|")?;
     let seeds_of = |k: &usize, f: fn(&EpisodeResult) -> f64| -> Seeds {
         by_k[k].iter().map(|eps| eps.iter().map(f).collect()).collect()
     };
@@ -941,10 +949,14 @@ fn irrelevant_table(
         let (m, sd) = mean_std(&all(&ret));
         let (lo, hi) = crate::stats::mean_ci(&ret);
         let change = base.map(|b| format!("{:+.0}%", 100.0 * (m - b) / b.abs().max(1e-9))).unwrap_or("-".into());
+        let versus = match (k, by_k.contains_key(&0)) {
+            (1.., true) => fmt_difference_to(&ret, &seeds_of(&0, |e| e.ret), 1),
+            _ => "-".to_string(),
+        };
         let per_step = mean_std(&all(&seeds_of(k, |e| e.ret / e.length.max(1) as f64)));
         writeln!(
             iv,
-            "| {k} | {m:.1} / {sd:.1} [{lo:.1}, {hi:.1}] | {change} | {} | {} | {:.3} / {:.3} | {} |",
+            "| {k} | {m:.1} / {sd:.1} [{lo:.1}, {hi:.1}] | {change} | {versus} | {} | {} | {:.3} / {:.3} | {} |",
             pair(mean_std(&all(&seeds_of(k, |e| e.time)))),
             pair(mean_std(&all(&seeds_of(k, |e| e.distance)))),
             per_step.0,
@@ -966,7 +978,7 @@ fn irrelevant_table(
     }
     writeln!(iv)?;
     Ok((
-        format!("{} {}, mean and 95% interval", task.name(), method_label(Algo::Adrl, n)),
+        format!("{} {label}, mean and 95% interval", task.name()),
         by_k.keys().map(|k| (*k as f64, mean_std(&all(&seeds_of(k, |e| e.ret))).0)).collect(),
         by_k.keys().map(|k| crate::stats::mean_ci(&seeds_of(k, |e| e.ret))).collect(),
     ))
@@ -1383,6 +1395,38 @@ mod tests {
         let table = in_training_table(&[early, c], &[], "noise0.01");
         assert!(table.contains("| **ADRL** | none | 1 |  | - | - | 100.0 / 0.0 |"), "{table}");
         assert!(table.contains("| **ACT-AVG** | none | 1 | 100.0 | 100.0 / 0.0 | - | 100.0 / 0.0 |"), "{table}");
+    }
+
+    #[test]
+    fn every_method_with_turned_away_cameras_gets_its_irrelevant_views_table() {
+        let with_k = |name: &str, algo: Algo, seed: u64, rets: [f64; 2]| {
+            let mut r = run_info(name, None, result(&[rets[0] / 10.0; 4], &[1.0; 4]));
+            r.algo = algo;
+            r.seed = seed;
+            let mut away = result(&[rets[1] / 10.0; 4], &[0.5; 4]);
+            away.scenario.irrelevant_views = 1;
+            r.evals.push(away);
+            r
+        };
+        let runs = [
+            with_k("adrl-n4-hopper-stairs-s1", Algo::Adrl, 1, [100.0, 50.0]),
+            with_k("adrl-n4-hopper-stairs-s2", Algo::Adrl, 2, [110.0, 60.0]),
+            with_k("act-avg-n4-hopper-stairs-s1", Algo::ActAvg, 1, [200.0, 200.0]),
+        ];
+        let refs: Vec<&RunInfo> = runs.iter().collect();
+        let out = std::env::temp_dir().join(format!("adrl-report-irrelevant-test-{}", std::process::id()));
+        std::fs::create_dir_all(&out).unwrap();
+        let md = irrelevant_section(&refs, &[], &[Task::HopperStairs], "noise0.01", &out).unwrap();
+        let _ = std::fs::remove_dir_all(&out);
+        // ADRL first (the paper's order), then ACT-AVG, each with its own runs only.
+        let (adrl, act) =
+            (md.find("### hopper-stairs, ADRL\n").unwrap(), md.find("### hopper-stairs, ACT-AVG\n").unwrap());
+        assert!(adrl < act, "{md}");
+        // k = 1 against k = 0: -50 for ADRL, two seeds that agree, so significant.
+        assert!(md[adrl..act].contains("| 1 | 55.0 / 5.3 [") && md[adrl..act].contains("| -48% | -50.0 ["), "{md}");
+        assert!(md[adrl..act].contains("]* |"), "{md}");
+        // ACT-AVG loses nothing, and one seed is not a test.
+        assert!(md[act..].contains("| +0% | +0.0 [+0.0, +0.0] (1 seed) |"), "{md}");
     }
 
     #[test]
