@@ -864,7 +864,8 @@ fn table2_task(t2: &mut String, task: Task, rows: &[Table2Row]) -> Result<()> {
 /// 95% intervals.
 type IrrelevantSeries = (String, Vec<(f64, f64)>, Vec<(f64, f64)>);
 
-/// ADRL evaluated with cameras turned away (empty without such evaluations), and its figure.
+/// Each multi-view method evaluated with cameras turned away (empty without such
+/// evaluations), and its figure.
 fn irrelevant_section(
     trained_clean: &[&RunInfo],
     references: &[EvalResult],

@@ -10,6 +10,12 @@ use adrl_common::config::{Algo, Task};
 use adrl_learner::records::ProgressLine;
 
 use super::RunInfo;
+use crate::eval::mean_std;
+
+/// The mean of `xs`, None when empty.
+fn mean(xs: &[f64]) -> Option<f64> {
+    (!xs.is_empty()).then(|| mean_std(xs).0)
+}
 
 /// One progress line's eq:pool weights (mean over its window's lockstep steps) and g.
 #[derive(Debug, Clone, PartialEq)]
@@ -47,7 +53,7 @@ fn weight_over_training(r: &RunInfo, v: usize) -> Vec<Option<f64>> {
                 .filter(|s| s.env_steps > k * part && s.env_steps <= (k + 1) * part)
                 .map(|s| s.p[v])
                 .collect();
-            (!ws.is_empty()).then(|| ws.iter().sum::<f64>() / ws.len() as f64)
+            mean(&ws)
         })
         .collect()
 }
@@ -65,16 +71,15 @@ fn weight_in_evaluation(r: &RunInfo, v: usize, perturbed: bool) -> Option<f64> {
         })
         .map(|e| e.attention[v])
         .collect();
-    (!ws.is_empty()).then(|| ws.iter().sum::<f64>() / ws.len() as f64)
+    mean(&ws)
 }
 
 /// "g_v / mean g of the others" at the run's last line with g.
 fn g_text(r: &RunInfo, v: usize) -> String {
-    match r.attention_trace.iter().rev().find(|s| s.g.len() > v) {
-        Some(s) => {
-            let others: Vec<f64> = (0..s.g.len()).filter(|&w| w != v).map(|w| s.g[w]).collect();
-            format!("{:.3} / {:.3}", s.g[v], others.iter().sum::<f64>() / others.len().max(1) as f64)
-        }
+    let Some(s) = r.attention_trace.iter().rev().find(|s| s.g.len() > v) else { return "-".to_string() };
+    let others: Vec<f64> = (0..s.g.len()).filter(|&w| w != v).map(|w| s.g[w]).collect();
+    match mean(&others) {
+        Some(m) => format!("{:.3} / {m:.3}", s.g[v]),
         None => "-".to_string(),
     }
 }
@@ -83,10 +88,8 @@ fn g_text(r: &RunInfo, v: usize) -> String {
 fn critic_text(r: &RunInfo, v: usize) -> String {
     let ratio = |w: usize| r.critics.get(&format!("worker{w}")).map(|(q, ret)| q / ret).filter(|x| x.is_finite());
     let others: Vec<f64> = (0..r.actors).filter(|&w| w != v).filter_map(ratio).collect();
-    match ratio(v) {
-        Some(own) if !others.is_empty() => {
-            format!("{own:.1} / {:.1}", others.iter().sum::<f64>() / others.len() as f64)
-        }
+    match (ratio(v), mean(&others)) {
+        (Some(own), Some(m)) => format!("{own:.1} / {m:.1}"),
         _ => "-".to_string(),
     }
 }
@@ -99,9 +102,9 @@ fn fmt_weight(w: Option<f64>) -> String {
     w.map_or("-".to_string(), |x| format!("{x:.3}"))
 }
 
-/// One row: a run trained with camera `v` perturbed, and its clean twin (same seed, method
-/// and variant) if there is one.
-fn row(r: &RunInfo, v: usize, clean: Option<&RunInfo>) -> String {
+/// One row: a run trained with camera `v` (named `camera`) perturbed, and its clean twin
+/// (same seed, method and variant) if there is one.
+fn row(r: &RunInfo, v: usize, camera: &str, clean: Option<&RunInfo>) -> String {
     let name = r.dir.file_name().unwrap_or_default().to_string_lossy();
     let (clean_training, clean_eval) = match clean {
         Some(c) => (
@@ -115,7 +118,7 @@ fn row(r: &RunInfo, v: usize, clean: Option<&RunInfo>) -> String {
         None => ("-".to_string(), "-".to_string()),
     };
     format!(
-        "| {name} | {} | {} | {} | {clean_training} | {clean_eval} | {} | {} |\n",
+        "| {camera} | {name} | {} | {} | {} | {clean_training} | {clean_eval} | {} | {} |\n",
         r.seed,
         fmt_weights(&weight_over_training(r, v)),
         fmt_weight(weight_in_evaluation(r, v, true)),
@@ -146,11 +149,8 @@ pub fn section(runs: &[RunInfo], tasks: &[Task]) -> String {
                         && c.seed == r.seed
                         && c.trained_under.is_none()
                 });
-                (v, row(r, v, clean))
-            })
-            .map(|(v, text)| {
                 let camera = adrl_common::envs::camera_names(task).get(v).copied().unwrap_or("?");
-                text.replacen("| ", &format!("| {camera} | "), 1)
+                row(r, v, camera, clean)
             })
             .collect();
         if rows.is_empty() {
