@@ -14,6 +14,8 @@ use serde::Deserialize;
 
 use crate::eval::{self, EvalResult, Scenario};
 
+mod pace;
+
 #[derive(clap::Args, Debug)]
 pub struct ExperimentArgs {
     /// The experiment file (configs/experiments/*.toml).
@@ -410,7 +412,13 @@ pub fn run(args: ExperimentArgs) -> Result<()> {
     exp.keep_seeds(&args.seeds)?;
     let plan = exp.plan()?;
     let evals: usize = plan.iter().map(|p| p.scenarios.len()).sum();
-    println!("[experiment] {}: {} runs, {evals} evaluations; runs in {}", exp.name, plan.len(), exp.out_dir.display());
+    println!(
+        "[experiment] {}: {} runs, {evals} evaluations; runs in {}; {}",
+        exp.name,
+        plan.len(),
+        exp.out_dir.display(),
+        time_left(&exp, &plan)
+    );
     if args.dry_run {
         print_plan(&exp, &plan);
         return Ok(());
@@ -436,7 +444,9 @@ pub fn run(args: ExperimentArgs) -> Result<()> {
         if stopped() {
             bail!("experiment {} stopped by Ctrl-C after {i} runs; start it again to go on", exp.name);
         }
-        let at = Progress { index: i, of: plan.len(), since: t0 };
+        // Timed only where it is printed: before a training.
+        let left = needs_training(&exp, p).then(|| time_left(&exp, &plan[i..]));
+        let at = Progress { index: i, of: plan.len(), since: t0, left };
         results.push(run_one(&exp, p, &at, &stopped)?);
     }
     let runs: Vec<crate::report::RunInfo> =
@@ -469,6 +479,25 @@ struct Progress {
     index: usize,
     of: usize,
     since: std::time::Instant,
+    /// The training of this run and the rest, if this run is to be trained.
+    left: Option<pace::TimeLeft>,
+}
+
+/// The training `plan` still needs, timed by the finished runs in the experiment's folder
+/// and archive.
+fn time_left(exp: &Experiment, plan: &[PlannedRun]) -> pace::TimeLeft {
+    let mut folders = vec![exp.out_dir.as_path()];
+    folders.extend(exp.archive.as_deref());
+    let to_train = plan.iter().filter(|p| needs_training(exp, p)).map(|p| &p.config);
+    pace::Pace::measure(&folders).time_left(to_train)
+}
+
+/// Whether `run_one` will train `p`: it is neither finished in its folder nor wholly in
+/// the archive.
+fn needs_training(exp: &Experiment, p: &PlannedRun) -> bool {
+    let archived = || exp.archive.as_ref().is_some_and(|a| archive::holds_all(&a.join(&p.run_id), p));
+    let only_in_archive = !p.dir.exists() && archived();
+    !(finished(&p.dir) || only_in_archive)
 }
 
 /// One planned run, trained (or resumed) and evaluated unless its folder or the archive
@@ -541,12 +570,13 @@ fn train(exp: &Experiment, p: &PlannedRun, at: &Progress, stopped: &dyn Fn() -> 
     // A new run is handed its whole config as a file, removed once the run has its own.
     let planned = exp.out_dir.join(format!(".{}.planned.toml", p.run_id));
     println!(
-        "[experiment] {}/{} {} {} ({:.0} s so far)",
+        "[experiment] {}/{} {} {} ({:.0} s so far{})",
         at.index + 1,
         at.of,
         if resume { "resume" } else { "train" },
         p.run_id,
-        at.since.elapsed().as_secs_f64()
+        at.since.elapsed().as_secs_f64(),
+        at.left.as_ref().map_or(String::new(), |l| format!("; {l}"))
     );
     if resume {
         cmd.arg("--resume").arg(&p.dir);
