@@ -112,6 +112,9 @@ fn an_experiment_trains_evaluates_reports_and_reuses_its_runs() {
     let stdout = String::from_utf8_lossy(&o.stdout).to_string();
     assert!(o.status.success(), "{stdout}\n{}", String::from_utf8_lossy(&o.stderr));
     assert!(stdout.contains("4 runs, 6 evaluations"), "{stdout}");
+    // Seed 2's runs are timed by seed 1's, finished before them.
+    assert!(stdout.contains("4 runs of a kind not timed yet"), "{stdout}");
+    assert!(stdout.contains("2 runs to train, about "), "{stdout}");
     let report = std::fs::read_to_string(out.join("reports/tiny/report.md")).unwrap();
     for needle in
         ["Table 1", "**ADRL (N_w=2)**", "**ACT-AVG (N_w=2)**", "Irrelevant views", "training-hopper-stairs.png"]
@@ -131,6 +134,7 @@ fn an_experiment_trains_evaluates_reports_and_reuses_its_runs() {
     let stdout = String::from_utf8_lossy(&o.stdout).to_string();
     assert!(o.status.success());
     assert!(!stdout.contains(" train "), "a finished run was trained again: {stdout}");
+    assert!(stdout.contains("nothing left to train"), "{stdout}");
     // On a machine without the runs (a fresh checkout), the archive stands in for them:
     // nothing trains, and the report reads the same numbers.
     let archived = out.join("archive/adrl-n2-hopper-stairs-s1");
