@@ -465,7 +465,7 @@ fn print_plan(exp: &Experiment, plan: &[PlannedRun]) {
         let names: Vec<String> = p.scenarios.iter().map(|s| s.name()).collect();
         let done = if finished(&p.dir) && missing_evaluations(&p.dir, p).is_empty() {
             " (done)"
-        } else if !p.dir.exists() && exp.archive.as_ref().is_some_and(|a| archive::holds_all(&a.join(&p.run_id), p)) {
+        } else if !p.dir.exists() && wholly_archived(exp, p) {
             " (done, in the archive)"
         } else {
             ""
@@ -495,9 +495,13 @@ fn time_left(exp: &Experiment, plan: &[PlannedRun]) -> pace::TimeLeft {
 /// Whether `run_one` will train `p`: it is neither finished in its folder nor wholly in
 /// the archive.
 fn needs_training(exp: &Experiment, p: &PlannedRun) -> bool {
-    let archived = || exp.archive.as_ref().is_some_and(|a| archive::holds_all(&a.join(&p.run_id), p));
-    let only_in_archive = !p.dir.exists() && archived();
+    let only_in_archive = !p.dir.exists() && wholly_archived(exp, p);
     !(finished(&p.dir) || only_in_archive)
+}
+
+/// The experiment's archive holds run `p` finished, with every evaluation asked of it.
+fn wholly_archived(exp: &Experiment, p: &PlannedRun) -> bool {
+    exp.archive.as_ref().is_some_and(|a| archive::holds_all(&a.join(&p.run_id), p))
 }
 
 /// One planned run, trained (or resumed) and evaluated unless its folder or the archive
