@@ -331,7 +331,7 @@ fn late_returns(r: &RunInfo) -> Vec<f64> {
 
 /// Beside the paper's protocol (many episodes of the final policy), what the in-training
 /// evaluations say, per method and training scenario: each seed's late mean (`late_mean`),
-/// their mean and std, ADRL's minus it with its interval, the final evaluation, and how
+/// their mean and std, ADRL's minus it with its interval, the last of them, and how
 /// saturated its actions were. A DDPG-family policy's return swings by hundreds between
 /// consecutive evaluations, so the final policy alone is a draw; the late mean is the
 /// steadier figure. The reference policies' return under the table-1 scenario closes each
@@ -344,7 +344,7 @@ fn in_training_table(runs: &[RunInfo], references: &[EvalResult], table1_scenari
     for task in tasks {
         let _ = writeln!(
             t,
-            "### {}\n\n| Method | trained under | seeds | late mean per seed | late mean: mean / std | ADRL - method, late mean | final evaluation: mean / std | actions at a bound, final | evaluation steps |\n|---|---|---|---|---|---|---|---|---|",
+            "### {}\n\n| Method | trained under | seeds | late mean per seed | late mean: mean / std | ADRL - method, late mean | last in-training evaluation: mean / std over seeds | actions at a bound, last | evaluation steps |\n|---|---|---|---|---|---|---|---|---|",
             task.name()
         );
         let groups: Vec<Vec<&RunInfo>> = training_groups(runs)
@@ -390,9 +390,10 @@ fn in_training_table(runs: &[RunInfo], references: &[EvalResult], table1_scenari
     format!(
         "## In-training evaluations: the late mean beside the final policy\n\nEvery run's deterministic \
          evaluations during training (`eval.every_steps`): the late mean is the mean return of those due in the \
-         last {:.0}% of its environment steps, per seed, then mean / std over seeds; the final evaluation is the \
-         last of them. A DDPG-family policy's return swings by hundreds between consecutive evaluations, so the \
-         final policy alone (the paper's protocol, Table 1) is one draw of it. `ADRL - method` is ADRL's late \
+         last {:.0}% of its environment steps, per seed, then mean / std over seeds; `last in-training \
+         evaluation` is the last of them (`eval.during_training_episodes` episodes under the training \
+         scenario, not Table 1's final evaluation). A DDPG-family policy's return swings by hundreds between \
+         consecutive evaluations, so the final policy alone (the paper's protocol, Table 1) is one draw of it. `ADRL - method` is ADRL's late \
          mean minus the row's, trained the same way, with its 95% interval from a bootstrap over seeds (each \
          seed's late mean one value; `*`: significant at 5%; `(1 seed)`: not tested; `-`: no plain ADRL \
          row or no late evaluations to compare). The reference policies' return under `{table1_scenario}` \
