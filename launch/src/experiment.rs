@@ -512,7 +512,8 @@ fn run_one(exp: &Experiment, p: &PlannedRun, at: &Progress, stopped: &dyn Fn() -
         same_run(a, p, &exp.name)?;
     }
     if !p.dir.exists()
-        && let Some(a) = archived.as_ref().filter(|a| archive::holds_all(a, p))
+        && wholly_archived(exp, p)
+        && let Some(a) = &archived
     {
         println!("[experiment] {}/{} {}: archived in {}", at.index + 1, at.of, p.run_id, a.display());
         return Ok(a.clone());
